@@ -1,0 +1,1 @@
+"""The softarm command line: thin typed commands over library calls."""
