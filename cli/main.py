@@ -5,14 +5,11 @@ from __future__ import annotations
 import importlib
 import sys
 
-import click
-
 from cli.app import STATE, app, err_console
 from sysid.errors import SoftarmError
 
 # Each module registers its commands on ``app`` when imported.
-COMMAND_MODULES = (
-    "cli.simulate_cmd",
+COMMAND_MODULES: tuple[str, ...] = (
 )
 
 
@@ -22,27 +19,33 @@ def _load_commands() -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Run the command line; returns the exit code (0 ok, 1 failure, 2 usage or input error)."""
+    """Run the command line; returns the exit code (0 ok, 1 failure, 2 usage or input error).
+
+    Usage errors are reported by the parser (exit 2); a :class:`~sysid.errors.SoftarmError` is
+    printed as one line on stderr (exit 2), with the traceback only under ``--debug``.
+    """
     _load_commands()
-    args = sys.argv[1:] if argv is None else argv
-    debug = "--debug" in args
+    args = sys.argv[1:] if argv is None else list(argv)
     try:
-        app(args=args, prog_name="softarm", standalone_mode=False)
+        app(args=args, prog_name="softarm", standalone_mode=True)
+    except SystemExit as ex:
+        code = ex.code
+        return code if isinstance(code, int) else (0 if code is None else 1)
     except SoftarmError as err:
-        if debug or STATE.get("debug"):
+        if "--debug" in args or STATE.get("debug"):
             raise
         err_console.print(f"error: {err}", markup=False)
         return 2
-    except click.exceptions.Exit as ex:
-        return int(ex.exit_code or 0)
-    except click.exceptions.Abort:
-        err_console.print("aborted", markup=False)
-        return 1
-    except click.ClickException as ex:
-        ex.show()
-        return 2
+    except KeyboardInterrupt:
+        err_console.print("interrupted", markup=False)
+        return 130
     return 0
 
 
-if __name__ == "__main__":  # pragma: no cover
+def entry() -> None:
+    """Console-script wrapper that exits with :func:`main`'s code."""
     sys.exit(main())
+
+
+if __name__ == "__main__":  # pragma: no cover
+    entry()
