@@ -1,0 +1,563 @@
+"""Actuator dynamics: the double-pole filter of 001, its identification, and step-response metrics.
+
+001 (§IV-B) models each actuator as ``alpha / (gamma s + 1)^2`` driven by its command.  Here the
+command ``u_j`` (native unit, zero-order held between its samples) is delayed by a dead time
+``tau_j`` and filtered by ``1 / (gamma_j s + 1)^2``; the filter output ``x_j`` keeps the command's
+unit and the actuator effort is ``e_j = alpha_j x_j``.
+
+Discretisation is exact: between two events (an output sample or a command change) the filter
+input is constant, and the state of the double pole moves by the matrix exponential of its Jordan
+block,
+
+.. math::  \\exp(A h) = e^{-h/\\gamma} \\begin{bmatrix} 1 & 0 \\\\ h/\\gamma & 1 \\end{bmatrix},
+           \\qquad A = \\frac{1}{\\gamma}\\begin{bmatrix} -1 & 0 \\\\ 1 & -1 \\end{bmatrix},
+
+evaluated once per event interval ``h`` for a whole grid of ``gamma`` values at once.  When the
+command changes rarely (steps) the same exact output is computed as a superposition of shifted step
+responses ``1 - (1 + t/gamma) e^{-t/gamma}``, which is faster.  Before its first sample the command
+is taken as held at ``u[0]`` with the filter at rest there (experiments start at rest).
+
+Step metrics follow 002 (§4.2): rise time from 10 % to 90 % of the way from the initial to the
+steady-state value, settling time into a 2 % band around the final value, overshoot [%] and
+steady-state error.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from scipy.optimize import least_squares
+
+from sysid._validation import as_array, as_vector, check_finite, check_positive
+from sysid.errors import DataError, NotIdentifiableError, ParameterError, ShapeError
+
+__all__ = [
+    "ActuatorFit",
+    "StepMetrics",
+    "double_pole_step",
+    "filter_bank",
+    "filter_commands",
+    "fit_actuators",
+    "step_metrics",
+    "step_metrics_table",
+]
+
+_GAMMA_ZERO = 1e-12  # [s] below this the filter is a pass-through (no state to integrate)
+
+
+# --------------------------------------------------------------------------- validation helpers
+def _check_times(name: str, t: Any) -> np.ndarray:
+    arr = np.ravel(as_array(name, t))
+    if arr.size < 1:
+        raise ShapeError(f"{name}: needs at least one sample time [s]")
+    check_finite(name, arr)
+    if np.any(np.diff(arr) <= 0):
+        raise DataError(f"{name}: sample times must be strictly increasing [s]; sort and de-duplicate them")
+    return arr
+
+
+def _check_commands(t_u: np.ndarray, u: Any) -> np.ndarray:
+    arr = as_array("u", u)
+    if arr.ndim == 1:
+        arr = arr[:, None]
+    if arr.ndim != 2 or arr.shape[0] != t_u.size:
+        raise ShapeError(f"u: expected (N_u={t_u.size}, m) commands matching t_u, got {np.shape(u)}")
+    if not np.all(np.isfinite(arr)):
+        raise DataError("u: commands hold NaN/inf; fill or cut the gap before filtering")
+    return arr
+
+
+def double_pole_step(t: Any, gamma: float) -> np.ndarray:
+    """Unit step response of ``1/(gamma s + 1)^2``: ``1 - (1 + t/gamma) exp(-t/gamma)``, 0 for t < 0.
+
+    Parameters
+    ----------
+    t : (...,) [s]
+        Time since the step.
+    gamma : [s]
+        Time constant; 0 gives the unit step itself.
+
+    Returns
+    -------
+    (...,) [-]
+    """
+    t = np.asarray(t, dtype=np.float64)
+    if gamma <= _GAMMA_ZERO:
+        return (t >= 0).astype(np.float64)
+    r = np.maximum(t, 0.0) / gamma
+    return np.where(t >= 0, -np.expm1(-r) - r * np.exp(-r), 0.0)
+
+
+# --------------------------------------------------------------------------- filtering
+def filter_bank(
+    t: Any,
+    t_u: Any,
+    u_j: Any,
+    gammas: Any,
+    dead_times: Any = (0.0,),
+) -> np.ndarray:
+    """Filter one actuator's command for a grid of time constants and dead times at once.
+
+    Parameters
+    ----------
+    t : (N,) [s]
+        Output sample times, strictly increasing.
+    t_u : (N_u,) [s]
+        Command sample times, strictly increasing; the command is zero-order held from each
+        sample to the next (and at ``u_j[0]`` before the first).
+    u_j : (N_u,) [unit]
+        The command of one actuator.
+    gammas : (G,) [s]
+        Time constants of the double pole ``1/(gamma s + 1)^2`` (0 = no filter).
+    dead_times : (T,) [s]
+        Pure delays applied to the command before the filter.
+
+    Returns
+    -------
+    (T, G, N) [unit]
+        ``x[a, b, i]``: the command delayed by ``dead_times[a]`` and filtered with ``gammas[b]``,
+        at ``t[i]``.
+    """
+    t = _check_times("t", t)
+    t_u = _check_times("t_u", t_u)
+    u = _check_commands(t_u, u_j)
+    if u.shape[1] != 1:
+        raise ShapeError(f"u_j: filter_bank takes one actuator's command (N_u,), got {np.shape(u_j)}")
+    u = u[:, 0]
+    g = np.atleast_1d(np.asarray(gammas, dtype=np.float64))
+    tau = np.atleast_1d(np.asarray(dead_times, dtype=np.float64))
+    if g.ndim != 1 or tau.ndim != 1 or g.size == 0 or tau.size == 0:
+        raise ShapeError("gammas and dead_times: expected non-empty 1-D arrays [s]")
+    check_positive("gammas", g, strict=False, unit="s")
+    check_positive("dead_times", tau, strict=False, unit="s")
+    out = np.empty((tau.size, g.size, t.size))
+    jumps = np.flatnonzero(np.diff(u) != 0.0) + 1  # indices where the held value changes
+    du = u[jumps] - u[jumps - 1]
+    for a, delay in enumerate(tau):
+        t_change = t_u[jumps] + delay
+        if jumps.size <= 8:  # few changes (steps): superposition is cheapest
+            out[a] = _superpose(t, t_change, du, u[0], g)
+        else:
+            out[a] = _recurse(t, t_change, du, u[0], g)
+    return out
+
+
+def _superpose(t: np.ndarray, t_change: np.ndarray, du: np.ndarray, u0: float, g: np.ndarray) -> np.ndarray:
+    """Exact output as ``u0 + sum_k du_k h(t - t_k)`` (few changes)."""
+    x = np.full((g.size, t.size), u0)
+    if t_change.size == 0:
+        return x
+    lag = t[None, :] - t_change[:, None]  # (K, N)
+    for b, gamma in enumerate(g):
+        x[b] += du @ double_pole_step(lag, gamma)
+    return x
+
+
+def _recurse(t: np.ndarray, t_change: np.ndarray, du: np.ndarray, u0: float, g: np.ndarray) -> np.ndarray:
+    """Exact event-by-event propagation of the two filter states (many changes)."""
+    n_out = t.size
+    ev_t = np.concatenate([t, t_change])
+    ev_kind = np.concatenate([np.arange(n_out), -1 - np.arange(t_change.size)])  # >=0: output, <0: change
+    order = np.lexsort((ev_kind, ev_t))  # at equal times apply the change (kind < 0) before sampling
+    ev_t, ev_kind = ev_t[order], ev_kind[order]
+    h = np.diff(ev_t, prepend=ev_t[0])  # interval since previous event [s]
+    passthrough = g <= _GAMMA_ZERO
+    gs = np.where(passthrough, 1.0, g)
+    r = h[:, None] / gs[None, :]  # (E, G)
+    e = np.exp(-r)  # diagonal of the Jordan-block exponential, one per event interval and gamma
+    x1 = np.full(g.size, u0)
+    x2 = np.full(g.size, u0)
+    v = u0
+    out = np.empty((g.size, n_out))
+    for k in range(ev_t.size):
+        d1 = x1 - v
+        d2 = x2 - v
+        x1 = v + e[k] * d1
+        x2 = v + e[k] * (d2 + r[k] * d1)
+        kind = ev_kind[k]
+        if kind < 0:
+            v = v + du[-1 - kind]
+            continue
+        out[:, kind] = np.where(passthrough, v, x2)
+    return out
+
+
+def filter_commands(t: Any, t_u: Any, u: Any, gamma: Any, dead_time: Any = 0.0) -> np.ndarray:
+    """Delay and filter every actuator's command by its own double pole.
+
+    Parameters
+    ----------
+    t : (N,) [s]
+        Output sample times.
+    t_u : (N_u,) [s]
+        Command sample times (zero-order hold).
+    u : (N_u, m) [unit]
+        Commands.
+    gamma : (m,) or scalar [s]
+        Time constants (0 = pass-through).
+    dead_time : (m,) or scalar [s]
+        Dead times.
+
+    Returns
+    -------
+    (N, m) [unit]
+        Filter outputs ``x`` at ``t``.
+    """
+    t_arr = _check_times("t", t)
+    t_u_arr = _check_times("t_u", t_u)
+    u_arr = _check_commands(t_u_arr, u)
+    m = u_arr.shape[1]
+    g = as_vector("gamma", gamma, m)
+    tau = as_vector("dead_time", dead_time, m)
+    x = np.empty((t_arr.size, m))
+    for j in range(m):
+        x[:, j] = filter_bank(t_arr, t_u_arr, u_arr[:, j], [g[j]], [tau[j]])[0, 0]
+    return x
+
+
+# --------------------------------------------------------------------------- actuator fits
+@dataclass(frozen=True, eq=False)
+class ActuatorFit:
+    """Identified actuator models ``y_j = gain_j * x_j + offset_j`` (x: delayed, double-pole filtered u).
+
+    Attributes
+    ----------
+    gain : (m,) [output unit per command unit]
+    gamma : (m,) [s]
+    dead_time : (m,) [s]
+    offset : (m,) [output unit] (zeros unless fitted)
+    rmse : (m,) [output unit]
+        Root-mean-square residual of each channel.
+    fit_percent : (m,) [%]
+        ``100 (1 - ||y - y_hat|| / ||y - mean(y)||)``.
+    cost_landscape : (m, T, G) [output unit^2]
+        Sum of squared residuals over the (dead time, gamma) grid, gain (and offset) optimal.
+    gamma_grid : (G,) [s]
+    dead_time_grid : (T,) [s]
+    """
+
+    gain: np.ndarray
+    gamma: np.ndarray
+    dead_time: np.ndarray
+    offset: np.ndarray
+    rmse: np.ndarray
+    fit_percent: np.ndarray
+    cost_landscape: np.ndarray
+    gamma_grid: np.ndarray
+    dead_time_grid: np.ndarray
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain lists, for TOML/JSON."""
+        return {
+            "gain": self.gain.tolist(),
+            "gamma_s": self.gamma.tolist(),
+            "dead_time_s": self.dead_time.tolist(),
+            "offset": self.offset.tolist(),
+            "rmse": self.rmse.tolist(),
+            "fit_percent": self.fit_percent.tolist(),
+        }
+
+
+def _ls_gain(x: np.ndarray, y: np.ndarray, offset: bool) -> tuple[np.ndarray, np.ndarray]:
+    """Least-squares gain (and offset) of ``y ~ a x + b`` over the last axis; returns (coef, sse)."""
+    if not offset:
+        xx = np.einsum("...i,...i->...", x, x)
+        xy = x @ y
+        safe = np.where(xx > 0, xx, 1.0)
+        a = np.where(xx > 0, xy / safe, 0.0)
+        sse = y @ y - a * xy
+        return a[..., None], sse
+    n = x.shape[-1]
+    sx = x.sum(-1)
+    xx = np.einsum("...i,...i->...", x, x)
+    xy = x @ y
+    sy = y.sum()
+    det = n * xx - sx * sx
+    ok = det > 1e-12 * max(n * np.max(xx), 1e-300)
+    det_s = np.where(ok, det, 1.0)
+    a = np.where(ok, (n * xy - sx * sy) / det_s, 0.0)
+    b = np.where(ok, (xx * sy - sx * xy) / det_s, sy / n)
+    res = y - (a[..., None] * x + b[..., None])
+    sse = np.einsum("...i,...i->...", res, res)
+    return np.stack([a, b], axis=-1), sse
+
+
+def fit_actuators(
+    t: Any,
+    y: Any,
+    t_u: Any,
+    u: Any,
+    *,
+    gamma_grid: Any = None,
+    dead_time_grid: Any = (0.0,),
+    offset: bool = False,
+    refine: bool = True,
+    gamma_bounds: tuple[float, float] | None = None,
+    dead_time_bounds: tuple[float, float] | None = None,
+) -> ActuatorFit:
+    """Fit ``y_j = alpha_j x_j(gamma_j, tau_j) (+ b_j)`` from commands to recorded actuator outputs.
+
+    For each actuator the (dead time, gamma) grid is searched exhaustively with the gain (and
+    offset) solved by least squares at every point; the best point is then refined by
+    :func:`scipy.optimize.least_squares` over (gain, gamma, dead time[, offset]) within bounds.
+
+    Parameters
+    ----------
+    t : (N,) [s]
+        Sample times of the recorded output.
+    y : (N, m) [output unit]
+        Recorded actuator outputs (chamber pressure, tendon force, servo position), one column per
+        actuator, each driven by the same-numbered command.
+    t_u : (N_u,) [s]
+        Command times; ``u`` is zero-order held.
+    u : (N_u, m) [command unit]
+        Commands.
+    gamma_grid : (G,) [s]
+        Candidate time constants; default 40 values from 0 to 0.5 s.
+    dead_time_grid : (T,) [s]
+        Candidate dead times; default ``(0,)``.
+    offset
+        Also fit a constant output offset per channel.
+    refine
+        Polish the best grid point with a bounded nonlinear least-squares fit.
+    gamma_bounds, dead_time_bounds : (low, high) [s]
+        Bounds of the refinement; default ``[0, 1.5 max(grid)]`` (dead time: ``max + one grid step``).
+
+    Returns
+    -------
+    ActuatorFit
+
+    Raises
+    ------
+    NotIdentifiableError
+        When a command never changes (no excitation): the gain and time constant of that
+        actuator cannot be told apart from an offset.
+    """
+    t_arr = _check_times("t", t)
+    t_u_arr = _check_times("t_u", t_u)
+    u_arr = _check_commands(t_u_arr, u)
+    y_arr = as_array("y", y)
+    if y_arr.ndim == 1:
+        y_arr = y_arr[:, None]
+    if y_arr.shape != (t_arr.size, u_arr.shape[1]):
+        raise ShapeError(
+            f"y: expected (N={t_arr.size}, m={u_arr.shape[1]}) outputs, one per command, got {np.shape(y)}"
+        )
+    if not np.all(np.isfinite(y_arr)):
+        raise DataError("y: outputs hold NaN/inf; drop those samples first")
+    g_grid = np.linspace(0.0, 0.5, 41) if gamma_grid is None else np.atleast_1d(np.asarray(gamma_grid, float))
+    tau_grid = np.atleast_1d(np.asarray(dead_time_grid, dtype=np.float64))
+    check_positive("gamma_grid", g_grid, strict=False, unit="s")
+    check_positive("dead_time_grid", tau_grid, strict=False, unit="s")
+    g_lo, g_hi = gamma_bounds if gamma_bounds is not None else (0.0, 1.5 * float(g_grid.max()) + 1e-3)
+    step = float(np.min(np.diff(np.unique(tau_grid)))) if np.unique(tau_grid).size > 1 else 0.02
+    d_lo, d_hi = dead_time_bounds if dead_time_bounds is not None else (0.0, float(tau_grid.max()) + step)
+    if not (0 <= g_lo < g_hi and 0 <= d_lo < d_hi):
+        raise ParameterError("gamma_bounds/dead_time_bounds: expected 0 <= low < high [s]")
+
+    m = u_arr.shape[1]
+    res: dict[str, list] = {k: [] for k in ("gain", "gamma", "tau", "off", "rmse", "fit", "land")}
+    for j in range(m):
+        if np.ptp(u_arr[:, j]) == 0.0:
+            raise NotIdentifiableError(
+                f"actuator {j}: its command never changes, so gain, gamma and dead time are not "
+                "identifiable; record a step or a random-step command on it"
+            )
+        yj = y_arr[:, j]
+        bank = filter_bank(t_arr, t_u_arr, u_arr[:, j], g_grid, tau_grid)  # (T, G, N)
+        coef, sse = _ls_gain(bank, yj, offset)
+        ia, ib = np.unravel_index(int(np.argmin(sse)), sse.shape)
+        a0 = coef[ia, ib]
+        gam, tau = float(g_grid[ib]), float(tau_grid[ia])
+        gain = float(a0[0])
+        off = float(a0[1]) if offset else 0.0
+        if refine:
+            def resid(p: np.ndarray, j: int = j, yj: np.ndarray = yj) -> np.ndarray:
+                xj = filter_bank(t_arr, t_u_arr, u_arr[:, j], [p[1]], [p[2]])[0, 0]
+                return p[0] * xj + (p[3] if offset else 0.0) - yj
+
+            span = max(abs(gain), 1e-300)
+            p0 = [gain, min(max(gam, g_lo), g_hi), min(max(tau, d_lo), d_hi)] + ([off] if offset else [])
+            lo = [-np.inf, g_lo, d_lo] + ([-np.inf] if offset else [])
+            hi = [np.inf, g_hi, d_hi] + ([np.inf] if offset else [])
+            scale = [span, max(g_hi, 1e-3) * 0.1, max(d_hi, 1e-3) * 0.1] + ([1.0] if offset else [])
+            sol = least_squares(resid, p0, bounds=(lo, hi), x_scale=scale, method="trf", xtol=1e-12,
+                                ftol=1e-12, gtol=1e-12, max_nfev=400)
+            if sol.cost * 2 <= sse[ia, ib]:
+                gain, gam, tau = float(sol.x[0]), float(sol.x[1]), float(sol.x[2])
+                off = float(sol.x[3]) if offset else 0.0
+        xj = filter_bank(t_arr, t_u_arr, u_arr[:, j], [gam], [tau])[0, 0]
+        r = yj - (gain * xj + off)
+        res["gain"].append(gain)
+        res["gamma"].append(gam)
+        res["tau"].append(tau)
+        res["off"].append(off)
+        res["rmse"].append(float(np.sqrt(np.mean(r**2))))
+        denom = np.linalg.norm(yj - yj.mean())
+        res["fit"].append(float(100.0 * (1.0 - np.linalg.norm(r) / denom)) if denom > 0 else float("nan"))
+        res["land"].append(sse)
+    return ActuatorFit(
+        gain=np.array(res["gain"]),
+        gamma=np.array(res["gamma"]),
+        dead_time=np.array(res["tau"]),
+        offset=np.array(res["off"]),
+        rmse=np.array(res["rmse"]),
+        fit_percent=np.array(res["fit"]),
+        cost_landscape=np.stack(res["land"]),
+        gamma_grid=g_grid,
+        dead_time_grid=tau_grid,
+    )
+
+
+# --------------------------------------------------------------------------- step metrics
+@dataclass(frozen=True)
+class StepMetrics:
+    """Step-response figures of one channel (002, §4.2).
+
+    Attributes
+    ----------
+    rise_time : [s]
+        Time from the first crossing of 10 % to the first crossing of 90 % of the way from
+        ``y0`` to the steady-state value ``y_ss`` (linear interpolation between samples).
+    settling_time : [s]
+        Time after the step after which the response stays within a band of 2 % of
+        ``|y_ss - y0|`` around ``y_ss`` (the final rest position); ``nan`` if it never settles.
+    overshoot_percent : [%]
+        ``100 max(0, (peak - y_ss) / (y_ss - y0))`` with the peak taken in the step's direction.
+    steady_state_error : [unit]
+        ``|y_final_ref - y_ss|``.
+    steady_state_error_percent : [%]
+        ``100 |y_final_ref - y_ss| / |y_final_ref - y0|``.
+    y_ss : [unit]
+        Steady-state value: mean of the last ``tail_s`` seconds of the record.
+    """
+
+    rise_time: float
+    settling_time: float
+    overshoot_percent: float
+    steady_state_error: float
+    steady_state_error_percent: float
+    y_ss: float
+    extra: dict[str, float] = field(default_factory=dict)
+
+    def to_dict(self) -> dict[str, float]:
+        """Plain floats keyed by name (units in the key)."""
+        return {
+            "rise_time_s": self.rise_time,
+            "settling_time_s": self.settling_time,
+            "overshoot_percent": self.overshoot_percent,
+            "steady_state_error": self.steady_state_error,
+            "steady_state_error_percent": self.steady_state_error_percent,
+            "y_ss": self.y_ss,
+        }
+
+
+def _first_crossing(t: np.ndarray, s: np.ndarray, level: float) -> float:
+    """First time the normalised response ``s`` reaches ``level`` (linear interpolation)."""
+    idx = np.flatnonzero(s >= level)
+    if idx.size == 0:
+        return float("nan")
+    i = int(idx[0])
+    if i == 0:
+        return float(t[0])
+    s0, s1 = s[i - 1], s[i]
+    return float(t[i - 1] + (level - s0) / (s1 - s0) * (t[i] - t[i - 1]))
+
+
+def step_metrics(
+    t: Any,
+    y: Any,
+    t_step: float,
+    y0: float,
+    y_final_ref: float,
+    *,
+    tail_s: float | None = None,
+    band: float = 0.02,
+) -> StepMetrics:
+    """Rise time (10–90 %), settling time (2 % band), overshoot and steady-state error of a step.
+
+    Definitions (002, §4.2): the rise time is the time the response takes to rise from 10 % to 90 %
+    of the way from the initial value ``y0`` to the steady-state value ``y_ss``; the settling time
+    is measured from ``t_step`` to the moment after which the response stays within ``band``
+    (2 %) of ``|y_ss - y0|`` around ``y_ss``; the overshoot is the peak beyond ``y_ss`` in percent
+    of the step ``y_ss - y0``; the steady-state error is the remaining deviation of ``y_ss`` from the
+    reference final value ``y_final_ref``, absolute and in percent of ``|y_final_ref - y0|``.
+
+    Parameters
+    ----------
+    t : (N,) [s]
+        Sample times.
+    y : (N,) [unit]
+        Response.
+    t_step : [s]
+        Time of the step.
+    y0 : [unit]
+        Value before the step.
+    y_final_ref : [unit]
+        The value the response should reach (the reference).
+    tail_s : [s]
+        Length of the final window averaged for ``y_ss``; default 5 % of the record after the step
+        (at least one sample).
+    band : [-]
+        Settling band as a fraction of the step (0.02).
+
+    Returns
+    -------
+    StepMetrics
+    """
+    t_arr = _check_times("t", t)
+    y_arr = np.ravel(as_array("y", y))
+    if y_arr.shape != t_arr.shape:
+        raise ShapeError(f"y: expected ({t_arr.size},) like t, got {np.shape(y)}")
+    check_finite("y", y_arr)
+    after = t_arr >= t_step
+    if np.count_nonzero(after) < 3:
+        raise DataError(f"step_metrics: fewer than 3 samples after t_step={t_step} s; record longer")
+    ta, ya = t_arr[after], y_arr[after]
+    span = ta[-1] - ta[0]
+    tail = 0.05 * span if tail_s is None else float(tail_s)
+    in_tail = ta >= ta[-1] - tail
+    y_ss = float(np.mean(ya[in_tail])) if np.any(in_tail) else float(ya[-1])
+    step = y_ss - y0
+    if step == 0.0:
+        raise DataError("step_metrics: the response does not move (y_ss == y0); check the channel and t_step")
+    s = (ya - y0) / step  # normalised: 0 before, 1 at steady state, rising in the step direction
+    t10 = _first_crossing(ta, s, 0.1)
+    t90 = _first_crossing(ta, s, 0.9)
+    outside = np.flatnonzero(np.abs(s - 1.0) > band)
+    if outside.size == 0:
+        t_settle = 0.0
+    elif outside[-1] == s.size - 1:
+        t_settle = float("nan")
+    else:
+        i = int(outside[-1])
+        # interpolate the exit through the band edge between samples i and i+1
+        e0, e1 = abs(s[i] - 1.0) - band, abs(s[i + 1] - 1.0) - band
+        frac = e0 / (e0 - e1) if e0 != e1 else 1.0
+        t_settle = float(ta[i] + frac * (ta[i + 1] - ta[i]) - t_step)
+    overshoot = float(100.0 * max(0.0, float(np.max(s)) - 1.0))
+    sse_abs = abs(y_final_ref - y_ss)
+    ref_step = abs(y_final_ref - y0)
+    sse_pct = 100.0 * sse_abs / ref_step if ref_step > 0 else float("nan")
+    return StepMetrics(
+        rise_time=t90 - t10,
+        settling_time=t_settle,
+        overshoot_percent=overshoot,
+        steady_state_error=float(sse_abs),
+        steady_state_error_percent=float(sse_pct),
+        y_ss=y_ss,
+        extra={"t10_s": t10, "t90_s": t90},
+    )
+
+
+def step_metrics_table(t: Any, y: Any, t_step: float, y0: Sequence[float], y_final_ref: Sequence[float],
+                       **kwargs: Any) -> list[StepMetrics]:
+    """:func:`step_metrics` for each column of ``y`` ``(N, k)``."""
+    y_arr = as_array("y", y)
+    if y_arr.ndim != 2:
+        raise ShapeError(f"y: expected (N, k), got {y_arr.shape}")
+    return [step_metrics(t, y_arr[:, c], t_step, float(y0[c]), float(y_final_ref[c]), **kwargs)
+            for c in range(y_arr.shape[1])]
