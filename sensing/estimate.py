@@ -91,7 +91,7 @@ def process_noise(dt: np.ndarray, model: Model = "white_jerk") -> np.ndarray:
 
 
 def measurement_variance(t_s: np.ndarray, q: np.ndarray) -> np.ndarray:
-    """Measurement-noise variance per column from third differences (robust, MAD-based).
+    """Measurement-noise variance per column from third differences (outlier-trimmed).
 
     For white noise of variance ``r`` the third difference has variance ``20 r``; a smooth signal
     sampled fast contributes little.  Only triples of consecutive, evenly spaced, valid samples
@@ -120,8 +120,11 @@ def measurement_variance(t_s: np.ndarray, q: np.ndarray) -> np.ndarray:
         if d3.size < 10:
             raise DataError("cannot estimate the measurement noise: fewer than 10 runs of 4 evenly "
                             "spaced valid samples; give measurement_var explicitly")
-        mad = np.median(np.abs(d3 - np.median(d3)))
-        out[j] = (1.4826 * mad) ** 2 / 20.0
+        # robust scale first (MAD), then the efficient mean square of the samples within 5 of it
+        # (outliers such as marker swaps excluded)
+        mad = 1.4826 * np.median(np.abs(d3 - np.median(d3)))
+        inl = d3[np.abs(d3 - np.median(d3)) <= 5.0 * mad] if mad > 0 else d3
+        out[j] = np.mean(inl**2) / 20.0
     return np.maximum(out, np.finfo(float).tiny)
 
 
@@ -204,34 +207,33 @@ def _kalman_pass(
     x, p = x0.copy(), p0.copy()
     loglik = np.zeros(b)
     n_upd = np.zeros(b, dtype=np.int64)
-    eye = np.eye(3)
+    valid = np.isfinite(z)
+    zz = np.where(valid, z, 0.0)
     sq = s[:, None, None]
+    eye = np.eye(3)
     for k in range(n):
         if k > 0:
             f = fs[k - 1]
             x = x @ f.T
             p = f @ p @ f.T + sq * qs[k - 1]
         xp[k], pp[k] = x, p
-        zk = z[k]
-        m = np.isfinite(zk)
+        m = valid[k]
         if m.any():
-            pm = p[m]
-            sk = pm[:, 0, 0] + r[m]
-            gain = pm[:, :, 0] / sk[:, None]  # (b', 3)
-            innov = zk[m] - x[m, 0]
-            x = x.copy()
-            x[m] = x[m] + gain * innov[:, None]
-            # Joseph form (I - K H) P (I - K H)^T + K R K^T: stays symmetric positive definite
-            # under round-off, where the short form P - K S K^T can lose definiteness.
-            a = np.broadcast_to(eye, pm.shape).copy()
+            h = p[:, :, 0]  # P H^T, H = (1, 0, 0)
+            sk = h[:, 0] + r
+            gain = np.where(m[:, None], h / sk[:, None], 0.0)  # no update where missing
+            innov = np.where(m, zz[k] - x[:, 0], 0.0)
+            x = x + gain * innov[:, None]
+            # Joseph form (I - K H) P (I - K H)^T + K R K^T: valid for any gain and keeps P
+            # symmetric positive definite under round-off (the diffuse prior spans 1e13), where
+            # the short form P - K S K^T can lose definiteness
+            a = np.broadcast_to(eye, p.shape).copy()
             a[:, :, 0] -= gain
-            pn = a @ pm @ np.swapaxes(a, -1, -2) + r[m][:, None, None] * gain[:, :, None] * gain[:, None, :]
-            p = p.copy()
-            p[m] = 0.5 * (pn + np.swapaxes(pn, -1, -2))
-            use = n_upd[m] >= 3
-            idx = np.flatnonzero(m)[use]
-            loglik[idx] -= 0.5 * (np.log(2 * np.pi * sk[use]) + innov[use] ** 2 / sk[use])
-            n_upd[m] += 1
+            p = a @ p @ np.swapaxes(a, -1, -2) + r[:, None, None] * gain[:, :, None] * gain[:, None, :]
+            p = 0.5 * (p + np.swapaxes(p, -1, -2))
+            use = m & (n_upd >= 3)
+            loglik -= np.where(use, 0.5 * (np.log(2 * np.pi * sk) + innov**2 / sk), 0.0)
+            n_upd += m
         xf[k], pf[k] = x, p
     return xf, pf, xp, pp, loglik
 
@@ -389,9 +391,8 @@ def savgol_states(
     if polyorder < 2:
         raise ParameterError(f"polyorder: need >= 2 for the second derivative, got {polyorder}")
     w = int(round(window_s / h))
-    w = max(w + (1 - w % 2), polyorder + 1 + (polyorder % 2 == 0))
-    if w % 2 == 0:
-        w += 1
+    w += 1 - w % 2  # odd
+    w = max(w, polyorder + 1 + polyorder % 2)  # the smallest odd window longer than polyorder
     if w > t.size:
         raise DataError(f"savgol: window of {w} samples is longer than the data ({t.size}); shorten "
                         "window_s")

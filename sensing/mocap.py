@@ -89,6 +89,7 @@ __all__ = [
     "check_position_units",
     "configuration_from_recording",
     "gaps_from_mask",
+    "common_clock",
     "POSE_FIELDS",
 ]
 
@@ -506,21 +507,18 @@ def cluster_poses(
     max_rms_m
         Residual [m] above which a frame is rejected (``None``: never).
     max_gap_s
-        A marker sample farther than this from the stamp is not used (default: half the median
-        sample interval, i.e. exact stamps only).
+        A marker sample farther than this [s] from a stamp of the common clock is not used there
+        (default: 0.4 of the median sample interval; see :func:`common_clock`).
 
     Returns
     -------
     MarkerPoses
     """
     chans = [recording[m] for m in cluster.markers]
-    t_ns = np.unique(np.concatenate([c.t_ns for c in chans]))
-    if t_ns.size == 0:
-        raise DataError(f"cluster {cluster.name!r}: the marker channels have no samples")
     unit = position_unit or (chans[0].unit or "m")
     scale = _scale_of(unit)
-    gap_ns = _default_gap_ns(t_ns, max_gap_s, 1.5)
-    meas = np.stack([c.resample(t_ns, max_gap_ns=gap_ns)[:, :3] for c in chans], axis=1) * scale
+    t_ns, meas = common_clock(chans, max_gap_s)
+    meas = meas[..., :3] * scale
     fit = fit_rigid(cluster.positions, meas, max_rms_m=max_rms_m)
     poses = np.concatenate([fit.position, matrix_to_quat(fit.rotation)], axis=1)
     src = f"markers:{','.join(cluster.markers)}"
@@ -679,7 +677,7 @@ def planar_curvatures_from_positions(
     ----------
     positions : (N, n+1, 3)
         Base and segment-end positions [m].
-    normal : (3,)
+    normal : (3,) or (N, 3)
         World normal of the arm's plane (sets the sign of ``q``).
     heading : (3,) or (N, 3)
         Direction of the backbone tangent at the base (the straight arm's direction).
@@ -693,12 +691,12 @@ def planar_curvatures_from_positions(
     p = as_array("positions", positions, (None, 3))
     if p.ndim != 3 or p.shape[1] < 2:
         raise ShapeError(f"positions: expected (N, n+1, 3), got {p.shape}")
-    n = _unit(as_array("normal", normal, (3,)), "normal")
+    n = _unit(np.broadcast_to(as_array("normal", normal, (3,)), (p.shape[0], 3)), "normal")
     h = np.broadcast_to(as_array("heading", heading, (3,)), (p.shape[0], 3))
-    h = h - (h @ n)[:, None] * n
+    h = h - np.sum(h * n, axis=1, keepdims=True) * n
     h = _unit(h, "heading (it is parallel to the normal)")
     chords = np.diff(p, axis=1)  # (N, n, 3)
-    alpha = np.arctan2(np.einsum("nkj,j->nk", np.cross(h[:, None, :], chords), n),
+    alpha = np.arctan2(np.einsum("nkj,nj->nk", np.cross(h[:, None, :], chords), n),
                        np.einsum("nkj,nj->nk", chords, h))
     q = np.empty(alpha.shape)
     theta = np.zeros(p.shape[0])
@@ -794,7 +792,8 @@ def segment_params_3d(
     """Inverse of :func:`segment_transform_3d`: ``(dx, dy, dL)`` from relative poses.
 
     ``(dx, dy)`` come from the relative rotation, ``dL`` from the chord length
-    ``|p| = L sin(theta/2)/(theta/2)``.  Torsion about the backbone (not a PCC motion) is returned
+    ``|p| = L sin(theta/2)/(theta/2)``.  Valid for bending angles ``theta < pi`` per segment (a
+    rotation's angle is only defined modulo 2 pi).  Torsion about the backbone (not a PCC motion) is returned
     separately and ignored.
 
     Parameters
@@ -1062,14 +1061,14 @@ def check_position_units(positions: np.ndarray, lengths: np.ndarray, *, position
         return r
     declared = position_unit
     if 300 <= r <= 3000 and declared == "m":
-        raise DataError(f"positions look like mm (frame spacing {r:.0f}x the segment lengths); "
-                        "declare position_unit = 'mm'")
+        raise DataError(f"positions look like mm; declare position_unit = 'mm' (frame spacing is {r:.0f}x "
+                        "the segment lengths)")
     if 30 <= r < 300 and declared == "m":
-        raise DataError(f"positions look like cm (frame spacing {r:.0f}x the segment lengths); "
-                        "declare position_unit = 'cm'")
+        raise DataError(f"positions look like cm; declare position_unit = 'cm' (frame spacing is {r:.0f}x "
+                        "the segment lengths)")
     if 3e-4 <= r <= 3e-3 and declared == "mm":
-        raise DataError(f"positions look like metres (frame spacing {r:.4f}x the segment lengths "
-                        "when read as mm); declare position_unit = 'm'")
+        raise DataError(f"positions look like metres; declare position_unit = 'm' (read as mm, the frame "
+                        f"spacing is {r:.4f}x the segment lengths)")
     raise DataError(f"frame spacing is {r:.3g}x the declared segment lengths (expected 0.64-1 for a "
                     f"PCC arm); check lengths [m], position_unit ({declared!r}) and the frame order")
 
@@ -1119,12 +1118,58 @@ class ConfigurationResult:
         return out
 
 
-def _default_gap_ns(t_ns: np.ndarray, max_gap_s: float | None, factor: float) -> int:
-    if max_gap_s is not None:
-        return int(round(max_gap_s * 1e9))
-    d = np.diff(t_ns)
-    d = d[d > 0]
-    return int(factor * np.median(d)) if d.size else 0
+def common_clock(channels: Sequence[Channel], tolerance_s: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Put channels sampled by one system on one clock, sample by sample (no interpolation).
+
+    The clock is the union of the channels' stamps, with stamps closer than the tolerance merged
+    (the first kept); each channel contributes its nearest sample within the tolerance, or NaN
+    where it has none (a dropped or occluded frame).
+
+    Parameters
+    ----------
+    channels
+        The channels.
+    tolerance_s
+        Largest distance [s] between a clock stamp and a channel's sample (default: 0.4 of the
+        median sample interval).
+
+    Returns
+    -------
+    t_ns : numpy.ndarray
+        ``(M,)`` int64 clock [ns].
+    values : numpy.ndarray
+        ``(M, C, k)`` values (``k`` the smallest channel width).
+    """
+    chans = list(channels)
+    t_all = np.unique(np.concatenate([c.t_ns for c in chans]))
+    if t_all.size == 0:
+        raise DataError("the channels have no samples")
+    if tolerance_s is None:
+        d = np.diff(t_all)
+        d = d[d > 0]
+        med = np.median(np.concatenate([np.diff(c.t_ns) for c in chans if c.n_samples > 1] or [d]))
+        tol = int(0.4 * med) if np.isfinite(med) else 0
+    else:
+        tol = int(round(tolerance_s * 1e9))
+    if tol > 0 and t_all.size > 1 and np.any(np.diff(t_all) <= tol):
+        # merge near-duplicate stamps: one within tol of the previous kept stamp is dropped
+        kept = [int(t_all[0])]
+        for ts in t_all[1:]:
+            if ts - kept[-1] > tol:
+                kept.append(int(ts))
+        t_all = np.asarray(kept, dtype=np.int64)
+    width = min(c.width for c in chans)
+    out = np.full((t_all.size, len(chans), width), np.nan)
+    for j, c in enumerate(chans):
+        if c.n_samples == 0:
+            continue
+        i = np.clip(np.searchsorted(c.t_ns, t_all), 1, max(c.n_samples - 1, 1))
+        lo = np.clip(i - 1, 0, c.n_samples - 1)
+        hi = np.clip(i, 0, c.n_samples - 1)
+        nearest = np.where(np.abs(c.t_ns[hi] - t_all) < np.abs(c.t_ns[lo] - t_all), hi, lo)
+        ok = np.abs(c.t_ns[nearest] - t_all) <= tol
+        out[ok, j] = c.values[nearest[ok], :width]
+    return t_all, out
 
 
 def configuration_from_recording(
@@ -1167,8 +1212,9 @@ def configuration_from_recording(
         ``(t0_s, t1_s)`` [s] on the recording's clock (as in ``Channel.t_s``) where the arm is
         straight: constant body-to-PCC rotations are estimated there and applied throughout.
     max_gap_s
-        A pose farther than this from a stamp of the common clock is not used (default: half the
-        median interval; frames missing at a stamp make the affected ``q`` NaN there).
+        A pose farther than this [s] from a stamp of the common clock is not used there (default:
+        0.4 of the median interval, :func:`common_clock`); frames missing at a stamp make the
+        affected ``q`` NaN there, never interpolated.
     name
         Name of the configuration channel.
 
@@ -1192,11 +1238,8 @@ def configuration_from_recording(
         if c.kind != "pose" or c.width < 7:
             raise DataError(f"channel {cname!r} is not a pose channel (kind {c.kind!r}, {c.width} "
                             "columns); fit marker clusters first (sensing.mocap.cluster_poses)")
-    t_ns = np.unique(np.concatenate([c.t_ns for c in chans]))
-    if t_ns.size == 0:
-        raise DataError("the frame channels have no samples")
-    gap_ns = _default_gap_ns(t_ns, max_gap_s, 1.5)
-    poses = np.stack([c.resample(t_ns, max_gap_ns=gap_ns)[:, :7] for c in chans], axis=1)
+    t_ns, poses = common_clock(chans, max_gap_s)
+    poses = poses[..., :7]
     unit = position_unit or (chans[0].unit if chans[0].unit in _UNIT_SCALE else "m")
     poses[..., :3] *= _scale_of(unit)
     tf = poses_to_matrices(poses)
@@ -1237,21 +1280,14 @@ def configuration_from_recording(
         if not isinstance(plane, str):
             normal_out = _unit(np.asarray(plane, dtype=np.float64), "plane normal")
         if positions_only:
-            if normal_out is None:
-                normal_vec = tf[:, 0, :3, 2]
-            else:
-                normal_vec = normal_out
-            heading = tf[:, 0, :3, 0]
-            if normal_out is None:
-                # per-sample normal: rotate into each base frame
-                q = np.full((tf.shape[0], n), np.nan)
-                ok = np.all(np.isfinite(normal_vec), axis=1)
-                for i in np.flatnonzero(ok):
-                    q[i] = planar_curvatures_from_positions(tf[i:i + 1, :, :3, 3], normal=normal_vec[i],
-                                                            heading=heading[i], unwrap=False)[0]
-                q = _unwrap_columns(q)
-            else:
-                q = planar_curvatures_from_positions(tf[..., :3, 3], normal=normal_out, heading=heading)
+            normal_vec = tf[:, 0, :3, 2] if normal_out is None else normal_out
+            q = np.full((tf.shape[0], n), np.nan)
+            ok = np.all(np.isfinite(tf[:, 0, :3, :3].reshape(-1, 9)), axis=1)
+            if ok.any():
+                nv = normal_vec[ok] if normal_out is None else normal_out
+                q[ok] = planar_curvatures_from_positions(tf[ok][..., :3, 3], normal=nv,
+                                                         heading=tf[ok, 0, :3, 0], unwrap=False)
+            q = _unwrap_columns(q)
         else:
             q = planar_curvatures(tf, plane=plane if normal_out is None else normal_out)
         cons = pcc_consistency(tf, q, ell, plane=plane if normal_out is None else normal_out)

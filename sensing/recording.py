@@ -222,10 +222,11 @@ class Channel:
         exact_a = (w[:, 0] == 0.0) & np.all(np.isfinite(a), axis=1)
         exact_b = (w[:, 0] == 1.0) & np.all(np.isfinite(b), axis=1)
         res[bad] = np.nan
-        res[exact_a] = a[exact_a]
-        res[exact_b] = b[exact_b]
         if max_gap_ns is not None:
             res[(t1 - t0) > max_gap_ns] = np.nan
+        # a target on a valid sample is that sample, whatever its neighbours
+        res[exact_a] = a[exact_a]
+        res[exact_b] = b[exact_b]
         res[~inside] = np.nan
         out[:] = res
         return out

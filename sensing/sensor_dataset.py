@@ -61,8 +61,13 @@ class ClockOffset:
     offset_s
         ``sensor stamp - reference stamp`` of the same instant [s] (sub-sample).
     score
-        Fraction [0, 1] of the targets' rate of change explained by a linear map of the sensors'
-        rate of change at that offset (the height of the multichannel cross-correlation peak).
+        Fraction [0, 1] of the (smoothed) targets' rate of change that a linear map of the
+        sensors' rate of change explains at that offset: the height of the multichannel
+        cross-correlation peak.
+    plain_offset_s
+        The peak of the plain cross-correlation [s], before the relaxation is accounted for.
+    relaxation_fraction, relaxation_tau_s
+        The sensor relaxation ``a`` [1] and ``τ`` [s] matched to the data (``a = 0``: none found).
     resolution_s
         Sample interval of the grid it was searched on [s].
     searched_s
@@ -71,13 +76,17 @@ class ClockOffset:
 
     offset_s: float
     score: float
+    plain_offset_s: float
+    relaxation_fraction: float
+    relaxation_tau_s: float
     resolution_s: float
     searched_s: tuple[float, float]
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready form."""
-        return {"offset_s": self.offset_s, "score": self.score, "resolution_s": self.resolution_s,
-                "searched_s": list(self.searched_s)}
+        return {"offset_s": self.offset_s, "score": self.score, "plain_offset_s": self.plain_offset_s,
+                "relaxation_fraction": self.relaxation_fraction, "relaxation_tau_s": self.relaxation_tau_s,
+                "resolution_s": self.resolution_s, "searched_s": list(self.searched_s)}
 
 
 @dataclass(frozen=True, eq=False)
@@ -345,6 +354,7 @@ def _resample_targets(chans: list[tuple[Channel, tuple[str, ...]]], t_ns: np.nda
 
 # ============================================================================ clock offset
 def _grid_values(t_ns: np.ndarray, v: np.ndarray, grid: np.ndarray) -> np.ndarray:
+    """Linear interpolation of every column at ``grid`` (NaN outside each column's valid span)."""
     out = np.empty((grid.size, v.shape[1]))
     tf = (t_ns - t_ns[0]).astype(np.float64)
     gf = (grid - t_ns[0]).astype(np.float64)
@@ -357,31 +367,91 @@ def _grid_values(t_ns: np.ndarray, v: np.ndarray, grid: np.ndarray) -> np.ndarra
     return out
 
 
-def _standardised_rates(v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """First differences, standardised per column; rows touching a missing sample are zero."""
-    d = np.diff(v, axis=0)
-    ok = np.all(np.isfinite(d), axis=1)
+def _finite_span(grid: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    ok = np.all(np.isfinite(v), axis=1)
     if not ok.any():
-        return np.zeros_like(d), ok
-    mu = d[ok].mean(axis=0)
-    sd = d[ok].std(axis=0)
-    sd = np.where(sd > 0, sd, 1.0)
-    return np.where(ok[:, None], (d - mu) / sd, 0.0), ok
+        return grid[:0], v[:0]
+    i0, i1 = int(np.argmax(ok)), len(ok) - int(np.argmax(ok[::-1]))
+    return grid[i0:i1], v[i0:i1]
+
+
+def _standardised_rates(v: np.ndarray) -> np.ndarray:
+    """First differences, centred and scaled to unit variance per column."""
+    d = np.diff(v, axis=0)
+    sd = d.std(axis=0)
+    return (d - d.mean(axis=0)) / np.where(sd > 0, sd, 1.0)
+
+
+def _xcorr_fft(X: np.ndarray, Y: np.ndarray, lags: np.ndarray) -> np.ndarray:
+    """``R[l, c, t] = sum_k X[k + l, c] Y[k, t]`` for every lag ``l`` (FFT)."""
+    from scipy.fft import irfft, next_fast_len, rfft
+
+    nfft = next_fast_len(X.shape[0] + Y.shape[0])
+    FX = rfft(X, nfft, axis=0)
+    FY = rfft(Y, nfft, axis=0)
+    R = np.empty((lags.size, X.shape[1], Y.shape[1]))
+    for t in range(Y.shape[1]):
+        cc = irfft(FX * np.conj(FY[:, t:t + 1]), nfft, axis=0)
+        R[:, :, t] = cc[np.mod(lags, nfft)]
+    return R
+
+
+def _xcorr_direct(X: np.ndarray, Y: np.ndarray, lags: np.ndarray) -> np.ndarray:
+    """As :func:`_xcorr_fft` for a few lags, by direct sums over the overlapping samples."""
+    R = np.zeros((lags.size, X.shape[1], Y.shape[1]))
+    for i, lag in enumerate(lags):
+        k0 = max(0, -lag)
+        k1 = min(Y.shape[0], X.shape[0] - lag)
+        if k1 > k0:
+            R[i] = X[k0 + lag:k1 + lag].T @ Y[k0:k1]
+    return R
+
+
+def _explained(R: np.ndarray, G: np.ndarray, y_energy: float) -> np.ndarray:
+    """Share of the targets' energy a ridge map of the sensors explains, per lag."""
+    n_l, C, T = R.shape
+    Rm = R.transpose(1, 0, 2).reshape(C, n_l * T)
+    sol = np.linalg.solve(G, Rm).reshape(C, n_l, T)
+    return np.einsum("clt,clt->l", R.transpose(1, 0, 2), sol) / y_energy
+
+
+def _peak(score: np.ndarray) -> tuple[int, float]:
+    k = int(np.argmax(score))
+    if k == 0 or k == score.size - 1:
+        return k, 0.0
+    a, b, c = score[k - 1], score[k], score[k + 1]
+    den = a - 2 * b + c
+    frac = 0.5 * (a - c) / den if den < 0 else 0.0
+    return k, float(np.clip(frac, -0.5, 0.5))
+
+
+RELAXATION_FRACTIONS: tuple[float, ...] = (0.15, 0.3, 0.45, 0.6, 0.75)
+"""Relaxing fractions ``a`` tried by :func:`estimate_clock_offset`."""
+RELAXATION_TAUS_S: tuple[float, ...] = (0.05, 0.1, 0.2, 0.4, 0.8)
+"""Relaxation time constants ``τ`` [s] tried by :func:`estimate_clock_offset`."""
 
 
 def estimate_clock_offset(sensor_t_ns: np.ndarray, sensor_x: np.ndarray, target_t_ns: np.ndarray,
                           target_y: np.ndarray, *, rate_hz: float, max_offset_s: float = 0.5,
+                          smooth_hz: float = 10.0, min_gain: float = 0.01,
                           min_score: float = 0.2) -> ClockOffset:
     """Offset of the sensor clock from the targets' clock, by multichannel cross-correlation.
 
-    Both streams are put on uniform grids at ``rate_hz`` on their own clocks and differenced
-    (rates of change, so that slow drift and offsets do not bias the peak and the sharp,
-    instantaneous part of the sensor response dominates over its slow relaxation).  For every
-    lag ``ℓ`` the cross-correlations ``r_j(ℓ)`` of every sensor with target ``j`` give the share
-    of that target's variance a linear map of the sensors explains,
-    ``s(ℓ) = Σ_j r_j(ℓ)ᵀ (XᵀX + αI)⁻¹ r_j(ℓ) / Σ_j |y_j|²`` (computed for all lags at once with
-    FFTs).  The peak, refined to a sub-sample by a parabola through its neighbours, is the
-    offset.
+    Both streams are put on uniform grids at ``rate_hz`` on their own clocks, smoothed by the
+    same zero-phase low-pass filter (``smooth_hz``; it does not move a peak, it only removes
+    camera noise) and differenced (rates of change, so that slow drift and constant offsets
+    do not matter).  For every lag ``ℓ`` the cross-correlations ``r_j(ℓ)`` of every sensor with
+    target ``j`` give the share of that target's rate of change that a linear map of the sensors
+    explains, ``s(ℓ) = Σ_j r_j(ℓ)ᵀ (XᵀX + εI)⁻¹ r_j(ℓ) / Σ_j |y_j|²`` (all lags at once by FFT).
+
+    A viscoelastic sensor responds at once with part ``1 - a`` of its signal and relaxes with
+    the rest (time constant ``τ``), which moves the plain peak late by tens of milliseconds (and
+    the clock offset with it).  The targets are therefore also passed through that response,
+    ``(1 - a) y + a LPF_τ(y)``, for a grid of ``(a, τ)``; the best score near the plain peak
+    wins if it beats the plain one by more than ``min_gain`` (otherwise the sensors are taken
+    to have no relaxation).  A parabola through the peak's neighbours gives the sub-sample
+    offset.  A pure transport delay inside the sensor cannot be told apart from a clock offset
+    by any method that has only these two streams.
 
     Parameters
     ----------
@@ -395,6 +465,10 @@ def estimate_clock_offset(sensor_t_ns: np.ndarray, sensor_x: np.ndarray, target_
         Grid rate [Hz] (the sensor rate).
     max_offset_s
         Offsets within ``±max_offset_s`` [s] of equal stamps are searched.
+    smooth_hz
+        Cut-off of the zero-phase smoothing [Hz] (capped at 0.4 × the Nyquist rate).
+    min_gain
+        Score gain a relaxation model must bring to be used.
     min_score
         Below this peak score the streams are declared unrelated.
 
@@ -409,22 +483,28 @@ def estimate_clock_offset(sensor_t_ns: np.ndarray, sensor_x: np.ndarray, target_
         If the streams do not overlap, the peak is too low or lies on the edge of the search
         range.
     """
-    from scipy.fft import irfft, next_fast_len, rfft
+    from scipy.signal import butter, lfilter, lfilter_zi, sosfiltfilt
 
     sx = np.asarray(sensor_x, dtype=np.float64)
     ty = np.asarray(target_y, dtype=np.float64)
-    if sx.ndim == 1:
-        sx = sx[:, None]
-    if ty.ndim == 1:
-        ty = ty[:, None]
+    sx = sx[:, None] if sx.ndim == 1 else sx
+    ty = ty[:, None] if ty.ndim == 1 else ty
+    st = np.asarray(sensor_t_ns, dtype=np.int64)
+    tt = np.asarray(target_t_ns, dtype=np.int64)
     h = 1.0 / float(rate_hz)
-    gs = _uniform_grid(np.asarray(sensor_t_ns, dtype=np.int64), rate_hz)
-    gm = _uniform_grid(np.asarray(target_t_ns, dtype=np.int64), rate_hz)
-    X, okx = _standardised_rates(_grid_values(np.asarray(sensor_t_ns, dtype=np.int64), sx, gs))
-    Y, oky = _standardised_rates(_grid_values(np.asarray(target_t_ns, dtype=np.int64), ty, gm))
-    if okx.sum() < 10 or oky.sum() < 10:
-        raise NotIdentifiableError("clock offset: fewer than 10 valid samples in the sensor or target stream; "
-                                   "record longer or check for gaps")
+    gs = _uniform_grid(st, rate_hz)
+    gm = _uniform_grid(tt, rate_hz)
+    gs, xg = _finite_span(gs, _grid_values(st, sx, gs))
+    gm, yg = _finite_span(gm, _grid_values(tt, ty, gm))
+    if gs.size < 50 or gm.size < 50:
+        raise NotIdentifiableError("clock offset: fewer than 50 common valid samples in the sensor or target "
+                                   "stream; record longer or check for gaps")
+    fc = min(float(smooth_hz), 0.4 * 0.5 * float(rate_hz))
+    sos = butter(2, fc, fs=float(rate_hz), output="sos")
+    xg = sosfiltfilt(sos, xg, axis=0)
+    yg = sosfiltfilt(sos, yg, axis=0)
+    X = _standardised_rates(xg)
+    Y = _standardised_rates(yg)
     base = (int(gs[0]) - int(gm[0])) * 1e-9  # offset when grid sample k of both is the same instant
     lo = int(np.ceil((-max_offset_s - base) / h))
     hi = int(np.floor((max_offset_s - base) / h))
@@ -433,39 +513,43 @@ def estimate_clock_offset(sensor_t_ns: np.ndarray, sensor_x: np.ndarray, target_
             f"clock offset: the sensor and target stamps are {base:+.3f} s apart, farther than "
             f"max_offset_s={max_offset_s} s; check that they are from the same session or widen max_offset_s"
         )
-    nfft = next_fast_len(X.shape[0] + Y.shape[0])
-    FX = rfft(X, nfft, axis=0)  # (F, C)
-    FY = rfft(Y, nfft, axis=0)  # (F, T)
     lags = np.arange(lo, hi + 1)
-    # r[l, c, t] = sum_k X[k + l, c] Y[k, t]
-    R = np.empty((lags.size, X.shape[1], Y.shape[1]))
-    for t in range(Y.shape[1]):
-        cc = irfft(FX * np.conj(FY[:, t:t + 1]), nfft, axis=0)  # (nfft, C), index l mod nfft
-        R[:, :, t] = cc[np.mod(lags, nfft)]
     G = X.T @ X
     G = G + 1e-6 * np.trace(G) / G.shape[0] * np.eye(G.shape[0])
-    Rm = R.transpose(1, 0, 2).reshape(X.shape[1], -1)
-    sol = np.linalg.solve(G, Rm).reshape(X.shape[1], lags.size, Y.shape[1])
-    score = np.einsum("clt,clt->l", R.transpose(1, 0, 2), sol) / float(np.sum(Y * Y))
-    k = int(np.argmax(score))
-    best = float(score[k])
+    plain = _explained(_xcorr_fft(X, Y, lags), G, float(np.sum(Y * Y)))
+    k0, f0 = _peak(plain)
     searched = (base + lo * h, base + hi * h)
-    if best < min_score:
+    if plain[k0] < min_score:
         raise NotIdentifiableError(
             f"clock offset: sensors and targets are not correlated at any offset within ±{max_offset_s} s "
-            f"(best score {best:.2f} < {min_score}); check that they come from the same session, or widen "
-            "max_offset_s"
+            f"(best score {plain[k0]:.2f} < {min_score}); check that they come from the same session, or "
+            "widen max_offset_s"
         )
-    if k == 0 or k == lags.size - 1:
+    if k0 == 0 or k0 == lags.size - 1:
         raise NotIdentifiableError(
             f"clock offset: the correlation peak lies on the edge of the searched range "
             f"{searched[0]:+.3f}..{searched[1]:+.3f} s; widen max_offset_s"
         )
-    a, b, c = score[k - 1], score[k], score[k + 1]
-    den = a - 2 * b + c
-    frac = 0.5 * (a - c) / den if den < 0 else 0.0
-    offset = base + (lags[k] + float(np.clip(frac, -0.5, 0.5))) * h
-    return ClockOffset(offset_s=float(offset), score=best, resolution_s=h, searched_s=searched)
+    plain_offset = base + (lags[k0] + f0) * h
+    # relaxation-matched refinement near the plain peak (the relaxation only makes it late)
+    half = max(3, int(round(0.1 / h)))
+    near = lags[max(0, k0 - half): k0 + half + 1]
+    best = (float(plain[k0]), 0.0, 0.0, plain_offset)
+    for tau in RELAXATION_TAUS_S:
+        lam = float(np.exp(-h / tau))
+        zi = lfilter_zi([1.0 - lam], [1.0, -lam])[:, None] * yg[:1]  # start at rest
+        lp = lfilter([1.0 - lam], [1.0, -lam], yg, axis=0, zi=zi)[0]
+        for a in RELAXATION_FRACTIONS:
+            Yf = _standardised_rates((1.0 - a) * yg + a * lp)
+            sc = _explained(_xcorr_direct(X, Yf, near), G, float(np.sum(Yf * Yf)))
+            k, f = _peak(sc)
+            if 0 < k < near.size - 1 and sc[k] > best[0]:
+                best = (float(sc[k]), a, tau, base + (near[k] + f) * h)
+    if best[0] - float(plain[k0]) < min_gain:
+        best = (float(plain[k0]), 0.0, 0.0, plain_offset)
+    return ClockOffset(offset_s=float(best[3]), score=best[0], plain_offset_s=float(plain_offset),
+                       relaxation_fraction=best[1], relaxation_tau_s=best[2], resolution_s=h,
+                       searched_s=searched)
 
 
 # ============================================================================ blocks

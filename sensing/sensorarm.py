@@ -157,6 +157,12 @@ class SensorArmParams:
         Standard deviation of the sensor noise [V].
     mocap_position_noise_m, mocap_angle_noise_rad
         Standard deviations of the camera noise on positions [m] and orientations [rad].
+    sensor_seed
+        Seed of the sensors' own parameters (gains, offsets, nonlinearity, lag, hysteresis): they
+        belong to the arm, so every session simulated with the same ``sensor_seed`` has the same
+        sensors, and only their offsets move by ``session_offset_V``.
+    session_offset_V
+        Standard deviation of the per-session change of each sensor's offset [V].
     """
 
     n_segments: int = 3
@@ -182,6 +188,8 @@ class SensorArmParams:
     noise_V: float = 2e-3
     mocap_position_noise_m: float = 1e-4
     mocap_angle_noise_rad: float = 5e-4
+    sensor_seed: int = 0
+    session_offset_V: float = 5e-3
 
     def __post_init__(self) -> None:
         if isinstance(self.n_segments, bool) or not isinstance(self.n_segments, (int, np.integer)) or self.n_segments < 1:
@@ -203,7 +211,8 @@ class SensorArmParams:
             lo, hi = getattr(self, name)
             if not hi >= lo:
                 raise ParameterError(f"{name}: expected (low, high) with high >= low, got {(lo, hi)}")
-        for name in ("drift_walk_V", "noise_V", "mocap_position_noise_m", "mocap_angle_noise_rad"):
+        for name in ("drift_walk_V", "noise_V", "mocap_position_noise_m", "mocap_angle_noise_rad",
+                     "session_offset_V"):
             check_positive(name, np.asarray(getattr(self, name)), strict=False)
 
     @property
@@ -306,7 +315,8 @@ def simulate_sensor_arm(params: SensorArmParams | None = None, duration_s: float
     duration_s
         Length of the recording [s].
     seed
-        Seed of every random draw (set points, sensor parameters, clock offset, noise).
+        Seed of the session's random draws (set points, clock offset, sensor offset shifts, drift,
+        noise); the sensors themselves come from ``params.sensor_seed``.
     name
         Label stored in ``metadata["name"]``.
 
@@ -323,7 +333,9 @@ def simulate_sensor_arm(params: SensorArmParams | None = None, duration_s: float
     rng = np.random.default_rng(seed)
     rng_traj, rng_sens, rng_noise, rng_cam = rng.spawn(4)
     n = p.n_segments
-    sp = _sensor_params(p, rng_sens)
+    # the sensors belong to the arm (same in every session); each session shifts their offsets a little
+    sp = _sensor_params(p, np.random.default_rng(p.sensor_seed))
+    sp["offset_V"] = sp["offset_V"] + rng_sens.normal(0.0, p.session_offset_V, size=p.n_sensors)
     off_mag = rng_sens.uniform(*p.clock_offset_range_s)
     offset_s = float(off_mag * rng_sens.choice([-1.0, 1.0]))
 

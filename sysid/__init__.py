@@ -14,6 +14,7 @@ from sysid.errors import (
     SoftarmError,
 )
 from sysid.experiment import Experiment
+from sysid.model import PlanarPCC
 from sysid.params import Actuation, ArmParams, arm_001, arm_002
 
 __version__ = "0.1.0"
@@ -27,6 +28,7 @@ __all__ = [
     "NotIdentifiableError",
     "OutputExistsError",
     "ParameterError",
+    "PlanarPCC",
     "ShapeError",
     "SoftarmError",
     "arm_001",

@@ -84,241 +84,252 @@ N_STATS = 5
 
 
 # ----------------------------------------------------------------------------- scalar helpers
-@njit(**_JIT)
-def sinc3(x: float) -> tuple[float, float, float]:
-    """``S(x) = sin(x)/x`` and its first two derivatives, smooth through ``x = 0``."""
+@njit(inline='always', **_JIT)
+def sinc3(x: float, sx: float, cx: float) -> tuple[float, float, float]:
+    """``S(x) = sin(x)/x`` and its first two derivatives given ``sx = sin x``, ``cx = cos x``.
+
+    Smooth through ``x = 0`` (Taylor series below ``|x| < 0.1``).
+    """
     if abs(x) < _SERIES:
         x2 = x * x
         s0 = 1.0 - x2 / 6.0 + x2 * x2 / 120.0 - x2 ** 3 / 5040.0 + x2 ** 4 / 362880.0 - x2 ** 5 / 39916800.0
         s1 = x * (-1.0 / 3.0 + x2 / 30.0 - x2 * x2 / 840.0 + x2 ** 3 / 45360.0 - x2 ** 4 / 3991680.0)
         s2 = -1.0 / 3.0 + x2 / 10.0 - x2 * x2 / 168.0 + x2 ** 3 / 6480.0 - x2 ** 4 / 443520.0
         return s0, s1, s2
-    sx = math.sin(x)
-    cx = math.cos(x)
     s0 = sx / x
     s1 = (x * cx - sx) / (x * x)
     s2 = ((2.0 - x * x) * sx - 2.0 * x * cx) / (x * x * x)
     return s0, s1, s2
 
 
-# ----------------------------------------------------------------------------- workspace
+# ----------------------------------------------------------------------------- packed layout
+# model     seg (n, 4) = [L, mu, k, d];  act (m, 4) = [gain, gamma, tendon offset, segments routed];
+#           glob (3,) = [g_x, g_y, kind (0 segment torque, 1 tendon)]
+# external  pulses (n_p, 4) = [segment, s, f_x, f_y];  walls (n_w, 8) = [x, y, n_x, n_y, k, c, mu, v_s];
+#           contacts (n_c, 3) = [segment, s, wall index]
+# scratch   wv (12, width): the rows below;  jc (n+1, 2, n): mass Jacobians, row n one point's;
+#           bm (n, n): inertia, then its Cholesky factor
+R_A, R_A1, R_A2, R_CE, R_SE, R_CTH, R_STH, R_CQ2, R_F, R_E, R_PV, R_TMP = range(12)
+
+
 @njit(**_JIT)
 def workspace(n: int, m: int):
-    """Scratch arrays of the dynamics for ``n`` segments and ``m`` actuators."""
-    ka = np.zeros(n)  # chord length a_i [m]
-    ka1 = np.zeros(n)  # a_i' [m/rad]
-    ka2 = np.zeros(n)  # a_i'' [m/rad^2]
-    ce = np.zeros(n)  # cos(phi_i)
-    se = np.zeros(n)  # sin(phi_i)
-    th = np.zeros(n + 1)  # theta_{i-1}: angle of the frame at the start of segment i [rad]
-    cq2 = np.zeros(n)  # cos(q_i / 2)
-    jc = np.zeros((n, 2, n))  # mass Jacobians
-    jp = np.zeros((2, n))  # Jacobian of one backbone point
-    bm = np.zeros((n, n))  # inertia, then its Cholesky factor
-    fv = np.zeros(n)  # generalised forces
-    ev = np.zeros(m)  # efforts
-    return ka, ka1, ka2, ce, se, th, cq2, jc, jp, bm, fv, ev
+    """Scratch arrays ``(wv, jc, bm)`` for ``n`` segments and ``m`` actuators."""
+    width = max(n + 1, m, 4)
+    return np.zeros((12, width)), np.zeros((n + 1, 2, n)), np.zeros((n, n))
 
 
 # ----------------------------------------------------------------------------- kinematics
-@njit(**_JIT)
-def kinematics(q, lengths, w) -> None:
-    """Chord lengths, their derivatives, chord angles and mass Jacobians at ``q``."""
-    ka, ka1, ka2, ce, se, th, cq2, jc = w[0], w[1], w[2], w[3], w[4], w[5], w[6], w[7]
+@njit(inline='always', **_JIT)
+def kinematics(q, seg, wv, jc) -> None:
+    """Chord lengths and derivatives, chord directions and the mass Jacobians at ``q``."""
     n = q.shape[0]
-    theta = 0.0
+    ct = 1.0  # e(theta) built from products of e(q_i/2): two trigonometric calls per segment
+    st = 0.0
     for i in range(n):
         x = 0.5 * q[i]
-        s0, s1, s2 = sinc3(x)
-        li = lengths[i]
-        ka[i] = li * s0
-        ka1[i] = 0.5 * li * s1
-        ka2[i] = 0.25 * li * s2
-        phi = theta + x
-        ce[i] = math.cos(phi)
-        se[i] = math.sin(phi)
-        cq2[i] = math.cos(x)
-        th[i] = theta
-        theta += q[i]
-    th[n] = theta
+        cx = math.cos(x)
+        sx = math.sin(x)
+        s0, s1, s2 = sinc3(x, sx, cx)
+        li = seg[i, 0]
+        wv[R_A, i] = li * s0
+        wv[R_A1, i] = 0.5 * li * s1
+        wv[R_A2, i] = 0.25 * li * s2
+        wv[R_CTH, i] = ct
+        wv[R_STH, i] = st
+        cp = ct * cx - st * sx  # e(phi_i) = e(theta_{i-1}) e(q_i/2)
+        sp = st * cx + ct * sx
+        wv[R_CE, i] = cp
+        wv[R_SE, i] = sp
+        wv[R_CQ2, i] = cx
+        ct = cp * cx - sp * sx  # e(theta_i) = e(phi_i) e(q_i/2)
+        st = sp * cx + cp * sx
+    wv[R_CTH, n] = ct
+    wv[R_STH, n] = st
     for i in range(n):
+        a = wv[R_A, i]
+        a1 = wv[R_A1, i]
+        ce = wv[R_CE, i]
+        se = wv[R_SE, i]
         # own column: (a_i' e_i + a_i n_i / 2) / 2
-        jc[i, 0, i] = 0.5 * ka1[i] * ce[i] - 0.25 * ka[i] * se[i]
-        jc[i, 1, i] = 0.5 * ka1[i] * se[i] + 0.25 * ka[i] * ce[i]
-        accx = -0.5 * ka[i] * se[i]  # a_i n_i / 2, then + a_j n_j for k < j < i
-        accy = 0.5 * ka[i] * ce[i]
+        jc[i, 0, i] = 0.5 * a1 * ce - 0.25 * a * se
+        jc[i, 1, i] = 0.5 * a1 * se + 0.25 * a * ce
+        accx = -0.5 * a * se  # a_i n_i / 2, then + a_j n_j for k < j < i
+        accy = 0.5 * a * ce
         for k in range(i - 1, -1, -1):
-            jc[i, 0, k] = ka1[k] * ce[k] - 0.5 * ka[k] * se[k] + accx
-            jc[i, 1, k] = ka1[k] * se[k] + 0.5 * ka[k] * ce[k] + accy
-            accx -= ka[k] * se[k]
-            accy += ka[k] * ce[k]
+            ak = wv[R_A, k]
+            a1k = wv[R_A1, k]
+            cek = wv[R_CE, k]
+            sek = wv[R_SE, k]
+            jc[i, 0, k] = a1k * cek - 0.5 * ak * sek + accx
+            jc[i, 1, k] = a1k * sek + 0.5 * ak * cek + accy
+            accx -= ak * sek
+            accy += ak * cek
         for k in range(i + 1, n):
             jc[i, 0, k] = 0.0
             jc[i, 1, k] = 0.0
 
 
 @njit(**_JIT)
-def point_jacobian(q, lengths, seg, s, w, pos, vel, qd) -> None:
-    """Position ``pos (2,)``, Jacobian ``w[8] (2, n)`` and velocity ``vel (2,)`` of a backbone point.
+def point_jacobian(q, qd, seg, k_seg, s, wv, jc) -> None:
+    """Jacobian ``jc[n] (2, n)``, position ``wv[R_PV, :2]`` and velocity ``wv[R_PV, 2:4]`` of a point.
 
-    ``seg`` is 0-based, ``s`` the arc length [m] from the segment's start; needs :func:`kinematics`.
+    The point is at arc length ``s`` [m] of segment ``k_seg`` (0-based); needs :func:`kinematics`.
     """
-    ka, ka1, ce, se, th, jp = w[0], w[1], w[3], w[4], w[5], w[8]
     n = q.shape[0]
-    li = lengths[seg]
+    li = seg[k_seg, 0]
     rho = s / li
-    x = 0.5 * q[seg] * rho
-    s0, s1, _ = sinc3(x)
+    x = 0.5 * q[k_seg] * rho
+    cx = math.cos(x)
+    sx = math.sin(x)
+    s0, s1, _ = sinc3(x, sx, cx)
     b = s * s0
     db = s * s1 * 0.5 * rho
-    psi = th[seg] + x
-    cps = math.cos(psi)
-    sps = math.sin(psi)
+    cps = wv[R_CTH, k_seg] * cx - wv[R_STH, k_seg] * sx  # psi = theta_{seg-1} + sigma/2
+    sps = wv[R_STH, k_seg] * cx + wv[R_CTH, k_seg] * sx
     px = b * cps
     py = b * sps
-    jp[0, seg] = db * cps - b * 0.5 * rho * sps
-    jp[1, seg] = db * sps + b * 0.5 * rho * cps
+    jc[n, 0, k_seg] = db * cps - b * 0.5 * rho * sps
+    jc[n, 1, k_seg] = db * sps + b * 0.5 * rho * cps
     accx = -b * sps
     accy = b * cps
-    for k in range(seg - 1, -1, -1):
-        jp[0, k] = ka1[k] * ce[k] - 0.5 * ka[k] * se[k] + accx
-        jp[1, k] = ka1[k] * se[k] + 0.5 * ka[k] * ce[k] + accy
-        accx -= ka[k] * se[k]
-        accy += ka[k] * ce[k]
-        px += ka[k] * ce[k]
-        py += ka[k] * se[k]
-    for k in range(seg + 1, n):
-        jp[0, k] = 0.0
-        jp[1, k] = 0.0
-    pos[0] = px
-    pos[1] = py
+    for k in range(k_seg - 1, -1, -1):
+        ak = wv[R_A, k]
+        a1k = wv[R_A1, k]
+        cek = wv[R_CE, k]
+        sek = wv[R_SE, k]
+        jc[n, 0, k] = a1k * cek - 0.5 * ak * sek + accx
+        jc[n, 1, k] = a1k * sek + 0.5 * ak * cek + accy
+        accx -= ak * sek
+        accy += ak * cek
+        px += ak * cek
+        py += ak * sek
     vx = 0.0
     vy = 0.0
-    for k in range(seg + 1):
-        vx += jp[0, k] * qd[k]
-        vy += jp[1, k] * qd[k]
-    vel[0] = vx
-    vel[1] = vy
+    for k in range(k_seg + 1):
+        vx += jc[n, 0, k] * qd[k]
+        vy += jc[n, 1, k] * qd[k]
+    for k in range(k_seg + 1, n):
+        jc[n, 0, k] = 0.0
+        jc[n, 1, k] = 0.0
+    wv[R_PV, 0] = px
+    wv[R_PV, 1] = py
+    wv[R_PV, 2] = vx
+    wv[R_PV, 3] = vy
 
 
 # ----------------------------------------------------------------------------- dynamics
-@njit(**_JIT)
-def inertia(masses, w) -> None:
-    """``B = sum_i mu_i J_i^T J_i`` into ``w[9]``; needs :func:`kinematics`."""
-    jc, bm = w[7], w[9]
-    n = masses.shape[0]
+@njit(inline='always', **_JIT)
+def inertia(seg, jc, bm) -> None:
+    """``B = sum_i mu_i J_i^T J_i`` into ``bm``; needs :func:`kinematics`."""
+    n = seg.shape[0]
     for k in range(n):
         for l in range(k, n):
             acc = 0.0
             for i in range(l, n):  # J_i[:, k] = 0 for k > i
-                acc += masses[i] * (jc[i, 0, k] * jc[i, 0, l] + jc[i, 1, k] * jc[i, 1, l])
+                acc += seg[i, 1] * (jc[i, 0, k] * jc[i, 0, l] + jc[i, 1, k] * jc[i, 1, l])
             bm[k, l] = acc
             bm[l, k] = acc
 
 
 @njit(**_JIT)
-def external_forces(q, qd, lengths, ext, pon, w, fv, cf) -> None:
-    """Add the generalised external forces ``J^T f`` of pulses and walls to ``fv (n,)``.
+def external_forces(q, qd, seg, pulses, walls, contacts, pon, wv, jc, cf, out) -> None:
+    """Add ``J^T f`` of the pulses and wall contacts to ``out (n,)``; forces [N] into ``cf``.
 
-    ``cf (n_pulses + n_contacts, 2)`` receives each contact force [N] in the base frame.
+    ``cf (n_p + n_c, 2)``: pulses first, then wall contacts.  Needs :func:`kinematics`.
     """
-    p_seg, p_s, p_f, walls, c_seg, c_s, c_wall = ext
-    jp = w[8]
     n = q.shape[0]
-    pos = np.empty(2)
-    vel = np.empty(2)
-    n_p = p_seg.shape[0]
+    n_p = pulses.shape[0]
     for k in range(n_p):
         if pon[k] == 0.0:
             cf[k, 0] = 0.0
             cf[k, 1] = 0.0
             continue
-        point_jacobian(q, lengths, p_seg[k], p_s[k], w, pos, vel, qd)
-        fx = p_f[k, 0]
-        fy = p_f[k, 1]
+        point_jacobian(q, qd, seg, int(pulses[k, 0]), pulses[k, 1], wv, jc)
+        fx = pulses[k, 2]
+        fy = pulses[k, 3]
         cf[k, 0] = fx
         cf[k, 1] = fy
         for i in range(n):
-            fv[i] += jp[0, i] * fx + jp[1, i] * fy
-    for c in range(c_seg.shape[0]):
-        wl = walls[c_wall[c]]
-        point_jacobian(q, lengths, c_seg[c], c_s[c], w, pos, vel, qd)
-        nx = wl[2]
-        ny = wl[3]
-        depth = -(nx * (pos[0] - wl[0]) + ny * (pos[1] - wl[1]))  # > 0 inside the wall
+            out[i] += jc[n, 0, i] * fx + jc[n, 1, i] * fy
+    for c in range(contacts.shape[0]):
+        wl = int(contacts[c, 2])
+        point_jacobian(q, qd, seg, int(contacts[c, 0]), contacts[c, 1], wv, jc)
+        nx = walls[wl, 2]
+        ny = walls[wl, 3]
+        depth = -(nx * (wv[R_PV, 0] - walls[wl, 0]) + ny * (wv[R_PV, 1] - walls[wl, 1]))  # > 0: inside
         fx = 0.0
         fy = 0.0
         if depth > 0.0:
-            vn = nx * vel[0] + ny * vel[1]
-            fn = wl[4] * depth - wl[5] * vn
+            vx = wv[R_PV, 2]
+            vy = wv[R_PV, 3]
+            fn = walls[wl, 4] * depth - walls[wl, 5] * (nx * vx + ny * vy)
             if fn > 0.0:
-                vt = -ny * vel[0] + nx * vel[1]
-                if wl[7] > 0.0:
-                    ft = -wl[6] * fn * math.tanh(vt / wl[7])
-                else:
-                    ft = -wl[6] * fn * (1.0 if vt > 0.0 else (-1.0 if vt < 0.0 else 0.0))
+                ft = -walls[wl, 6] * fn * math.tanh((-ny * vx + nx * vy) / walls[wl, 7])
                 fx = fn * nx - ft * ny
                 fy = fn * ny + ft * nx
         cf[n_p + c, 0] = fx
         cf[n_p + c, 1] = fy
         if fx != 0.0 or fy != 0.0:
             for i in range(n):
-                fv[i] += jp[0, i] * fx + jp[1, i] * fy
+                out[i] += jc[n, 0, i] * fx + jc[n, 1, i] * fy
 
 
-@njit(**_JIT)
-def actuation_forces(model, w, fv) -> None:
-    """Add the generalised actuation ``tau_act(q, e)`` (efforts in ``w[11]``) to ``fv``."""
-    offs, kend, kind = model[7], model[8], model[9]
-    ka1, cq2, ev = w[1], w[6], w[11]
-    m = ev.shape[0]
-    if kind == 0:
+@njit(inline='always', **_JIT)
+def actuation_forces(act, glob, wv, out) -> None:
+    """Add the generalised actuation ``tau_act(q, e)`` of the efforts ``wv[R_E]`` to ``out (n,)``."""
+    m = act.shape[0]
+    if glob[2] == 0.0:
         for j in range(m):
-            fv[j] += ev[j]
+            out[j] += wv[R_E, j]
     else:
         for j in range(m):
-            e = ev[j]
+            e = wv[R_E, j]
             ae = abs(e)
-            for i in range(kend[j]):
-                fv[i] += offs[j] * cq2[i] * e - ka1[i] * ae
+            r = act[j, 2]
+            for i in range(int(act[j, 3])):
+                out[i] += r * wv[R_CQ2, i] * e - wv[R_A1, i] * ae
 
 
-@njit(**_JIT)
-def generalised_forces(q, qd, model, ext, pon, tau_extra, w, cf) -> None:
-    """``F = tau_act + tau_ext + tau_extra - C qd - D qd - G - K q`` into ``w[10]``.
+@njit(inline='always', **_JIT)
+def generalised_forces(q, qd, seg, act, glob, pulses, walls, contacts, pon, tau_extra, wv, jc, cf) -> None:
+    """``F = tau_act + tau_ext + tau_extra - C qd - D qd - G - K q`` into ``wv[R_F]``.
 
-    Needs :func:`kinematics` at ``q`` and the efforts in ``w[11]``.
+    Needs :func:`kinematics` at ``q`` and the efforts in ``wv[R_E]``.
     """
-    lengths, masses, stiff, damp, grav = model[0], model[1], model[2], model[3], model[4]
-    ka, ka1, ka2, ce, se, jc, fv = w[0], w[1], w[2], w[3], w[4], w[7], w[10]
     n = q.shape[0]
-    gx = grav[0]
-    gy = grav[1]
+    gx = glob[0]
+    gy = glob[1]
+    fv = wv[R_F]
     for k in range(n):
-        fv[k] = tau_extra[k] - damp[k] * qd[k] - stiff[k] * q[k]
-    # velocity-product acceleration of every mass, projected on its Jacobian; gravity
+        fv[k] = tau_extra[k] - seg[k, 3] * qd[k] - seg[k, 2] * q[k]
+    # velocity-product acceleration of every mass (minus gravity), projected on its Jacobian
     cumx = 0.0
     cumy = 0.0
     base = 0.0  # sum of qd_k for k < i
     for i in range(n):
         phid = base + 0.5 * qd[i]
-        rad = ka2[i] * qd[i] * qd[i] - ka[i] * phid * phid
-        tan = 2.0 * ka1[i] * qd[i] * phid
-        ax = rad * ce[i] - tan * se[i]
-        ay = rad * se[i] + tan * ce[i]
-        accx = cumx + 0.5 * ax
-        accy = cumy + 0.5 * ay
+        a = wv[R_A, i]
+        rad = wv[R_A2, i] * qd[i] * qd[i] - a * phid * phid
+        tan = 2.0 * wv[R_A1, i] * qd[i] * phid
+        ce = wv[R_CE, i]
+        se = wv[R_SE, i]
+        ax = rad * ce - tan * se
+        ay = rad * se + tan * ce
+        accx = cumx + 0.5 * ax - gx
+        accy = cumy + 0.5 * ay - gy
         cumx += ax
         cumy += ay
         base += qd[i]
-        mi = masses[i]
+        mi = seg[i, 1]
         for k in range(i + 1):
-            fv[k] -= mi * (jc[i, 0, k] * (accx - gx) + jc[i, 1, k] * (accy - gy))
-    actuation_forces(model, w, fv)
-    external_forces(q, qd, lengths, ext, pon, w, fv, cf)
+            fv[k] -= mi * (jc[i, 0, k] * accx + jc[i, 1, k] * accy)
+    actuation_forces(act, glob, wv, fv)
+    if pulses.shape[0] + contacts.shape[0] > 0:
+        external_forces(q, qd, seg, pulses, walls, contacts, pon, wv, jc, cf, fv)
 
 
-@njit(**_JIT)
+@njit(inline='always', **_JIT)
 def cholesky(a) -> bool:
     """In-place lower Cholesky factor of a symmetric positive definite ``a``; False if not SPD."""
     n = a.shape[0]
@@ -338,9 +349,9 @@ def cholesky(a) -> bool:
     return True
 
 
-@njit(**_JIT)
+@njit(inline='always', **_JIT)
 def cholesky_solve(lf, b, out) -> None:
-    """Solve ``L L^T x = b`` with the factor from :func:`cholesky`."""
+    """Solve ``L L^T x = b`` with the factor of :func:`cholesky` (``out`` may not alias ``b``)."""
     n = lf.shape[0]
     for i in range(n):
         s = b[i]
@@ -355,43 +366,38 @@ def cholesky_solve(lf, b, out) -> None:
 
 
 @njit(**_JIT)
-def acceleration(q, qd, model, ext, pon, tau_extra, w, cf, out) -> bool:
-    """``qdd = B^-1 F`` for the efforts in ``w[11]``; leaves the Cholesky factor of B in ``w[9]``."""
-    kinematics(q, model[0], w)
-    inertia(model[1], w)
-    generalised_forces(q, qd, model, ext, pon, tau_extra, w, cf)
-    if not cholesky(w[9]):
+def acceleration(q, qd, seg, act, glob, pulses, walls, contacts, pon, tau_extra, wv, jc, bm, cf, out) -> bool:
+    """``qdd = B^-1 F`` into ``out`` for the efforts in ``wv[R_E]``; the factor of B stays in ``bm``."""
+    kinematics(q, seg, wv, jc)
+    inertia(seg, jc, bm)
+    generalised_forces(q, qd, seg, act, glob, pulses, walls, contacts, pon, tau_extra, wv, jc, cf)
+    if not cholesky(bm):
         return False
-    cholesky_solve(w[9], w[10], out)
+    cholesky_solve(bm, wv[R_F], out)
     return True
 
 
 @njit(**_JIT)
-def set_efforts(y, model, w) -> None:
-    """Efforts ``e = gain * x2`` from the state into ``w[11]``."""
-    gain = model[5]
-    ev = w[11]
-    m = gain.shape[0]
-    n = model[0].shape[0]
-    off = 2 * n + m
-    for j in range(m):
-        ev[j] = gain[j] * y[off + j]
+def forces(q, qd, seg, act, glob, pulses, walls, contacts, pon, tau_extra, wv, jc, cf) -> None:
+    """:func:`generalised_forces` as a called (not inlined) function."""
+    generalised_forces(q, qd, seg, act, glob, pulses, walls, contacts, pon, tau_extra, wv, jc, cf)
 
 
 @njit(**_JIT)
-def rhs(y, model, ext, pon, ucmd, tau_extra, w, cf, dy) -> bool:
-    """Right-hand side ``dy = f(y)`` for held commands ``ucmd (m,)``."""
-    gamma = model[6]
-    n = model[0].shape[0]
-    m = gamma.shape[0]
-    set_efforts(y, model, w)
-    for i in range(n):
-        dy[i] = y[n + i]
-    ok = acceleration(y[:n], y[n:2 * n], model, ext, pon, tau_extra, w, cf, dy[n:2 * n])
+def rhs(y, seg, act, glob, pulses, walls, contacts, pon, ucmd, tau_extra, wv, jc, bm, cf, dy) -> bool:
+    """Right-hand side ``dy = f(y)`` of ``y = (q, qd, x1, x2)`` for held commands ``ucmd (m,)``."""
+    n = seg.shape[0]
+    m = act.shape[0]
     o1 = 2 * n
     o2 = 2 * n + m
     for j in range(m):
-        g = gamma[j]
+        wv[R_E, j] = act[j, 0] * y[o2 + j]
+    for i in range(n):
+        dy[i] = y[n + i]
+    ok = acceleration(y[:n], y[n:o1], seg, act, glob, pulses, walls, contacts, pon, tau_extra, wv, jc, bm, cf,
+                      dy[n:o1])
+    for j in range(m):
+        g = act[j, 1]
         if g > _GAMMA_ZERO:
             dy[o1 + j] = (ucmd[j] - y[o1 + j]) / g
             dy[o2 + j] = (y[o1 + j] - y[o2 + j]) / g
@@ -402,64 +408,59 @@ def rhs(y, model, ext, pon, ucmd, tau_extra, w, cf, dy) -> bool:
 
 
 @njit(**_JIT)
-def jacobian(y, acc0, model, ext, pon, tau_extra, w, cf, aq, av, ax) -> int:
+def jacobian(y, acc0, seg, act, glob, pulses, walls, contacts, pon, tau_extra, wv, jc, bm, cf, aq, av, ax) -> None:
     """Mechanical blocks of the Jacobian: ``aq = dqdd/dq``, ``av = dqdd/dqd``, ``ax = dqdd/dx2``.
 
-    ``acc0 (n,)`` is the acceleration at ``y``.  Returns the number of acceleration evaluations.
+    ``acc0 (n,)`` is the acceleration at ``y``.  Costs ``n + 1`` accelerations and ``n`` force
+    evaluations (the ``qd`` columns reuse the inertia factor).
     """
-    lengths = model[0]
-    gain, offs, kend, kind = model[5], model[7], model[8], model[9]
-    n = lengths.shape[0]
-    m = gain.shape[0]
+    n = seg.shape[0]
+    m = act.shape[0]
+    o2 = 2 * n + m
     q = y[:n].copy()
     qd = y[n:2 * n].copy()
     tmp = np.empty(n)
     f0 = np.empty(n)
     col = np.empty(n)
-    set_efforts(y, model, w)
+    for j in range(m):
+        wv[R_E, j] = act[j, 0] * y[o2 + j]
     for k in range(n):
-        h = _FD_REL * max(abs(q[k]), 1.0)
         qk = q[k]
-        q[k] = qk + h
+        q[k] = qk + _FD_REL * max(abs(qk), 1.0)
         h = q[k] - qk
-        acceleration(q, qd, model, ext, pon, tau_extra, w, cf, tmp)
+        acceleration(q, qd, seg, act, glob, pulses, walls, contacts, pon, tau_extra, wv, jc, bm, cf, tmp)
         q[k] = qk
         for i in range(n):
             aq[i, k] = (tmp[i] - acc0[i]) / h
-    # base point again: inertia factor and forces, reused by the qd and effort columns
-    kinematics(q, lengths, w)
-    inertia(model[1], w)
-    generalised_forces(q, qd, model, ext, pon, tau_extra, w, cf)
-    cholesky(w[9])
-    fv = w[10]
+    # the base point again: leaves the inertia factor and the forces for the qd and effort columns
+    acceleration(q, qd, seg, act, glob, pulses, walls, contacts, pon, tau_extra, wv, jc, bm, cf, tmp)
     for i in range(n):
-        f0[i] = fv[i]
+        f0[i] = wv[R_F, i]
     for k in range(n):
-        h = _FD_REL * max(abs(qd[k]), 1.0)
         vk = qd[k]
-        qd[k] = vk + h
+        qd[k] = vk + _FD_REL * max(abs(vk), 1.0)
         h = qd[k] - vk
-        generalised_forces(q, qd, model, ext, pon, tau_extra, w, cf)
+        forces(q, qd, seg, act, glob, pulses, walls, contacts, pon, tau_extra, wv, jc, cf)
         qd[k] = vk
         for i in range(n):
-            tmp[i] = (fv[i] - f0[i]) / h
-        cholesky_solve(w[9], tmp, col)
+            tmp[i] = (wv[R_F, i] - f0[i]) / h
+        cholesky_solve(bm, tmp, col)
         for i in range(n):
             av[i, k] = col[i]
-    ka1, cq2, ev = w[1], w[6], w[11]
+    tendon = glob[2] != 0.0
     for j in range(m):
         for i in range(n):
             tmp[i] = 0.0
-        if kind == 0:
-            tmp[j] = gain[j]
+        if not tendon:
+            tmp[j] = act[j, 0]
         else:
-            sgn = 1.0 if ev[j] > 0.0 else (-1.0 if ev[j] < 0.0 else 0.0)
-            for i in range(kend[j]):
-                tmp[i] = gain[j] * (offs[j] * cq2[i] - ka1[i] * sgn)
-        cholesky_solve(w[9], tmp, col)
+            e = wv[R_E, j]
+            sgn = 1.0 if e > 0.0 else (-1.0 if e < 0.0 else 0.0)
+            for i in range(int(act[j, 3])):
+                tmp[i] = act[j, 0] * (act[j, 2] * wv[R_CQ2, i] - wv[R_A1, i] * sgn)
+        cholesky_solve(bm, tmp, col)
         for i in range(n):
             ax[i, j] = col[i]
-    return n + 1
 
 
 # ----------------------------------------------------------------------------- linear algebra
@@ -515,14 +516,14 @@ def lu_solve(a, piv, b) -> None:
 
 
 @njit(**_JIT)
-def stage_solve(c, sm, piv, aq, av, ax, gamma, r, z1, out) -> None:
+def stage_solve(c, sm, piv, aq, av, ax, act, r, z1, out) -> None:
     """Solve ``(c I - J) z = r`` by block elimination (``sm`` holds the LU of ``c^2 I - c Av - Aq``)."""
     n = aq.shape[0]
-    m = gamma.shape[0]
+    m = act.shape[0]
     o1 = 2 * n
     o2 = 2 * n + m
     for j in range(m):
-        g = gamma[j]
+        g = act[j, 1]
         if g > _GAMMA_ZERO:
             d = c + 1.0 / g
             z3 = r[o1 + j] / d
@@ -531,12 +532,11 @@ def stage_solve(c, sm, piv, aq, av, ax, gamma, r, z1, out) -> None:
         else:
             out[o1 + j] = r[o1 + j] / c
             out[o2 + j] = r[o2 + j] / c
-    # rows of q:  c z1 - z2 = r1 ; rows of qd: -Aq z1 + (c - Av) z2 - Ax z4 = r2
+    # rows of q:  c z1 - z2 = r1;  rows of qd:  -Aq z1 + (c - Av) z2 - Ax z4 = r2
     for i in range(n):
-        s = r[n + i]
+        s = r[n + i] + c * r[i]
         for j in range(m):
             s += ax[i, j] * out[o2 + j]
-        s += c * r[i]
         for k in range(n):
             s -= av[i, k] * r[k]
         z1[i] = s
@@ -548,45 +548,45 @@ def stage_solve(c, sm, piv, aq, av, ax, gamma, r, z1, out) -> None:
 
 # ----------------------------------------------------------------------------- integrator
 @njit(**_JIT)
-def solve(model, ext, brk, ucmd, pon_all, y0, t_out, rtol, atol, h_restart, max_steps, y_out, stats) -> int:
+def solve(seg, act, glob, pulses, walls, contacts, brk, ucmd, pon_all, y0, t_out, rtol, atol, h_restart,
+          max_steps, y_out, stats) -> int:
     """Integrate from ``brk[0]`` to ``brk[-1]`` and fill ``y_out (N, ny)`` at the times ``t_out``.
 
     Parameters
     ----------
-    model, ext
-        Packed arm and external-force arrays (see :func:`sysid.simulate.pack_model`).
+    seg, act, glob, pulses, walls, contacts
+        Packed arm and external forces (see the layout above).
     brk : (B+1,) [s]
-        Break times; the held command of interval ``b`` is ``ucmd[b]`` and pulse ``k`` acts when
-        ``pon_all[b, k] != 0``.
+        Break times; in interval ``b`` the command ``ucmd[b] (m,)`` is held and pulse ``k`` acts
+        when ``pon_all[b, k] != 0``.
     y0 : (ny,)
-        Initial state ``(q, qd, x1, x2)``.
+        Initial state ``(q, qd, x1, x2)``, ``ny = 2n + 2m``.
     t_out : (N,) [s]
-        Output times, non-decreasing, inside ``[brk[0], brk[-1]]``.
+        Output times, increasing, inside ``[brk[0], brk[-1]]``.
     rtol, atol : float, (ny,)
-        Error tolerances (weighted RMS norm of the embedded error estimate).
+        Tolerances of the weighted RMS norm of the embedded error estimate.
     h_restart : [s]
-        Largest step taken at the start of every interval.
+        Largest first step of every interval.
     max_steps
         Limit of attempted steps.
     y_out : (N, ny)
-        Filled with the dense output.
+        Filled with the continuous extension at ``t_out``.
     stats : (5,) int64
-        Accepted steps, rejected steps, right-hand sides, Jacobians, LU factorisations.
+        Incremented: accepted steps, rejected steps, right-hand sides (accelerations), Jacobians,
+        LU factorisations.
 
     Returns
     -------
     int
-        0 on success, else one of ``TOO_MANY_STEPS``, ``STEP_UNDERFLOW``, ``NOT_FINITE``.
+        ``OK`` or one of ``TOO_MANY_STEPS``, ``STEP_UNDERFLOW``, ``NOT_FINITE``.
     """
-    lengths, gamma = model[0], model[6]
-    n = lengths.shape[0]
-    m = gamma.shape[0]
+    n = seg.shape[0]
+    m = act.shape[0]
     ny = 2 * n + 2 * m
     n_out = t_out.shape[0]
     n_br = brk.shape[0] - 1
-    n_cf = ext[0].shape[0] + ext[4].shape[0]
-    w = workspace(n, m)
-    cf = np.zeros((n_cf, 2))
+    wv, jc, bm = workspace(n, m)
+    cf = np.zeros((pulses.shape[0] + contacts.shape[0], 2))
     tau_extra = np.zeros(n)
     y = y0.copy()
     f0 = np.empty(ny)
@@ -603,6 +603,7 @@ def solve(model, ext, brk, ucmd, pon_all, y0, t_out, rtol, atol, h_restart, max_
     ax = np.zeros((n, m))
     sm = np.empty((n, n))
     piv = np.zeros(n, dtype=np.int64)
+    o1 = 2 * n
     o2 = 2 * n + m
     io = 0
     hnext = h_restart
@@ -613,14 +614,14 @@ def solve(model, ext, brk, ucmd, pon_all, y0, t_out, rtol, atol, h_restart, max_
         ucur = ucmd[b]
         pon = pon_all[b]
         for j in range(m):  # pass-through actuators follow the held command at once
-            if gamma[j] <= _GAMMA_ZERO:
-                y[2 * n + j] = ucur[j]
+            if act[j, 1] <= _GAMMA_ZERO:
+                y[o1 + j] = ucur[j]
                 y[o2 + j] = ucur[j]
         last = b == n_br - 1
-        if tb <= ta:
+        if not tb > ta:
             continue
         t = ta
-        if not rhs(y, model, ext, pon, ucur, tau_extra, w, cf, f0):
+        if not rhs(y, seg, act, glob, pulses, walls, contacts, pon, ucur, tau_extra, wv, jc, bm, cf, f0):
             return NOT_FINITE
         stats[ST_RHS] += 1
         h = min(hnext, h_restart)
@@ -639,11 +640,11 @@ def solve(model, ext, brk, ucmd, pon_all, y0, t_out, rtol, atol, h_restart, max_
                 landing = True
             if h <= 1e-14 * max(abs(t), 1.0):
                 if landing:
-                    # remaining sliver of the interval: nothing to integrate
-                    break
+                    break  # a sliver of the interval left: nothing to integrate
                 return STEP_UNDERFLOW
             if need_jac:
-                jacobian(y, f0[n:2 * n], model, ext, pon, tau_extra, w, cf, aq, av, ax)
+                jacobian(y, f0[n:o1], seg, act, glob, pulses, walls, contacts, pon, tau_extra, wv, jc, bm, cf,
+                         aq, av, ax)
                 stats[ST_JAC] += 1
                 stats[ST_RHS] += n + 1
                 need_jac = False
@@ -656,71 +657,62 @@ def solve(model, ext, brk, ucmd, pon_all, y0, t_out, rtol, atol, h_restart, max_
             good = lu_factor(sm, piv)
             ih = 1.0 / h
             if good:
-                # stage 1
-                stage_solve(c, sm, piv, aq, av, ax, gamma, f0, z1, uk[0])
-                # stage 2
+                stage_solve(c, sm, piv, aq, av, ax, act, f0, z1, uk[0])
                 for i in range(ny):
                     ytmp[i] = y[i] + _A21 * uk[0, i]
-                good = rhs(ytmp, model, ext, pon, ucur, tau_extra, w, cf, fz)
+                good = rhs(ytmp, seg, act, glob, pulses, walls, contacts, pon, ucur, tau_extra, wv, jc, bm, cf, fz)
                 for i in range(ny):
                     rr[i] = fz[i] + _C21 * ih * uk[0, i]
-                stage_solve(c, sm, piv, aq, av, ax, gamma, rr, z1, uk[1])
-                # stage 3
+                stage_solve(c, sm, piv, aq, av, ax, act, rr, z1, uk[1])
                 for i in range(ny):
                     ytmp[i] = y[i] + _A31 * uk[0, i] + _A32 * uk[1, i]
-                good = rhs(ytmp, model, ext, pon, ucur, tau_extra, w, cf, fz) and good
+                good &= rhs(ytmp, seg, act, glob, pulses, walls, contacts, pon, ucur, tau_extra, wv, jc, bm, cf, fz)
                 for i in range(ny):
                     rr[i] = fz[i] + ih * (_C31 * uk[0, i] + _C32 * uk[1, i])
-                stage_solve(c, sm, piv, aq, av, ax, gamma, rr, z1, uk[2])
-                # stage 4
+                stage_solve(c, sm, piv, aq, av, ax, act, rr, z1, uk[2])
                 for i in range(ny):
                     ytmp[i] = y[i] + _A41 * uk[0, i] + _A42 * uk[1, i] + _A43 * uk[2, i]
-                good = rhs(ytmp, model, ext, pon, ucur, tau_extra, w, cf, fz) and good
+                good &= rhs(ytmp, seg, act, glob, pulses, walls, contacts, pon, ucur, tau_extra, wv, jc, bm, cf, fz)
                 for i in range(ny):
                     rr[i] = fz[i] + ih * (_C41 * uk[0, i] + _C42 * uk[1, i] + _C43 * uk[2, i])
-                stage_solve(c, sm, piv, aq, av, ax, gamma, rr, z1, uk[3])
-                # stage 5
+                stage_solve(c, sm, piv, aq, av, ax, act, rr, z1, uk[3])
                 for i in range(ny):
                     ytmp[i] = y[i] + _A51 * uk[0, i] + _A52 * uk[1, i] + _A53 * uk[2, i] + _A54 * uk[3, i]
-                good = rhs(ytmp, model, ext, pon, ucur, tau_extra, w, cf, fz) and good
+                good &= rhs(ytmp, seg, act, glob, pulses, walls, contacts, pon, ucur, tau_extra, wv, jc, bm, cf, fz)
                 for i in range(ny):
-                    rr[i] = fz[i] + ih * (_C51 * uk[0, i] + _C52 * uk[1, i] + _C53 * uk[2, i]
-                                          + _C54 * uk[3, i])
-                stage_solve(c, sm, piv, aq, av, ax, gamma, rr, z1, uk[4])
-                # stage 6 (embedded solution y + ... + k5; its correction is the error estimate)
+                    rr[i] = fz[i] + ih * (_C51 * uk[0, i] + _C52 * uk[1, i] + _C53 * uk[2, i] + _C54 * uk[3, i])
+                stage_solve(c, sm, piv, aq, av, ax, act, rr, z1, uk[4])
+                # embedded (order 3) solution; the last stage's correction is the error estimate
                 for i in range(ny):
                     ytmp[i] += uk[4, i]
-                good = rhs(ytmp, model, ext, pon, ucur, tau_extra, w, cf, fz) and good
+                good &= rhs(ytmp, seg, act, glob, pulses, walls, contacts, pon, ucur, tau_extra, wv, jc, bm, cf, fz)
                 for i in range(ny):
                     rr[i] = fz[i] + ih * (_C61 * uk[0, i] + _C62 * uk[1, i] + _C63 * uk[2, i]
                                           + _C64 * uk[3, i] + _C65 * uk[4, i])
-                stage_solve(c, sm, piv, aq, av, ax, gamma, rr, z1, uk[5])
+                stage_solve(c, sm, piv, aq, av, ax, act, rr, z1, uk[5])
                 stats[ST_RHS] += 5
-            err = 0.0
+            err = 1e300
             if good:
+                err = 0.0
                 for i in range(ny):
                     ynew[i] = ytmp[i] + uk[5, i]
-                    sk = atol[i] + rtol * max(abs(y[i]), abs(ynew[i]))
-                    e = uk[5, i] / sk
+                    e = uk[5, i] / (atol[i] + rtol * max(abs(y[i]), abs(ynew[i])))
                     err += e * e
                 err = math.sqrt(err / ny)
-                if not err < 1e300:  # NaN or inf: treat as a failed step
-                    good = False
-            if not good:
-                err = 1e300
+                if not err < 1e300:  # NaN or inf: a failed step
+                    err = 1e300
             fac = max(_FAC_GROW, min(_FAC_SHRINK, err ** 0.25 / _SAFE))
             hnew = h / fac
             if err <= 1.0:
-                # accepted: dense output on [t, t + h]
                 tnew = tb if landing else t + h
                 dense_ready = False
                 while io < n_out and (t_out[io] < tnew or (landing and last and t_out[io] <= tnew)):
                     if not dense_ready:
                         for i in range(ny):
-                            cd2[i] = (_D21 * uk[0, i] + _D22 * uk[1, i] + _D23 * uk[2, i]
-                                      + _D24 * uk[3, i] + _D25 * uk[4, i])
-                            cd3[i] = (_D31 * uk[0, i] + _D32 * uk[1, i] + _D33 * uk[2, i]
-                                      + _D34 * uk[3, i] + _D35 * uk[4, i])
+                            cd2[i] = (_D21 * uk[0, i] + _D22 * uk[1, i] + _D23 * uk[2, i] + _D24 * uk[3, i]
+                                      + _D25 * uk[4, i])
+                            cd3[i] = (_D31 * uk[0, i] + _D32 * uk[1, i] + _D33 * uk[2, i] + _D34 * uk[3, i]
+                                      + _D35 * uk[4, i])
                         dense_ready = True
                     sv = (t_out[io] - t) * ih
                     s1 = 1.0 - sv
@@ -729,8 +721,7 @@ def solve(model, ext, brk, ucmd, pon_all, y0, t_out, rtol, atol, h_restart, max_
                     io += 1
                 if not first:
                     facpred = (hold / h) * (err * err / errold) ** 0.25 / _SAFE
-                    facpred = max(_FAC_GROW, min(_FAC_SHRINK, facpred))
-                    fac = max(fac, facpred)
+                    fac = max(fac, max(_FAC_GROW, min(_FAC_SHRINK, facpred)))
                     hnew = h / fac
                 first = False
                 hold = h
@@ -745,7 +736,7 @@ def solve(model, ext, brk, ucmd, pon_all, y0, t_out, rtol, atol, h_restart, max_
                 hnext = hnew
                 if landing:
                     break
-                if not rhs(y, model, ext, pon, ucur, tau_extra, w, cf, f0):
+                if not rhs(y, seg, act, glob, pulses, walls, contacts, pon, ucur, tau_extra, wv, jc, bm, cf, f0):
                     return NOT_FINITE
                 stats[ST_RHS] += 1
                 need_jac = True
@@ -762,101 +753,102 @@ def solve(model, ext, brk, ucmd, pon_all, y0, t_out, rtol, atol, h_restart, max_
 
 
 @njit(**_JIT)
-def outputs(model, ext, brk, ucmd, pon_all, t_out, y_out, tau_extra_all, qdd, effort, tau_act, tau_ext, cf_out) -> None:
+def outputs(seg, act, glob, pulses, walls, contacts, brk, pon_all, t_out, y_out, tau_extra_all,
+            qdd, effort, tau_act, tau_ext, cf_out) -> None:
     """Accelerations, efforts, generalised actuation and external torques at the output samples.
 
     ``tau_extra_all (N, n)`` is an additional generalised force (zeros on the compiled path).  At a
-    break time the interval that starts there applies (zero-order hold is right-continuous).
+    break time the interval that starts there applies (the zero-order hold is right-continuous).
     """
-    lengths = model[0]
-    n = lengths.shape[0]
-    m = model[5].shape[0]
+    n = seg.shape[0]
+    m = act.shape[0]
     n_br = brk.shape[0] - 1
-    w = workspace(n, m)
-    fv = w[10]
+    wv, jc, bm = workspace(n, m)
+    tau = np.zeros(n)
     for o in range(t_out.shape[0]):
         b = np.searchsorted(brk, t_out[o], side="right") - 1
         b = min(max(b, 0), n_br - 1)
-        y = y_out[o]
-        q = y[:n]
-        qd = y[n:2 * n]
-        set_efforts(y, model, w)
-        ok = acceleration(q, qd, model, ext, pon_all[b], tau_extra_all[o], w, cf_out[o], qdd[o])
-        if not ok:
-            qdd[o, :] = np.nan
+        q = y_out[o, :n]
+        qd = y_out[o, n:2 * n]
         for j in range(m):
-            effort[o, j] = w[11][j]
+            e = act[j, 0] * y_out[o, 2 * n + m + j]
+            wv[R_E, j] = e
+            effort[o, j] = e
+        if not acceleration(q, qd, seg, act, glob, pulses, walls, contacts, pon_all[b], tau_extra_all[o],
+                            wv, jc, bm, cf_out[o], qdd[o]):
+            qdd[o, :] = np.nan
         for i in range(n):
-            fv[i] = 0.0
-        actuation_forces(model, w, fv)
+            tau[i] = 0.0
+        actuation_forces(act, glob, wv, tau)
         for i in range(n):
-            tau_act[o, i] = fv[i]
-            fv[i] = tau_extra_all[o, i]
-        external_forces(q, qd, lengths, ext, pon_all[b], w, fv, cf_out[o])
+            tau_act[o, i] = tau[i]
+            tau[i] = tau_extra_all[o, i]
+        if pulses.shape[0] + contacts.shape[0] > 0:
+            external_forces(q, qd, seg, pulses, walls, contacts, pon_all[b], wv, jc, cf_out[o], tau)
         for i in range(n):
-            tau_ext[o, i] = fv[i]
+            tau_ext[o, i] = tau[i]
 
 
+# ----------------------------------------------------------------------------- single evaluations
 @njit(**_JIT)
-def forward_dynamics(q, qd, effort, model, ext, pon, tau_extra, qdd) -> bool:
-    """Acceleration ``qdd (n,)`` at one state for given efforts (the model without the filter)."""
+def forward_dynamics(q, qd, effort, seg, act, glob, pulses, walls, contacts, pon, tau_extra, qdd) -> bool:
+    """Acceleration ``qdd (n,)`` at one state for given efforts (the arm without the filter)."""
     n = q.shape[0]
-    m = effort.shape[0]
-    w = workspace(n, m)
+    m = act.shape[0]
+    wv, jc, bm = workspace(n, m)
     for j in range(m):
-        w[11][j] = effort[j]
-    cf = np.zeros((ext[0].shape[0] + ext[4].shape[0], 2))
-    return acceleration(q, qd, model, ext, pon, tau_extra, w, cf, qdd)
+        wv[R_E, j] = effort[j]
+    cf = np.zeros((pulses.shape[0] + contacts.shape[0], 2))
+    return acceleration(q, qd, seg, act, glob, pulses, walls, contacts, pon, tau_extra, wv, jc, bm, cf, qdd)
 
 
 @njit(**_JIT)
-def mass_matrix(q, model, out) -> None:
+def mass_matrix(q, seg, out) -> None:
     """Inertia ``B(q)`` into ``out (n, n)``."""
     n = q.shape[0]
-    w = workspace(n, model[5].shape[0])
-    kinematics(q, model[0], w)
-    inertia(model[1], w)
+    wv, jc, bm = workspace(n, 1)
+    kinematics(q, seg, wv, jc)
+    inertia(seg, jc, bm)
     for i in range(n):
         for k in range(n):
-            out[i, k] = w[9][i, k]
+            out[i, k] = bm[i, k]
 
 
 @njit(**_JIT)
-def point_state(q, qd, model, seg, s, pos, vel, jac) -> None:
-    """Position, velocity and Jacobian ``jac (2, n)`` of the backbone point ``(seg, s)``."""
+def point_state(q, qd, seg, k_seg, s, pos, vel, jac) -> None:
+    """Position ``pos (2,)``, velocity ``vel (2,)`` and Jacobian ``jac (2, n)`` of a backbone point."""
     n = q.shape[0]
-    w = workspace(n, model[5].shape[0])
-    kinematics(q, model[0], w)
-    point_jacobian(q, model[0], seg, s, w, pos, vel, qd)
+    wv, jc, bm = workspace(n, 1)
+    kinematics(q, seg, wv, jc)
+    point_jacobian(q, qd, seg, k_seg, s, wv, jc)
     for i in range(2):
+        pos[i] = wv[R_PV, i]
+        vel[i] = wv[R_PV, 2 + i]
         for k in range(n):
-            jac[i, k] = w[8][i, k]
+            jac[i, k] = jc[n, i, k]
 
 
 @njit(**_JIT)
-def rhs_eval(y, model, ext, pon, ucmd, tau_extra, dy) -> bool:
+def rhs_eval(y, seg, act, glob, pulses, walls, contacts, pon, ucmd, tau_extra, dy) -> bool:
     """One right-hand side ``dy = f(y)`` with its own scratch space (for callers outside numba)."""
-    n = model[0].shape[0]
-    m = model[5].shape[0]
-    w = workspace(n, m)
-    cf = np.zeros((ext[0].shape[0] + ext[4].shape[0], 2))
-    return rhs(y, model, ext, pon, ucmd, tau_extra, w, cf, dy)
+    wv, jc, bm = workspace(seg.shape[0], act.shape[0])
+    cf = np.zeros((pulses.shape[0] + contacts.shape[0], 2))
+    return rhs(y, seg, act, glob, pulses, walls, contacts, pon, ucmd, tau_extra, wv, jc, bm, cf, dy)
 
 
 @njit(**_JIT)
-def full_jacobian(y, model, ext, pon, ucmd, tau_extra, out) -> None:
+def full_jacobian(y, seg, act, glob, pulses, walls, contacts, pon, ucmd, tau_extra, out) -> None:
     """The whole ``(ny, ny)`` Jacobian ``df/dy`` as the integrator builds it."""
-    n = model[0].shape[0]
-    gamma = model[6]
-    m = gamma.shape[0]
-    w = workspace(n, m)
-    cf = np.zeros((ext[0].shape[0] + ext[4].shape[0], 2))
+    n = seg.shape[0]
+    m = act.shape[0]
+    wv, jc, bm = workspace(n, m)
+    cf = np.zeros((pulses.shape[0] + contacts.shape[0], 2))
     f0 = np.empty(2 * n + 2 * m)
-    rhs(y, model, ext, pon, ucmd, tau_extra, w, cf, f0)
+    rhs(y, seg, act, glob, pulses, walls, contacts, pon, ucmd, tau_extra, wv, jc, bm, cf, f0)
     aq = np.zeros((n, n))
     av = np.zeros((n, n))
     ax = np.zeros((n, m))
-    jacobian(y, f0[n:2 * n], model, ext, pon, tau_extra, w, cf, aq, av, ax)
+    jacobian(y, f0[n:2 * n], seg, act, glob, pulses, walls, contacts, pon, tau_extra, wv, jc, bm, cf, aq, av, ax)
     out[:, :] = 0.0
     o1 = 2 * n
     o2 = 2 * n + m
@@ -868,7 +860,7 @@ def full_jacobian(y, model, ext, pon, ucmd, tau_extra, out) -> None:
         for j in range(m):
             out[n + i, o2 + j] = ax[i, j]
     for j in range(m):
-        g = gamma[j]
+        g = act[j, 1]
         if g > _GAMMA_ZERO:
             out[o1 + j, o1 + j] = -1.0 / g
             out[o2 + j, o1 + j] = 1.0 / g

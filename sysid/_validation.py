@@ -77,7 +77,7 @@ def check_finite(name: str, arr: np.ndarray) -> None:
     """Raise if ``arr`` holds NaN or inf."""
     if not np.all(np.isfinite(arr)):
         bad = np.flatnonzero(~np.isfinite(np.ravel(arr)))
-        raise ParameterError(f"{name}: must be finite, got {np.ravel(arr)[bad[0]]} at flat index {bad[0]}")
+        raise ParameterError(f"{name}: must be finite, got {float(np.ravel(arr)[bad[0]])} at flat index {bad[0]}")
 
 
 def check_positive(name: str, arr: np.ndarray, *, strict: bool = True, unit: str = "") -> None:
@@ -89,5 +89,5 @@ def check_positive(name: str, arr: np.ndarray, *, strict: bool = True, unit: str
         i = int(np.flatnonzero(np.ravel(bad))[0])
         rel = "> 0" if strict else ">= 0"
         raise ParameterError(
-            f"{name}: expected {rel}{' ' + unit if unit else ''}, got {np.ravel(arr)[i]!r} at index {i}"
+            f"{name}: expected {rel}{' ' + unit if unit else ''}, got {float(np.ravel(arr)[i])!r} at index {i}"
         )

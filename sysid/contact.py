@@ -192,9 +192,9 @@ ExternalModel = Union[PointForcePulse, Wall, ForceCallable]
 class PackedExternal(NamedTuple):
     """External force models as arrays for the compiled kernels.
 
-    ``arrays`` is ``(pulse_segment, pulse_s, pulse_force, walls, contact_segment, contact_s,
-    contact_wall)``; ``walls`` rows are ``(x, y, n_x, n_y, stiffness, damping, friction,
-    slip_velocity)``.  ``order[k]`` is the kernel column (pulses first, then wall contacts) of the
+    ``arrays`` is ``(pulses (n_p, 4), walls (n_w, 8), contacts (n_c, 3))`` with rows
+    ``(segment, s, f_x, f_y)``, ``(x, y, n_x, n_y, stiffness, damping, friction, slip_velocity)`` and
+    ``(segment, s, wall index)``.  ``order[k]`` is the kernel column (pulses first, then wall contacts) of the
     ``k``-th contact in the order the models were given; ``labels`` name them.
     """
 
@@ -263,15 +263,11 @@ def pack_external(external: Sequence[Any], params: ArmParams) -> PackedExternal:
     n_p = len(pulses)
     order = np.array([i if kind == "p" else n_p + i for kind, i in user_order], dtype=np.int64)
     arrays = (
-        np.array([p.segment for p in pulses], dtype=np.int64),
-        np.array([p.s for p in pulses], dtype=np.float64),
-        np.array([p.force for p in pulses], dtype=np.float64).reshape(n_p, 2),
+        np.array([(p.segment, p.s, *p.force) for p in pulses], dtype=np.float64).reshape(n_p, 4),
         np.array(
             [(*w.point, *w.normal, w.stiffness, w.damping, w.friction, w.slip_velocity) for w in walls],
             dtype=np.float64,
         ).reshape(len(walls), 8),
-        np.array([r[0] for r in contact_rows], dtype=np.int64),
-        np.array([r[1] for r in contact_rows], dtype=np.float64),
-        np.array([r[2] for r in contact_rows], dtype=np.int64),
+        np.array(contact_rows, dtype=np.float64).reshape(len(contact_rows), 3),
     )
     return PackedExternal(arrays, tuple(pulses), tuple(callables), order, tuple(labels))

@@ -56,11 +56,13 @@ from sysid.results import FitResult, Interval, LandscapeSummary
 
 __all__ = [
     "ArmIdentifier",
+    "EquationFilter",
     "GridProblem",
     "SavitzkyGolay",
     "ScaleReference",
     "build_regressor",
     "grid_costs",
+    "rest_state",
 ]
 
 _RANK_TOL = 1e-10  # squared sine of the angle below which a column counts as dependent
@@ -174,19 +176,80 @@ class SavitzkyGolay:
         return {"kind": "savitzky-golay", "window_s": self.window_s, "polyorder": self.polyorder}
 
 
+# --------------------------------------------------------------------------- equation filter
+@dataclass(frozen=True)
+class EquationFilter:
+    """The low-pass ``H(s) = 1/(lambda s + 1)^2`` applied to every term of the equation of motion.
+
+    Filtering both sides of 001 eq. (11) by the same linear filter keeps it exact while removing
+    the noise that a second derivative of measured ``q`` would carry.  The inertial terms are written
+    through the generalised momentum ``p = B(q) q'``:
+
+        ``B q'' + C q' = dp/dt - c(q, q')``,  ``c_l = 1/2 q'^T (dB/dq_l) q'``,
+
+    so ``H[B q'' + C q'] = (s H)[p] - H[c]`` and ``H[D q'] = D (s H)[q]``: only ``q'`` (inside the
+    small inertial terms) is taken from the smoother, never ``q''``.  Both filters are discretised
+    exactly for inputs linear between samples (``scipy.signal.cont2discrete``, ``method="foh"``) and
+    start in steady state at each term's first value (exact for experiments that start at rest).
+
+    Parameters
+    ----------
+    time_constant_s : [s]
+        ``lambda``; about half the fastest time constant of interest (0.1 s for 001's arm).
+    """
+
+    time_constant_s: float = 0.1
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.time_constant_s) and self.time_constant_s > 0):
+            raise ParameterError(
+                f"EquationFilter.time_constant_s: expected > 0 [s], got {self.time_constant_s!r}"
+            )
+
+    def coefficients(self, dt: float) -> tuple[tuple[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]:
+        """Discrete ``(b, a)`` of ``H`` and of ``s H`` for the sample step ``dt`` [s]."""
+        from scipy.signal import cont2discrete
+
+        lam = self.time_constant_s
+        den = [lam * lam, 2.0 * lam, 1.0]
+        out = []
+        for num in ([1.0], [1.0, 0.0]):
+            b, a, _ = cont2discrete((num, den), dt, method="foh")
+            out.append((np.ravel(b), np.ravel(a)))
+        return out[0], out[1]
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain form for the settings table."""
+        return {"kind": "1/(lambda s + 1)^2", "time_constant_s": self.time_constant_s}
+
+
+def _lfilter(ba: tuple[np.ndarray, np.ndarray], x: np.ndarray, axis: int) -> np.ndarray:
+    """Causal filtering along ``axis`` from steady state at the first sample."""
+    from scipy.signal import lfilter, lfilter_zi
+
+    b, a = ba
+    x = np.moveaxis(np.asarray(x, dtype=np.float64), axis, 0)
+    zi = lfilter_zi(b, a).reshape((-1,) + (1,) * (x.ndim - 1)) * x[:1]
+    y, _ = lfilter(b, a, x, axis=0, zi=zi)
+    return np.moveaxis(y, 0, axis)
+
+
 # --------------------------------------------------------------------------- prepared data
 @dataclass(frozen=True, eq=False)
 class _Prepared:
-    """One experiment with smoothed derivatives and the rows the equation error uses."""
+    """One experiment with smoothed states, on a uniform clock for the equation error."""
 
     exp: Experiment
     t_u: np.ndarray  # (N_u,) command times [s], t_u[0] == exp.t[0]
     u: np.ndarray  # (N_u, m) commands, zero-order held
-    q: np.ndarray  # (N, n) smoothed
-    qd: np.ndarray
-    qdd: np.ndarray
-    rows: np.ndarray  # (N,) bool: samples used in the equation error
-    tau_ext: np.ndarray  # (N, n) J^T f_ext [N m] at the smoothed q
+    q0: np.ndarray  # (n,) smoothed initial state [rad]
+    qd0: np.ndarray  # (n,) [rad/s]
+    t_eq: np.ndarray  # (M,) uniform times of the equation error [s]
+    q_raw: np.ndarray  # (M, n) measured q on t_eq (interpolated if the clock is not uniform)
+    q_s: np.ndarray  # (M, n) smoothed q
+    qd_s: np.ndarray  # (M, n) smoothed q'
+    rows: np.ndarray  # (M,) bool: samples whose equations enter the fit
+    f_ext: np.ndarray | None  # (M, 2) known force on t_eq [N]
 
 
 def _command_clock(e: Experiment, cmd: tuple[Any, Any] | None) -> tuple[np.ndarray, np.ndarray]:
@@ -214,7 +277,7 @@ def _command_clock(e: Experiment, cmd: tuple[Any, Any] | None) -> tuple[np.ndarr
     return np.concatenate([[e.t[0]], t_u[later]]), np.concatenate([u[k:k + 1], u[later]])
 
 
-def _prepare(experiments: Sequence[Experiment], model: PlanarPCC, smoother: SavitzkyGolay,
+def _prepare(experiments: Sequence[Experiment], smoother: SavitzkyGolay,
              commands: Sequence[tuple[Any, Any] | None] | None = None) -> list[_Prepared]:
     out = []
     cmds = list(commands) if commands is not None else [None] * len(experiments)
@@ -224,18 +287,31 @@ def _prepare(experiments: Sequence[Experiment], model: PlanarPCC, smoother: Savi
         )
     for e, c in zip(experiments, cmds):
         t_u, u = _command_clock(e, c)
-        if e.qd is not None and e.qdd is not None:
-            q, qd, qdd, trim = e.q, e.qd, e.qdd, 0
+        dt_all = np.diff(e.t)
+        dt = float(np.median(dt_all))
+        if np.max(np.abs(dt_all - dt)) <= 1e-6 * dt:
+            t_eq, q_raw, f_ext = e.t, e.q, e.f_ext
+            qd_given = e.qd
         else:
-            q, qd, qdd, trim = smoother(e.t, e.q)
-        rows = np.zeros(e.n_samples, bool)
-        rows[trim: e.n_samples - trim] = True
-        if e.f_ext is not None:
-            seg, s = e.f_ext_point
-            tau_ext = model.external_torque(q, e.f_ext, int(seg), float(s))
+            from scipy.interpolate import CubicSpline
+
+            t_eq = e.t[0] + dt * np.arange(int(np.floor((e.t[-1] - e.t[0]) / dt + 1e-9)) + 1)
+            q_raw = CubicSpline(e.t, e.q, axis=0)(t_eq)
+            idx = np.clip(np.searchsorted(e.t, t_eq, side="right") - 1, 0, e.n_samples - 1)
+            f_ext = None if e.f_ext is None else e.f_ext[idx]
+            qd_given = None if e.qd is None else CubicSpline(e.t, e.qd, axis=0)(t_eq)
+        if qd_given is not None:
+            q_s, qd_s, trim = q_raw, qd_given, 0
         else:
-            tau_ext = np.zeros_like(q)
-        out.append(_Prepared(e, t_u, u, np.asarray(q), np.asarray(qd), np.asarray(qdd), rows, tau_ext))
+            q_s, qd_s, _, trim = smoother(t_eq, q_raw)
+        rows = np.zeros(t_eq.size, bool)
+        rows[trim: t_eq.size - trim] = True
+        if e.qd is not None:
+            q0, qd0 = e.q[0], e.qd[0]
+        else:
+            q0, qd0 = q_s[0], qd_s[0]
+        out.append(_Prepared(e, t_u, u, np.asarray(q0), np.asarray(qd0), t_eq, np.asarray(q_raw),
+                             np.asarray(q_s), np.asarray(qd_s), rows, f_ext))
     return out
 
 
@@ -244,16 +320,18 @@ def _prepare(experiments: Sequence[Experiment], model: PlanarPCC, smoother: Savi
 class Regressor:
     """The equation-error least-squares problem ``min ||F th_f + X(g, tau) th_a - y||``.
 
+    Every row is one segment's filtered equation of motion (:class:`EquationFilter`) at one sample.
+
     Attributes
     ----------
     F : (R, p)
-        Grid-independent columns (stiffness, damping, masses), rows = used samples x segments.
+        Grid-independent columns (stiffness, damping, masses).
     y : (R,)
         Target [N m].
     X : (m, T, G, R)
-        Actuator columns ``-a_j(q, x_j)`` for every dead time and gamma of the grid.
+        Actuator columns ``-H[a_j(q, x_j)]`` for every dead time and gamma of the grid.
     fixed_names : list[str]
-        Names of the columns of ``F`` (``"stiffness"``, ``"stiffness[2]"``, ``"damping"``, ...).
+        Names of the columns of ``F`` (``"stiffness"``, ``"stiffness[2]"``, ``"damping"``, ``"mass[0]"``).
     gammas : (m, G) [s]
     dead_times : (T,) [s]
     """
@@ -267,7 +345,7 @@ class Regressor:
 
 
 def _actuator_columns(model: PlanarPCC, q: np.ndarray, j: int, x: np.ndarray) -> np.ndarray:
-    """``a_j(q, x)`` for filter outputs ``x`` ``(T, G, N)`` at ``q`` ``(N, n)``: ``(T, G, N, n)`` [N m per unit].
+    """``a_j(q, x)`` for filter outputs ``x`` ``(T, G, N)`` at ``q`` ``(N, n)``: ``(T, G, N, n)`` [N m].
 
     Segment torques: ``x`` on row ``j``.  Tendons: the model's columns are positively homogeneous,
     so ``a_j(q, x) = |x| a_j(q, sign x)`` with the two unit-effort columns evaluated once.
@@ -283,6 +361,13 @@ def _actuator_columns(model: PlanarPCC, q: np.ndarray, j: int, x: np.ndarray) ->
     return np.abs(x)[..., None] * np.where((x >= 0)[..., None], a_plus, a_minus)
 
 
+def _inertial(model: PlanarPCC, q: np.ndarray, qd: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Momentum ``p = B q'`` and ``c_l = 1/2 q'^T dB/dq_l q'``, each ``(N, n)`` [kg m^2/s], [N m]."""
+    p = (model.inertia(q) @ qd[..., None])[..., 0]
+    c = 0.5 * np.einsum("nj,njkl,nk->nl", qd, model.inertia_derivative(q), qd)
+    return p, c
+
+
 def build_regressor(
     params: ArmParams,
     prepared: Sequence[_Prepared],
@@ -293,8 +378,9 @@ def build_regressor(
     share_damping: bool,
     identify_masses: bool,
     scale_reference: ScaleReference | None = None,
+    equation_filter: EquationFilter | None = None,
 ) -> Regressor:
-    """Assemble the equation-error problem for all experiments and every grid option.
+    """Assemble the filtered equation-error problem for all experiments and every grid option.
 
     Parameters
     ----------
@@ -313,11 +399,14 @@ def build_regressor(
     scale_reference
         A stiffness, damping or mass of known value moves its column to the target (a known gain is
         handled by the grid, whose target then depends on that actuator's option).
+    equation_filter
+        The filter applied to every term (default ``EquationFilter()``).
 
     Returns
     -------
     Regressor
     """
+    filt = equation_filter if equation_filter is not None else EquationFilter()
     model = PlanarPCC(params)
     n, m = params.n_segments, params.n_actuators
     eye = np.eye(n)
@@ -326,12 +415,15 @@ def build_regressor(
     y_blocks: list[np.ndarray] = []
     x_blocks: list[np.ndarray] = []
     names: list[str] = []
-    for pi, p in enumerate(prepared):
+    for p in prepared:
+        h, sh = filt.coefficients(float(p.t_eq[1] - p.t_eq[0]))
         r = p.rows
-        q, qd, qdd = p.q[r], p.qd[r], p.qdd[r]
-        cols: list[np.ndarray] = []  # each (N_r, n)
+        q_raw, qs, qd = p.q_raw, p.q_s, p.qd_s
+        hq = _lfilter(h, q_raw, 0)
+        shq = _lfilter(sh, q_raw, 0)
+        cols: list[np.ndarray] = []  # each (M, n), filtered
         nm: list[str] = []
-        for fam, v, shared in (("stiffness", q, share_stiffness), ("damping", qd, share_damping)):
+        for fam, v, shared in (("stiffness", hq, share_stiffness), ("damping", shq, share_damping)):
             if shared:
                 cols.append(v)
                 nm.append(fam)
@@ -339,36 +431,40 @@ def build_regressor(
                 for i in range(n):
                     cols.append(v * eye[i])
                     nm.append(f"{fam}[{i}]")
-        y = p.tau_ext[r].copy()
+        if p.f_ext is not None:
+            seg, s = p.exp.f_ext_point
+            y = _lfilter(h, model.external_torque(qs, p.f_ext, int(seg), float(s)), 0)
+        else:
+            y = np.zeros_like(q_raw)
         if identify_masses:
             for i, um in enumerate(unit_models):
-                mi = (um.inertia(q) @ qdd[..., None])[..., 0] + um.coriolis_force(q, qd) + um.gravity(q)
-                cols.append(mi)
+                pm, cm = _inertial(um, qs, qd)
+                cols.append(_lfilter(sh, pm, 0) + _lfilter(h, um.gravity(qs) - cm, 0))
                 nm.append(f"mass[{i}]")
         else:
-            y -= (model.inertia(q) @ qdd[..., None])[..., 0] + model.coriolis_force(q, qd) + model.gravity(q)
+            pm, cm = _inertial(model, qs, qd)
+            y = y - _lfilter(sh, pm, 0) - _lfilter(h, model.gravity(qs) - cm, 0)
         if scale_reference is not None and scale_reference.parameter != "gain":
             fam = scale_reference.parameter
-            key = fam if (fam == "stiffness" and share_stiffness) or (fam == "damping" and share_damping) \
-                else f"{fam}[{scale_reference.index}]"
+            shared = (fam == "stiffness" and share_stiffness) or (fam == "damping" and share_damping)
+            key = fam if shared else f"{fam}[{scale_reference.index}]"
             if key not in nm:
                 raise ParameterError(
                     f"scale_reference: {key} is not a parameter of this fit (index out of range, or "
                     "masses are not identified); choose an existing parameter"
                 )
             k = nm.index(key)
-            y -= scale_reference.value * cols.pop(k)
+            y = y - scale_reference.value * cols.pop(k)
             nm.pop(k)
-        f_blocks.append(np.stack([c.ravel() for c in cols], axis=1) if cols else np.zeros((q.size, 0)))
-        y_blocks.append(y.ravel())
-        e = p.exp
-        xs = np.empty((m, dead_times.size, gammas.shape[1], q.size))
+        f_blocks.append(np.stack([c[r].ravel() for c in cols], axis=1) if cols else np.zeros((int(r.sum()) * n, 0)))
+        y_blocks.append(y[r].ravel())
+        xs = np.empty((m, dead_times.size, gammas.shape[1], int(r.sum()) * n))
         for j in range(m):
-            bank = filter_bank(e.t, p.t_u, p.u[:, j], gammas[j], dead_times)[:, :, r]  # (T, G, N_r)
-            xs[j] = -_actuator_columns(model, q, j, bank).reshape(dead_times.size, gammas.shape[1], -1)
+            bank = filter_bank(p.t_eq, p.t_u, p.u[:, j], gammas[j], dead_times)  # (T, G, M)
+            col = _lfilter(h, _actuator_columns(model, qs, j, bank), 2)  # (T, G, M, n)
+            xs[j] = -col[:, :, r].reshape(dead_times.size, gammas.shape[1], -1)
         x_blocks.append(xs)
-        if pi == 0:
-            names = nm
+        names = nm
     return Regressor(
         F=np.concatenate(f_blocks, axis=0),
         y=np.concatenate(y_blocks),
@@ -793,9 +889,9 @@ def _make_layout(
 
 
 #: Integration tolerances of the output-error simulations: tight enough that central differences
-#: with a 1e-4 step are smooth (at rtol 1e-8 they agree with a 2e-4 step to ~1e-5 relative).
-SIM_RTOL = 1e-8
-SIM_ATOL = 1e-10
+#: with a 1e-4 step are smooth (steps of 1e-4 and 2e-4 agree to ~5e-5 of the derivative on 001).
+SIM_RTOL = 1e-7
+SIM_ATOL = 1e-9
 
 
 def _external_pulses(e: Experiment) -> tuple[Any, ...]:
@@ -819,14 +915,79 @@ def _external_pulses(e: Experiment) -> tuple[Any, ...]:
     return tuple(pulses)
 
 
-def _simulate_q(params: ArmParams, prepared: Sequence[_Prepared]) -> list[np.ndarray]:
-    """Simulated ``q`` ``(N, n)`` at each experiment's sample times, from its smoothed initial state."""
+def rest_state(params: ArmParams, u0: np.ndarray, f0: np.ndarray | None = None,
+               f_point: tuple[int, float] | None = None, q_guess: np.ndarray | None = None) -> np.ndarray:
+    """Static equilibrium ``K q + G(q) = A(q, gain * u0) + J(q)^T f0`` [rad] (001 eq. 11 at rest).
+
+    Parameters
+    ----------
+    params
+        The arm.
+    u0 : (m,) [command unit]
+        Held commands (the filters at rest there: ``x = u0``).
+    f0 : (2,) [N], optional
+        Constant external point force at ``f_point``.
+    f_point : (segment, s)
+    q_guess : (n,) [rad], optional
+        Starting point of the Newton iteration (default: the linear solution without gravity).
+
+    Returns
+    -------
+    (n,) [rad]
+
+    Raises
+    ------
+    DataError
+        When no equilibrium is found (e.g. a load larger than the arm can carry).
+    """
+    from scipy.optimize import root
+
+    model = PlanarPCC(params)
+    effort = params.actuation.gain * np.asarray(u0, dtype=np.float64)
+    has_f = f0 is not None and np.any(np.asarray(f0) != 0)
+    k = np.asarray(params.stiffness)
+    if params.gravity is None and not has_f and params.actuation.kind == "segment_torque":
+        return effort / k  # exact: level plane, torques only
+    if not np.any(effort) and not has_f and params.gravity is None:
+        return np.zeros(params.n_segments)
+
+    def resid(q: np.ndarray) -> np.ndarray:
+        r = k * q + model.gravity(q) - model.actuation(q, effort)
+        if has_f:
+            r = r - model.external_torque(q, np.asarray(f0, dtype=np.float64), int(f_point[0]), float(f_point[1]))
+        return r / k
+
+    q_start = np.zeros(params.n_segments) if q_guess is None else np.asarray(q_guess, dtype=np.float64)
+    sol = root(resid, q_start, method="hybr", tol=1e-13)
+    if not sol.success or np.max(np.abs(resid(sol.x))) > 1e-9:
+        raise DataError(
+            f"no static equilibrium found for the initial command/load ({sol.message}); pass "
+            "initial_state='measured' or check the load"
+        )
+    return sol.x
+
+
+def _initial_state(params: ArmParams, p: _Prepared, mode: str) -> tuple[np.ndarray, np.ndarray]:
+    if mode == "measured":
+        return p.q0, p.qd0
+    f0 = None if p.exp.f_ext is None else p.exp.f_ext[0]
+    q0 = rest_state(params, p.u[0], f0, p.exp.f_ext_point, q_guess=p.q0)
+    return q0, np.zeros_like(q0)
+
+
+def _simulate_q(params: ArmParams, prepared: Sequence[_Prepared], initial_state: str = "rest") -> list[np.ndarray]:
+    """Simulated ``q`` ``(N, n)`` at each experiment's sample times.
+
+    ``initial_state="rest"``: each experiment starts at rest in the model's equilibrium under its
+    first command and load; ``"measured"``: from the smoothed ``q, q'`` at its first sample.
+    """
     from sysid.simulate import simulate
 
     out = []
     for p in prepared:
         e = p.exp
-        res = simulate(params, p.t_u, p.u, float(e.t[-1]), t_out=e.t, q0=p.q[0], qd0=p.qd[0],
+        q0, qd0 = _initial_state(params, p, initial_state)
+        res = simulate(params, p.t_u, p.u, float(e.t[-1]), t_out=e.t, q0=q0, qd0=qd0,
                        external=_external_pulses(e), rtol=SIM_RTOL, atol=SIM_ATOL)
         out.append(np.asarray(res.q))
     return out
@@ -862,8 +1023,16 @@ class ArmIdentifier:
         Number of distinct best grid points that start an output-error refinement.
     scale_reference
         A known parameter value fixing the absolute scale (:class:`ScaleReference`).
+    initial_state
+        How the output-error simulations start: ``"rest"`` (each experiment starts at rest, in the
+        model's static equilibrium under its first command and load: step tests and static load
+        tests) or ``"measured"`` (the smoothed ``q, q'`` at its first sample, for records that start
+        in motion; noisier).
     smoother
-        Derivative estimator for experiments without ``qd``/``qdd``.
+        Estimator of ``q'`` (inside the inertial terms and the initial state) for experiments without
+        ``qd``; default ``SavitzkyGolay(0.15 s, 3)``.
+    equation_filter
+        The low-pass applied to the equation of motion (default ``EquationFilter(0.1 s)``).
     gamma_bounds, dead_time_bounds : (low, high) [s]
         Bounds of the refinement; default ``[0, 1.5 max(grid)]`` and ``[0, max(grid) + step]``.
     max_nfev
@@ -908,7 +1077,9 @@ class ArmIdentifier:
         refine: bool = True,
         n_refine: int = 5,
         scale_reference: ScaleReference | None = None,
+        initial_state: Literal["rest", "measured"] = "rest",
         smoother: SavitzkyGolay | None = None,
+        equation_filter: EquationFilter | None = None,
         gamma_bounds: tuple[float, float] | None = None,
         dead_time_bounds: tuple[float, float] | None = None,
         max_nfev: int = 60,
@@ -928,7 +1099,9 @@ class ArmIdentifier:
         self.refine = refine
         self.n_refine = n_refine
         self.scale_reference = scale_reference
+        self.initial_state = initial_state
         self.smoother = smoother
+        self.equation_filter = equation_filter
         self.gamma_bounds = gamma_bounds
         self.dead_time_bounds = dead_time_bounds
         self.max_nfev = max_nfev
@@ -941,23 +1114,27 @@ class ArmIdentifier:
     def get_params(self) -> dict[str, Any]:
         """Hyperparameters (scikit-learn convention)."""
         keys = ("gamma_grid", "dead_time_grid", "share_stiffness", "share_damping", "share_gamma",
-                "share_dead_time", "identify_masses", "refine", "n_refine", "scale_reference", "smoother",
+                "share_dead_time", "identify_masses", "refine", "n_refine", "scale_reference", "initial_state", "smoother", "equation_filter",
                 "gamma_bounds", "dead_time_bounds", "max_nfev", "n_bootstrap", "level", "random_state",
                 "keep_landscape")
         return {"params_guess": self.params_guess} | {k: getattr(self, k) for k in keys}
 
     def _settings(self, gammas: np.ndarray, taus: np.ndarray) -> dict[str, Any]:
-        s = {k: v for k, v in self.get_params().items() if k not in ("params_guess", "smoother", "scale_reference")}
+        s = {k: v for k, v in self.get_params().items() if k not in ("params_guess", "smoother", "equation_filter", "scale_reference")}
         s["gamma_grid"] = gammas.tolist() if gammas.ndim == 1 or not np.allclose(gammas, gammas[0]) \
             else gammas[0].tolist()
         s["dead_time_grid"] = taus.tolist()
         s["smoother"] = self._smoother().to_dict()
+        s["equation_filter"] = self._filter().to_dict()
         if self.scale_reference is not None:
             s["scale_reference"] = self.scale_reference.to_dict()
         return s
 
     def _smoother(self) -> SavitzkyGolay:
         return self.smoother if self.smoother is not None else SavitzkyGolay()
+
+    def _filter(self) -> EquationFilter:
+        return self.equation_filter if self.equation_filter is not None else EquationFilter()
 
     def _validate(self, experiments: Sequence[Experiment]) -> tuple[np.ndarray, np.ndarray]:
         p = self.params_guess
@@ -987,6 +1164,8 @@ class ArmIdentifier:
             raise ParameterError("dead_time_grid: expected a non-empty 1-D array of values >= 0 [s]")
         if not isinstance(self.n_refine, int) or self.n_refine < 1:
             raise ParameterError(f"n_refine: expected an integer >= 1, got {self.n_refine!r}")
+        if self.initial_state not in ("rest", "measured"):
+            raise ParameterError(f"initial_state: expected 'rest' or 'measured', got {self.initial_state!r}")
         if not 0 < self.level < 1:
             raise ParameterError(f"level: expected a probability in (0, 1), got {self.level!r}")
         if self.scale_reference is not None and not isinstance(self.scale_reference, ScaleReference):
@@ -1020,13 +1199,12 @@ class ArmIdentifier:
         gammas, taus = self._validate(experiments)
         exps = list(experiments)
         base = self.params_guess
-        model = PlanarPCC(base)
-        prepared = _prepare(exps, model, self._smoother(), commands)
+        prepared = _prepare(exps, self._smoother(), commands)
         ref = self.scale_reference
         reg = build_regressor(
             base, prepared, gammas, taus,
             share_stiffness=self.share_stiffness, share_damping=self.share_damping,
-            identify_masses=self.identify_masses, scale_reference=ref,
+            identify_masses=self.identify_masses, scale_reference=ref, equation_filter=self._filter(),
         )
         gain_ref = None
         if ref is not None and ref.parameter == "gain":
@@ -1177,7 +1355,7 @@ class ArmIdentifier:
 
         def resid(p: np.ndarray) -> np.ndarray:
             try:
-                sim = _simulate_q(layout.unpack(p), prepared)
+                sim = _simulate_q(layout.unpack(p), prepared, self.initial_state)
             except ParameterError:
                 return np.full(meas.size, 1e3)
             r = np.concatenate([s.ravel() for s in sim]) - meas
@@ -1290,7 +1468,7 @@ class ArmIdentifier:
 
             def resid(p: np.ndarray) -> np.ndarray:
                 try:
-                    sim = _simulate_q(layout.unpack(p), sub)
+                    sim = _simulate_q(layout.unpack(p), sub, self.initial_state)
                 except ParameterError:
                     return np.full(meas.size, 1e3)
                 return np.concatenate([s.ravel() for s in sim]) - meas

@@ -54,11 +54,11 @@ __all__ = [
 ]
 
 #: ``|x|`` below which :func:`sinc_terms` uses its Taylor series [rad].  At 0.25 the closed forms
-#: lose at most ``6 eps / x^2 ~ 1e-14`` (relative) to cancellation, and the series (to ``x^16``)
-#: is truncated after a term below ``1e-20`` relative, so both sides agree to ~1e-14.
+#: lose at most ``6 eps / x^2 ~ 1e-14`` (relative) to cancellation, and the series (to ``x^12``)
+#: is truncated before a term below ``1e-20`` relative, so both sides agree to ~1e-14.
 SERIES_THRESHOLD = 0.25
 
-_N_TERMS = 9  # powers y^0 .. y^8 of y = x^2
+_N_TERMS = 7  # powers y^0 .. y^6 of y = x^2: the next term is below 1e-20 relative at the threshold
 
 
 def _series_coefficients() -> np.ndarray:
@@ -91,22 +91,29 @@ def sinc_terms(x: np.ndarray | float) -> tuple[np.ndarray, np.ndarray, np.ndarra
     f0, f1, f2 : (...) each
         ``sinc(x)``, ``d sinc/dx = (x cos x - sin x)/x^2`` [1/rad] and
         ``d^2 sinc/dx^2 = ((2 - x^2) sin x - 2 x cos x)/x^3`` [1/rad^2].  For
-        ``|x| < SERIES_THRESHOLD`` they come from the Taylor series (to ``x^16``), above it from
+        ``|x| < SERIES_THRESHOLD`` they come from the Taylor series (to ``x^12``), above it from
         the closed forms; values and derivatives agree across the threshold to ~1e-14 relative.
 
     Examples
     --------
     >>> f0, f1, f2 = sinc_terms(0.0)
-    >>> float(f0), float(f1), round(float(f2), 15)
+    >>> float(f0), abs(float(f1)), round(float(f2), 15)
     (1.0, 0.0, -0.333333333333333)
     """
     x = np.asarray(x, dtype=np.float64)
+    if x.size <= _SCALAR_SIZE:  # a single configuration: scalar maths beats numpy's per-call cost
+        terms = [_sinc_scalar(v) for v in x.reshape(-1).tolist()]
+        out = np.array(terms, dtype=np.float64).reshape(x.shape + (3,))
+        return out[..., 0], out[..., 1], out[..., 2]
     shape = x.shape
     x = x.reshape(-1)
     small = np.abs(x) < SERIES_THRESHOLD
     any_small = bool(small.any())
     # closed forms, evaluated with x replaced by 1 where the series is used (no 0/0)
-    xs = np.where(small, 1.0, x) if any_small else x
+    xs = x
+    if any_small:
+        xs = x.copy()
+        xs[small] = 1.0
     inv = 1.0 / xs
     f0 = np.sin(xs) * inv
     f1 = (np.cos(xs) - f0) * inv
@@ -118,6 +125,26 @@ def sinc_terms(x: np.ndarray | float) -> tuple[np.ndarray, np.ndarray, np.ndarra
         f1[small] = xm * ser[:, 1]
         f2[small] = ser[:, 2]
     return f0.reshape(shape), f1.reshape(shape), f2.reshape(shape)
+
+
+_SCALAR_SIZE = 16
+_SERIES_ROWS = tuple(tuple(float(c) for c in row) for row in _SERIES_COEF[::-1])  # highest power first
+
+
+def _sinc_scalar(v: float) -> tuple[float, float, float]:
+    """:func:`sinc_terms` of one float, same series and closed forms, in scalar arithmetic."""
+    if abs(v) < SERIES_THRESHOLD:
+        y = v * v
+        a0 = a1 = a2 = 0.0
+        for c0, c1, c2 in _SERIES_ROWS:  # Horner in y = v^2
+            a0 = a0 * y + c0
+            a1 = a1 * y + c1
+            a2 = a2 * y + c2
+        return a0, v * a1, a2
+    inv = 1.0 / v
+    f0 = math.sin(v) * inv
+    f1 = (math.cos(v) - f0) * inv
+    return f0, f1, -f0 - (2.0 * f1) * inv
 
 
 # ---------------------------------------------------------------------- chain internals

@@ -122,10 +122,10 @@ class PlanarPCC:
 
     def _bias(self, ch: dict[str, np.ndarray], qd: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Chord rates: ``ed = de/dt``, ``ded = d(de)/dt`` and the mass accelerations at ``q'' = 0``."""
-        thd0 = np.cumsum(qd, axis=-1) - qd
-        ed = ch["de"] * qd + 1j * ch["e"] * thd0
-        ded = ch["dde"] * qd + 1j * ch["de"] * thd0
-        edd = ded * qd + 1j * ed * thd0  # d^2 e / dt^2 with q'' = 0
+        w = 1j * (np.cumsum(qd, axis=-1) - qd)  # 1j * rate of each segment's start angle
+        ed = ch["de"] * qd + ch["e"] * w
+        ded = ch["dde"] * qd + ch["de"] * w
+        edd = ded * qd + ed * w  # d^2 e / dt^2 with q'' = 0
         acc = np.cumsum(edd, axis=-1) - 0.5 * edd
         return ed, ded, acc
 
@@ -142,36 +142,119 @@ class PlanarPCC:
 
     # ------------------------------------------------------------------ kinematics
     def frames(self, q: np.ndarray) -> np.ndarray:
-        """Base frame and segment-end frames, ``(..., n + 1, 3, 3)`` (see :func:`sysid.kinematics.frames`)."""
+        """Base frame and segment-end frames (001 eq. 1 composed).
+
+        Parameters
+        ----------
+        q : (..., n) [rad]
+            Degrees of curvature.
+
+        Returns
+        -------
+        (..., n + 1, 3, 3)
+            Homogeneous transforms [m]; see :func:`sysid.kinematics.frames`.
+        """
         return frames(self._q(q), self._L)
 
     def point(self, q: np.ndarray, segment: int, s: float) -> np.ndarray:
-        """Backbone point of ``segment`` (0-based) at arc length ``s`` [m]: ``(..., 2)`` [m]."""
+        """Backbone point of a segment at an arc length.
+
+        Parameters
+        ----------
+        q : (..., n) [rad]
+            Degrees of curvature.
+        segment : int
+            0-based segment index.
+        s : float [m]
+            Arc length from the segment's start, in ``[0, L_segment]``.
+
+        Returns
+        -------
+        (..., 2) [m]
+            Position in the base frame.
+        """
         point, _ = _backbone(self._q(q), self._L, segment, s, jacobian=False)
         return _to_real(point)
 
     def jacobian(self, q: np.ndarray, segment: int, s: float) -> np.ndarray:
-        """Jacobian of :meth:`point`, ``(..., 2, n)`` [m/rad]."""
+        """Jacobian of :meth:`point` with respect to ``q``.
+
+        Parameters
+        ----------
+        q : (..., n) [rad]
+            Degrees of curvature.
+        segment : int
+            0-based segment index.
+        s : float [m]
+            Arc length from the segment's start, in ``[0, L_segment]``.
+
+        Returns
+        -------
+        (..., 2, n) [m/rad]
+            ``d point / d q``; columns beyond ``segment`` are zero.
+        """
         _, jac = _backbone(self._q(q), self._L, segment, s, jacobian=True)
         return _to_real(jac, axis=-2)
 
     def tip(self, q: np.ndarray) -> np.ndarray:
-        """End point of the last segment, ``(..., 2)`` [m]."""
+        """End point of the last segment.
+
+        Parameters
+        ----------
+        q : (..., n) [rad]
+            Degrees of curvature.
+
+        Returns
+        -------
+        (..., 2) [m]
+        """
         return self.point(q, self.n - 1, float(self._L[-1]))
 
     def tip_jacobian(self, q: np.ndarray) -> np.ndarray:
-        """Jacobian of :meth:`tip`, ``(..., 2, n)`` [m/rad]."""
+        """Jacobian of :meth:`tip`.
+
+        Parameters
+        ----------
+        q : (..., n) [rad]
+            Degrees of curvature.
+
+        Returns
+        -------
+        (..., 2, n) [m/rad]
+        """
         return self.jacobian(q, self.n - 1, float(self._L[-1]))
 
     # ------------------------------------------------------------------ dynamics terms
     def inertia_per_mass(self, q: np.ndarray) -> np.ndarray:
-        """``(..., n, n, n)`` [m^2]: ``[..., i, :, :] = J_ci^T J_ci``, so ``B = sum_i mu_i [..., i, :, :]``."""
+        """Inertia per unit mass of each segment (``B`` is linear in the masses).
+
+        Parameters
+        ----------
+        q : (..., n) [rad]
+            Degrees of curvature.
+
+        Returns
+        -------
+        (..., n, n, n) [m^2]
+            ``[..., i, :, :] = J_ci^T J_ci``, so ``B = sum_i mu_i [..., i, :, :]``.
+        """
         _, _, jac = self._mass_jac(self._q(q))
         out = (np.conj(jac[..., :, :, None]) * jac[..., :, None, :]).real
         return 0.5 * (out + np.swapaxes(out, -1, -2))
 
     def inertia(self, q: np.ndarray) -> np.ndarray:
-        """Mass matrix ``B(q)``, ``(..., n, n)`` [kg m^2], symmetric positive definite when all masses > 0."""
+        """Mass matrix ``B(q) = sum_i mu_i J_ci^T J_ci``.
+
+        Parameters
+        ----------
+        q : (..., n) [rad]
+            Degrees of curvature.
+
+        Returns
+        -------
+        (..., n, n) [kg m^2]
+            Exactly symmetric; positive definite when every mass is positive.
+        """
         _, _, jac = self._mass_jac(self._q(q))
         return self._inertia_from_jac(jac)
 
@@ -186,17 +269,39 @@ class PlanarPCC:
         return 0.5 * (b + np.swapaxes(b, -1, -2))
 
     def inertia_derivative(self, q: np.ndarray) -> np.ndarray:
-        """``(..., n, n, n)`` [kg m^2/rad]: ``[..., j, k, l] = d B_jk / d q_l`` (analytic)."""
+        """Analytic derivative of the mass matrix.
+
+        Parameters
+        ----------
+        q : (..., n) [rad]
+            Degrees of curvature.
+
+        Returns
+        -------
+        (..., n, n, n) [kg m^2/rad]
+            ``[..., j, k, l] = d B_jk / d q_l``.
+        """
         ch, _, jac = self._mass_jac(self._q(q), order=2)
         h = self._hessian(ch, jac)
         x = np.einsum("i,...ij,...ikl->...jkl", self._mu, np.conj(jac), h).real
         return x + np.swapaxes(x, -3, -2)
 
     def coriolis(self, q: np.ndarray, qd: np.ndarray) -> np.ndarray:
-        """Coriolis/centrifugal matrix ``C(q, q')``, ``(..., n, n)`` [kg m^2/s].
+        """Coriolis/centrifugal matrix ``C(q, q')``.
 
         Built from the Christoffel symbols of ``B``; for point masses that is
         ``sum_i mu_i J_ci^T dJ_ci/dt``, and ``dB/dt - 2 C`` is skew-symmetric.
+
+        Parameters
+        ----------
+        q : (..., n) [rad]
+            Degrees of curvature.
+        qd : (..., n) [rad/s]
+            Curvature rates.
+
+        Returns
+        -------
+        (..., n, n) [kg m^2/s]
         """
         q = self._q(q)
         qd = self._q(qd, "qd")
@@ -208,7 +313,19 @@ class PlanarPCC:
         return self._weighted_gram(jac, jd)
 
     def coriolis_force(self, q: np.ndarray, qd: np.ndarray) -> np.ndarray:
-        """``C(q, q') q'``, ``(..., n)`` [N m], without forming ``C`` (cheaper)."""
+        """Coriolis/centrifugal force ``C(q, q') q'`` without forming ``C`` (cheaper).
+
+        Parameters
+        ----------
+        q : (..., n) [rad]
+            Degrees of curvature.
+        qd : (..., n) [rad/s]
+            Curvature rates.
+
+        Returns
+        -------
+        (..., n) [N m]
+        """
         q = self._q(q)
         qd = self._q(qd, "qd")
         ch, _, jac = self._mass_jac(q, order=2)
@@ -219,7 +336,18 @@ class PlanarPCC:
         return ((self._mu * acc)[..., None, :] @ np.conj(jac))[..., 0, :].real
 
     def gravity(self, q: np.ndarray) -> np.ndarray:
-        """Gravity torque ``G(q) = dU/dq``, ``(..., n)`` [N m]; zeros on a level plane."""
+        """Gravity torque ``G(q) = dU/dq``, ``U = -sum_i mu_i g . p_ci``.
+
+        Parameters
+        ----------
+        q : (..., n) [rad]
+            Degrees of curvature.
+
+        Returns
+        -------
+        (..., n) [N m]
+            Zeros on a level plane (``params.gravity is None``).
+        """
         _, _, jac = self._mass_jac(self._q(q))
         return self._gravity_from_jac(jac)
 
@@ -227,27 +355,69 @@ class PlanarPCC:
         return -(np.conj(self._g) * (self._mu @ jac)).real
 
     def gravity_per_mass(self, q: np.ndarray) -> np.ndarray:
-        """``(..., n, n)`` [N m/kg]: ``[..., :, i]`` is ``G`` per unit mass of segment ``i``, so ``G = [...] @ masses``."""
+        """Gravity torque per unit mass of each segment (``G`` is linear in the masses).
+
+        Parameters
+        ----------
+        q : (..., n) [rad]
+            Degrees of curvature.
+
+        Returns
+        -------
+        (..., n, n) [N m/kg]
+            ``[..., :, i]`` is ``G`` per unit mass of segment ``i``, so ``G = result @ masses``.
+        """
         _, _, jac = self._mass_jac(self._q(q))
         return -np.swapaxes((np.conj(self._g) * jac).real, -1, -2)
 
     def gravity_jacobian(self, q: np.ndarray) -> np.ndarray:
-        """``(..., n, n)`` [N m/rad]: ``[..., j, l] = d G_j / d q_l`` (analytic, symmetric)."""
+        """Analytic derivative of :meth:`gravity` (the Hessian of ``U``, symmetric).
+
+        Parameters
+        ----------
+        q : (..., n) [rad]
+            Degrees of curvature.
+
+        Returns
+        -------
+        (..., n, n) [N m/rad]
+            ``[..., j, l] = d G_j / d q_l``.
+        """
         ch, _, jac = self._mass_jac(self._q(q), order=2)
         h = self._hessian(ch, jac)
         return -(np.conj(self._g) * np.einsum("i,...ijl->...jl", self._mu, h)).real
 
     def stiffness_torque(self, q: np.ndarray) -> np.ndarray:
-        """Elastic torque ``K q``, ``(..., n)`` [N m]."""
+        """Elastic torque ``K q``.
+
+        Parameters
+        ----------
+        q : (..., n) [rad]
+            Degrees of curvature.
+
+        Returns
+        -------
+        (..., n) [N m]
+        """
         return self._k * self._q(q)
 
     def damping_torque(self, qd: np.ndarray) -> np.ndarray:
-        """Damping torque ``D q'``, ``(..., n)`` [N m]."""
+        """Damping torque ``D q'``.
+
+        Parameters
+        ----------
+        qd : (..., n) [rad/s]
+            Curvature rates.
+
+        Returns
+        -------
+        (..., n) [N m]
+        """
         return self._d * self._q(qd, "qd")
 
     # ------------------------------------------------------------------ actuation
     def _tendon_terms(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """``(r-free) cos(q/2)`` and ``c(q) = (L/2) sinc'(q/2)`` per segment, ``(..., n)`` each."""
+        """``cos(q/2)`` and ``c(q) = d(chord)/dq = (L/2) sinc'(q/2)`` [m] per segment, ``(..., n)`` each."""
         _, f1, _ = sinc_terms(0.5 * q)
         return np.cos(0.5 * q), 0.5 * self._L * f1
 
@@ -264,11 +434,16 @@ class PlanarPCC:
             Degrees of curvature.
         effort : (..., m)
             Actuator efforts: torques [N m] (``segment_torque``) or tendon forces [N] (``tendon``).
+
+        Returns
+        -------
+        (..., n, m) [N m]
         """
         q = self._q(q)
         e = self._effort(effort)
         if not self._tendon:
-            return e[..., None, :] * self._eye
+            shape = np.broadcast_shapes(q.shape[:-1], e.shape[:-1]) + (self.n, self.m)
+            return np.broadcast_to(e[..., None, :] * self._eye, shape).copy()
         cos_h, c = self._tendon_terms(q)
         cols = (cos_h[..., :, None] * (self._r * e)[..., None, :]
                 - c[..., :, None] * np.abs(e)[..., None, :])
@@ -283,6 +458,10 @@ class PlanarPCC:
             Degrees of curvature.
         effort : (..., m)
             Torques [N m] or tendon forces [N]; broadcast against ``q``'s batch dimensions.
+
+        Returns
+        -------
+        (..., n) [N m]
         """
         q = self._q(q)
         e = self._effort(effort)
@@ -296,6 +475,20 @@ class PlanarPCC:
 
         For tendons ``dA/de`` has a kink at ``e_j = 0`` (unless the pair's segments are straight);
         there it is the mean of the two one-sided derivatives (``sign(0) = 0``).
+
+        Parameters
+        ----------
+        q : (..., n) [rad]
+            Degrees of curvature.
+        effort : (..., m)
+            Actuator efforts (see :meth:`actuation`).
+
+        Returns
+        -------
+        d_dq : (..., n, n) [N m/rad]
+            ``dA/dq`` (diagonal: segment ``i``'s tendon torque depends on ``q_i`` only).
+        d_de : (..., n, m) [N m per effort unit]
+            ``dA/de``.
         """
         q = self._q(q)
         e = self._effort(effort)
@@ -311,7 +504,23 @@ class PlanarPCC:
         return d_dq, np.broadcast_to(d_de, shape + (self.n, self.m)).copy()
 
     def external_torque(self, q: np.ndarray, force: np.ndarray, segment: int, s: float) -> np.ndarray:
-        """``J(q)^T f`` of a point force ``force`` ``(..., 2)`` [N] at (``segment``, ``s``): ``(..., n)`` [N m]."""
+        """Generalised force ``J(q)^T f`` of a point force on the backbone.
+
+        Parameters
+        ----------
+        q : (..., n) [rad]
+            Degrees of curvature.
+        force : (..., 2) [N]
+            Force in the base frame.
+        segment : int
+            0-based segment index.
+        s : float [m]
+            Arc length from the segment's start, in ``[0, L_segment]``.
+
+        Returns
+        -------
+        (..., n) [N m]
+        """
         f = as_array("force", force, (2,), hint="pass (f_x, f_y) [N] in the base frame")
         jac = self.jacobian(q, segment, s)
         return np.einsum("...an,...a->...n", jac, f)
@@ -326,9 +535,10 @@ class PlanarPCC:
 
     # ------------------------------------------------------------------ equations of motion
     def _solve(self, b: np.ndarray, rhs: np.ndarray) -> np.ndarray:
-        b, rhs = np.broadcast_arrays(b, rhs[..., None])
         try:
-            return np.linalg.solve(b, rhs)[..., 0]
+            if b.ndim == 2 and rhs.ndim == 1:
+                return np.linalg.solve(b, rhs)
+            return np.linalg.solve(b, rhs[..., None])[..., 0]  # batch dimensions broadcast
         except np.linalg.LinAlgError as err:
             raise ParameterError(
                 "masses: the mass matrix B(q) is singular; give every segment a positive mass"
@@ -346,14 +556,22 @@ class PlanarPCC:
 
         Parameters
         ----------
-        q, qd : (..., n) [rad], [rad/s]
-            State.
+        q : (..., n) [rad]
+            Degrees of curvature.
+        qd : (..., n) [rad/s]
+            Curvature rates.
         effort : (..., m)
             Actuator efforts (see :meth:`actuation`).
         f_ext : (..., 2) [N], optional
             External point force in the base frame.
         f_point : (int, float), optional
             ``(segment, s)`` where ``f_ext`` acts; the tip when omitted.
+
+        Returns
+        -------
+        (..., n) [rad/s^2]
+            Solved with ``numpy.linalg.solve``; raises :class:`~sysid.errors.ParameterError` when
+            ``B`` is singular (a massless segment).
         """
         q = self._q(q)
         qd = self._q(qd, "qd")
@@ -374,6 +592,23 @@ class PlanarPCC:
         """Generalised force the actuators must supply, ``(..., n)`` [N m].
 
         ``B q'' + (C + D) q' + G + K q - J^T f_ext`` (001 eq. 11 solved for ``tau``).
+
+        Parameters
+        ----------
+        q : (..., n) [rad]
+            Degrees of curvature.
+        qd : (..., n) [rad/s]
+            Curvature rates.
+        qdd : (..., n) [rad/s^2]
+            Curvature accelerations.
+        f_ext : (..., 2) [N], optional
+            External point force in the base frame.
+        f_point : (int, float), optional
+            ``(segment, s)`` where ``f_ext`` acts; the tip when omitted.
+
+        Returns
+        -------
+        (..., n) [N m]
         """
         q = self._q(q)
         qd = self._q(qd, "qd")
@@ -384,7 +619,20 @@ class PlanarPCC:
                 + self._k * q - self._ext(q, f_ext, f_point))
 
     def energy(self, q: np.ndarray, qd: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Kinetic ``q'^T B q'/2``, elastic ``q^T K q/2`` and gravitational ``-sum mu_i g.p_ci`` energy, each ``(...)`` [J]."""
+        """Kinetic, elastic and gravitational energy.
+
+        Parameters
+        ----------
+        q : (..., n) [rad]
+            Degrees of curvature.
+        qd : (..., n) [rad/s]
+            Curvature rates.
+
+        Returns
+        -------
+        kinetic, elastic, gravitational : (...) [J] each
+            ``q'^T B q' / 2``, ``q^T K q / 2`` and ``-sum_i mu_i g . p_ci`` (zero at the base height).
+        """
         q = self._q(q)
         qd = self._q(qd, "qd")
         _, pc, jac = self._mass_jac(q)
@@ -395,7 +643,19 @@ class PlanarPCC:
         return kinetic, elastic, grav
 
     def momentum(self, q: np.ndarray, qd: np.ndarray) -> np.ndarray:
-        """Generalised momentum ``p = B(q) q'``, ``(..., n)`` [kg m^2/s]."""
+        """Generalised momentum ``p = B(q) q'`` (used by momentum-based contact observers).
+
+        Parameters
+        ----------
+        q : (..., n) [rad]
+            Degrees of curvature.
+        qd : (..., n) [rad/s]
+            Curvature rates.
+
+        Returns
+        -------
+        (..., n) [kg m^2/s]
+        """
         qd = self._q(qd, "qd")
         return (self.inertia(q) @ qd[..., None])[..., 0]
 

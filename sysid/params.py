@@ -39,7 +39,12 @@ ActuationKind = Literal["segment_torque", "tendon"]
 
 
 def _frozen_array(name: str, value: Any, n: int) -> np.ndarray:
-    arr = as_vector(name, value, n)
+    try:
+        arr = as_vector(name, value, n)
+    except (TypeError, ValueError) as err:
+        if isinstance(err, ParameterError):
+            raise
+        raise ParameterError(f"{name}: expected one number or {n} numbers, got {value!r}") from err
     check_finite(name, arr)
     arr.setflags(write=False)
     return arr
@@ -110,7 +115,14 @@ class Actuation:
             off = _frozen_array("actuation.tendon_offset", self.tendon_offset, m)
             check_positive("actuation.tendon_offset", off, unit="m")
             object.__setattr__(self, "tendon_offset", off)
-            ends = tuple(int(e) for e in np.atleast_1d(self.tendon_end_segment))
+            raw_ends = np.atleast_1d(np.asarray(self.tendon_end_segment, dtype=object))
+            if not all(isinstance(e, (int, np.integer, float, np.floating)) and not isinstance(e, bool)
+                       and float(e).is_integer() for e in raw_ends):
+                raise ParameterError(
+                    f"actuation.tendon_end_segment: expected whole 1-based segment numbers, got "
+                    f"{list(raw_ends)!r}"
+                )
+            ends = tuple(int(e) for e in raw_ends)
             if len(ends) != m:
                 raise ParameterError(
                     f"actuation.tendon_end_segment: expected {m} segment numbers, got {len(ends)}"
@@ -205,7 +217,10 @@ class ArmParams:
                         f"actuation.tendon_end_segment: segment numbers are 1..{n}, got {e}"
                     )
         if self.gravity is not None:
-            g = np.asarray(self.gravity, dtype=np.float64)
+            try:
+                g = np.asarray(self.gravity, dtype=np.float64)
+            except (TypeError, ValueError):
+                g = np.full(1, np.nan)
             if g.shape != (2,) or not np.all(np.isfinite(g)):
                 raise ParameterError(
                     f"gravity: expected None (level plane) or a finite 2-vector [m/s^2] in the arm's "
@@ -283,10 +298,12 @@ class ArmParams:
         version = doc.get("format_version")
         if version is None:
             raise FileFormatError(f"{source}: no format_version key; is this a softarm params.toml?")
-        if not isinstance(version, int) or version > PARAMS_FORMAT_VERSION or version < 1:
+        if isinstance(version, bool) or not isinstance(version, int) or not 1 <= version <= PARAMS_FORMAT_VERSION:
+            fix = ("upgrade softarm" if isinstance(version, int) and not isinstance(version, bool)
+                   and version > PARAMS_FORMAT_VERSION else "write an integer version such as 1")
             raise FileFormatError(
                 f"{source}: format_version {version!r} is not supported (this softarm reads "
-                f"1..{PARAMS_FORMAT_VERSION}); upgrade softarm"
+                f"1..{PARAMS_FORMAT_VERSION}); {fix}"
             )
         try:
             arm = doc["arm"]
@@ -315,6 +332,10 @@ class ArmParams:
             )
         except KeyError as err:
             raise FileFormatError(f"{source}: missing key {err.args[0]!r} in the [arm] table") from err
+        except (TypeError, AttributeError) as err:
+            raise FileFormatError(
+                f"{source}: [arm] and [arm.actuation] must be tables as written by softarm ({err})"
+            ) from err
 
     def to_toml(self, extra: Mapping[str, Any] | None = None) -> str:
         """TOML text; ``extra`` adds top-level tables (provenance, metrics, intervals)."""
@@ -368,7 +389,11 @@ def _toml_value(v: Any) -> str:
             return "inf" if f > 0 else "-inf"
         return repr(f)
     if isinstance(v, str):
-        return '"' + v.replace("\\", "\\\\").replace('"', '\\"').replace("\n", "\\n") + '"'
+        # TOML basic strings: escape backslash, quote and every control character except tab
+        body = v.replace("\\", "\\\\").replace('"', '\\"')
+        body = "".join(f"\\u{ord(ch):04X}" if (ord(ch) < 0x20 and ch != "\t") or ord(ch) == 0x7F else ch
+                       for ch in body)
+        return '"' + body + '"'
     if isinstance(v, np.ndarray):
         v = v.tolist()
     if isinstance(v, (list, tuple)):

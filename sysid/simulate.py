@@ -58,7 +58,7 @@ _MAX_STEPS = 2_000_000
 
 # ----------------------------------------------------------------------------- result
 def _ro(a: np.ndarray) -> np.ndarray:
-    a = np.ascontiguousarray(a, dtype=np.float64)
+    a = np.array(a, dtype=np.float64, order="C", copy=True)  # never freeze an array a kernel reuses
     a.setflags(write=False)
     return a
 
@@ -180,34 +180,30 @@ class SimResult:
 
 
 # ----------------------------------------------------------------------------- packing
-def pack_model(params: ArmParams) -> tuple:
-    """The arm as the tuple of arrays the compiled kernels read.
+def pack_model(params: ArmParams) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The arm as the arrays the compiled kernels read.
 
-    ``(lengths, masses, stiffness, damping, gravity (2,), gain, gamma, tendon_offset,
-    tendon_end_segment (int64), kind)`` with ``kind`` 0 for segment torques and 1 for tendons.
+    Returns
+    -------
+    seg : (n, 4)
+        Per segment ``(length [m], mass [kg], stiffness [N m/rad], damping [N m s/rad])``.
+    act : (m, 4)
+        Per actuator ``(gain, gamma [s], tendon offset [m], number of segments the tendon spans)``.
+    glob : (3,)
+        ``(g_x, g_y [m/s^2], kind)``, kind 0 for segment torques and 1 for tendons.
     """
     act = params.actuation
     m = act.n_actuators
+    seg = np.stack([params.lengths, params.masses, params.stiffness, params.damping], axis=1)
+    actp = np.zeros((m, 4))
+    actp[:, 0] = act.gain
+    actp[:, 1] = act.gamma
     if act.kind == "tendon":
-        offs = np.array(act.tendon_offset, dtype=np.float64)
-        kend = np.array(act.tendon_end_segment, dtype=np.int64)
-        kind = 1
-    else:
-        offs = np.zeros(m)
-        kend = np.zeros(m, dtype=np.int64)
-        kind = 0
-    return (
-        np.array(params.lengths, dtype=np.float64),
-        np.array(params.masses, dtype=np.float64),
-        np.array(params.stiffness, dtype=np.float64),
-        np.array(params.damping, dtype=np.float64),
-        np.array(params.gravity_vector, dtype=np.float64),
-        np.array(act.gain, dtype=np.float64),
-        np.array(act.gamma, dtype=np.float64),
-        offs,
-        kend,
-        kind,
-    )
+        actp[:, 2] = act.tendon_offset
+        actp[:, 3] = act.tendon_end_segment
+    g = params.gravity_vector
+    glob = np.array([g[0], g[1], 1.0 if act.kind == "tendon" else 0.0])
+    return np.ascontiguousarray(seg, dtype=np.float64), actp, glob
 
 
 @dataclass(frozen=True)
@@ -215,7 +211,7 @@ class _Problem:
     """Everything one run needs, validated and packed."""
 
     params: ArmParams
-    model: tuple
+    model: tuple[np.ndarray, np.ndarray, np.ndarray]
     packed: PackedExternal
     t_u: np.ndarray
     u: np.ndarray
@@ -386,7 +382,7 @@ def _callable_forces(pr: _Problem, t: float, y: np.ndarray) -> np.ndarray:
                 raise ParameterError(
                     f"external callable: point (segment {seg}, s={s}) is not on the arm (segments 0..{n - 1})"
                 )
-            kern.point_state(q, qd, pr.model, seg, float(s), pos, vel, jac)
+            kern.point_state(q, qd, pr.model[0], seg, float(s), pos, vel, jac)
             tau += jac.T @ force
     return tau
 
@@ -395,7 +391,7 @@ def _run_rodas(pr: _Problem) -> tuple[np.ndarray, dict[str, Any]]:
     ny = pr.y0.size
     y_out = np.zeros((pr.t_out.size, ny))
     stats = np.zeros(kern.N_STATS, dtype=np.int64)
-    status = kern.solve(pr.model, pr.packed.arrays, pr.brk, pr.ucmd, pr.pon, pr.y0, pr.t_out, pr.rtol,
+    status = kern.solve(*pr.model, *pr.packed.arrays, pr.brk, pr.ucmd, pr.pon, pr.y0, pr.t_out, pr.rtol,
                         pr.atol, _H_RESTART, pr.max_steps, y_out, stats)
     if status != kern.OK:
         raise ParameterError(
@@ -439,12 +435,12 @@ def _run_radau(pr: _Problem) -> tuple[np.ndarray, dict[str, Any]]:
         def fun(t: float, yy: np.ndarray, ucur: np.ndarray = ucur, pon: np.ndarray = pon) -> np.ndarray:
             dy = np.empty(ny)
             extra = _callable_forces(pr, t, yy) if has_cb else zeros
-            kern.rhs_eval(np.ascontiguousarray(yy), pr.model, pr.packed.arrays, pon, ucur, extra, dy)
+            kern.rhs_eval(np.ascontiguousarray(yy), *pr.model, *pr.packed.arrays, pon, ucur, extra, dy)
             return dy
 
         def jac(t: float, yy: np.ndarray, ucur: np.ndarray = ucur, pon: np.ndarray = pon) -> np.ndarray:
             out = np.empty((ny, ny))
-            kern.full_jacobian(np.ascontiguousarray(yy), pr.model, pr.packed.arrays, pon, ucur, zeros, out)
+            kern.full_jacobian(np.ascontiguousarray(yy), *pr.model, *pr.packed.arrays, pon, ucur, zeros, out)
             return out
 
         sol = solve_ivp(fun, (ta, tb), y, method="Radau", rtol=pr.rtol, atol=pr.atol, dense_output=True,
@@ -480,8 +476,8 @@ def _finish(pr: _Problem, y_out: np.ndarray, stats: dict[str, Any]) -> SimResult
     effort = np.empty((n_t, m))
     tau_act = np.empty((n_t, n))
     tau_ext = np.empty((n_t, n))
-    cf = np.zeros((n_t, pr.packed.arrays[0].size + pr.packed.arrays[4].size, 2))
-    kern.outputs(pr.model, pr.packed.arrays, pr.brk, pr.ucmd, pr.pon, pr.t_out, y_out, extra,
+    cf = np.zeros((n_t, pr.packed.arrays[0].shape[0] + pr.packed.arrays[2].shape[0], 2))
+    kern.outputs(*pr.model, *pr.packed.arrays, pr.brk, pr.pon, pr.t_out, y_out, extra,
                  qdd, effort, tau_act, tau_ext, cf)
     idx = np.searchsorted(pr.t_u, pr.t_out, side="right") - 1
     u_out = pr.u[np.maximum(idx, 0)]

@@ -15,7 +15,7 @@ chained contiguously, the parameters ezc3d indexes present with at least one val
 type, and the data section as long as the frame count implies.  Files that fail are refused with
 :class:`~sysid.errors.FileFormatError`.  Files that are well formed but that ezc3d is known to
 mishandle -- analog channels without ``ANALOG:SCALE`` / ``ANALOG:OFFSET`` entries for every
-channel (as the ``c3d`` package writes them unless told), a ``ROTATION`` group -- are read with the pure-Python ``c3d`` package instead.
+channel (as the ``c3d`` package writes them unless told), rotation data (``ROTATION:USED`` > 0) -- are read with the pure-Python ``c3d`` package instead.
 """
 
 from __future__ import annotations
@@ -278,7 +278,12 @@ def inspect_c3d(path: str | Path) -> C3DLayout:
         if "GEN_SCALE" not in params["ANALOG"]:
             reasons.append("ANALOG:GEN_SCALE is missing")
     if "ROTATION" in params:
-        reasons.append("a ROTATION group")
+        rot = params["ROTATION"]
+        used = rot.get("USED")
+        if used is None or used.type not in (1, 2) or used.count < 1 or _numbers(used, proc)[0] != 0:
+            reasons.append("rotation data (ROTATION:USED is not 0)")
+        elif any(p.count < 1 for k, p in rot.items() if k in ("DATA_START", "RATE", "RATIO")):
+            reasons.append("an empty ROTATION parameter")
     if n_points and not params["POINT"].get("SCALE"):
         reasons.append("POINT:SCALE is missing")
     if len(groups) != len(set(groups)):

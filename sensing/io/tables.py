@@ -75,6 +75,7 @@ __all__ = [
     "write_parquet",
     "detect_time_unit",
     "to_ns",
+    "decimal_to_ns",
     "si_scale",
     "gaps_from_mask",
     "zeros_as_missing_mask",
@@ -307,6 +308,35 @@ def detect_time_unit(stamps: np.ndarray) -> tuple[str, str]:
     return "ms", f"fractional stamps with median step {step:g} >= 1: read as ms"
 
 
+_DECIMAL_RE = re.compile(r"^[+-]?\d+(\.\d*)?$")
+
+
+def decimal_to_ns(text: Sequence[str] | np.ndarray, unit: str) -> np.ndarray | None:
+    """``(N,)`` int64 [ns] from decimal strings, exactly (no float64 rounding), or ``None``.
+
+    ``"1665510316.702"`` seconds becomes ``1665510316702000000`` ns, where a float64 would give
+    ``...701999872``.  Digits below 1 ns are rounded half up.  Returns ``None`` if any string is not
+    a plain decimal (exponents, NaN), so the caller can fall back to floats.
+    """
+    unit = normalise_time_unit(unit)
+    digits = {"s": 9, "ms": 6, "us": 3, "ns": 0}[unit]
+    arr = np.char.strip(np.asarray(text, dtype=str))
+    if arr.size == 0 or not all(_DECIMAL_RE.match(x) for x in arr.tolist()):
+        return None
+    neg = np.char.startswith(arr, "-")
+    body = np.char.lstrip(arr, "+-")
+    whole, _, frac = (np.char.partition(body, ".")[..., k] for k in range(3))
+    frac = np.char.ljust(frac, digits + 1, "0")
+    head = np.array([f[:digits] or "0" for f in frac.tolist()])
+    nxt = np.array([f[digits] for f in frac.tolist()])
+    try:
+        out = whole.astype(np.int64) * np.int64(10**digits) + head.astype(np.int64)
+    except (ValueError, OverflowError):
+        return None
+    out = out + (nxt.astype(np.int64) >= 5)
+    return np.where(neg, -out, out).astype(np.int64)
+
+
 def to_ns(stamps: np.ndarray, unit: str) -> np.ndarray:
     """``(N,)`` int64 [ns] from stamps in ``unit`` (integers converted exactly)."""
     unit = normalise_time_unit(unit)
@@ -338,6 +368,7 @@ class _Table:
     softarm: dict[str, Any] | None  # channel/gap directives of files written by softarm
     headerless: bool
     ns_columns: frozenset[int] = frozenset()  # columns that are typed timestamps [ns]
+    text: dict[int, np.ndarray] | None = None  # column index -> cell strings (CSV only)
 
 
 _UNIT_RE = re.compile(r"^(?P<base>.*?)\s*[\[(](?P<unit>[^\[\]()]*)[\])]\s*$")
@@ -432,8 +463,11 @@ def _table_to_recording(
             meta["warnings"].append(f"time unit of column {tname!r}: {reason}; pass time_unit= to override")
         meta["time_unit"] = unit
         meta["time_column"] = tname
-        t_ns = to_ns(raw if raw is not None else tvals, unit)
         no_time = ~np.isfinite(tvals)
+        exact = None
+        if raw is None and table.text is not None and tcol in table.text and not no_time.any():
+            exact = decimal_to_ns(table.text[tcol], unit)
+        t_ns = exact if exact is not None else to_ns(raw if raw is not None else tvals, unit)
         if no_time.any():
             warn(meta, f"{what}: skipped {int(no_time.sum())} rows without a time stamp in {tname!r}")
     else:
@@ -703,7 +737,7 @@ def _read_csv_table(path: Path, header: bool | None, delimiter: str | None, meta
             except (ValueError, OverflowError):
                 pass
     return _Table(names, [vals[:, j] for j in range(k)], [absent[:, j] for j in range(k)], exact, softarm,
-                  headerless=not header)
+                  headerless=not header, text={j: arr[:, j] for j in range(k)})
 
 
 def read_csv(

@@ -58,7 +58,8 @@ def test_sinc_terms_match_high_precision_reference():
     mpmath = pytest.importorskip("mpmath")
     xs = [1e-300, 1e-9, 1e-4, 0.05, 0.2, SERIES_THRESHOLD * (1 - 1e-15), SERIES_THRESHOLD, 0.26, 0.7, 2.0, 3.1]
     xs = xs + [-x for x in xs]
-    got = np.array(sinc_terms(np.array(xs)))
+    got = np.array(sinc_terms(np.array(xs)))  # vectorised path
+    np.testing.assert_allclose(np.array([sinc_terms(x) for x in xs]).T, got, rtol=1e-14, atol=1e-300)  # scalar path
     for k, x in enumerate(xs):
         # the closed forms cancel ~2 log10(1/|x|) digits: carry 40 more than that
         mpmath.mp.dps = 40 + int(2 * max(0.0, -np.log10(abs(x))))
@@ -73,14 +74,24 @@ def test_sinc_terms_match_high_precision_reference():
     assert float(f2) == pytest.approx(-1.0 / 3.0, rel=1e-15)  # series constant, exact to rounding
 
 
+@pytest.mark.parametrize("size", [1, 64])  # one configuration (scalar maths) and a batch (vectorised)
 @pytest.mark.parametrize("sign", [1.0, -1.0])
-def test_sinc_terms_continuous_across_series_threshold(sign):
-    below = sign * np.nextafter(SERIES_THRESHOLD, 0.0)  # series branch
-    at = sign * SERIES_THRESHOLD  # closed-form branch
+def test_sinc_terms_continuous_across_series_threshold(sign, size):
+    below = np.full(size, sign * np.nextafter(SERIES_THRESHOLD, 0.0))  # series branch
+    at = np.full(size, sign * SERIES_THRESHOLD)  # closed-form branch
     lo, hi = np.array(sinc_terms(below)), np.array(sinc_terms(at))
     # values (f0) and first derivatives (f1 of f0, f2 of f1) agree to 1e-12 relative; the true
     # functions change by only ~|f'| * 3e-17 over one ulp, far below that
     np.testing.assert_allclose(lo, hi, rtol=1e-12, atol=0)
+
+
+def test_sinc_terms_scalar_and_vectorised_paths_agree():
+    rng = np.random.default_rng(0)
+    x = np.concatenate([[0.0, -0.0, 1e-300, SERIES_THRESHOLD, -SERIES_THRESHOLD], rng.uniform(-4, 4, 59)])
+    batch = np.array(sinc_terms(x))
+    single = np.array([sinc_terms(v) for v in x]).T
+    # same series and closed forms; math.sin vs np.sin and Horner vs powers differ by a few ulps
+    np.testing.assert_allclose(single, batch, rtol=1e-14, atol=1e-300)
 
 
 @pytest.mark.parametrize("x0", [0.0, 0.1, SERIES_THRESHOLD, 0.4, 1.7])

@@ -329,6 +329,10 @@ def test_segment_torque_actuation_is_identity():
     e = np.array([0.1, -0.2, 0.3, 0.0, 0.5])
     np.testing.assert_array_equal(model.actuation(np.ones(5), e), e)
     np.testing.assert_array_equal(model.actuation_per_actuator(np.ones(5), e), np.diag(e))
+    # a batch of configurations with one effort vector broadcasts to the batch
+    batch = model.actuation_per_actuator(np.ones((3, 5)), e)
+    assert batch.shape == (3, 5, 5)
+    np.testing.assert_array_equal(batch.sum(-1), model.actuation(np.ones((3, 5)), e))
 
 
 def test_bad_inputs_raise_with_the_argument_named():
