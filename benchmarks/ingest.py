@@ -43,10 +43,11 @@ def _stamps(rate_hz: float, minutes: float) -> np.ndarray:
     return T0_NS + np.round(np.arange(n) * (1e9 / rate_hz)).astype(np.int64)
 
 
-def make_recording(path: Path, minutes: float, seed: int = 0) -> dict[str, int]:
-    """Write the benchmark file; returns message counts and the uncompressed payload [bytes]."""
+def make_recording(path: Path, minutes: float, seed: int = 0) -> dict[str, float]:
+    """Write the benchmark file; returns message counts, write time [s] and uncompressed payload [bytes]."""
     rng = np.random.default_rng(seed)
-    counts = {"tf": 0, "sensors": 0, "commands": 0}
+    counts: dict[str, float] = {"tf": 0, "sensors": 0, "commands": 0}
+    t_start = time.perf_counter()
     with McapRecordingWriter(path, force=True) as w:
         t = _stamps(120.0, minutes)
         frames = {}
@@ -67,6 +68,7 @@ def make_recording(path: Path, minutes: float, seed: int = 0) -> dict[str, int]:
             w.write_samples(f"/commands/u{i}", tc, rng.uniform(0, 100, size=(tc.size, 1)), fields=("p",),
                             unit="kPa", kind="command")
             counts["commands"] += tc.size
+    counts["write_s"] = time.perf_counter() - t_start
     counts["payload_bytes"] = payload_bytes(path)
     counts["messages"] = counts["tf"] + counts["sensors"] + counts["commands"]
     return counts
@@ -119,14 +121,14 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
     args = ap.parse_args(argv)
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "bench.mcap"
-        t0 = time.perf_counter()
         info = make_recording(path, args.minutes)
-        t_write = time.perf_counter() - t0
+        t_write = info["write_s"]
         size = path.stat().st_size
         mb = info["payload_bytes"] / 1e6
         print(f"recording: {args.minutes:g} min, {info['messages']} messages "
               f"(tf {info['tf']}, sensors {info['sensors']}, commands {info['commands']}), "
-              f"payload {mb:.1f} MB uncompressed, file {size / 1e6:.1f} MB (zstd); written in {t_write:.1f} s")
+              f"payload {mb:.1f} MB uncompressed, file {size / 1e6:.1f} MB (zstd)")
+        print(f"McapRecordingWriter   : {t_write:8.2f} s  {info['messages'] / t_write:12,.0f} msg/s  (writing)")
         t_soft, n_soft = _best(softarm_ingest, path, args.repeat)
         t_base, n_base = _best(plain_loop, path, args.repeat)
         if n_soft != n_base:

@@ -11,7 +11,8 @@ the arm's geometry.  ``softarm inspect LOG --manifest-out draft.toml`` writes a 
 canonical channel          from                                                         kind
 =========================  ===========================================================  ==========
 ``command/<i>``            ``[command.<i>]``: one field x ``scale``, native unit kept     command
-``frame/<j>``              ``[frame.<j>]`` with ``channel``: pose -> m, xyzw, Z up        pose
+``frame/<j>``              ``[frame.<j>]`` with ``channel`` (or ``columns``): pose ->     pose
+                           m, xyzw, Z up
 ``frame/<j>/marker/<k>``   ``[frame.<j>]`` with ``markers``: each marker -> m, Z up      continuous
 ``sensor/<k>``             ``sensors = [...]`` (k-th entry), unchanged                   as recorded
 ``actuator_output/<i>``    ``[actuator_output.<i>]``: one field x ``scale``              continuous
@@ -59,7 +60,8 @@ Complete example::
     marker_positions_m = [[0.0, 0.01, 0.0], [0.01, -0.005, 0.0], [-0.01, -0.005, 0.0]]
 
     [frame.2]
-    channel = "/tf/tip"
+    channel = "/tf/tip"                       # or, for table columns without the name.field
+                                              # convention: columns = ["tx", "ty", "tz", "qx", ...]
 
     [actuator_output.0]
     channel = "/arm/pressure"
@@ -172,6 +174,9 @@ class FrameRole:
         Marker channels of a cluster (instead of ``channel``).
     marker_positions_m
         ``(k, 3)`` positions of the markers in the frame [m].
+    columns
+        One-field channels (table columns without the ``name.field`` convention) that together
+        form the pose, in the order x, y, z, then the quaternion (instead of ``channel``).
     """
 
     index: int
@@ -179,6 +184,7 @@ class FrameRole:
     fields: tuple[int | str, ...] = ()
     markers: tuple[str, ...] = ()
     marker_positions_m: tuple[tuple[float, float, float], ...] = ()
+    columns: tuple[str, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -195,11 +201,16 @@ class ActuatorOutputRole:
 
 @dataclass(frozen=True)
 class LoadRole:
-    """External load ``name``: force vector [N] applied on ``segment`` at ``arc_length_m`` [m]."""
+    """External load ``name``: force vector [N] applied on ``segment`` at ``arc_length_m`` [m].
+
+    The force is ``fields`` of ``channel`` (default its first three), or three one-field
+    ``columns``.
+    """
 
     name: str
-    channel: str
+    channel: str | None = None
     fields: tuple[int | str, ...] = ()
+    columns: tuple[str, ...] = ()
     segment: int = 1
     arc_length_m: float = 0.0
     scale: float = 1.0
@@ -281,6 +292,12 @@ def _field(v: Any, key: str) -> int | str | None:
     if isinstance(v, bool) or not isinstance(v, (int, str)) or (isinstance(v, int) and v < 0):
         raise _err(key, f"expected a field index >= 0 or a field name, got {v!r}", 'write field = 0 or field = "x"')
     return v
+
+
+def _names(v: Any, key: str) -> tuple[str, ...]:
+    if not isinstance(v, list) or not all(isinstance(x, str) and x for x in v):
+        raise _err(key, f"expected a list of channel names, got {v!r}", 'write columns = ["bx", "by", "bz"]')
+    return tuple(v)
 
 
 def _index(k: str, section: str) -> int:
@@ -369,7 +386,7 @@ class Manifest:
         frames = []
         for k, t in tables("frame").items():
             where = f"[frame.{k}]"
-            _keys(t, {"channel", "fields", "markers", "marker_positions_m"}, where)
+            _keys(t, {"channel", "fields", "markers", "marker_positions_m", "columns"}, where)
             fields = t.get("fields", [])
             if not isinstance(fields, list):
                 raise _err(f"{where} fields", f"expected a list, got {fields!r}", 'write fields = ["x", "y", "z"]')
@@ -390,6 +407,7 @@ class Manifest:
                 index=_index(k, "frame"), channel=_str(t.get("channel"), f"{where} channel", optional=True),
                 fields=tuple(_field(f, f"{where} fields") for f in fields), markers=tuple(markers),
                 marker_positions_m=tuple(tuple(float(x) for x in row) for row in arr),
+                columns=_names(t.get("columns", []), f"{where} columns"),
             ))
         outputs = []
         for k, t in tables("actuator_output").items():
@@ -404,7 +422,7 @@ class Manifest:
         loads = []
         for k, t in tables("load").items():
             where = f"[load.{k}]"
-            _keys(t, {"channel", "fields", "segment", "arc_length_m", "scale"}, where)
+            _keys(t, {"channel", "fields", "columns", "segment", "arc_length_m", "scale"}, where)
             if not re.fullmatch(r"[A-Za-z0-9_\-]+", k):
                 raise _err(where, "the load name may hold letters, digits, _ and - only", "rename the table")
             fields = t.get("fields", [])
@@ -414,8 +432,9 @@ class Manifest:
             if isinstance(seg, bool) or not isinstance(seg, int) or seg < 1:
                 raise _err(f"{where} segment", f"expected a segment number >= 1, got {seg!r}", "write segment = 1")
             loads.append(LoadRole(
-                name=k, channel=_str(t.get("channel"), f"{where} channel"),
-                fields=tuple(_field(f, f"{where} fields") for f in fields), segment=seg,
+                name=k, channel=_str(t.get("channel"), f"{where} channel", optional="columns" in t),
+                fields=tuple(_field(f, f"{where} fields") for f in fields),
+                columns=_names(t.get("columns", []), f"{where} columns"), segment=seg,
                 arc_length_m=_num(t.get("arc_length_m", 0.0), f"{where} arc_length_m"),
                 scale=_num(t.get("scale", 1.0), f"{where} scale", nonzero=True),
             ))
@@ -502,6 +521,8 @@ class Manifest:
                     t["channel"] = f.channel
                 if f.fields:
                     t["fields"] = list(f.fields)
+                if f.columns:
+                    t["columns"] = list(f.columns)
                 if f.markers:
                     t["markers"] = list(f.markers)
                     t["marker_positions_m"] = [list(p) for p in f.marker_positions_m]
@@ -522,7 +543,11 @@ class Manifest:
         if self.loads:
             d["load"] = {}
             for ld in self.loads:
-                t = {"channel": ld.channel, "segment": ld.segment, "arc_length_m": ld.arc_length_m}
+                t = {"segment": ld.segment, "arc_length_m": ld.arc_length_m}
+                if ld.channel:
+                    t["channel"] = ld.channel
+                if ld.columns:
+                    t["columns"] = list(ld.columns)
                 if ld.fields:
                     t["fields"] = list(ld.fields)
                 if ld.scale != 1.0:
@@ -544,8 +569,10 @@ class Manifest:
         """Every recording channel the manifest refers to."""
         names = [c.channel for c in self.commands]
         for f in self.frames:
-            names += [f.channel] if f.channel else list(f.markers)
-        names += list(self.sensors) + [o.channel for o in self.actuator_outputs] + [ld.channel for ld in self.loads]
+            names += [f.channel] if f.channel else list(f.columns or f.markers)
+        names += list(self.sensors) + [o.channel for o in self.actuator_outputs]
+        for ld in self.loads:
+            names += [ld.channel] if ld.channel else list(ld.columns)
         return list(dict.fromkeys(names))
 
 
@@ -562,9 +589,12 @@ def _validate(m: Manifest) -> None:
         raise _err("[frame.*]", "repeated frame index", "give each frame its own number (0 = base)")
     for f in m.frames:
         where = f"[frame.{f.index}]"
-        if bool(f.channel) == bool(f.markers):
-            raise _err(where, "needs either channel (a pose) or markers (a cluster), not both or neither",
-                       'write channel = "..." or markers = [...] with marker_positions_m')
+        if sum((bool(f.channel), bool(f.markers), bool(f.columns))) != 1:
+            raise _err(where, "needs one of channel (a pose), columns (one-field channels) or markers "
+                       "(a cluster)", 'write channel = "..." or columns = [...] or markers = [...] with '
+                       "marker_positions_m")
+        if f.columns and len(f.columns) not in (3, 7):
+            raise _err(f"{where} columns", f"{len(f.columns)} columns", "list x, y, z and optionally 4 quaternion columns")
         if f.markers and len(f.marker_positions_m) != len(f.markers):
             raise _err(f"{where} marker_positions_m", f"{len(f.marker_positions_m)} positions for "
                        f"{len(f.markers)} markers", "give one [x, y, z] in metres per marker")
@@ -602,6 +632,9 @@ def _validate(m: Manifest) -> None:
                        "give the arc length from the segment's base, between 0 and its length")
         if ld.fields and len(ld.fields) != 3:
             raise _err(f"[load.{ld.name}] fields", f"{len(ld.fields)} fields", "list the 3 force components")
+        if bool(ld.channel) == bool(ld.columns) or (ld.columns and len(ld.columns) != 3):
+            raise _err(f"[load.{ld.name}]", "needs channel (with optional fields) or 3 columns, not both",
+                       'write channel = "..." or columns = ["fx", "fy", "fz"]')
     if isinstance(a.plane, str):
         if a.plane != "detect":
             raise _err("[arm] plane", f"{a.plane!r}", 'write plane = "detect" or a normal such as [0.0, 1.0, 0.0]')
@@ -645,6 +678,20 @@ def _column(ch: Channel, fld: int | str | None, name: str, where: str) -> int:
     if fld not in ch.fields:
         raise DataError(f"manifest {where}: {name!r} has no field {fld!r}; its fields are {', '.join(ch.fields)}")
     return ch.fields.index(fld)
+
+
+def _combined(rec: Recording, cols: tuple[str, ...], where: str) -> tuple[Channel, list[Gap]]:
+    """One channel from one-field channels sampled at the same stamps (table columns)."""
+    chans = [_channel(rec, c, f"{where} columns") for c in cols]
+    for c, ch in zip(cols, chans):
+        if ch.width != 1:
+            raise DataError(f"manifest {where} columns: {c!r} has {ch.width} fields; list one-field channels")
+        if not np.array_equal(ch.t_ns, chans[0].t_ns):
+            raise DataError(f"manifest {where} columns: {c!r} is not sampled with {cols[0]!r}; "
+                            "columns of one frame must share their stamps")
+    ch = Channel(chans[0].t_ns, np.column_stack([c.values[:, 0] for c in chans]), unit=chans[0].unit,
+                 source=",".join(cols), fields=tuple(cols))
+    return ch, [g for c in cols for g in rec.gaps_of(c)]
 
 
 def _renamed_gaps(rec: Recording, src: str, dst: str) -> list[Gap]:
@@ -728,14 +775,20 @@ def apply_manifest(recording: Recording, manifest: Manifest) -> Recording:
     for f in m.frames:
         where = f"[frame.{f.index}]"
         base = f"frame/{f.index}"
-        if f.channel:
-            ch = _channel(recording, f.channel, where)
-            v, pose = _frame_values(m, ch, f, f.channel, C)
+        if f.channel or f.columns:
+            if f.channel:
+                ch = _channel(recording, f.channel, where)
+                src_gaps = recording.gaps_of(f.channel)
+                src = f.channel
+            else:
+                ch, src_gaps = _combined(recording, f.columns, where)
+                src = ch.source
+            v, pose = _frame_values(m, ch, f, src, C)
             fields = ("x", "y", "z", *_QUAT_NAMES) if pose else ("x", "y", "z")
-            out[base] = Channel(ch.t_ns, v, unit="m", source=f.channel, fields=fields,
+            out[base] = Channel(ch.t_ns, v, unit="m", source=src, fields=fields,
                                 kind="pose" if pose else "continuous")
-            gaps += _renamed_gaps(recording, f.channel, base)
-            roles[base] = f.channel
+            gaps += [Gap(base, g.start_ns, g.end_ns, g.n_missing, g.reason) for g in src_gaps]
+            roles[base] = src
             positions[f.index] = Channel(ch.t_ns, v[:, :3], unit="m")
         else:
             cluster = []
@@ -773,18 +826,23 @@ def apply_manifest(recording: Recording, manifest: Manifest) -> Recording:
         roles[name] = o.channel
     for ld in m.loads:
         where = f"[load.{ld.name}]"
-        ch = _channel(recording, ld.channel, where)
+        if ld.channel:
+            ch = _channel(recording, ld.channel, where)
+            src_gaps = recording.gaps_of(ld.channel)
+        else:
+            ch, src_gaps = _combined(recording, ld.columns, where)
+        src = ch.source if not ld.channel else ld.channel
         if ld.fields:
-            cols = [_column(ch, x, ld.channel, where) for x in ld.fields]
+            cols = [_column(ch, x, src, where) for x in ld.fields]
         elif ch.width >= 3:
             cols = [0, 1, 2]
         else:
-            raise DataError(f"manifest {where}: channel {ld.channel!r} has {ch.width} fields; a force needs 3")
+            raise DataError(f"manifest {where}: channel {src!r} has {ch.width} fields; a force needs 3")
         name = f"load/{ld.name}"
-        out[name] = Channel(ch.t_ns, ch.values[:, cols] * ld.scale, unit="N", source=ld.channel,
+        out[name] = Channel(ch.t_ns, ch.values[:, cols] * ld.scale, unit="N", source=src,
                             fields=("fx", "fy", "fz"))
-        gaps += _renamed_gaps(recording, ld.channel, name)
-        roles[name] = ld.channel
+        gaps += [Gap(name, g.start_ns, g.end_ns, g.n_missing, g.reason) for g in src_gaps]
+        roles[name] = src
     _check_lengths(m, positions)
     meta = dict(recording.metadata)
     meta["manifest"] = m.to_dict()

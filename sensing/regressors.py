@@ -104,6 +104,16 @@ def _check_positive_float(name: str, value: Any, *, allow_zero: bool = False) ->
     return v
 
 
+def _check_groups(groups: Any, n_in: int, n_out: int) -> int:
+    g = _check_positive_int("groups", groups)
+    if n_in % g or n_out % g:
+        raise ParameterError(
+            f"groups={g}: {n_in} sensor columns and {n_out} targets must both split into {g} equal groups "
+            "(e.g. 4 sensors and 3 coordinates per segment); use groups=1"
+        )
+    return g
+
+
 class _Base:
     """What every regressor shares: input checks, prediction over blocks, persistence."""
 
@@ -269,35 +279,42 @@ def _torch_modules() -> Any:
     from torch import nn
 
     class MLP(nn.Module):
-        """``(B, C) -> (B, T)`` on standardised values."""
+        """``(B, C) -> (B, T)`` on standardised values; ``groups`` independent sub-networks.
 
-        def __init__(self, n_in: int, n_out: int, hidden: Sequence[int]) -> None:
+        Implemented with grouped 1x1 convolutions so that group ``g`` maps input columns
+        ``g C/G .. (g+1) C/G - 1`` to output columns ``g T/G .. (g+1) T/G - 1`` only.
+        """
+
+        def __init__(self, n_in: int, n_out: int, hidden: Sequence[int], groups: int = 1) -> None:
             super().__init__()
             layers: list[nn.Module] = []
             width = n_in
             for h in hidden:
-                layers += [nn.Linear(width, h), nn.GELU()]
-                width = h
+                layers += [nn.Conv1d(width, h * groups, 1, groups=groups), nn.GELU()]
+                width = h * groups
             self.body = nn.Sequential(*layers)
-            self.head = nn.Linear(width, n_out)
-            self.skip = nn.Linear(n_in, n_out)
+            self.head = nn.Conv1d(width, n_out, 1, groups=groups)
+            self.skip = nn.Conv1d(n_in, n_out, 1, groups=groups)
 
         def forward(self, z: torch.Tensor) -> torch.Tensor:
-            return self.head(self.body(z)) + self.skip(z)
+            z = z.unsqueeze(-1)
+            return (self.head(self.body(z)) + self.skip(z)).squeeze(-1)
 
     class TCN(nn.Module):
         """Causal dilated convolutions: ``(B, C, L) -> (B, T, L - window + 1)`` (no padding)."""
 
-        def __init__(self, n_in: int, n_out: int, channels: int, kernel_size: int, levels: int) -> None:
+        def __init__(self, n_in: int, n_out: int, channels: int, kernel_size: int, levels: int,
+                     groups: int = 1) -> None:
             super().__init__()
-            self.inp = nn.Conv1d(n_in, channels, 1)
+            w = channels * groups
+            self.inp = nn.Conv1d(n_in, w, 1, groups=groups)
             self.convs = nn.ModuleList(
-                nn.Conv1d(channels, channels, kernel_size, dilation=2 ** i) for i in range(levels)
+                nn.Conv1d(w, w, kernel_size, dilation=2 ** i, groups=groups) for i in range(levels)
             )
-            self.mix = nn.ModuleList(nn.Conv1d(channels, channels, 1) for _ in range(levels))
+            self.mix = nn.ModuleList(nn.Conv1d(w, w, 1, groups=groups) for _ in range(levels))
             self.act = nn.GELU()
-            self.head = nn.Conv1d(channels, n_out, 1)
-            self.skip = nn.Conv1d(n_in, n_out, 1)
+            self.head = nn.Conv1d(w, n_out, 1, groups=groups)
+            self.skip = nn.Conv1d(n_in, n_out, 1, groups=groups)
             self.crops = [(kernel_size - 1) * 2 ** i for i in range(levels)]
             self.window = 1 + sum(self.crops)
 
@@ -474,13 +491,14 @@ class MLPRegressor(_TorchBase):
     """
 
     kind = "mlp"
-    _param_names = ("hidden_sizes", "learning_rate", "weight_decay", "batch_size", "max_epochs", "patience",
-                    "seed", "progress")
+    _param_names = ("hidden_sizes", "groups", "learning_rate", "weight_decay", "batch_size", "max_epochs",
+                    "patience", "seed", "progress")
 
-    def __init__(self, hidden_sizes: Sequence[int] = (64, 64), learning_rate: float = 3e-3,
+    def __init__(self, hidden_sizes: Sequence[int] = (64, 64), groups: int = 1, learning_rate: float = 3e-3,
                  weight_decay: float = 0.0, batch_size: int = 256, max_epochs: int = 150, patience: int = 15,
                  seed: int = 0, progress: bool | None = None) -> None:
         self.hidden_sizes = hidden_sizes
+        self.groups = groups
         self.learning_rate = learning_rate
         self.weight_decay = weight_decay
         self.batch_size = batch_size
@@ -499,7 +517,7 @@ class MLPRegressor(_TorchBase):
         return p
 
     def _build(self, n_in: int, n_out: int) -> Any:
-        return _torch_modules()["MLP"](n_in, n_out, [int(h) for h in self.hidden_sizes])
+        return _torch_modules()["MLP"](n_in, n_out, [int(h) for h in self.hidden_sizes], int(self.groups))
 
     def fit(self, X: Any, y: Any, *, validation: tuple[Any, Any] | None = None,
             callback: Callback | None = None) -> MLPRegressor:
@@ -510,6 +528,7 @@ class MLPRegressor(_TorchBase):
         if not self.hidden_sizes or any(_check_positive_int("hidden_sizes[i]", h) < 1 for h in self.hidden_sizes):
             raise ParameterError(f"hidden_sizes: expected positive layer widths, got {self.hidden_sizes!r}")
         xs, ys, _ = _blocks(X, y)
+        _check_groups(self.groups, xs[0].shape[1], ys[0].shape[1])
         self.x_mean_, self.x_scale_, self.y_mean_, self.y_scale_ = _stats(xs, ys)
         self.n_features_in_, self.n_outputs_ = xs[0].shape[1], ys[0].shape[1]
         Z = torch.as_tensor((np.concatenate(xs) - self.x_mean_) / self.x_scale_, dtype=torch.float32)
@@ -593,13 +612,14 @@ class TemporalRegressor(_TorchBase):
     """
 
     kind = "temporal"
-    _param_names = ("channels", "kernel_size", "levels", "learning_rate", "weight_decay", "batch_size", "crop",
-                    "max_epochs", "patience", "seed", "progress")
+    _param_names = ("channels", "kernel_size", "levels", "groups", "learning_rate", "weight_decay", "batch_size",
+                    "crop", "max_epochs", "patience", "seed", "progress")
 
-    def __init__(self, channels: int = 32, kernel_size: int = 3, levels: int = 5, learning_rate: float = 3e-3,
-                 weight_decay: float = 0.0, batch_size: int = 16, crop: int = 256, max_epochs: int = 150,
-                 patience: int = 15, seed: int = 0, progress: bool | None = None) -> None:
+    def __init__(self, channels: int = 32, kernel_size: int = 3, levels: int = 5, groups: int = 1,
+                 learning_rate: float = 3e-3, weight_decay: float = 0.0, batch_size: int = 16, crop: int = 256,
+                 max_epochs: int = 150, patience: int = 15, seed: int = 0, progress: bool | None = None) -> None:
         self.channels = channels
+        self.groups = groups
         self.kernel_size = kernel_size
         self.levels = levels
         self.learning_rate = learning_rate
@@ -616,7 +636,8 @@ class TemporalRegressor(_TorchBase):
         return 1 + (int(self.kernel_size) - 1) * (2 ** int(self.levels) - 1)
 
     def _build(self, n_in: int, n_out: int) -> Any:
-        return _torch_modules()["TCN"](n_in, n_out, int(self.channels), int(self.kernel_size), int(self.levels))
+        return _torch_modules()["TCN"](n_in, n_out, int(self.channels), int(self.kernel_size), int(self.levels),
+                                       int(self.groups))
 
     def fit(self, X: Any, y: Any, *, validation: tuple[Any, Any] | None = None,
             callback: Callback | None = None) -> TemporalRegressor:
@@ -630,6 +651,7 @@ class TemporalRegressor(_TorchBase):
         _check_positive_int("crop", self.crop)
         W = self.window_
         xs, ys, _ = _blocks(X, y)
+        _check_groups(self.groups, xs[0].shape[1], ys[0].shape[1])
         self.x_mean_, self.x_scale_, self.y_mean_, self.y_scale_ = _stats(xs, ys)
         self.n_features_in_, self.n_outputs_ = xs[0].shape[1], ys[0].shape[1]
         usable = [i for i, x in enumerate(xs) if x.shape[0] >= W]

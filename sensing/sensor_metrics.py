@@ -111,12 +111,16 @@ def r2_score(y_true: Any, y_pred: Any) -> np.ndarray:
 
 
 def prediction_lag(y_true: Any, y_pred: Any, dt_s: float, *, max_lag_s: float = 0.25) -> tuple[float, np.ndarray]:
-    """Delay of the prediction behind the truth, by cross-correlation.
+    """Delay of the prediction behind the truth, by normalised cross-correlation of rates of change.
 
-    For each target the centred truth and prediction of every block are cross-correlated,
-    ``c(ℓ) = Σ_k p[k + ℓ] t[k]``, summed over blocks and normalised; the pooled lag uses the
-    sum of the normalised correlations of all targets.  The integer peak is refined by a
-    parabola through it and its two neighbours.
+    For each target the first differences (rates of change) of truth and prediction are
+    cross-correlated with a Pearson normalisation at every lag,
+    ``ρ(ℓ) = cov(ṗ[k + ℓ], ṫ[k]) / (σ σ)`` over the samples that overlap at that lag (moments
+    pooled over blocks), so that a delayed copy of the truth peaks at exactly its delay (ρ = 1);
+    a plain sum of products would be pulled towards zero lag by the edges of finite blocks,
+    because the correlation of slowly varying signals is broad.  The pooled lag uses the mean
+    of the targets' ``ρ``; the integer peak is refined by a parabola through it and its two
+    neighbours.
 
     Parameters
     ----------
@@ -140,29 +144,38 @@ def prediction_lag(y_true: Any, y_pred: Any, dt_s: float, *, max_lag_s: float = 
     M = max(1, int(round(max_lag_s / dt_s)))
     lags = np.arange(-M, M + 1)
     T = pairs[0][0].shape[1]
-    C = np.zeros((lags.size, T))
-    et, ep = np.zeros(T), np.zeros(T)
+    # per lag and target: n, sum a, sum b, sum ab, sum aa, sum bb  (a = prediction rate, b = truth rate)
+    S = np.zeros((6, lags.size, T))
     for t, p in pairs:
         ok = np.all(np.isfinite(t), axis=1) & np.all(np.isfinite(p), axis=1)
-        for a, b in _runs(ok):
-            tt = t[a:b] - t[a:b].mean(axis=0)
-            pp = p[a:b] - p[a:b].mean(axis=0)
-            n = b - a
-            if n <= 2 * M + 1:
+        for a0, b0 in _runs(ok):
+            if b0 - a0 <= 2 * M + 2:
                 continue
-            et += np.sum(tt * tt, axis=0)
-            ep += np.sum(pp * pp, axis=0)
+            tt = np.diff(t[a0:b0], axis=0)
+            pp = np.diff(p[a0:b0], axis=0)
+            n = tt.shape[0]
             for i, lag in enumerate(lags):
                 k0, k1 = max(0, -lag), min(n, n - lag)
-                C[i] += np.sum(pp[k0 + lag:k1 + lag] * tt[k0:k1], axis=0)
-    if not np.any(et > 0):
-        raise DataError("prediction_lag: the truth does not vary (or blocks are shorter than 2 max_lag_s)")
+                A, B = pp[k0 + lag:k1 + lag], tt[k0:k1]
+                S[0, i] += k1 - k0
+                S[1, i] += A.sum(axis=0)
+                S[2, i] += B.sum(axis=0)
+                S[3, i] += (A * B).sum(axis=0)
+                S[4, i] += (A * A).sum(axis=0)
+                S[5, i] += (B * B).sum(axis=0)
+    n, sa, sb, sab, saa, sbb = S
+    if not np.any(n > 0):
+        raise DataError("prediction_lag: no block is longer than 2 max_lag_s; pass a smaller max_lag_s")
     with np.errstate(invalid="ignore", divide="ignore"):
-        Cn = C / np.sqrt(et * ep)
-    per = np.array([_parabolic_peak(Cn[:, j], lags) * dt_s if et[j] > 0 and ep[j] > 0 else np.nan
-                    for j in range(T)])
-    valid = (et > 0) & (ep > 0)
-    pooled = _parabolic_peak(np.sum(Cn[:, valid], axis=1), lags) * dt_s
+        cov = sab - sa * sb / n
+        va = saa - sa * sa / n
+        vb = sbb - sb * sb / n
+        rho = cov / np.sqrt(va * vb)
+    valid = np.all(np.isfinite(rho), axis=0) & np.all(vb > 0, axis=0)
+    if not valid.any():
+        raise DataError("prediction_lag: the truth (or the prediction) does not vary")
+    per = np.array([_parabolic_peak(rho[:, j], lags) * dt_s if valid[j] else np.nan for j in range(T)])
+    pooled = _parabolic_peak(np.mean(rho[:, valid], axis=1), lags) * dt_s
     return float(pooled), per
 
 

@@ -36,9 +36,10 @@ accurate, L-stable Rosenbrock method of order 4 with an embedded order-3 error e
 continuous extension of order 3.  The state is ``y = (q, qd, x1, x2)`` (``x`` the double-pole
 filter states in command units).  Commands are zero-order held, so between two breaks (command
 changes after dead time, force-pulse edges) the right-hand side is autonomous and smooth; the
-integrator lands exactly on every break.  The Jacobian's mechanical rows are forward differences
-of the acceleration (``q`` columns) and of the generalised forces (``qd`` columns, the inertia
-factor reused); the filter and effort columns are analytic.  The linear systems
+integrator lands exactly on every break.  The Jacobian's mechanical rows come from forward
+differences of the generalised forces and of the inertia matrix (never of the acceleration, whose
+round-off the ill-conditioned inertia amplifies), with one Cholesky factor; the filter and effort
+columns are analytic.  The linear systems
 ``(I/(gamma h) - J) k = r`` are reduced by block elimination to one ``n x n`` LU per step.
 """
 
@@ -53,6 +54,7 @@ _JIT = {"cache": True, "nogil": True}
 
 _SERIES = 0.1  # below |x| < 0.1 the Taylor series of sin(x)/x and its derivatives are used
 _FD_REL = 1.4901161193847656e-08  # sqrt(machine epsilon): forward-difference step, relative
+_FD_CENTRAL = 6.0554544523933395e-06  # machine epsilon ** (1/3): central-difference step, relative
 _GAMMA_ZERO = 1e-12  # [s] a filter time constant at or below this is a pass-through
 
 # Rodas4 coefficients (Hairer & Wanner, rodas.f, METH = 1)
@@ -408,11 +410,22 @@ def rhs(y, seg, act, glob, pulses, walls, contacts, pon, ucmd, tau_extra, wv, jc
 
 
 @njit(**_JIT)
-def jacobian(y, acc0, seg, act, glob, pulses, walls, contacts, pon, tau_extra, wv, jc, bm, cf, aq, av, ax) -> None:
+def configuration(q, seg, wv, jc, bm) -> None:
+    """:func:`kinematics` and :func:`inertia` at ``q`` as one called (not inlined) function."""
+    kinematics(q, seg, wv, jc)
+    inertia(seg, jc, bm)
+
+
+@njit(**_JIT)
+def jacobian(y, seg, act, glob, pulses, walls, contacts, pon, tau_extra, wv, jc, bm, cf, aq, av, ax) -> None:
     """Mechanical blocks of the Jacobian: ``aq = dqdd/dq``, ``av = dqdd/dqd``, ``ax = dqdd/dx2``.
 
-    ``acc0 (n,)`` is the acceleration at ``y``.  Costs ``n + 1`` accelerations and ``n`` force
-    evaluations (the ``qd`` columns reuse the inertia factor).
+    ``qdd = B^-1 F``, so ``dqdd/dq_k = B^-1 d(F - B qdd0)/dq_k``: central differences of the
+    smooth ``F - B qdd0`` (``qdd0`` fixed), then one solve with the Cholesky factor at the base
+    point.  Solving with ``B`` (condition number ~1e6 for 001's arm) amplifies any relative error
+    of the differences, so the ``q`` columns use central differences (error ~1e-11 before the
+    solve); the ``qd`` columns (forces linear and quadratic in ``qd``) use forward ones.  Costs
+    ``2n + 1`` configurations and ``3n + 1`` force evaluations.
     """
     n = seg.shape[0]
     m = act.shape[0]
@@ -421,21 +434,46 @@ def jacobian(y, acc0, seg, act, glob, pulses, walls, contacts, pon, tau_extra, w
     qd = y[n:2 * n].copy()
     tmp = np.empty(n)
     f0 = np.empty(n)
+    a0 = np.empty(n)
     col = np.empty(n)
+    b0 = np.empty((n, n))
+    lf = np.empty((n, n))
     for j in range(m):
         wv[R_E, j] = act[j, 0] * y[o2 + j]
-    for k in range(n):
-        qk = q[k]
-        q[k] = qk + _FD_REL * max(abs(qk), 1.0)
-        h = q[k] - qk
-        acceleration(q, qd, seg, act, glob, pulses, walls, contacts, pon, tau_extra, wv, jc, bm, cf, tmp)
-        q[k] = qk
-        for i in range(n):
-            aq[i, k] = (tmp[i] - acc0[i]) / h
-    # the base point again: leaves the inertia factor and the forces for the qd and effort columns
-    acceleration(q, qd, seg, act, glob, pulses, walls, contacts, pon, tau_extra, wv, jc, bm, cf, tmp)
+    configuration(q, seg, wv, jc, bm)
+    forces(q, qd, seg, act, glob, pulses, walls, contacts, pon, tau_extra, wv, jc, cf)
     for i in range(n):
         f0[i] = wv[R_F, i]
+        for k in range(n):
+            b0[i, k] = bm[i, k]
+            lf[i, k] = bm[i, k]
+    cholesky(lf)
+    cholesky_solve(lf, f0, a0)
+    for k in range(n):
+        qk = q[k]
+        q[k] = qk + _FD_CENTRAL * max(abs(qk), 1.0)
+        qp = q[k]
+        configuration(q, seg, wv, jc, bm)
+        forces(q, qd, seg, act, glob, pulses, walls, contacts, pon, tau_extra, wv, jc, cf)
+        for i in range(n):
+            s = wv[R_F, i]
+            for l in range(n):
+                s -= bm[i, l] * a0[l]
+            tmp[i] = s
+        q[k] = qk - (qp - qk)
+        h = qp - q[k]
+        configuration(q, seg, wv, jc, bm)
+        forces(q, qd, seg, act, glob, pulses, walls, contacts, pon, tau_extra, wv, jc, cf)
+        q[k] = qk
+        for i in range(n):
+            s = wv[R_F, i]
+            for l in range(n):
+                s -= bm[i, l] * a0[l]
+            tmp[i] = (tmp[i] - s) / h
+        cholesky_solve(lf, tmp, col)
+        for i in range(n):
+            aq[i, k] = col[i]
+    configuration(q, seg, wv, jc, bm)  # back at the base point for the qd and effort columns
     for k in range(n):
         vk = qd[k]
         qd[k] = vk + _FD_REL * max(abs(vk), 1.0)
@@ -444,7 +482,7 @@ def jacobian(y, acc0, seg, act, glob, pulses, walls, contacts, pon, tau_extra, w
         qd[k] = vk
         for i in range(n):
             tmp[i] = (wv[R_F, i] - f0[i]) / h
-        cholesky_solve(bm, tmp, col)
+        cholesky_solve(lf, tmp, col)
         for i in range(n):
             av[i, k] = col[i]
     tendon = glob[2] != 0.0
@@ -458,7 +496,7 @@ def jacobian(y, acc0, seg, act, glob, pulses, walls, contacts, pon, tau_extra, w
             sgn = 1.0 if e > 0.0 else (-1.0 if e < 0.0 else 0.0)
             for i in range(int(act[j, 3])):
                 tmp[i] = act[j, 0] * (act[j, 2] * wv[R_CQ2, i] - wv[R_A1, i] * sgn)
-        cholesky_solve(bm, tmp, col)
+        cholesky_solve(lf, tmp, col)
         for i in range(n):
             ax[i, j] = col[i]
 
@@ -643,10 +681,9 @@ def solve(seg, act, glob, pulses, walls, contacts, brk, ucmd, pon_all, y0, t_out
                     break  # a sliver of the interval left: nothing to integrate
                 return STEP_UNDERFLOW
             if need_jac:
-                jacobian(y, f0[n:o1], seg, act, glob, pulses, walls, contacts, pon, tau_extra, wv, jc, bm, cf,
-                         aq, av, ax)
+                jacobian(y, seg, act, glob, pulses, walls, contacts, pon, tau_extra, wv, jc, bm, cf, aq, av, ax)
                 stats[ST_JAC] += 1
-                stats[ST_RHS] += n + 1
+                stats[ST_RHS] += 3 * n + 1
                 need_jac = False
             c = 1.0 / (_GAM * h)
             for i in range(n):
@@ -716,8 +753,8 @@ def solve(seg, act, glob, pulses, walls, contacts, brk, ucmd, pon_all, y0, t_out
                         dense_ready = True
                     sv = (t_out[io] - t) * ih
                     s1 = 1.0 - sv
-                    for i in range(ny):
-                        y_out[io, i] = s1 * y[i] + sv * (ynew[i] + s1 * (cd2[i] + sv * cd3[i]))
+                    for i in range(ny):  # (1-s) y0 + s (y1 + (1-s)(d2 + s d3)), exact for constants
+                        y_out[io, i] = y[i] + sv * ((ynew[i] - y[i]) + s1 * (cd2[i] + sv * cd3[i]))
                     io += 1
                 if not first:
                     facpred = (hold / h) * (err * err / errold) ** 0.25 / _SAFE
@@ -843,12 +880,10 @@ def full_jacobian(y, seg, act, glob, pulses, walls, contacts, pon, ucmd, tau_ext
     m = act.shape[0]
     wv, jc, bm = workspace(n, m)
     cf = np.zeros((pulses.shape[0] + contacts.shape[0], 2))
-    f0 = np.empty(2 * n + 2 * m)
-    rhs(y, seg, act, glob, pulses, walls, contacts, pon, ucmd, tau_extra, wv, jc, bm, cf, f0)
     aq = np.zeros((n, n))
     av = np.zeros((n, n))
     ax = np.zeros((n, m))
-    jacobian(y, f0[n:2 * n], seg, act, glob, pulses, walls, contacts, pon, tau_extra, wv, jc, bm, cf, aq, av, ax)
+    jacobian(y, seg, act, glob, pulses, walls, contacts, pon, tau_extra, wv, jc, bm, cf, aq, av, ax)
     out[:, :] = 0.0
     o1 = 2 * n
     o2 = 2 * n + m

@@ -11,8 +11,10 @@ gravity, or a known external load) sees it.  On 001's arm (d/k ~ 0.19 s, small m
 while the scale is weak.  :func:`output_error_analysis` quantifies this along the direction
 ``v`` (+1 on every log-stiffness, log-damping, log-gain and log-mass): the *relative singular value*
 ``||J v|| / (||v|| sigma_max(J))`` (1 = as well determined as the best direction, 0 = invisible),
-the standard deviation of the common log-scale, the linearised largest change of ``q`` that a
-factor 1.25 would cause, and the flag ``scale_weakly_identified``.  A :class:`ScaleReference` or
+the standard deviation of the common log-scale (mean of those logs) and its 95 % half-width, the
+linearised largest change of ``q`` that a factor 1.25 would cause, and the flag
+``scale_weakly_identified``: the scale's interval is wider than +-1 % and at least 5 times wider
+than the median ratio interval.  A :class:`ScaleReference` or
 a static experiment with a known load removes the weakness.
 """
 
@@ -38,15 +40,15 @@ __all__ = [
     "output_error_analysis",
     "ratio_intervals",
     "regressor_diagnostics",
-    "SCALE_WEAK_HALF_WIDTH",
-    "SCALE_WEAK_RELATIVE_SV",
+    "SCALE_WEAK_FACTOR",
+    "SCALE_WEAK_MIN_HALF_WIDTH",
 ]
 
-#: The common scale counts as weakly identified when its 95 % interval is wider than +-10 % ...
-SCALE_WEAK_HALF_WIDTH = 0.10
-#: ... or its relative singular value is below this (a factor 1.25 moves q by < 5 % of what the
-#: best-determined unit direction does).
-SCALE_WEAK_RELATIVE_SV = 0.05
+#: The common scale counts as weakly identified when its 95 % interval is at least this many times
+#: wider than the median ratio interval ...
+SCALE_WEAK_FACTOR = 5.0
+#: ... and wider than +-1 % (a scale known to 1 % is not weak, however sharp the ratios are).
+SCALE_WEAK_MIN_HALF_WIDTH = 0.01
 
 
 def _z(level: float) -> float:
@@ -77,8 +79,8 @@ def check_excitation(
         * every command constant in every experiment and no external load (nothing moves the arm
           in a known way);
         * one actuator's command never changes (its gain and time constant are invisible);
-        * masses identified on a level plane without a known load or a scale reference (the
-          equations are homogeneous: everything is defined up to a common factor).
+        * masses identified without a known load or a scale reference (the equations are then
+          homogeneous, gravity included: everything is defined up to a common factor).
     """
     m = params.n_actuators
     has_load = any(e.f_ext is not None and np.any(e.f_ext != 0) for e in experiments)
@@ -100,11 +102,12 @@ def check_excitation(
             f"actuator(s) {missing}: the command never changes in any experiment, so {names} cannot be "
             "identified; add an experiment with a step on each of these actuators"
         )
-    if identify_masses and params.gravity is None and not has_load and scale_reference is None:
+    if identify_masses and not has_load and scale_reference is None:
         raise NotIdentifiableError(
-            "identify_masses on a level plane with no known load: masses, stiffness, damping and gains "
-            "are only defined up to a common factor; pass scale_reference=ScaleReference(...) or add a "
-            "static experiment with a known external load (Experiment.f_ext)"
+            "identify_masses without a known load or scale reference: every term of the equations of "
+            "motion (gravity included) then scales with the unknowns, so masses, stiffness, damping and "
+            "gains are only defined up to a common factor; pass scale_reference=ScaleReference(...) or add "
+            "a static experiment with a known external load (Experiment.f_ext)"
         )
 
 
@@ -191,10 +194,13 @@ def _covariance(jac: np.ndarray, resid: np.ndarray) -> tuple[np.ndarray, float, 
 
 
 def _scale_block(x: np.ndarray, jac: np.ndarray, cov: np.ndarray, names: Sequence[str], log_mask: Sequence[bool],
-                 level: float, n_res: int) -> dict[str, Any]:
+                 level: float, scale_fixed: bool) -> dict[str, Any]:
+    """Identifiability of the common scale of the log-parameters (see the module notes)."""
     mask = np.array([_is_scale(nm) and lm for nm, lm in zip(names, log_mask)], dtype=bool)
+    if scale_fixed:
+        return {"scale_fixed_by_reference": True, "scale_weakly_identified": False}
     if not np.any(mask):
-        return {"scale_weakly_identified": False}
+        return {"scale_fixed_by_reference": False, "scale_weakly_identified": False}
     v = mask.astype(np.float64)
     s_max = np.linalg.svd(jac, compute_uv=False)[0] if jac.size else 0.0
     jv = jac @ (v / np.linalg.norm(v))
@@ -202,23 +208,27 @@ def _scale_block(x: np.ndarray, jac: np.ndarray, cov: np.ndarray, names: Sequenc
     w = v / v.sum()
     sd = float(math.sqrt(max(w @ cov @ w, 0.0)))
     z = _z(level)
-    half = float(math.expm1(z * sd))
-    # ratio sharpness: largest log-ratio sd among scale parameters (each against the first)
+    half = float(math.expm1(min(z * sd, 700.0)))
+    # ratio sharpness: log-ratio of every scale parameter against the first one
     idx = np.flatnonzero(mask)
-    ratio_sd = 0.0
+    ratio_hw = []
     for i in idx[1:]:
         d = np.zeros(x.size)
         d[i], d[idx[0]] = 1.0, -1.0
-        ratio_sd = max(ratio_sd, float(math.sqrt(max(d @ cov @ d, 0.0))))
-    change = jac @ v * math.log(1.25)  # linearised change of the outputs for factor 1.25
+        ratio_hw.append(math.expm1(min(z * math.sqrt(max(float(d @ cov @ d), 0.0)), 700.0)))
+    med = float(np.median(ratio_hw)) if ratio_hw else 0.0
+    change = jac @ v * math.log(1.25)  # linearised change of the outputs for a common factor 1.25
+    weak = half > SCALE_WEAK_MIN_HALF_WIDTH and half > SCALE_WEAK_FACTOR * med
     return {
+        "scale_fixed_by_reference": False,
         "scale_relative_singular_value": rel_sv,
         "scale_std_log": sd,
         "scale_ci_relative_half_width": half,
-        "ratio_ci_relative_half_width_max": float(math.expm1(z * ratio_sd)),
+        "ratio_ci_relative_half_width_median": med,
+        "ratio_ci_relative_half_width_max": float(max(ratio_hw)) if ratio_hw else 0.0,
         "scale_change_1p25_max": float(np.max(np.abs(change))) if change.size else 0.0,
         "scale_change_1p25_rms": float(np.sqrt(np.mean(change**2))) if change.size else 0.0,
-        "scale_weakly_identified": bool(half > SCALE_WEAK_HALF_WIDTH or rel_sv < SCALE_WEAK_RELATIVE_SV),
+        "scale_weakly_identified": bool(weak),
     }
 
 
@@ -230,6 +240,7 @@ def output_error_analysis(
     *,
     log_mask: Sequence[bool],
     level: float = 0.95,
+    scale_fixed: bool = False,
 ) -> dict[str, Any]:
     """Covariance of an output-error (nonlinear least-squares) estimate.
 
@@ -250,6 +261,8 @@ def output_error_analysis(
         Which coordinates are logs.
     level
         Confidence level.
+    scale_fixed
+        A scale reference fixed one parameter (the common scale is then not a free direction).
 
     Returns
     -------
@@ -273,7 +286,7 @@ def output_error_analysis(
         },
         "interval_method": "output-error least squares (linearised; sigma^2 from residuals)",
     }
-    diag.update(_scale_block(x, jac, cov, names, log_mask, level, resid.size))
+    diag.update(_scale_block(x, jac, cov, names, log_mask, level, scale_fixed))
     return {"x": x, "cov": cov, "names": list(names), "log_mask": list(log_mask), "sigma2": sigma2,
             "diagnostics": diag}
 
@@ -285,6 +298,7 @@ def linear_analysis(
     names: Sequence[str],
     *,
     level: float = 0.95,
+    scale_fixed: bool = False,
 ) -> dict[str, Any]:
     """Covariance of a linear least-squares (equation-error) estimate, in log coordinates.
 
@@ -294,17 +308,17 @@ def linear_analysis(
     """
     theta = np.asarray(theta, dtype=np.float64)
     cov_lin, sigma2, s, rank = _covariance(np.asarray(phi, dtype=np.float64), np.asarray(resid, dtype=np.float64))
-    pos = theta > 0
-    d = np.where(pos, 1.0 / np.where(pos, theta, 1.0), 0.0)
+    pos = theta > 0  # log coordinates where possible; a parameter at its bound 0 stays linear
+    d = np.where(pos, 1.0 / np.where(pos, theta, 1.0), 1.0)
     cov = cov_lin * d[:, None] * d[None, :]
-    x = np.log(np.where(pos, theta, 1e-300))
+    x = np.where(pos, np.log(np.where(pos, theta, 1.0)), theta)
     diag = {
         "interval_method": "equation-error least squares (optimistic: residuals are correlated)",
         "output_error": {},
     }
     jac_rel = phi * np.where(pos, theta, 1.0)
-    diag.update(_scale_block(x, jac_rel, cov, names, [True] * len(names), level, resid.size))
-    return {"x": x, "cov": cov, "names": list(names), "log_mask": [True] * len(names), "sigma2": sigma2,
+    diag.update(_scale_block(x, jac_rel, cov, names, pos.tolist(), level, scale_fixed))
+    return {"x": x, "cov": cov, "names": list(names), "log_mask": pos.tolist(), "sigma2": sigma2,
             "diagnostics": diag}
 
 
@@ -382,7 +396,7 @@ def family_intervals(
                     s_ = math.sqrt(max(cov[c, c], 0.0))
                     sd[i] = s_
                     if is_log and an["log_mask"][c]:
-                        lo[i], hi[i] = est[i] * math.exp(-z * s_), est[i] * math.exp(z * s_)
+                        lo[i], hi[i] = est[i] * math.exp(-min(z * s_, 700.0)), est[i] * math.exp(min(z * s_, 700.0))
                     else:
                         lo[i], hi[i] = est[i] - z * s_, est[i] + z * s_
                         if fam in ("gamma", "dead_time"):
@@ -424,8 +438,8 @@ def ratio_intervals(
             g = num[1] - den[1]
             s_ = math.sqrt(max(float(g @ cov @ g), 0.0))
             est.append(math.exp(mu))
-            lo.append(math.exp(mu - z * s_))
-            hi.append(math.exp(mu + z * s_))
+            lo.append(math.exp(max(mu - z * s_, -745.0)))
+            hi.append(math.exp(min(mu + z * s_, 709.0)))
             sd.append(s_)
         return Interval(est, lo, hi, sd, unit=unit, log_scale=True, level=level, method="least-squares")
 

@@ -6,29 +6,36 @@ The dynamics (001 eq. 11) with actuator efforts ``e_j = alpha_j x_j``,
 
 where ``x_j`` is command ``u_j`` (zero-order held, delayed by ``tau_j``) filtered by
 ``1/(gamma_j s + 1)^2`` (:mod:`sysid.actuator`), are *linear* in the stiffness, damping, gains (and
-masses) once ``gamma`` and ``tau`` are fixed, and given ``(q, q', q'')`` from a smoother.  001
-(§IV-B) exploits this with a grid over the nonlinear parameters and a pseudo-inverse for the
-linear ones; :class:`ArmIdentifier` does the same, exhaustively and fast, then refines:
+masses) once ``gamma`` and ``tau`` are fixed.  001 (§IV-B) exploits this with a grid over the
+nonlinear parameters and a pseudo-inverse for the linear ones; :class:`ArmIdentifier` does the same,
+exhaustively and fast, then refines:
 
-1. **Smoothing.**  ``q`` is smoothed and differentiated by a Savitzky–Golay filter
-   (:class:`SavitzkyGolay`) unless the experiment already carries ``qd`` and ``qdd``.
-2. **Equation error on a grid.**  For every grid point (``gamma`` per actuator, dead times shared
+1. **Filtered equation error.**  Every term of the equation is passed through the same low-pass
+   ``H(s) = 1/(lambda s + 1)^2`` (:class:`EquationFilter`); the inertial terms go through the
+   momentum ``p = B(q) q'`` so that no second derivative of measured ``q`` is needed (``q'`` comes
+   from a Savitzky–Golay smoother, :class:`SavitzkyGolay`, unless the experiment carries ``qd``).
+   With exact data the filtered equations hold exactly; with noise they are far less biased than
+   equations built from a differentiated ``q''``.
+2. **Exhaustive grid.**  For every grid point (``gamma`` per actuator or shared, dead times shared
    or per actuator) the linear parameters solve ``min ||Phi theta - y||^2``.  Column ``j`` of the
    actuator block depends only on actuator ``j``'s own ``(gamma_j, tau_j)``, so after projecting out
    the grid-independent columns (stiffness, damping, masses) once, every grid point's residual is
-   ``c0 - ||z||^2`` of a small Cholesky factorisation of normalised Gram entries that are
-   precomputed per actuator and option pair.  The factorisation is built actuator by actuator, so
-   the ``P^(m-1)`` partial factors are shared by all completions: 20^5 = 3.2 M points cost a few
-   tens of elementwise numpy passes (see ``benchmarks/fit.py``).  The value is the exact
-   least-squares residual of the full joint problem at every point.
+   ``c0 - ||z||^2`` of a small Cholesky factorisation of normalised Gram entries precomputed per
+   actuator and option pair.  The factorisation is built actuator by actuator, so the ``P^(m-1)``
+   partial factors are shared by all completions: 20^5 = 3.2 M points cost a few tens of
+   elementwise numpy passes (``benchmarks/fit.py``).  The value is the exact least-squares residual
+   of the full joint problem at every point.
 3. **Positivity.**  Grid points are visited in increasing unconstrained cost (a lower bound of the
    constrained cost); where the plain solution has a negative stiffness, damping, mass or gain the
    constrained problem is solved with cvxpy (CLARABEL, built once with Parameters), until no
    unvisited point can beat the best constrained cost found (branch and bound).
-4. **Output error.**  The best few distinct grid points start a bounded
+4. **Output error.**  The best few distinct grid points (not grid neighbours) start a bounded
    :func:`scipy.optimize.least_squares` fit of the simulated ``q`` (:mod:`sysid.simulate`) to the
-   measured one over stiffness, damping, gains (log scale), gammas and dead times; this removes the
-   bias that noisy derivatives put into the equation error.
+   measured one over stiffness, damping, gains (log scale), gammas and dead times.  The equation
+   error's remaining noise bias lies along the weakly identified common scale of stiffness,
+   damping and gains (see :mod:`sysid.identifiability`); the output error is consistent.  Each
+   simulation starts at rest in the model's own equilibrium under the first command and load
+   (``initial_state="rest"``), or from the smoothed measured state (``"measured"``).
 5. **Intervals** from the output-error Jacobian with ``sigma^2`` from the residuals, optionally a
    seeded bootstrap over experiments (:mod:`sysid.identifiability`).
 """
@@ -958,8 +965,8 @@ def rest_state(params: ArmParams, u0: np.ndarray, f0: np.ndarray | None = None,
         return r / k
 
     q_start = np.zeros(params.n_segments) if q_guess is None else np.asarray(q_guess, dtype=np.float64)
-    sol = root(resid, q_start, method="hybr", tol=1e-13)
-    if not sol.success or np.max(np.abs(resid(sol.x))) > 1e-9:
+    sol = root(resid, q_start, method="hybr", tol=1e-12)
+    if not np.all(np.isfinite(sol.x)) or np.max(np.abs(resid(sol.x))) > 1e-9:  # [rad] equivalent
         raise DataError(
             f"no static equilibrium found for the initial command/load ({sol.message}); pass "
             "initial_state='measured' or check the load"
@@ -1356,7 +1363,7 @@ class ArmIdentifier:
         def resid(p: np.ndarray) -> np.ndarray:
             try:
                 sim = _simulate_q(layout.unpack(p), prepared, self.initial_state)
-            except ParameterError:
+            except (ParameterError, DataError):
                 return np.full(meas.size, 1e3)
             r = np.concatenate([s.ravel() for s in sim]) - meas
             return np.where(np.isfinite(r), r, 1e3)
@@ -1407,11 +1414,13 @@ class ArmIdentifier:
             an = ident.output_error_analysis(
                 oe["x"], oe["jacobian"], oe["residual"], oe["names"],
                 log_mask=[layout.is_log(nm) for nm in oe["names"]], level=self.level,
+                scale_fixed=self.scale_reference is not None,
             )
         else:
             phi, names, theta = best["phi"], best["names"], best["theta"]
             y = problem.design(*problem.decode(best["flat"]))[1]
-            an = ident.linear_analysis(theta, phi, phi @ theta - y, names, level=self.level)
+            an = ident.linear_analysis(theta, phi, phi @ theta - y, names, level=self.level,
+                                       scale_fixed=self.scale_reference is not None)
         intervals = ident.family_intervals(an, final, layout_fixed=layout.fixed, level=self.level)
         ratios = ident.ratio_intervals(an, final, level=self.level, share_stiffness=self.share_stiffness,
                                        fixed=layout.fixed)
@@ -1469,7 +1478,7 @@ class ArmIdentifier:
             def resid(p: np.ndarray) -> np.ndarray:
                 try:
                     sim = _simulate_q(layout.unpack(p), sub, self.initial_state)
-                except ParameterError:
+                except (ParameterError, DataError):
                     return np.full(meas.size, 1e3)
                 return np.concatenate([s.ravel() for s in sim]) - meas
 

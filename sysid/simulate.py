@@ -35,6 +35,7 @@ from typing import Any, Literal
 import numpy as np
 
 from sysid import _kernels as kern
+from sysid import kinematics
 from sysid._validation import as_array, check_finite
 from sysid.contact import PackedExternal, pack_external
 from sysid.errors import DataError, ParameterError, ShapeError
@@ -116,27 +117,10 @@ class SimResult:
         Returns
         -------
         (N, n+1, 3, 3)
-            ``T[k, i]`` maps frame ``S_i`` to the base frame at ``t[k]`` (001 eq. 1 chained).
+            ``T[k, i]`` maps frame ``S_i`` to the base frame at ``t[k]`` (001 eq. 1 chained); see
+            :func:`sysid.kinematics.frames`.
         """
-        q = self.q
-        lengths = self.params.lengths
-        n_t, n = q.shape
-        theta = np.concatenate([np.zeros((n_t, 1)), np.cumsum(q, axis=1)], axis=1)
-        chord = lengths * np.sinc(q / (2.0 * np.pi))  # L sin(q/2)/(q/2), smooth through 0
-        phi = theta[:, :-1] + 0.5 * q
-        pos = np.zeros((n_t, n + 1, 2))
-        pos[:, 1:, 0] = np.cumsum(chord * np.cos(phi), axis=1)
-        pos[:, 1:, 1] = np.cumsum(chord * np.sin(phi), axis=1)
-        out = np.zeros((n_t, n + 1, 3, 3))
-        c, s = np.cos(theta), np.sin(theta)
-        out[..., 0, 0] = c
-        out[..., 0, 1] = -s
-        out[..., 1, 0] = s
-        out[..., 1, 1] = c
-        out[..., 0, 2] = pos[..., 0]
-        out[..., 1, 2] = pos[..., 1]
-        out[..., 2, 2] = 1.0
-        return out
+        return kinematics.frames(self.q, self.params.lengths)
 
     def point(self, segment: int, s: float) -> np.ndarray:
         """Position of the backbone point ``(segment, s)`` over time.
@@ -151,23 +135,9 @@ class SimResult:
         Returns
         -------
         (N, 2) [m]
-            Base-frame position.
+            Base-frame position; see :func:`sysid.kinematics.backbone_point`.
         """
-        n = self.params.n_segments
-        if not 0 <= int(segment) < n:
-            raise ParameterError(f"segment: expected 0..{n - 1}, got {segment}")
-        seg = int(segment)
-        lengths = self.params.lengths
-        q = self.q
-        theta = np.concatenate([np.zeros((q.shape[0], 1)), np.cumsum(q, axis=1)], axis=1)
-        chord = lengths * np.sinc(q / (2.0 * np.pi))
-        phi = theta[:, :-1] + 0.5 * q
-        base = np.stack([np.sum((chord * np.cos(phi))[:, :seg], axis=1),
-                         np.sum((chord * np.sin(phi))[:, :seg], axis=1)], axis=1)
-        sigma = q[:, seg] * float(s) / lengths[seg]
-        b = float(s) * np.sinc(sigma / (2.0 * np.pi))
-        psi = theta[:, seg] + 0.5 * sigma
-        return base + b[:, None] * np.stack([np.cos(psi), np.sin(psi)], axis=1)
+        return kinematics.backbone_point(self.q, self.params.lengths, segment, s)
 
     def to_experiment(self, name: str = "") -> Experiment:
         """The sampled ``t, u, q, qd, qdd`` as an :class:`~sysid.experiment.Experiment`."""

@@ -35,6 +35,7 @@ axis up).  This is the convention of the dataset's authors (``T_B = T_WB^-1 T_W 
 
 from __future__ import annotations
 
+import hashlib
 from pathlib import Path
 
 import numpy as np
@@ -122,7 +123,8 @@ def read_hsa(path: str | Path, *, z_up: bool = True, zeros_as_missing: bool = Tr
     -------
     Recording
         Servo, clock and (if the mocap file is there) rigid-body channels on the Unix-time clock of
-        ``time_history.csv``; ``metadata["sha256"]`` maps each file read to its checksum.
+        ``time_history.csv``; ``metadata["files"]`` maps each file read to its SHA-256 and
+        ``metadata["sha256"]`` is the SHA-256 of those (name, checksum) lines, sorted.
 
     Raises
     ------
@@ -138,18 +140,18 @@ def read_hsa(path: str | Path, *, z_up: bool = True, zeros_as_missing: bool = Tr
         )
     meta = file_metadata(folder / "time_history.csv", "hsa")
     meta["path"] = str(folder)
-    meta["sha256"] = {}
+    meta["files"] = {}
     meta["up_axis"] = "z" if z_up else "y"
     t_s = _read_matrix(folder / "time_history.csv", 1, meta)[:, 0]
     t_text = [ln.strip() for ln in (folder / "time_history.csv").read_text(errors="replace").splitlines() if ln.strip()]
-    meta["sha256"]["time_history.csv"] = sha256_file(folder / "time_history.csv")
+    meta["files"]["time_history.csv"] = sha256_file(folder / "time_history.csv")
     n = t_s.size
     step: dict[str, np.ndarray] = {}
     for fname, (_, _, _, k) in _STEP_FILES.items():
         f = folder / fname
         if f.is_file():
             step[fname] = _read_matrix(f, k, meta)
-            meta["sha256"][fname] = sha256_file(f)
+            meta["files"][fname] = sha256_file(f)
     lengths = {"time_history.csv": n} | {f: a.shape[0] for f, a in step.items()}
     m = min(lengths.values())
     if len(set(lengths.values())) > 1:
@@ -183,7 +185,7 @@ def read_hsa(path: str | Path, *, z_up: bool = True, zeros_as_missing: bool = Tr
         types[name] = "HSA servo log" if name.startswith("servo") else "HSA clock"
     mocap = folder / "mocap_frame_data_history.csv"
     if mocap.is_file():
-        meta["sha256"][mocap.name] = sha256_file(mocap)
+        meta["files"][mocap.name] = sha256_file(mocap)
         rows = _read_matrix(mocap, 9, meta)
         rows = rows[np.all(np.isfinite(rows[:, :2]), axis=1)]
         frame = rows[:, 0].astype(np.int64)
@@ -214,4 +216,6 @@ def read_hsa(path: str | Path, *, z_up: bool = True, zeros_as_missing: bool = Tr
         meta["warnings"].append(f"{folder.name}: no mocap_frame_data_history.csv; servo data only")
     meta["channel_types"] = types
     meta["n_steps"] = m
+    listing = "".join(f"{k} {v}\n" for k, v in sorted(meta["files"].items()))
+    meta["sha256"] = hashlib.sha256(listing.encode()).hexdigest()
     return Recording(chans, tuple(gaps), meta)

@@ -6,20 +6,21 @@ One linear (non-seeking) pass over the file decodes every chunk; messages are de
 channel in vectorised batches and assembled once at the end.  Channel names follow one fixed
 convention:
 
-========================================  ====================================  ========  =====================
-message type                              channel name(s)                        kind      fields
-========================================  ====================================  ========  =====================
-``tf2_msgs/msg/TFMessage``                ``{topic}/{child_frame_id}``            pose      x y z qx qy qz qw
-``geometry_msgs/msg/TransformStamped``    ``{topic}/{child_frame_id}``            pose      x y z qx qy qz qw
-``geometry_msgs/msg/PoseStamped``         ``{topic}``                             pose      x y z qx qy qz qw
-``geometry_msgs/msg/PoseArray``           ``{topic}/{i}``                         pose      x y z qx qy qz qw
-``std_msgs/msg/Float64MultiArray`` (32)   ``{topic}``                             continuous c0..ck or layout labels
-``sensor_msgs/msg/JointState``            ``{topic}/position|velocity|effort``    continuous joint names
-``geometry_msgs/msg/WrenchStamped``       ``{topic}``                             continuous fx fy fz tx ty tz
-JSON (``message_encoding="json"``)        ``{topic}``                             continuous numeric keys, nested
-                                                                                            joined by ``.``
-any other ROS 2 type                      ``{topic}`` (numeric fields)            continuous flattened field names
-========================================  ====================================  ========  =====================
+- ``tf2_msgs/msg/TFMessage``, ``geometry_msgs/msg/TransformStamped``: one channel per child frame,
+  ``{topic}/{child_frame_id}``, kind ``pose``, fields ``x y z qx qy qz qw``, unit ``m``;
+- ``geometry_msgs/msg/PoseStamped``: ``{topic}``, kind ``pose`` (same fields);
+- ``geometry_msgs/msg/PoseArray``: ``{topic}/{i}`` per array index, kind ``pose``;
+- ``std_msgs/msg/Float64MultiArray`` / ``Float32MultiArray``: ``{topic}``, kind ``continuous``,
+  fields ``c0 .. ck`` or the layout's labels (one dimension labelled ``"a,b,c"``, or one
+  size-1 dimension per value);
+- ``std_msgs/msg/Float64`` / ``Float32``: ``{topic}``, field ``data``;
+- ``sensor_msgs/msg/JointState``: ``{topic}/position``, ``/velocity``, ``/effort`` (non-empty
+  arrays only), fields = joint names;
+- ``geometry_msgs/msg/WrenchStamped``: ``{topic}``, fields ``fx fy fz tx ty tz``, unit ``N, N m``;
+- JSON channels (``message_encoding="json"``): ``{topic}``, its numeric fields, nested keys joined
+  with ``.``;
+- any other ROS 2 type (decoded with its embedded schema): ``{topic}`` with its numeric fields
+  flattened the same way; service events ``pkg/srv/Type_Event`` included.
 
 Transform parents are in ``recording.metadata["tf_parents"][name]``, header frames of stamped types
 in ``metadata["frame_ids"][name]``.  Timestamps are int64 ns: the header stamp where a message has
@@ -56,13 +57,15 @@ import mmap
 import struct
 import warnings
 import zlib
+from abc import ABC, abstractmethod
 from array import array
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, Protocol
 
 import numpy as np
+from mcap.decoder import DecoderFactory as McapDecoderFactory
 
 from sensing.io import ros2_schemas
 from sensing.recording import Channel, Gap, Recording
@@ -526,8 +529,6 @@ class _Assembler:
         info["skipped"] = reason
         if topic not in self.skipped:
             self.skipped[topic] = {"type": type_name, "encoding": encoding, "messages": 0, "reason": reason}
-            if self.selected(topic):
-                self.problem(f"topic {topic!r} ({type_name or 'no schema'}, {encoding!r}) skipped: {reason}")
 
     def count(self, topic: str, n: int) -> None:
         self.topics[topic]["messages"] += n
@@ -701,6 +702,10 @@ class _Assembler:
         by_topic: dict[str, list[str]] = {}
         for name, ch in channels.items():
             by_topic.setdefault(ch.source, []).append(name)
+        for topic, sk in self.skipped.items():
+            if sk["messages"] and self.selected(topic):
+                self.problem(f"topic {topic!r} ({sk['type'] or 'no schema'}, {sk['encoding']!r}): "
+                             f"{sk['messages']} messages skipped: {sk['reason']}")
         for topic, info in self.topics.items():
             info["channels"] = sorted(by_topic.get(topic, []))
             if topic in self.text:
@@ -732,14 +737,15 @@ class _Assembler:
 
 
 # ----------------------------------------------------------------------------------- decoders
-class _Decoder:
+class _Decoder(ABC):
     """Turns batches of one MCAP channel's messages into samples."""
 
     def __init__(self, topic: str, type_name: str, asm: _Assembler) -> None:
         self.topic, self.type_name, self.asm = topic, type_name, asm
 
+    @abstractmethod
     def decode(self, b: Any, arr: np.ndarray, starts: np.ndarray, lens: np.ndarray, logs: np.ndarray) -> None:
-        raise DataError(f"no decoder for {self.type_name}")  # pragma: no cover - subclasses override
+        """Decode the messages ``b[starts[i]:starts[i] + lens[i]]`` logged at ``logs[i]`` [ns]."""
 
 
 class _TemplateDecoder(_Decoder):
@@ -895,7 +901,7 @@ def _json_loads(data: bytes) -> Any:
     return json.loads(data)
 
 
-class JsonDecoderFactory:
+class JsonDecoderFactory(McapDecoderFactory):
     """Decoder factory for ``mcap.reader.make_reader``: JSON-encoded channels -> Python objects.
 
     Examples
@@ -941,6 +947,9 @@ def _make_decoder(chan: _Chan, schema: _Schema | None, asm: _Assembler) -> _Deco
     if schema is None:
         asm.skip(chan.topic, "", chan.encoding, "the channel has no schema, so its CDR cannot be decoded")
         return None
+    if schema.encoding == "missing":
+        asm.skip(chan.topic, "", chan.encoding, f"its schema (id {schema.id}) is not in the file")
+        return None
     canon = ros2_schemas.canonical_name(schema.name)
     try:
         text = schema.data.decode("utf-8")
@@ -975,35 +984,33 @@ def _make_decoder(chan: _Chan, schema: _Schema | None, asm: _Assembler) -> _Deco
 
 
 # ----------------------------------------------------------------------------------- the file pass
-class _Sink:
+class _Sink(Protocol):
     """What a file pass delivers to (decoding for :func:`read_mcap`, counting for the summary)."""
 
-    def channel(self, chan: _Chan, schema: _Schema | None) -> bool:
-        """Register a channel; False if its messages need not be delivered."""
-        raise DataError("abstract")  # pragma: no cover
+    def channel(self, chan: _Chan, schema: _Schema | None) -> None:
+        """Register a channel before its messages arrive."""
 
     def batch(self, cid: int, b: Any, arr: np.ndarray | None, starts: np.ndarray, lens: np.ndarray,
               logs: np.ndarray) -> None:
-        raise DataError("abstract")  # pragma: no cover
+        """Messages of channel ``cid``: data at ``b[starts[i]:starts[i] + lens[i]]``, log times [ns]."""
 
     def problem(self, msg: str) -> None:
-        raise DataError("abstract")  # pragma: no cover
+        """Something was damaged or lost."""
 
 
-class _DecodeSink(_Sink):
+class _DecodeSink:
     def __init__(self, asm: _Assembler) -> None:
         self.asm = asm
         self.decoders: dict[int, _Decoder | None] = {}
         self.topic_of: dict[int, str] = {}
 
-    def channel(self, chan: _Chan, schema: _Schema | None) -> bool:
+    def channel(self, chan: _Chan, schema: _Schema | None) -> None:
         self.topic_of[chan.id] = chan.topic
         if not self.asm.selected(chan.topic):
             self.asm.topic(chan.topic, schema.name if schema else "", chan.encoding)
             self.decoders[chan.id] = None
-            return True
+            return
         self.decoders[chan.id] = _make_decoder(chan, schema, self.asm)
-        return True
 
     def batch(self, cid: int, b: Any, arr: np.ndarray | None, starts: np.ndarray, lens: np.ndarray,
               logs: np.ndarray) -> None:
@@ -1035,6 +1042,7 @@ class _McapPass:
         self.compressions: set[str] = set()
         self.done_chunks: set[int] = set()
         self.footer = False
+        self.data_end = False
         self._derr = _decompress_errors()
 
     # ------------------------------------------------------------ records
@@ -1061,7 +1069,7 @@ class _McapPass:
             schema = self.schemas.get(sid)
             if schema is None:
                 self.channels[cid] = chan
-                self.sink.channel(chan, _Schema(sid, f"(missing schema id {sid})", "missing", b""))
+                self.sink.channel(chan, _Schema(sid, "", "missing", b""))
                 return
         self.channels[cid] = chan
         self.sink.channel(chan, schema)
@@ -1086,6 +1094,8 @@ class _McapPass:
             self.metadata[name] = r.str_map()
         elif op == _OP_FOOTER:
             self.footer = True
+        elif op == _OP_DATA_END:
+            self.data_end = True
 
     def _deliver(self, b: Any, arr: np.ndarray | None, cids: array, starts: array, lens: array,
                  logs: array) -> None:
@@ -1224,7 +1234,11 @@ class _McapPass:
         if stop is None and not self.footer:
             stop = "the file ends without a footer (the recording was not closed cleanly)"
         recovered = ""
-        if stop is not None:
+        if stop is not None and self.data_end:
+            # only the summary after the data section is cut or damaged: no message is lost
+            self.sink.problem(f"{self.path}: the summary section is damaged at byte {self.pos} ({stop}); "
+                              f"the data section was read completely ({self.messages} messages)")
+        elif stop is not None:
             read_before = self.messages
             recovered = self._recover(self.pos)
             extra = self.messages - read_before
@@ -1464,18 +1478,17 @@ def topic_info(topic: str, message_type: str, encoding: str, log_ns: np.ndarray)
     return TopicInfo(topic, message_type, encoding, n, rate, dur, int(t[0]), int(t[-1]), gap)
 
 
-class _CountSink(_Sink):
+class _CountSink:
     def __init__(self) -> None:
         self.info: dict[str, tuple[str, str]] = {}
         self.topic_of: dict[int, str] = {}
         self.logs: dict[str, list[np.ndarray]] = {}
         self.problems: list[str] = []
 
-    def channel(self, chan: _Chan, schema: _Schema | None) -> bool:
+    def channel(self, chan: _Chan, schema: _Schema | None) -> None:
         self.topic_of[chan.id] = chan.topic
         self.info.setdefault(chan.topic, (schema.name if schema else "", chan.encoding))
         self.logs.setdefault(chan.topic, [])
-        return True
 
     def batch(self, cid: int, b: Any, arr: np.ndarray | None, starts: np.ndarray, lens: np.ndarray,
               logs: np.ndarray) -> None:

@@ -326,6 +326,8 @@ def decimal_to_ns(text: Sequence[str] | np.ndarray, unit: str) -> np.ndarray | N
     neg = np.char.startswith(arr, "-")
     body = np.char.lstrip(arr, "+-")
     whole, _, frac = (np.char.partition(body, ".")[..., k] for k in range(3))
+    if int(np.max(np.char.str_len(whole))) > 19 or np.max(whole.astype(np.float64)) * 10.0**digits > 9.2e18:
+        return None  # beyond int64 nanoseconds; the float path reports it
     frac = np.char.ljust(frac, digits + 1, "0")
     head = np.array([f[:digits] or "0" for f in frac.tolist()])
     nxt = np.array([f[digits] for f in frac.tolist()])
@@ -343,6 +345,8 @@ def to_ns(stamps: np.ndarray, unit: str) -> np.ndarray:
     factor = TIME_UNITS[unit]
     a = np.asarray(stamps)
     if np.issubdtype(a.dtype, np.integer):
+        if a.size and int(np.max(np.abs(a.astype(np.float64)))) > 9.2e18 / factor:
+            raise DataError(f"time stamps overflow int64 nanoseconds when read as {unit}; declare time_unit")
         return a.astype(np.int64) * np.int64(factor)
     a = a.astype(np.float64)
     with np.errstate(invalid="ignore", over="ignore"):
@@ -368,7 +372,7 @@ class _Table:
     softarm: dict[str, Any] | None  # channel/gap directives of files written by softarm
     headerless: bool
     ns_columns: frozenset[int] = frozenset()  # columns that are typed timestamps [ns]
-    text: dict[int, np.ndarray] | None = None  # column index -> cell strings (CSV only)
+    column_text: Any = None  # CSV only: column index -> (N,) cell strings, for exact stamps
 
 
 _UNIT_RE = re.compile(r"^(?P<base>.*?)\s*[\[(](?P<unit>[^\[\]()]*)[\])]\s*$")
@@ -465,8 +469,8 @@ def _table_to_recording(
         meta["time_column"] = tname
         no_time = ~np.isfinite(tvals)
         exact = None
-        if raw is None and table.text is not None and tcol in table.text and not no_time.any():
-            exact = decimal_to_ns(table.text[tcol], unit)
+        if raw is None and table.column_text is not None and not no_time.any():
+            exact = decimal_to_ns(table.column_text(tcol), unit)
         t_ns = exact if exact is not None else to_ns(raw if raw is not None else tvals, unit)
         if no_time.any():
             warn(meta, f"{what}: skipped {int(no_time.sum())} rows without a time stamp in {tname!r}")
@@ -686,40 +690,13 @@ def _read_csv_table(path: Path, header: bool | None, delimiter: str | None, meta
         data_lines = body
         first_line_no = body_start + 1
     k = len(names)
-    rows: list[list[str]] = []
-    malformed = 0
-    truncated = 0
-    for n_line, ln in enumerate(data_lines):
-        if not ln.strip():
-            continue
-        toks = next(csv.reader([ln], delimiter=delim)) if '"' in ln else ln.split(delim)
-        if len(toks) > k and not any(t.strip() for t in toks[k:]):
-            toks = toks[:k]
-        last = n_line == len(data_lines) - 1
-        if len(toks) != k:
-            if last and truncated_tail:
-                truncated += 1
-            else:
-                malformed += 1
-            continue
-        rows.append(toks)
-    if rows:
-        arr = np.array(rows, dtype=str)
-        vals, absent, bad = _parse_numeric(arr)
-        bad_rows = np.any(bad, axis=1)
-        if bad_rows.any():
-            if truncated_tail and bad_rows[-1]:
-                truncated += 1
-                bad_rows_count = int(bad_rows.sum()) - 1
-            else:
-                bad_rows_count = int(bad_rows.sum())
-            malformed += bad_rows_count
-            good = ~bad_rows
-            vals, absent, arr = vals[good], absent[good], arr[good]
+    data_lines = [ln for ln in data_lines if ln.strip()]
+    fast = _fast_parse(data_lines, k, delim)
+    if fast is not None:
+        vals, absent, column_text = fast
+        malformed = truncated = 0
     else:
-        vals = np.zeros((0, k))
-        absent = np.zeros((0, k), dtype=bool)
-        arr = np.zeros((0, k), dtype=str)
+        vals, absent, column_text, malformed, truncated = _tolerant_parse(data_lines, k, delim, truncated_tail)
     if malformed:
         warn(meta, f"{path.name}: skipped {malformed} malformed rows (wrong number of fields or not a "
                    f"number; data start at line {first_line_no})")
@@ -728,16 +705,82 @@ def _read_csv_table(path: Path, header: bool | None, delimiter: str | None, meta
     meta["rows_skipped"] = malformed + truncated
     if vals.shape[0] == 0:
         raise DataError(f"{path}: no readable data rows ({malformed + truncated} malformed); check the delimiter")
-    exact: dict[int, np.ndarray] = {}
-    for j in range(k):
-        col = np.char.strip(arr[:, j])
-        if np.all(np.char.isdigit(np.char.lstrip(col, "-+"))) and np.all(np.char.str_len(col) > 0):
-            try:
-                exact[j] = col.astype(np.int64)
-            except (ValueError, OverflowError):
-                pass
-    return _Table(names, [vals[:, j] for j in range(k)], [absent[:, j] for j in range(k)], exact, softarm,
-                  headerless=not header, text={j: arr[:, j] for j in range(k)})
+    return _Table(names, [vals[:, j] for j in range(k)], [absent[:, j] for j in range(k)], {}, softarm,
+                  headerless=not header, column_text=column_text)
+
+
+_FAST_NA = sorted({v for t in NAN_TOKENS for v in (t, t.upper(), t.title(), t.capitalize())} | {"NaN", "-NaN"})
+
+
+def _fast_parse(lines: list[str], k: int, delim: str) -> tuple[np.ndarray, np.ndarray, Any] | None:
+    """Clean files (every row has k fields, no quotes, only numbers and NaN spellings) through the
+    pandas C parser; ``None`` sends the file to :func:`_tolerant_parse`."""
+    import pandas as pd
+
+    if not lines:
+        return None
+    text = "\n".join(lines) + "\n"
+    if '"' in text:
+        return None
+    raw = text.encode("utf-8")
+    b = np.frombuffer(raw, dtype=np.uint8)
+    is_sep = (b == ord(delim)) | (b == 10)
+    seps = np.flatnonzero(is_sep)
+    if seps.size != len(lines) * k:
+        return None
+    seps = seps.reshape(len(lines), k)
+    if not np.all(b[seps[:, -1]] == 10) or np.any(b[seps[:, :-1]] == 10):
+        return None  # some row has a different number of fields
+    try:
+        df = pd.read_csv(io.BytesIO(raw), header=None, names=list(range(k)), sep=delim, dtype=np.float64,
+                         na_values=_FAST_NA, keep_default_na=False, engine="c", skip_blank_lines=False)
+    except (ValueError, pd.errors.ParserError):
+        return None
+    vals = df.to_numpy(dtype=np.float64)
+    if vals.shape != (len(lines), k):
+        return None
+    starts = np.empty_like(seps)
+    starts.flat[0] = 0
+    starts.flat[1:] = seps.flat[:-1] + 1
+    absent = (seps - starts) == 0
+
+    def column_text(j: int) -> np.ndarray:
+        return np.array([raw[a:e].decode("utf-8") for a, e in zip(starts[:, j], seps[:, j])], dtype=str)
+
+    return vals, absent, column_text
+
+
+def _tolerant_parse(
+    lines: list[str], k: int, delim: str, truncated_tail: bool
+) -> tuple[np.ndarray, np.ndarray, Any, int, int]:
+    """Row by row: rows with the wrong field count or a non-number are skipped and counted."""
+    rows: list[list[str]] = []
+    malformed = truncated = 0
+    for n_line, ln in enumerate(lines):
+        toks = next(csv.reader([ln], delimiter=delim)) if '"' in ln else ln.split(delim)
+        if len(toks) > k and not any(t.strip() for t in toks[k:]):
+            toks = toks[:k]
+        if len(toks) != k:
+            if n_line == len(lines) - 1 and truncated_tail:
+                truncated += 1
+            else:
+                malformed += 1
+            continue
+        rows.append(toks)
+    if not rows:
+        return np.zeros((0, k)), np.zeros((0, k), dtype=bool), None, malformed, truncated
+    arr = np.array(rows, dtype=str)
+    vals, absent, bad = _parse_numeric(arr)
+    bad_rows = np.any(bad, axis=1)
+    if bad_rows.any():
+        if truncated_tail and bad_rows[-1]:
+            truncated += 1
+            malformed += int(bad_rows.sum()) - 1
+        else:
+            malformed += int(bad_rows.sum())
+        good = ~bad_rows
+        vals, absent, arr = vals[good], absent[good], arr[good]
+    return vals, absent, (lambda j: arr[:, j]), malformed, truncated
 
 
 def read_csv(

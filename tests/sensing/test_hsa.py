@@ -96,6 +96,7 @@ def test_real_run_counts_rates_and_units(realdata):
     # the Unix clock spans what the experiment clock (a separate file) spans, to its 1 ms resolution
     exp = rec["clock/experiment_time"].values[:, 0]
     assert (goal.t_ns[-1] - goal.t_ns[0]) * 1e-9 == pytest.approx(exp[-1] - exp[0], abs=2e-3)
+    assert len(rec.metadata["files"]) == 8 and len(rec.metadata["sha256"]) == 64  # provenance of every file
     assert rec.gaps_of("servo/present_position") == [
         Gap("servo/present_position", int(goal.t_ns[0]), int(goal.t_ns[0]), 1, "placeholder")]
     base, plat = rec["rigid_body/base"].values, rec["rigid_body/platform"].values

@@ -672,3 +672,26 @@ def test_db3_known_types_use_builtin_definitions(tmp_path):
     for name in got.names:
         np.testing.assert_array_equal(merged[name].values, got[name].values, err_msg=name)
     assert len(merged.metadata["files"]) == 2
+
+
+@pytest.mark.parametrize("compression", ["lz4", "none"])
+def test_other_compressions_round_trip(tmp_path, compression):
+    rng = np.random.default_rng(10)
+    rec = full_recording(rng)
+    back = read_mcap(write_mcap(rec, tmp_path / "c.mcap", layout=LAYOUT, compression=compression))
+    for name, ch in rec.channels.items():
+        np.testing.assert_array_equal(back[name].values, ch.values, err_msg=name)
+    with pytest.raises(ParameterError, match="compression"):
+        write_mcap(rec, tmp_path / "d.mcap", compression="gzip")
+
+
+def test_zstd_chunks_without_content_size(tmp_path):
+    """Some writers omit the zstd frame content size; such chunks decompress through a stream."""
+    import zstandard
+
+    from sensing.io.mcap_io import _McapPass
+
+    raw = bytes(range(256)) * 40
+    frame = zstandard.ZstdCompressor(write_content_size=False).compress(raw)
+    assert zstandard.frame_content_size(frame) == -1
+    assert _McapPass._zstd(memoryview(frame), len(raw)) == raw

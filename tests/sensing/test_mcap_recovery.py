@@ -84,6 +84,7 @@ def test_truncated_at_many_offsets(tmp_path, compression):
     assert len(chunks) >= 8
     cuts = sorted(set(np.linspace(chunks[0][0] + 1, len(data) - 1, 45).astype(int).tolist()
                       + [e for _, e in chunks] + [e - 1 for _, e in chunks]))
+    (summary_start,) = struct.unpack_from("<Q", data, len(data) - 8 - 20)  # from the footer
     p = tmp_path / "cut.mcap"
     for cut in cuts:
         p.write_bytes(data[:cut])
@@ -99,9 +100,11 @@ def test_truncated_at_many_offsets(tmp_path, compression):
         assert all_times(rec) == want, cut
         assert all_times(rec) == reference(data[:cut]), cut
         msgs = [str(w.message) for w in caught if issubclass(w.category, RecordingReadWarning)]
-        if cut < len(data) - 8:
+        if cut < summary_start:  # the data section (which ends with the DataEnd record) is cut
             assert any("the data stop at byte" in m for m in msgs), cut
             assert any("stop at byte" in m for m in rec.metadata["warnings"])
+        elif cut < len(data) - 8:  # only the summary is cut
+            assert any("summary section is damaged" in m for m in msgs), cut
         # values stay attached to their stamps: /a carries data [i, -i] at T0 + 1000 i
         a = rec["/a"]
         i = (a.t_ns - T0) // 1000
