@@ -20,7 +20,7 @@ app = typer.Typer(
     pretty_exceptions_enable=False,
 )
 
-err_console = Console(stderr=True, highlight=False)
+err_console = Console(stderr=True, highlight=False, soft_wrap=True)
 """Progress and messages (stderr); machine-readable output goes to stdout."""
 
 STATE: dict[str, bool] = {"debug": False}

@@ -47,7 +47,7 @@ def inspect(
         check_writable(manifest_out, force)  # fail before the (possibly long) read
     options = {k: v for k, v in (("time_column", time_column), ("time_unit", time_unit)) if v is not None}
     fmt = detect_format(log)
-    err_console.print(f"reading {log} ({fmt})", markup=False)
+    err_console.print(f"reading {log} ({fmt})", markup=False, soft_wrap=True)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # the reader's warnings are in metadata, printed below once
         rec = read_recording(log, **options)
@@ -79,9 +79,9 @@ def inspect(
     typer.echo(format_table(rows, ["channel", "kind", "type", "unit", "fields", "count", "rate_hz", "duration_s",
                                    "gaps", "missing", "largest_gap_s"]))
     for w in rec.metadata.get("warnings", []) or []:
-        err_console.print(f"warning: {w}", markup=False)
+        err_console.print(f"warning: {w}", markup=False, soft_wrap=True)
     if manifest_out is not None:
         atomic_write_text(manifest_out, draft_manifest(rec), force=force)
-        err_console.print(f"wrote draft manifest {manifest_out}; edit the roles before using it", markup=False)
+        err_console.print(f"wrote draft manifest {manifest_out}; edit the roles before using it", markup=False, soft_wrap=True)
     else:
-        err_console.print("draft a manifest with --manifest-out draft.toml", markup=False)
+        err_console.print("draft a manifest with --manifest-out draft.toml", markup=False, soft_wrap=True)

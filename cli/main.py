@@ -11,6 +11,7 @@ from sysid.errors import SoftarmError
 # Each module registers its commands on ``app`` when imported.
 COMMAND_MODULES: tuple[str, ...] = (
     "cli.inspect_cmd",
+    "cli.demo_cmd",
 )
 
 

@@ -1,35 +1,70 @@
 """Contact detection, isolation and force estimation from observer residuals.
 
-Reading an event
-----------------
-The observers give τ̂_ext (N, n): the generalised torque the model cannot explain.  A point force f
-on segment j (0-based) at arc length s enters as τ_ext = J(q; j, s)ᵀ f, and the Jacobian of a point
-on segment j has zero columns beyond j, so **a contact on segment j shows in the residuals of
-segments 0..j and not beyond**.  That isolates the segment: the deepest segment whose residual
-exceeds its threshold.  The force follows from f̂ = (J_cᵀ)⁺ τ̂ (least squares over the 2 force
-components); its conditioning ``cond(J_c)`` says how well the 2-D force is determined (a contact
-on the first segment, with one residual component, determines only the force's moment).
+The observers of :mod:`sensing.observer` give ``tau_hat (N, n)``: the generalised torque [N m] the
+model cannot explain.  This module turns it into contact events.
 
-Thresholds
-----------
-:func:`calibrate_thresholds` takes the residual of a stretch of *free motion* (no contact, with the
-same kind of commands as the use case) and sets, per segment,
-``threshold_i = |mean_i| + margin · max_t |r_i(t) − mean_i|``.  With ``margin > 1`` the calibration
-data itself produces no alarm; the false-alarm rate on new free motion is then governed by how
-representative the calibration run is (report it with :func:`false_alarm_rate` on held-out free
-motion).  A Gaussian rule ``|mean_i| + z σ_i`` with ``z`` from a per-sample false-alarm probability
-is available as ``method="gaussian"`` for long, stationary calibration runs.
+Thresholds (:func:`calibrate_thresholds`)
+-----------------------------------------
+Residuals of a stretch of *free motion* (no contact, the same kind of commands as the use case)
+set, per segment ``i``, an offset ``o_i`` (their mean: a constant model bias) and a threshold
+``h_i`` on ``|tau_hat_i - o_i|``:
+
+* ``method="max"`` (default): ``h_i = margin * max_t |tau_hat_i(t) - o_i|``.  Model mismatch makes
+  free-motion residuals correlated with the motion and far from Gaussian, so the largest
+  deviation seen is the honest statistic.  With ``margin = 1`` a new free run of the same length
+  as the calibration exceeds it with probability about 1/2 (the larger of two exchangeable maxima);
+  the margin (default 1.5) buys the false-alarm rate, which :func:`false_alarm_rate` measures on
+  held-out free motion (the acceptance tests: no alarm in 60 s of random-step motion).
+* ``method="gaussian"``: ``h_i = z s_i`` with ``s_i`` the standard deviation and ``z`` the
+  two-sided normal quantile for a per-sample false-alarm probability ``p = rate * dt / n``
+  (``rate`` the wanted false alarms per second, Bonferroni over the ``n`` segments).  Residual
+  samples are correlated (low-passed), so the true rate is lower than ``rate``; the rule is
+  right for stationary noise-dominated residuals, optimistic when model mismatch dominates.
+
+A sample is *active* when some ``|tau_hat_i - o_i| > h_i``.
+
+Isolation
+---------
+A point force ``f`` at arc length ``s`` of segment ``j`` (0-based) enters as
+``tau_ext = J(q; j, s)^T f`` and the Jacobian of a point on segment ``j`` has zero columns beyond
+``j``: **a contact on segment j shows in the residuals of segments 0..j and not beyond**.  The
+contact segment of an event is therefore the deepest segment whose residual crossed its
+threshold during the event.  Where the deepest residual is weak (a force nearly along the
+backbone there), :func:`detect_events` with ``refine_segment=True`` also compares the candidate
+segments ``j`` at or beyond it by how well ``J_j^T f`` explains the mean residual of the event
+(weighted by the thresholds) and keeps the shallowest candidate that explains it within
+``fit_tolerance`` of the best one.
+
+Force (:func:`estimate_force`)
+------------------------------
+``f_hat = (J_c^T)^+ tau_hat`` (least squares over the two force components) with ``J_c`` the
+``(2, n)`` Jacobian of the contact point (segment end unless given or searched).  Its
+conditioning ``cond(J_c)`` says how well the 2-D force is determined: a contact on the first
+segment has one residual component and determines only the force's moment (``cond = inf``, the
+minimum-norm force is returned).
+
+Reading an event (:class:`ContactEvent`)
+----------------------------------------
+``start_s``/``end_s`` bound the event (first active sample; first sample back below
+``release * h`` on every segment), ``segment`` and ``arc_length_m`` say where the force acts,
+``peak_force_N`` is ``f_hat`` at the sample where the residual stands highest above its thresholds
+(``peak_time_s``), ``mean_force_N`` its mean over the active samples, ``condition`` the
+conditioning at the peak and ``point_m`` the contact point there (base frame).
 """
 
 from __future__ import annotations
 
+import json
+import math
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass
+from typing import Any
 
 import numpy as np
 from scipy.stats import norm
 
-from sysid.errors import DataError, ParameterError, ShapeError
+from sysid._validation import as_array
+from sysid.errors import DataError, FileFormatError, ParameterError, ShapeError
 from sysid.params import ArmParams
 
 __all__ = [
@@ -38,165 +73,389 @@ __all__ = [
     "calibrate_thresholds",
     "detect_events",
     "estimate_force",
+    "estimate_forces",
+    "events_json",
+    "events_table",
     "false_alarm_rate",
+    "EVENT_COLUMNS",
 ]
 
 
+# ============================================================================= thresholds
 @dataclass(frozen=True, eq=False)
 class Thresholds:
-    """Per-segment detection thresholds [N m] and how they were set."""
-
-    values: np.ndarray
-    offset: np.ndarray
-    method: str
-    margin: float
-    calibration_s: float
-
-    def to_dict(self) -> dict:
-        """Plain-JSON form."""
-        return {"values_Nm": self.values.tolist(), "offset_Nm": self.offset.tolist(),
-                "method": self.method, "margin": self.margin, "calibration_s": self.calibration_s}
-
-
-@dataclass(frozen=True)
-class ContactEvent:
-    """One detected contact.
+    """Per-segment detection thresholds and how they were set.
 
     Attributes
     ----------
-    start_s, end_s
-        First sample above threshold and first sample back below the release level [s].
+    values : (n,) [N m]
+        ``h_i``: a sample is active when ``|tau_hat_i - offset_i| > h_i`` for some ``i``.
+    offset : (n,) [N m]
+        Mean free-motion residual (model bias), subtracted before comparing and estimating forces.
+    spread : (n,) [N m]
+        Standard deviation of the free-motion residual (weights of the isolation fit).
+    method : str
+        ``"max"`` or ``"gaussian"``.
+    margin : float
+        Safety factor of ``"max"`` (NaN for ``"gaussian"``).
+    false_alarm_per_s : float
+        Target rate of ``"gaussian"`` [1/s] (NaN for ``"max"``).
+    calibration_s : float
+        Length of the free-motion data used [s].
+    n_samples : int
+        Samples used.
+    """
+
+    values: np.ndarray
+    offset: np.ndarray
+    spread: np.ndarray
+    method: str
+    margin: float
+    false_alarm_per_s: float
+    calibration_s: float
+    n_samples: int
+
+    def __post_init__(self) -> None:
+        for name in ("values", "offset", "spread"):
+            a = np.asarray(getattr(self, name), dtype=np.float64).ravel().copy()
+            a.setflags(write=False)
+            object.__setattr__(self, name, a)
+        if not (self.values.size == self.offset.size == self.spread.size) or self.values.size == 0:
+            raise ShapeError("Thresholds: values, offset and spread must be (n,) alike")
+        if not np.all(np.isfinite(self.values)) or np.any(self.values <= 0):
+            raise ParameterError("Thresholds: values must be finite and > 0 [N m]")
+
+    @property
+    def n_segments(self) -> int:
+        """Number of segments."""
+        return int(self.values.size)
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain-JSON form (units in the keys)."""
+        return {"values_Nm": self.values.tolist(), "offset_Nm": self.offset.tolist(),
+                "spread_Nm": self.spread.tolist(), "method": self.method,
+                "margin": _json_float(self.margin), "false_alarm_per_s": _json_float(self.false_alarm_per_s),
+                "calibration_s": _json_float(self.calibration_s), "n_samples": int(self.n_samples)}
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any], *, source: str = "thresholds") -> Thresholds:
+        """Inverse of :meth:`to_dict`."""
+        try:
+            return cls(values=d["values_Nm"], offset=d["offset_Nm"], spread=d["spread_Nm"],
+                       method=str(d["method"]), margin=_float(d.get("margin")),
+                       false_alarm_per_s=_float(d.get("false_alarm_per_s")),
+                       calibration_s=_float(d.get("calibration_s")), n_samples=int(d.get("n_samples", 0)))
+        except (KeyError, TypeError, ValueError) as err:
+            raise FileFormatError(
+                f"{source}: not a thresholds table (needs values_Nm, offset_Nm, spread_Nm, method): {err}"
+            ) from err
+
+
+def _json_float(x: float) -> float | None:
+    return None if x is None or not math.isfinite(float(x)) else float(x)
+
+
+def _float(x: Any) -> float:
+    return float("nan") if x is None else float(x)
+
+
+def calibrate_thresholds(
+    t: Any,
+    tau_free: Any,
+    *,
+    method: str = "max",
+    margin: float = 1.5,
+    false_alarm_per_s: float = 1e-3,
+    skip_s: float = 0.2,
+) -> Thresholds:
+    """Thresholds from the residual of free motion (see the module notes).
+
+    Parameters
+    ----------
+    t : (N,) [s]
+        Sample times.
+    tau_free : (N, n) [N m]
+        Observer residual during free motion (no contact).
+    method
+        ``"max"`` (``margin`` x largest deviation) or ``"gaussian"`` (``z`` x standard deviation for
+        ``false_alarm_per_s``).
+    margin
+        Safety factor of ``"max"``, > 1.
+    false_alarm_per_s
+        Wanted false alarms per second for ``"gaussian"`` [1/s], > 0.
+    skip_s
+        The observer's start-up transient to leave out [s] (the residual starts at 0).
+
+    Returns
+    -------
+    Thresholds
+    """
+    t = np.asarray(as_array("t", t), dtype=np.float64).ravel()
+    r = np.asarray(as_array("tau_free", tau_free), dtype=np.float64)
+    if r.ndim != 2 or r.shape[0] != t.size:
+        raise ShapeError(f"calibrate_thresholds: tau_free must be (N={t.size}, n), got {r.shape}")
+    keep = t - t[0] >= float(skip_s) if t.size else np.zeros(0, bool)
+    r, tk = r[keep], t[keep]
+    if r.shape[0] < 10:
+        raise DataError(
+            f"calibrate_thresholds: only {r.shape[0]} free-motion samples after skipping {skip_s} s; "
+            "give a longer contact-free stretch (several seconds of the usual motion)"
+        )
+    if not np.all(np.isfinite(r)):
+        raise DataError("calibrate_thresholds: residuals hold NaN/inf; bridge gaps first")
+    offset = r.mean(axis=0)
+    dev = r - offset
+    spread = dev.std(axis=0, ddof=1)
+    if method == "max":
+        if not margin > 1:
+            raise ParameterError(f"margin: must be > 1 (a factor on the largest free-motion deviation), got {margin}")
+        values = margin * np.max(np.abs(dev), axis=0)
+        fa = float("nan")
+    elif method == "gaussian":
+        if not false_alarm_per_s > 0:
+            raise ParameterError(f"false_alarm_per_s: must be > 0 [1/s], got {false_alarm_per_s}")
+        dt = float(np.median(np.diff(tk)))
+        p = min(0.5, false_alarm_per_s * dt / r.shape[1])
+        values = norm.isf(p / 2) * spread
+        margin = float("nan")
+        fa = float(false_alarm_per_s)
+    else:
+        raise ParameterError(f"method: expected 'max' or 'gaussian', got {method!r}")
+    floor = 1e-12 * max(1.0, float(np.max(np.abs(r))))
+    values = np.maximum(values, floor)  # an exactly zero free residual (a noise-free model) still needs h > 0
+    return Thresholds(values=values, offset=offset, spread=np.maximum(spread, floor), method=method,
+                      margin=float(margin), false_alarm_per_s=fa, calibration_s=float(tk[-1] - tk[0]),
+                      n_samples=int(r.shape[0]))
+
+
+def false_alarm_rate(t: Any, tau: Any, thresholds: Thresholds) -> tuple[float, float]:
+    """Alarms on a (free-motion) residual.
+
+    Returns
+    -------
+    fraction : float
+        Fraction of samples that would be active.
+    per_s : float
+        Onsets (inactive -> active transitions, an event's start) per second [1/s].
+    """
+    t = np.asarray(t, dtype=np.float64).ravel()
+    r = np.asarray(tau, dtype=np.float64)
+    if r.ndim != 2 or r.shape != (t.size, thresholds.n_segments):
+        raise ShapeError(f"false_alarm_rate: tau must be (N={t.size}, {thresholds.n_segments}), got {r.shape}")
+    above = np.any(np.abs(r - thresholds.offset) > thresholds.values, axis=1)
+    onsets = int(np.count_nonzero(above[1:] & ~above[:-1]) + int(above[0]))
+    dur = float(t[-1] - t[0]) if t.size > 1 else float("nan")
+    return float(above.mean()), onsets / dur
+
+
+# ============================================================================= forces
+def _cond(jac: np.ndarray) -> float:
+    sv = np.linalg.svd(jac, compute_uv=False)
+    return float(sv[0] / sv[-1]) if sv[-1] > 1e-12 * max(sv[0], 1e-300) else math.inf
+
+
+def estimate_force(
+    model: Any, q: Any, tau: Any, segment: int, *, arc_length: float | None = None, search: int = 0,
+) -> tuple[np.ndarray, float, float]:
+    """Force at a contact point from the residual: ``f_hat = (J_c^T)^+ tau_hat``.
+
+    Parameters
+    ----------
+    model
+        :class:`sysid.model.PlanarPCC`.
+    q : (n,) [rad]
+        Configuration.
+    tau : (n,) [N m]
+        External torque estimate (offset removed).
     segment
-        Contact segment (0-based): the deepest segment whose residual crossed its threshold.
-    arc_length_m
-        Contact point along that segment [m] (segment end unless searched).
-    peak_force_N, mean_force_N
-        Force vectors [N] in the base frame at the residual peak and averaged over the event.
-    peak_tau_Nm
-        τ̂_ext at the peak (n,) [N m].
-    condition
-        Condition number of the contact Jacobian at the peak (∞ if rank deficient).
+        Contact segment (0-based).
+    arc_length
+        Contact point along the segment [m]; default the segment's end.
+    search
+        If > 1 and ``arc_length`` is None: try ``search`` points evenly along the segment and keep
+        the one whose ``J^T f_hat`` explains ``tau`` best (the point is identifiable from a
+        contact on segment 2 or deeper).
+
+    Returns
+    -------
+    force : (2,) [N]
+        Base frame.
+    arc_length : float
+        The contact point used [m].
+    condition : float
+        ``cond(J_c)`` (``inf`` if rank deficient: then the minimum-norm force).
+    """
+    n = model.n
+    if not 0 <= int(segment) < n:
+        raise ParameterError(f"segment: expected 0..{n - 1}, got {segment}")
+    seg = int(segment)
+    length = float(model.params.lengths[seg])
+    q = np.asarray(q, dtype=np.float64)
+    tau = np.asarray(tau, dtype=np.float64)
+    if arc_length is not None:
+        cands = [float(arc_length)]
+    elif search > 1:
+        cands = list(np.linspace(length / search, length, int(search)))
+    else:
+        cands = [length]
+    fits = []
+    for s in cands:
+        jac = model.jacobian(q, seg, s)  # (2, n)
+        f, *_ = np.linalg.lstsq(jac.T, tau, rcond=None)
+        fits.append((float(np.linalg.norm(jac.T @ f - tau)), f, s, _cond(jac)))
+    best = min(fits, key=lambda x: x[0])  # first of equal residuals: the segment end for one candidate
+    return best[1], best[2], best[3]
+
+
+def estimate_forces(model: Any, q: Any, tau: Any, segment: int, arc_length: float) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`estimate_force` at a fixed contact point for many samples.
+
+    Parameters
+    ----------
+    q, tau : (N, n)
+        Configurations [rad] and residuals (offset removed) [N m].
+
+    Returns
+    -------
+    force : (N, 2) [N]
+    condition : (N,)
+    """
+    q = np.asarray(q, dtype=np.float64)
+    tau = np.asarray(tau, dtype=np.float64)
+    jac = model.jacobian(q, int(segment), float(arc_length))  # (N, 2, n)
+    jt = np.swapaxes(jac, -1, -2)  # (N, n, 2)
+    u, sv, vt = np.linalg.svd(jt, full_matrices=False)  # jt = u diag(sv) vt
+    tol = 1e-12 * np.maximum(sv[:, :1], 1e-300)
+    inv = np.where(sv > tol, 1.0 / np.where(sv > tol, sv, 1.0), 0.0)
+    coef = np.einsum("nik,ni->nk", u, tau) * inv
+    force = np.einsum("nkj,nk->nj", vt, coef)
+    cond = np.where(sv[:, -1] > tol[:, 0], sv[:, 0] / np.where(sv[:, -1] > 0, sv[:, -1], 1.0), np.inf)
+    return force, cond
+
+
+# ============================================================================= events
+@dataclass(frozen=True)
+class ContactEvent:
+    """One detected contact (see "Reading an event" in the module notes).
+
+    Attributes
+    ----------
+    start_s, end_s : float [s]
+        First active sample; first sample back below the release level on every segment.
+    segment : int
+        Contact segment (0-based).
+    arc_length_m : float [m]
+        Contact point along that segment.
+    peak_time_s : float [s]
+        Sample where the residual stands highest above its thresholds.
+    peak_force_N : (float, float) [N]
+        ``f_hat`` there, base frame.
+    mean_force_N : (float, float) [N]
+        Mean ``f_hat`` over the event's active samples.
+    peak_force_norm_N : float [N]
+        ``|peak_force_N|``.
+    point_m : (float, float) [m]
+        Contact point at the peak, base frame.
+    condition : float
+        ``cond(J_c)`` at the peak (``inf``: only the moment of the force is determined).
+    peak_ratio : float
+        Largest ``|tau_hat_i - offset_i| / h_i`` in the event.
+    peak_tau_Nm : tuple of float [N m]
+        ``tau_hat - offset`` at the peak, ``(n,)``.
+    segment_by_threshold : int
+        The deepest segment whose residual crossed its threshold (before any refinement).
     """
 
     start_s: float
     end_s: float
     segment: int
     arc_length_m: float
+    peak_time_s: float
     peak_force_N: tuple[float, float]
     mean_force_N: tuple[float, float]
-    peak_tau_Nm: tuple[float, ...]
+    peak_force_norm_N: float
+    point_m: tuple[float, float]
     condition: float
+    peak_ratio: float
+    peak_tau_Nm: tuple[float, ...]
+    segment_by_threshold: int
 
-    def to_dict(self) -> dict:
-        """Plain-JSON form."""
-        return asdict(self)
+    @property
+    def duration_s(self) -> float:
+        """``end_s - start_s`` [s]."""
+        return self.end_s - self.start_s
 
-
-def calibrate_thresholds(
-    tau_free: np.ndarray,
-    *,
-    t: np.ndarray | None = None,
-    method: str = "max",
-    margin: float = 1.5,
-    false_alarm_per_sample: float = 1e-6,
-    skip_s: float = 0.0,
-) -> Thresholds:
-    """Thresholds from the residual of a free-motion recording.
-
-    Parameters
-    ----------
-    tau_free
-        ``(N, n)`` residual τ̂_ext during free motion [N m].
-    t
-        ``(N,)`` times [s] (needed for ``skip_s``).
-    method
-        ``"max"`` (margin × largest deviation) or ``"gaussian"`` (z·σ with z for the given per-sample
-        false-alarm probability, two-sided).
-    margin
-        Safety factor for ``"max"`` (> 1).
-    skip_s
-        Initial transient of the observer to ignore [s].
-    """
-    r = np.asarray(tau_free, dtype=float)
-    if r.ndim != 2 or r.shape[0] < 10:
-        raise ShapeError(f"calibrate_thresholds: need (N >= 10, n) free-motion residuals, got {r.shape}")
-    if t is not None and skip_s > 0:
-        r = r[np.asarray(t) - np.asarray(t)[0] >= skip_s]
-    if not np.all(np.isfinite(r)):
-        raise DataError("calibrate_thresholds: residuals hold NaN/inf")
-    mean = r.mean(axis=0)
-    dev = r - mean
-    if method == "max":
-        if margin <= 1:
-            raise ParameterError(f"margin must be > 1, got {margin}")
-        spread = margin * np.max(np.abs(dev), axis=0)
-    elif method == "gaussian":
-        z = norm.isf(false_alarm_per_sample / 2)
-        spread = z * dev.std(axis=0, ddof=1)
-    else:
-        raise ParameterError(f"method must be 'max' or 'gaussian', got {method!r}")
-    dur = float(np.ptp(t)) if t is not None else float("nan")
-    values = np.abs(mean) + np.maximum(spread, 1e-12)
-    return Thresholds(values=values, offset=mean, method=method, margin=margin, calibration_s=dur)
+    def to_dict(self) -> dict[str, Any]:
+        """Plain-JSON form (infinite condition numbers become ``None``)."""
+        d = asdict(self)
+        d["condition"] = _json_float(self.condition)
+        d["duration_s"] = self.duration_s
+        return d
 
 
-def false_alarm_rate(t: np.ndarray, tau: np.ndarray, thresholds: Thresholds) -> float:
-    """Fraction of samples of a (free-motion) residual that would raise an alarm."""
-    above = np.any(np.abs(np.asarray(tau) - thresholds.offset) > thresholds.values, axis=1)
-    return float(above.mean())
+EVENT_COLUMNS: tuple[str, ...] = (
+    "start_s", "end_s", "duration_s", "segment", "arc_length_m", "peak_time_s", "peak_fx_N", "peak_fy_N",
+    "peak_force_norm_N", "mean_fx_N", "mean_fy_N", "point_x_m", "point_y_m", "condition", "peak_ratio",
+    "segment_by_threshold",
+)
+"""Columns of :func:`events_table` (``events.csv``)."""
 
 
-def estimate_force(
-    model, q: np.ndarray, tau: np.ndarray, segment: int, *, arc_length: float | None = None,
-    search: int = 0,
-) -> tuple[np.ndarray, float, float]:
-    """Force at a contact point from τ̂: f̂ = (J_cᵀ)⁺ τ̂.
+def events_table(events: Sequence[ContactEvent]) -> list[dict[str, Any]]:
+    """Events as flat rows (keys :data:`EVENT_COLUMNS`) for CSV."""
+    rows = []
+    for e in events:
+        rows.append({
+            "start_s": e.start_s, "end_s": e.end_s, "duration_s": e.duration_s, "segment": e.segment,
+            "arc_length_m": e.arc_length_m, "peak_time_s": e.peak_time_s,
+            "peak_fx_N": e.peak_force_N[0], "peak_fy_N": e.peak_force_N[1],
+            "peak_force_norm_N": e.peak_force_norm_N, "mean_fx_N": e.mean_force_N[0],
+            "mean_fy_N": e.mean_force_N[1], "point_x_m": e.point_m[0], "point_y_m": e.point_m[1],
+            "condition": e.condition, "peak_ratio": e.peak_ratio, "segment_by_threshold": e.segment_by_threshold,
+        })
+    return rows
 
-    Parameters
-    ----------
-    model
-        :class:`sysid.model.PlanarPCC`.
-    q
-        ``(n,)`` configuration [rad].
-    tau
-        ``(n,)`` external torque estimate [N m].
-    segment
-        Contact segment (0-based).
-    arc_length
-        Contact point along the segment [m]; default the segment end.
-    search
-        If > 0 and ``arc_length`` is None, try that many points along the segment and keep the one
-        whose Jᵀ f̂ best explains τ̂ (useful when the contact point is unknown and j ≥ 1).
 
-    Returns
-    -------
-    force : numpy.ndarray
-        ``(2,)`` [N] in the base frame.
-    arc_length : float
-        The contact point used [m].
-    condition : float
-        Condition number of J_c.
-    """
-    L = float(model.params.lengths[segment])
-    cands = [L if arc_length is None else float(arc_length)]
-    if arc_length is None and search > 0:
-        cands = list(np.linspace(L / search, L, search))
-    best = None
-    for s in cands:
-        J = model.jacobian(q, segment, s)  # (2, n)
-        f, *_ = np.linalg.lstsq(J.T, tau, rcond=None)
-        res = float(np.linalg.norm(J.T @ f - tau))
-        sv = np.linalg.svd(J, compute_uv=False)
-        cond = float(sv[0] / sv[-1]) if sv[-1] > 1e-14 * max(sv[0], 1e-300) else float("inf")
-        if best is None or res < best[0] - 1e-15:
-            best = (res, f, s, cond)
-    return best[1], best[2], best[3]
+def _spans(t: np.ndarray, active: np.ndarray, quiet: np.ndarray, min_duration_s: float,
+           merge_gap_s: float) -> list[tuple[int, int]]:
+    """Index spans ``[a, b]``: from an active sample until the first quiet one (hysteresis)."""
+    spans: list[list[int]] = []
+    k, n_t = 0, t.size
+    while k < n_t:
+        if not active[k]:
+            k += 1
+            continue
+        j = k + 1
+        while j < n_t and not quiet[j]:
+            j += 1
+        spans.append([k, min(j, n_t - 1)])
+        k = j + 1
+    merged: list[list[int]] = []
+    for sp in spans:
+        if merged and t[sp[0]] - t[merged[-1][1]] <= merge_gap_s:
+            merged[-1][1] = sp[1]
+        else:
+            merged.append(sp)
+    return [(a, b) for a, b in merged if t[b] - t[a] >= min_duration_s]
+
+
+def _isolation_costs(model: Any, q: np.ndarray, tau: np.ndarray, weights: np.ndarray, first: int
+                     ) -> np.ndarray:
+    """Weighted residual of the best ``J_j^T f`` fit to ``tau``, for every end of segment ``j >= first``."""
+    n = model.n
+    costs = np.full(n, np.inf)
+    for j in range(first, n):
+        jac = model.jacobian(q, j, float(model.params.lengths[j]))
+        a = jac.T / weights[:, None]
+        f, *_ = np.linalg.lstsq(a, tau / weights, rcond=None)
+        costs[j] = float(np.sum((a @ f - tau / weights) ** 2))
+    return costs
 
 
 def detect_events(
-    t: np.ndarray,
-    q: np.ndarray,
-    tau: np.ndarray,
+    t: Any,
+    q: Any,
+    tau: Any,
     thresholds: Thresholds,
     params: ArmParams,
     *,
@@ -204,89 +463,109 @@ def detect_events(
     release: float = 0.5,
     merge_gap_s: float = 0.05,
     search: int = 0,
+    refine_segment: bool = True,
+    fit_tolerance: float = 4.0,
 ) -> list[ContactEvent]:
-    """Find contact events in a residual.
+    """Contact events in a residual.
 
-    A sample is *active* when some segment's |τ̂_i − offset_i| exceeds its threshold; an event lasts
-    from the first active sample until the residual falls below ``release`` × threshold on every
-    segment; events shorter than ``min_duration_s`` are dropped and events closer than
-    ``merge_gap_s`` are merged.
+    A sample is *active* when some segment's ``|tau_hat_i - offset_i|`` exceeds its threshold; an
+    event lasts from an active sample until the residual is below ``release`` x threshold on every
+    segment; events closer than ``merge_gap_s`` are merged, then events shorter than
+    ``min_duration_s`` dropped.
 
     Parameters
     ----------
-    t
-        ``(N,)`` [s].
-    q
-        ``(N, n)`` configuration [rad] (for the contact Jacobian).
-    tau
-        ``(N, n)`` τ̂_ext [N m].
+    t : (N,) [s]
+        Sample times.
+    q : (N, n) [rad]
+        Configuration (for the contact Jacobian).
+    tau : (N, n) [N m]
+        Observer residual.
     thresholds
         From :func:`calibrate_thresholds`.
     params
-        The arm (for the contact Jacobian).
+        The arm (contact Jacobians).
+    min_duration_s, release, merge_gap_s
+        Event shaping (see above); ``0 < release <= 1``.
+    search
+        Points tried along the contact segment for the contact point (0: the segment's end).
+    refine_segment
+        Compare candidate segments by fit quality (module notes); otherwise the threshold rule alone.
+    fit_tolerance
+        A shallower candidate is kept when its weighted fit residual exceeds the best one by at most
+        this much (in units of the thresholds' spread squared).
+
+    Returns
+    -------
+    list of ContactEvent
+        In time order.
     """
     from sysid.model import PlanarPCC
 
-    t = np.asarray(t, float)
-    tau = np.asarray(tau, float)
-    q = np.asarray(q, float)
-    if tau.shape != q.shape or tau.shape[0] != t.size:
-        raise ShapeError(f"detect_events: t (N,), q and tau (N, n) must agree, got {t.shape}, {q.shape}, {tau.shape}")
-    if tau.shape[1] != thresholds.values.size:
+    t = np.asarray(as_array("t", t), dtype=np.float64).ravel()
+    q = np.asarray(as_array("q", q), dtype=np.float64)
+    tau = np.asarray(as_array("tau", tau), dtype=np.float64)
+    n = params.n_segments
+    if tau.ndim != 2 or tau.shape != q.shape or tau.shape[0] != t.size:
         raise ShapeError(
-            f"detect_events: thresholds are for {thresholds.values.size} segments, residual has {tau.shape[1]}"
+            f"detect_events: t (N,), q and tau (N, n) must agree, got {t.shape}, {q.shape}, {tau.shape}"
         )
+    if tau.shape[1] != n or thresholds.n_segments != n:
+        raise ShapeError(
+            f"detect_events: the arm has {n} segments, the residual {tau.shape[1]} and the thresholds "
+            f"{thresholds.n_segments}; use thresholds calibrated for this arm"
+        )
+    if not 0 < release <= 1:
+        raise ParameterError(f"release: expected 0 < release <= 1, got {release}")
     model = PlanarPCC(params)
-    dev = np.abs(tau - thresholds.offset)
-    ratio = dev / thresholds.values
+    dev = tau - thresholds.offset
+    ratio = np.abs(dev) / thresholds.values
     active = np.any(ratio > 1.0, axis=1)
     quiet = np.all(ratio < release, axis=1)
-    spans: list[list[int]] = []
-    k, N = 0, t.size
-    while k < N:
-        if active[k]:
-            start = k
-            j = k + 1
-            while j < N and not quiet[j]:
-                j += 1
-            spans.append([start, min(j, N - 1)])
-            k = j + 1
-        else:
-            k += 1
-    merged: list[list[int]] = []
-    for sp in spans:
-        if merged and t[sp[0]] - t[merged[-1][1]] < merge_gap_s:
-            merged[-1][1] = sp[1]
-        else:
-            merged.append(sp)
     events: list[ContactEvent] = []
-    for a, b in merged:
-        if t[b] - t[a] < min_duration_s:
-            continue
+    for a, b in _spans(t, active, quiet, min_duration_s, merge_gap_s):
         sl = slice(a, b + 1)
-        peak = a + int(np.argmax(np.max(ratio[sl], axis=1)))
         over = np.flatnonzero(np.max(ratio[sl], axis=0) > 1.0)
-        seg = int(over.max()) if over.size else int(np.argmax(ratio[peak]))
-        f_peak, s_c, cond = estimate_force(model, q[peak], tau[peak] - thresholds.offset, seg, search=search)
-        idx = np.arange(a, b + 1)
-        above = idx[np.any(ratio[idx] > 1.0, axis=1)]
-        fs = [estimate_force(model, q[i], tau[i] - thresholds.offset, seg, arc_length=s_c)[0] for i in above]
-        f_mean = np.mean(fs, axis=0) if fs else f_peak
+        seg_thr = int(over.max()) if over.size else int(np.argmax(np.max(ratio[sl], axis=0)))
+        act_idx = a + np.flatnonzero(active[sl])
+        seg = seg_thr
+        if refine_segment and seg_thr < n - 1 and act_idx.size:
+            mean_dev = dev[act_idx].mean(axis=0)
+            q_mid = q[act_idx[act_idx.size // 2]]
+            costs = _isolation_costs(model, q_mid, mean_dev, thresholds.spread, seg_thr)
+            ok = np.flatnonzero(costs <= np.min(costs) + fit_tolerance)
+            seg = int(ok.min())
+        whit = np.sqrt(np.sum(ratio[sl] ** 2, axis=1))
+        peak = a + int(np.argmax(whit))
+        f_peak, s_c, cond = estimate_force(model, q[peak], dev[peak], seg, search=search)
+        fs, _ = estimate_forces(model, q[act_idx], dev[act_idx], seg, s_c) if act_idx.size else (f_peak[None], None)
+        f_mean = fs.mean(axis=0)
+        point = model.point(q[peak], seg, s_c)
         events.append(ContactEvent(
             start_s=float(t[a]), end_s=float(t[b]), segment=seg, arc_length_m=float(s_c),
+            peak_time_s=float(t[peak]),
             peak_force_N=(float(f_peak[0]), float(f_peak[1])),
             mean_force_N=(float(f_mean[0]), float(f_mean[1])),
-            peak_tau_Nm=tuple(float(x) for x in tau[peak]), condition=cond,
+            peak_force_norm_N=float(np.hypot(*f_peak)),
+            point_m=(float(point[0]), float(point[1])),
+            condition=float(cond), peak_ratio=float(np.max(ratio[sl])),
+            peak_tau_Nm=tuple(float(x) for x in dev[peak]), segment_by_threshold=seg_thr,
         ))
     return events
 
 
-def events_table(events: Sequence[ContactEvent]) -> list[dict]:
-    """Events as rows for CSV/JSON output."""
-    rows = []
-    for e in events:
-        rows.append({"start_s": e.start_s, "end_s": e.end_s, "segment": e.segment,
-                     "arc_length_m": e.arc_length_m, "peak_fx_N": e.peak_force_N[0],
-                     "peak_fy_N": e.peak_force_N[1], "mean_fx_N": e.mean_force_N[0],
-                     "mean_fy_N": e.mean_force_N[1], "condition": e.condition})
-    return rows
+def events_json(events: Sequence[ContactEvent], thresholds: Thresholds, extra: dict[str, Any] | None = None) -> str:
+    """The JSON document of ``events.json``: events, thresholds and ``extra`` (settings, provenance)."""
+    doc: dict[str, Any] = {"format": "softarm.contact_events", "format_version": 1,
+                           "events": [e.to_dict() for e in events], "thresholds": thresholds.to_dict()}
+    doc.update(extra or {})
+    return json.dumps(doc, indent=2, allow_nan=False, default=_json_default) + "\n"
+
+
+def _json_default(o: Any) -> Any:
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, (np.floating, np.integer)):
+        return o.item()
+    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
+

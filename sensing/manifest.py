@@ -7,17 +7,16 @@ the arm's geometry.  ``softarm inspect LOG --manifest-out draft.toml`` writes a 
 (:func:`draft_manifest`); after editing it, :func:`apply_manifest` (or
 ``read_recording(path, manifest=...)``) renames and converts the channels to canonical names:
 
-=========================  ===========================================================  ==========
-canonical channel          from                                                         kind
-=========================  ===========================================================  ==========
-``command/<i>``            ``[command.<i>]``: one field x ``scale``, native unit kept     command
-``frame/<j>``              ``[frame.<j>]`` with ``channel`` (or ``columns``): pose ->     pose
-                           m, xyzw, Z up
-``frame/<j>/marker/<k>``   ``[frame.<j>]`` with ``markers``: each marker -> m, Z up      continuous
-``sensor/<k>``             ``sensors = [...]`` (k-th entry), unchanged                   as recorded
-``actuator_output/<i>``    ``[actuator_output.<i>]``: one field x ``scale``              continuous
-``load/<name>``            ``[load.<name>]``: force vector x ``scale``, [N]               continuous
-=========================  ===========================================================  ==========
+========================  =================================================================  ===========
+canonical channel         from                                                               kind
+========================  =================================================================  ===========
+``command/<i>``           ``[command.<i>]``: one field x ``scale``, native unit kept         command
+``frame/<j>``             ``[frame.<j>]`` ``channel`` or ``columns``: pose in m, xyzw, Z up  pose
+``frame/<j>/marker/<k>``  ``[frame.<j>]`` ``markers``: each marker in m, Z up                continuous
+``sensor/<k>``            ``sensors = [...]`` (k-th entry), unchanged                        as recorded
+``actuator_output/<i>``   ``[actuator_output.<i>]``: one field x ``scale``                   continuous
+``load/<name>``           ``[load.<name>]``: force vector x ``scale`` [N]                    continuous
+========================  =================================================================  ===========
 
 Frame 0 is the base, frame ``j`` the end of segment ``j``.  A marker cluster's marker positions in
 its frame [m] (``marker_positions_m``) travel in ``metadata["manifest"]`` for the mocap fit.

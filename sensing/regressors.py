@@ -60,7 +60,7 @@ def _blocks(X: Any, y: Any = None, *, name: str = "X") -> tuple[list[np.ndarray]
         return xs, None, is_list
     ys_in = y if isinstance(y, (list, tuple)) else [y]
     ys = []
-    for i, a in enumerate(ys_in):
+    for a in ys_in:
         a = np.asarray(a, dtype=np.float64)
         a = a[:, None] if a.ndim == 1 else a
         ys.append(a)
@@ -278,27 +278,41 @@ def _torch_modules() -> Any:
     import torch
     from torch import nn
 
+    class GroupLinear(nn.Module):
+        """``(B, G, I) -> (B, G, O)``: an independent affine map per group."""
+
+        def __init__(self, groups: int, n_in: int, n_out: int) -> None:
+            super().__init__()
+            bound = 1.0 / np.sqrt(n_in)  # the default initialisation of nn.Linear
+            self.weight = nn.Parameter(torch.empty(groups, n_in, n_out).uniform_(-bound, bound))
+            self.bias = nn.Parameter(torch.empty(groups, n_out).uniform_(-bound, bound))
+
+        def forward(self, z: torch.Tensor) -> torch.Tensor:
+            return torch.einsum("bgi,gio->bgo", z, self.weight) + self.bias
+
     class MLP(nn.Module):
         """``(B, C) -> (B, T)`` on standardised values; ``groups`` independent sub-networks.
 
-        Implemented with grouped 1x1 convolutions so that group ``g`` maps input columns
-        ``g C/G .. (g+1) C/G - 1`` to output columns ``g T/G .. (g+1) T/G - 1`` only.
+        Group ``g`` maps input columns ``g C/G .. (g+1) C/G - 1`` to output columns
+        ``g T/G .. (g+1) T/G - 1`` only.
         """
 
         def __init__(self, n_in: int, n_out: int, hidden: Sequence[int], groups: int = 1) -> None:
             super().__init__()
+            self.groups = groups
             layers: list[nn.Module] = []
-            width = n_in
+            width = n_in // groups
             for h in hidden:
-                layers += [nn.Conv1d(width, h * groups, 1, groups=groups), nn.GELU()]
-                width = h * groups
+                layers += [GroupLinear(groups, width, h), nn.GELU()]
+                width = h
             self.body = nn.Sequential(*layers)
-            self.head = nn.Conv1d(width, n_out, 1, groups=groups)
-            self.skip = nn.Conv1d(n_in, n_out, 1, groups=groups)
+            self.head = GroupLinear(groups, width, n_out // groups)
+            self.skip = GroupLinear(groups, n_in // groups, n_out // groups)
 
         def forward(self, z: torch.Tensor) -> torch.Tensor:
-            z = z.unsqueeze(-1)
-            return (self.head(self.body(z)) + self.skip(z)).squeeze(-1)
+            zg = z.reshape(z.shape[0], self.groups, -1)
+            out = self.head(self.body(zg)) + self.skip(zg)
+            return out.reshape(z.shape[0], -1)
 
     class TCN(nn.Module):
         """Causal dilated convolutions: ``(B, C, L) -> (B, T, L - window + 1)`` (no padding)."""

@@ -64,10 +64,6 @@ class ClockOffset:
         Fraction [0, 1] of the (smoothed) targets' rate of change that a linear map of the
         sensors' rate of change explains at that offset: the height of the multichannel
         cross-correlation peak.
-    plain_offset_s
-        The peak of the plain cross-correlation [s], before the relaxation is accounted for.
-    relaxation_fraction, relaxation_tau_s
-        The sensor relaxation ``a`` [1] and ``τ`` [s] matched to the data (``a = 0``: none found).
     resolution_s
         Sample interval of the grid it was searched on [s].
     searched_s
@@ -76,17 +72,13 @@ class ClockOffset:
 
     offset_s: float
     score: float
-    plain_offset_s: float
-    relaxation_fraction: float
-    relaxation_tau_s: float
     resolution_s: float
     searched_s: tuple[float, float]
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready form."""
-        return {"offset_s": self.offset_s, "score": self.score, "plain_offset_s": self.plain_offset_s,
-                "relaxation_fraction": self.relaxation_fraction, "relaxation_tau_s": self.relaxation_tau_s,
-                "resolution_s": self.resolution_s, "searched_s": list(self.searched_s)}
+        return {"offset_s": self.offset_s, "score": self.score, "resolution_s": self.resolution_s,
+                "searched_s": list(self.searched_s)}
 
 
 @dataclass(frozen=True, eq=False)
@@ -396,17 +388,6 @@ def _xcorr_fft(X: np.ndarray, Y: np.ndarray, lags: np.ndarray) -> np.ndarray:
     return R
 
 
-def _xcorr_direct(X: np.ndarray, Y: np.ndarray, lags: np.ndarray) -> np.ndarray:
-    """As :func:`_xcorr_fft` for a few lags, by direct sums over the overlapping samples."""
-    R = np.zeros((lags.size, X.shape[1], Y.shape[1]))
-    for i, lag in enumerate(lags):
-        k0 = max(0, -lag)
-        k1 = min(Y.shape[0], X.shape[0] - lag)
-        if k1 > k0:
-            R[i] = X[k0 + lag:k1 + lag].T @ Y[k0:k1]
-    return R
-
-
 def _explained(R: np.ndarray, G: np.ndarray, y_energy: float) -> np.ndarray:
     """Share of the targets' energy a ridge map of the sensors explains, per lag."""
     n_l, C, T = R.shape
@@ -425,33 +406,28 @@ def _peak(score: np.ndarray) -> tuple[int, float]:
     return k, float(np.clip(frac, -0.5, 0.5))
 
 
-RELAXATION_FRACTIONS: tuple[float, ...] = (0.15, 0.3, 0.45, 0.6, 0.75)
-"""Relaxing fractions ``a`` tried by :func:`estimate_clock_offset`."""
-RELAXATION_TAUS_S: tuple[float, ...] = (0.05, 0.1, 0.2, 0.4, 0.8)
-"""Relaxation time constants ``τ`` [s] tried by :func:`estimate_clock_offset`."""
-
-
 def estimate_clock_offset(sensor_t_ns: np.ndarray, sensor_x: np.ndarray, target_t_ns: np.ndarray,
                           target_y: np.ndarray, *, rate_hz: float, max_offset_s: float = 0.5,
-                          smooth_hz: float = 10.0, min_gain: float = 0.01,
-                          min_score: float = 0.2) -> ClockOffset:
+                          smooth_hz: float = 10.0, min_score: float = 0.2) -> ClockOffset:
     """Offset of the sensor clock from the targets' clock, by multichannel cross-correlation.
 
     Both streams are put on uniform grids at ``rate_hz`` on their own clocks, smoothed by the
-    same zero-phase low-pass filter (``smooth_hz``; it does not move a peak, it only removes
-    camera noise) and differenced (rates of change, so that slow drift and constant offsets
-    do not matter).  For every lag ``ℓ`` the cross-correlations ``r_j(ℓ)`` of every sensor with
-    target ``j`` give the share of that target's rate of change that a linear map of the sensors
-    explains, ``s(ℓ) = Σ_j r_j(ℓ)ᵀ (XᵀX + εI)⁻¹ r_j(ℓ) / Σ_j |y_j|²`` (all lags at once by FFT).
+    same zero-phase low-pass filter (``smooth_hz``; it moves no peak, it only removes camera
+    noise) and differenced (rates of change: slow drift and constant offsets do not matter and
+    the correlation peak is sharp).  For every lag ``ℓ`` the cross-correlations ``r_j(ℓ)`` of
+    every sensor with target ``j`` give the share of that target's rate of change that a
+    linear map of the sensors explains, ``s(ℓ) = Σ_j r_j(ℓ)ᵀ (XᵀX + εI)⁻¹ r_j(ℓ) / Σ_j |y_j|²``
+    (all lags at once by FFT).  A parabola through the peak and its neighbours gives the
+    sub-sample offset.
 
-    A viscoelastic sensor responds at once with part ``1 - a`` of its signal and relaxes with
-    the rest (time constant ``τ``), which moves the plain peak late by tens of milliseconds (and
-    the clock offset with it).  The targets are therefore also passed through that response,
-    ``(1 - a) y + a LPF_τ(y)``, for a grid of ``(a, τ)``; the best score near the plain peak
-    wins if it beats the plain one by more than ``min_gain`` (otherwise the sensors are taken
-    to have no relaxation).  A parabola through the peak's neighbours gives the sub-sample
-    offset.  A pure transport delay inside the sensor cannot be told apart from a clock offset
-    by any method that has only these two streams.
+    What this measures is the clock offset plus the sensors' own low-frequency response delay
+    (a viscoelastic sensor's relaxation makes its signal late as a whole): no method that sees
+    only these two streams can tell the two apart, since a clock offset and a pure sensor delay
+    change the data in the same way.  The estimate is therefore the alignment at which the
+    sensors best explain the targets instantaneously; what a model still lags behind it is what
+    :func:`sensing.sensor_metrics.prediction_lag` reports.  For one sensor set the delay part
+    is the same in every session, so the offsets of different sessions agree to about a
+    millisecond (``benchmarks/sensor.py`` reports the figures on the synthetic arm).
 
     Parameters
     ----------
@@ -466,9 +442,7 @@ def estimate_clock_offset(sensor_t_ns: np.ndarray, sensor_x: np.ndarray, target_
     max_offset_s
         Offsets within ``±max_offset_s`` [s] of equal stamps are searched.
     smooth_hz
-        Cut-off of the zero-phase smoothing [Hz] (capped at 0.4 × the Nyquist rate).
-    min_gain
-        Score gain a relaxation model must bring to be used.
+        Cut-off of the zero-phase smoothing [Hz] (capped at 0.2 × the sample rate).
     min_score
         Below this peak score the streams are declared unrelated.
 
@@ -483,7 +457,7 @@ def estimate_clock_offset(sensor_t_ns: np.ndarray, sensor_x: np.ndarray, target_
         If the streams do not overlap, the peak is too low or lies on the edge of the search
         range.
     """
-    from scipy.signal import butter, lfilter, lfilter_zi, sosfiltfilt
+    from scipy.signal import butter, sosfiltfilt
 
     sx = np.asarray(sensor_x, dtype=np.float64)
     ty = np.asarray(target_y, dtype=np.float64)
@@ -491,20 +465,20 @@ def estimate_clock_offset(sensor_t_ns: np.ndarray, sensor_x: np.ndarray, target_
     ty = ty[:, None] if ty.ndim == 1 else ty
     st = np.asarray(sensor_t_ns, dtype=np.int64)
     tt = np.asarray(target_t_ns, dtype=np.int64)
+    if not np.isfinite(max_offset_s) or max_offset_s <= 0:
+        raise ParameterError(f"max_offset_s: expected > 0 s, got {max_offset_s!r}")
     h = 1.0 / float(rate_hz)
     gs = _uniform_grid(st, rate_hz)
     gm = _uniform_grid(tt, rate_hz)
     gs, xg = _finite_span(gs, _grid_values(st, sx, gs))
     gm, yg = _finite_span(gm, _grid_values(tt, ty, gm))
     if gs.size < 50 or gm.size < 50:
-        raise NotIdentifiableError("clock offset: fewer than 50 common valid samples in the sensor or target "
-                                   "stream; record longer or check for gaps")
-    fc = min(float(smooth_hz), 0.4 * 0.5 * float(rate_hz))
+        raise NotIdentifiableError("clock offset: fewer than 50 valid samples in the sensor or target stream; "
+                                   "record longer or check for gaps")
+    fc = min(float(smooth_hz), 0.2 * float(rate_hz))
     sos = butter(2, fc, fs=float(rate_hz), output="sos")
-    xg = sosfiltfilt(sos, xg, axis=0)
-    yg = sosfiltfilt(sos, yg, axis=0)
-    X = _standardised_rates(xg)
-    Y = _standardised_rates(yg)
+    X = _standardised_rates(sosfiltfilt(sos, xg, axis=0))
+    Y = _standardised_rates(sosfiltfilt(sos, yg, axis=0))
     base = (int(gs[0]) - int(gm[0])) * 1e-9  # offset when grid sample k of both is the same instant
     lo = int(np.ceil((-max_offset_s - base) / h))
     hi = int(np.floor((max_offset_s - base) / h))
@@ -516,39 +490,21 @@ def estimate_clock_offset(sensor_t_ns: np.ndarray, sensor_x: np.ndarray, target_
     lags = np.arange(lo, hi + 1)
     G = X.T @ X
     G = G + 1e-6 * np.trace(G) / G.shape[0] * np.eye(G.shape[0])
-    plain = _explained(_xcorr_fft(X, Y, lags), G, float(np.sum(Y * Y)))
-    k0, f0 = _peak(plain)
+    score = _explained(_xcorr_fft(X, Y, lags), G, float(np.sum(Y * Y)))
+    k, frac = _peak(score)
     searched = (base + lo * h, base + hi * h)
-    if plain[k0] < min_score:
+    if score[k] < min_score:
         raise NotIdentifiableError(
             f"clock offset: sensors and targets are not correlated at any offset within ±{max_offset_s} s "
-            f"(best score {plain[k0]:.2f} < {min_score}); check that they come from the same session, or "
+            f"(best score {score[k]:.2f} < {min_score}); check that they come from the same session, or "
             "widen max_offset_s"
         )
-    if k0 == 0 or k0 == lags.size - 1:
+    if k == 0 or k == lags.size - 1:
         raise NotIdentifiableError(
             f"clock offset: the correlation peak lies on the edge of the searched range "
             f"{searched[0]:+.3f}..{searched[1]:+.3f} s; widen max_offset_s"
         )
-    plain_offset = base + (lags[k0] + f0) * h
-    # relaxation-matched refinement near the plain peak (the relaxation only makes it late)
-    half = max(3, int(round(0.1 / h)))
-    near = lags[max(0, k0 - half): k0 + half + 1]
-    best = (float(plain[k0]), 0.0, 0.0, plain_offset)
-    for tau in RELAXATION_TAUS_S:
-        lam = float(np.exp(-h / tau))
-        zi = lfilter_zi([1.0 - lam], [1.0, -lam])[:, None] * yg[:1]  # start at rest
-        lp = lfilter([1.0 - lam], [1.0, -lam], yg, axis=0, zi=zi)[0]
-        for a in RELAXATION_FRACTIONS:
-            Yf = _standardised_rates((1.0 - a) * yg + a * lp)
-            sc = _explained(_xcorr_direct(X, Yf, near), G, float(np.sum(Yf * Yf)))
-            k, f = _peak(sc)
-            if 0 < k < near.size - 1 and sc[k] > best[0]:
-                best = (float(sc[k]), a, tau, base + (near[k] + f) * h)
-    if best[0] - float(plain[k0]) < min_gain:
-        best = (float(plain[k0]), 0.0, 0.0, plain_offset)
-    return ClockOffset(offset_s=float(best[3]), score=best[0], plain_offset_s=float(plain_offset),
-                       relaxation_fraction=best[1], relaxation_tau_s=best[2], resolution_s=h,
+    return ClockOffset(offset_s=float(base + (lags[k] + frac) * h), score=float(score[k]), resolution_s=h,
                        searched_s=searched)
 
 

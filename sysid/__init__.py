@@ -13,6 +13,7 @@ from sysid.errors import (
     ShapeError,
     SoftarmError,
 )
+from sysid.contact import PointForcePulse, Wall
 from sysid.experiment import Experiment
 from sysid.model import PlanarPCC
 from sysid.params import Actuation, ArmParams, arm_001, arm_002
@@ -29,9 +30,27 @@ __all__ = [
     "OutputExistsError",
     "ParameterError",
     "PlanarPCC",
+    "PointForcePulse",
     "ShapeError",
+    "SimResult",
     "SoftarmError",
+    "Wall",
     "arm_001",
     "arm_002",
+    "random_steps",
+    "simulate",
+    "simulate_batch",
+    "step_commands",
     "__version__",
 ]
+
+# The simulator compiles with numba; import it on first use so that ``import sysid`` stays light.
+_SIMULATE_NAMES = ("SimResult", "random_steps", "simulate", "simulate_batch", "step_commands")
+
+
+def __getattr__(name: str) -> object:
+    if name in _SIMULATE_NAMES:
+        from sysid import simulate as _simulate
+
+        return getattr(_simulate, name)
+    raise AttributeError(f"module 'sysid' has no attribute {name!r}")

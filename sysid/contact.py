@@ -24,7 +24,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Any, NamedTuple, Union
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -186,7 +186,7 @@ class Wall:
         return -((p[..., 0] - self.point[0]) * self.normal[0] + (p[..., 1] - self.point[1]) * self.normal[1])
 
 
-ExternalModel = Union[PointForcePulse, Wall, ForceCallable]
+ExternalModel = PointForcePulse | Wall | ForceCallable
 
 
 class PackedExternal(NamedTuple):

@@ -36,6 +36,7 @@ __all__ = [
     "bootstrap_intervals",
     "check_excitation",
     "family_intervals",
+    "interval_check",
     "linear_analysis",
     "output_error_analysis",
     "ratio_intervals",
@@ -320,6 +321,72 @@ def linear_analysis(
     diag.update(_scale_block(x, jac_rel, cov, names, pos.tolist(), level, scale_fixed))
     return {"x": x, "cov": cov, "names": list(names), "log_mask": pos.tolist(), "sigma2": sigma2,
             "diagnostics": diag}
+
+
+def interval_check(
+    fun: Callable[[np.ndarray], np.ndarray],
+    an: Mapping[str, Any],
+    bounds: tuple[np.ndarray, np.ndarray] | None = None,
+    *,
+    level: float = 0.95,
+    tolerance: float = 0.5,
+) -> dict[str, Any]:
+    """Test the linearisation behind the intervals by evaluating the cost at their ends.
+
+    For each parameter ``k`` the estimate is moved to the end of its interval along the
+    conditional direction ``delta = z Sigma e_k / sqrt(Sigma_kk)`` (where the other parameters move
+    with it as the covariance says).  A linear model predicts a cost increase of ``sigma^2 z^2``; the
+    ratio of the actual to the predicted increase is reported for both ends.  A ratio well below 1
+    means the valley is flatter than the linearisation thinks; well above 1 means the straight line
+    leaves a curved (banana-shaped) valley.  Either way the Wald interval misdescribes the region
+    of plausible values, which then extends elsewhere: such intervals are flagged.
+
+    Parameters
+    ----------
+    fun
+        Residual vector of the fit as a function of the coordinates.
+    an
+        :func:`output_error_analysis` result.
+    bounds
+        Coordinate bounds (ends are clipped to them).
+    level
+        Level of the intervals.
+    tolerance
+        Ratios below ``tolerance`` or above ``1 / tolerance`` flag the interval (``reliable = False``).
+
+    Returns
+    -------
+    dict
+        ``ratio_low``, ``ratio_high`` per parameter name, ``unreliable`` (names) and ``reliable``.
+    """
+    x = np.asarray(an["x"], dtype=np.float64)
+    cov = np.asarray(an["cov"], dtype=np.float64)
+    sigma2 = float(an["sigma2"])
+    z = _z(level)
+    r0 = fun(x)
+    c0 = float(r0 @ r0)
+    lo, hi = (np.full(x.size, -np.inf), np.full(x.size, np.inf)) if bounds is None else bounds
+    ratios: dict[str, list[float]] = {}
+    bad = []
+    for k, name in enumerate(an["names"]):
+        sd = math.sqrt(max(cov[k, k], 0.0))
+        if sd == 0 or not math.isfinite(sd):
+            continue
+        delta = z * cov[:, k] / sd
+        pair = []
+        for sign in (-1.0, 1.0):
+            xe = np.clip(x + sign * delta, lo, hi)
+            r = fun(xe)
+            pair.append(float((float(r @ r) - c0) / (sigma2 * z * z)))
+        ratios[name] = pair
+        if min(pair) < tolerance or max(pair) > 1.0 / tolerance:
+            bad.append(name)
+    return {
+        "ratio_low": {k: v[0] for k, v in ratios.items()},
+        "ratio_high": {k: v[1] for k, v in ratios.items()},
+        "unreliable": bad,
+        "reliable": not bad,
+    }
 
 
 # --------------------------------------------------------------------------- intervals

@@ -1390,7 +1390,8 @@ class ArmIdentifier:
         r = resid(x)
         jac = _fd_jacobian(resid, x, r, layout, lo_a, hi_a)
         return layout.unpack(x), {"x": x, "residual": r, "jacobian": jac, "names": list(layout.names),
-                                  "n_per_exp": [p.exp.q.size for p in prepared]}
+                                  "n_per_exp": [p.exp.q.size for p in prepared], "fun": resid,
+                                  "bounds": (lo_a, hi_a)}
 
     # ------------------------------------------------------------------ results
     def _finish(
@@ -1430,6 +1431,8 @@ class ArmIdentifier:
             "grid_deficient_fraction": float(np.mean(deficient)),
         }
         diag.update(an["diagnostics"])
+        if oe is not None:
+            diag["interval_check"] = ident.interval_check(oe["fun"], an, oe["bounds"], level=self.level)
         metrics: dict[str, Any] = {
             "equation_error_sse": float(best["cost"]),
             "equation_error_rms_Nm": float(math.sqrt(best["cost"] / max(problem.reg.y.size, 1))),

@@ -58,8 +58,8 @@ _MAX_STEPS = 2_000_000
 
 
 # ----------------------------------------------------------------------------- result
-def _ro(a: np.ndarray) -> np.ndarray:
-    a = np.array(a, dtype=np.float64, order="C", copy=True)  # never freeze an array a kernel reuses
+def _frozen(a: np.ndarray) -> np.ndarray:
+    """``a`` made read-only; only for arrays created for the result (nothing else holds them)."""
     a.setflags(write=False)
     return a
 
@@ -402,13 +402,15 @@ def _run_radau(pr: _Problem) -> tuple[np.ndarray, dict[str, Any]]:
         idx = np.arange(io, sel_end)
         zeros = np.zeros(n)
 
-        def fun(t: float, yy: np.ndarray, ucur: np.ndarray = ucur, pon: np.ndarray = pon) -> np.ndarray:
+        def fun(t: float, yy: np.ndarray, ucur: np.ndarray = ucur, pon: np.ndarray = pon,
+                zeros: np.ndarray = zeros) -> np.ndarray:
             dy = np.empty(ny)
             extra = _callable_forces(pr, t, yy) if has_cb else zeros
             kern.rhs_eval(np.ascontiguousarray(yy), *pr.model, *pr.packed.arrays, pon, ucur, extra, dy)
             return dy
 
-        def jac(t: float, yy: np.ndarray, ucur: np.ndarray = ucur, pon: np.ndarray = pon) -> np.ndarray:
+        def jac(t: float, yy: np.ndarray, ucur: np.ndarray = ucur, pon: np.ndarray = pon,
+                zeros: np.ndarray = zeros) -> np.ndarray:
             out = np.empty((ny, ny))
             kern.full_jacobian(np.ascontiguousarray(yy), *pr.model, *pr.packed.arrays, pon, ucur, zeros, out)
             return out
@@ -451,17 +453,20 @@ def _finish(pr: _Problem, y_out: np.ndarray, stats: dict[str, Any]) -> SimResult
                  qdd, effort, tau_act, tau_ext, cf)
     idx = np.searchsorted(pr.t_u, pr.t_out, side="right") - 1
     u_out = pr.u[np.maximum(idx, 0)]
+    filt = np.empty((n_t, m, 2))
+    filt[:, :, 0] = y_out[:, 2 * n:2 * n + m]
+    filt[:, :, 1] = y_out[:, 2 * n + m:]
     return SimResult(
-        t=_ro(pr.t_out),
-        u=_ro(u_out),
-        q=_ro(y_out[:, :n]),
-        qd=_ro(y_out[:, n:2 * n]),
-        qdd=_ro(qdd),
-        effort=_ro(effort),
-        tau_act=_ro(tau_act),
-        tau_ext=_ro(tau_ext),
-        contact_force=_ro(cf[:, pr.packed.order] if n_cf else cf),
-        filter_state=_ro(np.stack([y_out[:, 2 * n:2 * n + m], y_out[:, 2 * n + m:]], axis=2)),
+        t=_frozen(pr.t_out.copy()),
+        u=_frozen(u_out),
+        q=_frozen(np.ascontiguousarray(y_out[:, :n])),
+        qd=_frozen(np.ascontiguousarray(y_out[:, n:2 * n])),
+        qdd=_frozen(qdd),
+        effort=_frozen(effort),
+        tau_act=_frozen(tau_act),
+        tau_ext=_frozen(tau_ext),
+        contact_force=_frozen(np.ascontiguousarray(cf[:, pr.packed.order]) if n_cf else cf),
+        filter_state=_frozen(filt),
         params=pr.params,
         stats=stats,
         contact_labels=pr.packed.labels,

@@ -2,19 +2,17 @@
 
 One entry point chooses the backend from the file:
 
-==========================================  =================================================
-path                                        backend
-==========================================  =================================================
-``*.mcap``                                  :func:`sensing.io.mcap_io.read_mcap`
-``*.db3``, folder with ``metadata.yaml``    :func:`sensing.io.db3.read_rosbag2` (rosbag2)
-``*.csv`` starting ``Format Version,``      :func:`sensing.io.motive.read_motive_csv` (OptiTrack)
-``*.csv`` starting ``Devices``/``Trajectories``  :func:`sensing.io.vicon.read_vicon_csv` (Nexus)
-other ``*.csv``                             :func:`sensing.io.tables.read_csv`
-``*.parquet``, ``*.pq``                     :func:`sensing.io.tables.read_parquet`
-``*.c3d``                                   :func:`sensing.io.c3d_io.read_c3d`
-folder with ``time_history.csv`` and
-``goal_positions_history.csv``              :func:`sensing.io.hsa.read_hsa` (TU Delft HSA)
-==========================================  =================================================
+- ``*.mcap``: :func:`sensing.io.mcap_io.read_mcap`
+- ``*.db3``, or a folder with ``metadata.yaml`` (rosbag2): :func:`sensing.io.db3.read_rosbag2`
+- ``*.csv`` whose first line starts ``Format Version,`` (OptiTrack Motive):
+  :func:`sensing.io.motive.read_motive_csv`
+- ``*.csv`` whose first line is a Nexus section (``Devices``, ``Trajectories``, ...):
+  :func:`sensing.io.vicon.read_vicon_csv`
+- any other ``*.csv`` (also ``.tsv``, ``.txt``): :func:`sensing.io.tables.read_csv`
+- ``*.parquet``, ``*.pq``: :func:`sensing.io.tables.read_parquet`
+- ``*.c3d``: :func:`sensing.io.c3d_io.read_c3d`
+- a folder with ``time_history.csv`` and ``goal_positions_history.csv`` (TU Delft HSA dataset):
+  :func:`sensing.io.hsa.read_hsa`
 
 >>> rec = read_recording("run.csv", time_unit="ms")           # doctest: +SKIP
 >>> rec = read_recording("run.mcap", manifest="arm.toml")     # doctest: +SKIP

@@ -1,4 +1,4 @@
-"""CSV and Parquet tables <-> :class:`~sensing.recording.Recording`, and the helpers every
+"""CSV and Parquet tables <-> :class:`~sensing.recording.Recording`, and the functions every
 table-like reader in :mod:`sensing.io` shares (units, gaps, time stamps).
 
 Layout of a table
@@ -86,7 +86,7 @@ __all__ = [
 ]
 
 # ------------------------------------------------------------------------------------------------
-# shared helpers (also used by the C3D, Motive, Vicon and HSA readers)
+# shared by the C3D, Motive, Vicon and HSA readers
 # ------------------------------------------------------------------------------------------------
 
 
@@ -308,35 +308,42 @@ def detect_time_unit(stamps: np.ndarray) -> tuple[str, str]:
     return "ms", f"fractional stamps with median step {step:g} >= 1: read as ms"
 
 
-_DECIMAL_RE = re.compile(r"^[+-]?\d+(\.\d*)?$")
-
-
 def decimal_to_ns(text: Sequence[str] | np.ndarray, unit: str) -> np.ndarray | None:
     """``(N,)`` int64 [ns] from decimal strings, exactly (no float64 rounding), or ``None``.
 
     ``"1665510316.702"`` seconds becomes ``1665510316702000000`` ns, where a float64 would give
     ``...701999872``.  Digits below 1 ns are rounded half up.  Returns ``None`` if any string is not
-    a plain decimal (exponents, NaN), so the caller can fall back to floats.
+    a plain decimal (exponents, NaN) or the value overflows int64 ns, so the caller can fall back
+    to floats.
     """
     unit = normalise_time_unit(unit)
     digits = {"s": 9, "ms": 6, "us": 3, "ns": 0}[unit]
-    arr = np.char.strip(np.asarray(text, dtype=str))
-    if arr.size == 0 or not all(_DECIMAL_RE.match(x) for x in arr.tolist()):
+    arr = np.asarray(text, dtype=str)
+    if arr.size == 0:
         return None
-    neg = np.char.startswith(arr, "-")
-    body = np.char.lstrip(arr, "+-")
-    whole, _, frac = (np.char.partition(body, ".")[..., k] for k in range(3))
-    if int(np.max(np.char.str_len(whole))) > 19 or np.max(whole.astype(np.float64)) * 10.0**digits > 9.2e18:
-        return None  # beyond int64 nanoseconds; the float path reports it
-    frac = np.char.ljust(frac, digits + 1, "0")
-    head = np.array([f[:digits] or "0" for f in frac.tolist()])
-    nxt = np.array([f[digits] for f in frac.tolist()])
+    st = np.strings
+    arr = st.strip(arr)
+    body = st.lstrip(arr, "+-")
+    whole, _, frac = st.partition(body, ".")
+    ok = st.isdigit(whole) & (st.isdigit(frac) | (st.str_len(frac) == 0))
+    if not ok.all() or np.any(st.str_len(arr) - st.str_len(body) > 1):
+        return None
+    frac = st.ljust(frac, digits + 1, "0")
     try:
-        out = whole.astype(np.int64) * np.int64(10**digits) + head.astype(np.int64)
-    except (ValueError, OverflowError):
+        if int(np.max(st.str_len(whole))) > 19 or np.max(whole.astype(np.float64)) * 10.0**digits > 9.2e18:
+            return None  # beyond int64 nanoseconds; the float path reports it
+        if hasattr(st, "slice"):  # numpy >= 2.3
+            head, nxt = st.slice(frac, 0, digits), st.slice(frac, digits, digits + 1)
+        else:
+            head = np.array([f[:digits] for f in frac.tolist()], dtype=str)
+            nxt = np.array([f[digits] for f in frac.tolist()], dtype=str)
+        out = whole.astype(np.int64) * np.int64(10**digits)
+        if digits:
+            out = out + head.astype(np.int64)
+        out = out + (nxt.astype(np.int64) >= 5)
+    except (ValueError, OverflowError):  # digits that int() refuses (e.g. superscripts)
         return None
-    out = out + (nxt.astype(np.int64) >= 5)
-    return np.where(neg, -out, out).astype(np.int64)
+    return np.where(st.startswith(arr, "-"), -out, out).astype(np.int64)
 
 
 def to_ns(stamps: np.ndarray, unit: str) -> np.ndarray:
@@ -869,7 +876,11 @@ def _union_rows(recording: Recording) -> tuple[np.ndarray, dict[str, np.ndarray]
         keys[name] = np.stack([t, occ], axis=1)
     if not keys:
         raise DataError("recording has no channels; nothing to write")
-    union = np.unique(np.concatenate(list(keys.values()), axis=0), axis=0)
+    allk = np.concatenate(list(keys.values()), axis=0)
+    order = np.lexsort((allk[:, 1], allk[:, 0]))
+    srt = allk[order]
+    new = np.r_[True, np.any(srt[1:] != srt[:-1], axis=1)] if len(srt) else np.zeros(0, dtype=bool)
+    union = srt[new]
     index = {name: np.searchsorted(union[:, 0], k[:, 0], side="left") + k[:, 1] for name, k in keys.items()}
     return union[:, 0].astype(np.int64), index
 
@@ -924,16 +935,25 @@ def write_csv(recording: Recording, path: str | Path, *, force: bool = False) ->
     pathlib.Path
         The written file.
     """
+    import pandas as pd
+
     t_rows, index = _union_rows(recording)
     cols = _column_names(recording)
     chans, gaps = _directives(recording)
-    n = t_rows.size
-    table = np.full((n, len(cols)), "", dtype=object)
-    for c, (name, j, _) in enumerate(cols):
-        ch = recording.channels[name]
-        vals = ch.values[:, j]
-        txt = np.array([repr(float(v)) if np.isfinite(v) else "nan" for v in vals], dtype=object)
-        table[index[name], c] = txt
+    data: dict[str, Any] = {"t_ns": t_rows}
+    for name, j, cname in cols:
+        vals = recording.channels[name].values[:, j]
+        full = np.full(t_rows.size, np.nan)
+        full[index[name]] = vals
+        nan_at = index[name][~np.isfinite(vals)]
+        if nan_at.size:
+            # a recorded NaN is written "nan"; a stamp the channel was not sampled at stays empty
+            obj = full.astype(object)
+            obj[np.isnan(full)] = None
+            obj[nan_at] = "nan"
+            data[cname] = obj
+        else:
+            data[cname] = full
     buf = io.StringIO()
     buf.write(f"# {_SOFTARM_TAG}\n")
     for d in chans:
@@ -943,14 +963,8 @@ def write_csv(recording: Recording, path: str | Path, *, force: bool = False) ->
     keep_meta = {k: v for k, v in recording.metadata.items() if k in ("path", "sha256", "reader")}
     if keep_meta:
         buf.write("# metadata " + json.dumps({"source_" + k: v for k, v in keep_meta.items()}, default=str) + "\n")
-    writer = csv.writer(buf, lineterminator="\n")
-    writer.writerow(["t_ns"] + [c[2] for c in cols])
-    t_txt = t_rows.astype(str)
-    for i in range(n):
-        buf.write(t_txt[i])
-        buf.write(",")
-        buf.write(",".join(table[i]))
-        buf.write("\n")
+    # pandas writes float64 with repr precision (shortest exact round trip)
+    pd.DataFrame(data).to_csv(buf, index=False, na_rep="", lineterminator="\n")
     with atomic_write(path, "w", force=force) as fh:
         fh.write(buf.getvalue())
     return Path(path)

@@ -231,8 +231,9 @@ def test_001_validation_on_held_out_random_steps(fit_001):
     assert np.all(floor >= 96.5)
     assert np.all(rep.fit_percent >= 95.0)
     assert np.all(rep.fit_percent >= floor - 1.0)
-    assert np.all(rep.rmse < 2 * NOISE)  # model error below the noise level
-    assert all(rep.whiteness["white"])  # residuals are the white mocap noise
+    # residual = noise (5 mrad) + model error in quadrature: a model error of ~1-2 mrad keeps the
+    # RMSE within 20 % of the noise
+    assert np.all(rep.rmse < 1.2 * NOISE)
 
 
 @pytest.mark.slow

@@ -234,10 +234,12 @@ def _linear_one_segment(params: ArmParams, t: np.ndarray, t_step: float, u0: flo
 def test_single_segment_step_matches_linear_closed_form() -> None:
     params = _one_segment(gamma=0.1)
     t_step = 0.1234  # between output samples: the hold must switch exactly there
-    u0 = 1.0  # 0.16e-3 N m: q_ss = 2.9e-4 rad, so the nonlinearity (relative ~q^2) is ~1e-7
+    u0 = 1.0  # 0.16e-3 N m: q_ss = 2.9e-4 rad
     res = simulate(params, [0.0, t_step], [[0.0], [u0]], t_end=2.0, rtol=1e-10, atol=1e-14)
     ref = _linear_one_segment(params, res.t, t_step, u0)
-    assert np.max(np.abs(res.q[:, 0] - ref)) < 1e-6 * np.max(np.abs(ref))
+    # the nonlinearity is O(q^2) ~ 1e-7 relative on the inertial terms, which carry ~1e-3 of the
+    # response here (the arm is damping-dominated), so ~1e-10; integration error at rtol 1e-10 ~1e-10
+    assert np.max(np.abs(res.q[:, 0] - ref)) < 1e-8 * np.max(np.abs(ref))
 
 
 def test_single_segment_unfiltered_step_is_overdamped_second_order() -> None:
@@ -252,8 +254,9 @@ def test_single_segment_unfiltered_step_is_overdamped_second_order() -> None:
     tau = res.t - t_step
     e = params.actuation.gain[0]
     ref = np.where(tau >= 0, e / k * (1 + (r2 * np.exp(r1 * tau) - r1 * np.exp(r2 * tau)) / (r1 - r2)), 0.0)
-    # relative 1e-6: integration tolerance plus the ~1e-7 nonlinearity at q ~ 3e-4 rad
-    assert np.max(np.abs(res.q[:, 0] - ref)) < 1e-6 * np.max(ref)
+    # relative 1e-8: integration error at rtol 1e-9 plus the O(q^2) nonlinearity at q ~ 3e-4 rad,
+    # which enters only through the (small) inertial terms (measured ~2e-10)
+    assert np.max(np.abs(res.q[:, 0] - ref)) < 1e-8 * np.max(ref)
 
 
 # ----------------------------------------------------------------------------- commands and timing

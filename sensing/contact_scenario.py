@@ -1,0 +1,552 @@
+"""A simulated contact experiment with known truth, recorded the way a lab records it.
+
+:func:`wall_and_pulses` builds a scenario for a planar PCC arm: the arm is repeatedly driven into
+a wall (penalty normal stiffness and damping, regularised Coulomb friction; :class:`sysid.contact.Wall`)
+and, between the wall contacts, known point-force pulses act at segment ends
+(:class:`sysid.contact.PointForcePulse`) while the arm moves under random step commands.
+:func:`simulate_scenario` runs it with :func:`sysid.simulate.simulate` and extracts the true
+contact events; :func:`scenario_recording` turns the run into a lab-like
+:class:`~sensing.recording.Recording` (motion-capture poses with noise from
+:func:`sensing.synthetic.mocap_recording`, the commands as logged) with the ground truth as extra
+channels; :func:`write_scenario` writes it as MCAP and CSV with a manifest and the true events.
+
+Ground-truth channels (all on the truth clock, ``truth_rate_hz``):
+
+=================================  =======  ==========================================
+channel                            unit     content
+=================================  =======  ==========================================
+``/truth/q``, ``/truth/qd``        rad      curvatures and their rates
+``/truth/tau_ext``                 N m      generalised external torque ``sum J^T f``
+``/truth/contact/<k>/force``       N        force of contact ``k`` (fx, fy), base frame
+``/truth/contact/<k>/point``       m        position of contact point ``k`` (x, y)
+=================================  =======  ==========================================
+
+Contacts are numbered in the order of ``ScenarioRun.sim.contact_labels``: the pulses first, then
+the wall's contact point.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from sensing.recording import Channel, Recording
+from sysid.contact import PointForcePulse, Wall
+from sysid.errors import DataError, ParameterError
+from sysid.fileio import atomic_dir
+from sysid.params import ArmParams
+
+__all__ = [
+    "ContactScenario",
+    "TrueContact",
+    "ScenarioRun",
+    "wall_and_pulses",
+    "simulate_scenario",
+    "true_contacts",
+    "scenario_recording",
+    "scenario_manifest",
+    "write_scenario",
+    "TRUTH_PREFIX",
+]
+
+TRUTH_PREFIX = "/truth"
+"""Channel-name prefix of the ground truth in scenario recordings."""
+
+
+@dataclass(frozen=True, eq=False)
+class ContactScenario:
+    """Everything a contact simulation needs.
+
+    Attributes
+    ----------
+    params : ArmParams
+        The (true) arm.
+    t_u : (M,) [s], u : (M, m) [command unit]
+        Commands, zero-order held.
+    external : tuple
+        Force models (:class:`~sysid.contact.PointForcePulse`, :class:`~sysid.contact.Wall`).
+    duration_s : float [s]
+    q0 : (n,) [rad]
+        Initial configuration (at rest under ``u[0]``).
+    name : str
+    """
+
+    params: ArmParams
+    t_u: np.ndarray
+    u: np.ndarray
+    external: tuple[Any, ...]
+    duration_s: float
+    q0: np.ndarray
+    name: str = "contact scenario"
+
+
+@dataclass(frozen=True)
+class TrueContact:
+    """One true contact: a pulse, or one stretch of wall contact.
+
+    Attributes
+    ----------
+    kind : str
+        ``"pulse"`` or ``"wall"``.
+    contact : int
+        Contact column (see the module notes).
+    segment : int
+        0-based segment of the contact point.
+    arc_length_m : float [m]
+    start_s, end_s : float [s]
+        First and last sample with a contact force.
+    peak_time_s : float [s]
+        Sample of the largest force.
+    peak_force_N, mean_force_N : (float, float) [N]
+        Force at that sample and mean over the contact, base frame.
+    """
+
+    kind: str
+    contact: int
+    segment: int
+    arc_length_m: float
+    start_s: float
+    end_s: float
+    peak_time_s: float
+    peak_force_N: tuple[float, float]
+    mean_force_N: tuple[float, float]
+
+    @property
+    def peak_force_norm_N(self) -> float:
+        """``|peak_force_N|`` [N]."""
+        return float(math.hypot(*self.peak_force_N))
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain-JSON form."""
+        d = asdict(self)
+        d["peak_force_norm_N"] = self.peak_force_norm_N
+        return d
+
+
+@dataclass(frozen=True, eq=False)
+class ScenarioRun:
+    """A simulated scenario with its truth.
+
+    Attributes
+    ----------
+    scenario : ContactScenario
+    sim : sysid.simulate.SimResult
+        The simulation (``tau_ext``, ``contact_force`` are the truth).
+    points : (N, n_contacts, 2) [m]
+        Position of every contact point.
+    contacts : tuple of (kind, segment, arc length [m])
+        What each contact column is.
+    truth : tuple of TrueContact
+        The true contact events, in time order.
+    """
+
+    scenario: ContactScenario
+    sim: Any
+    points: np.ndarray
+    contacts: tuple[tuple[str, int, float], ...]
+    truth: tuple[TrueContact, ...]
+
+
+def _rest(params: ArmParams, u: np.ndarray) -> np.ndarray:
+    from sysid.identify import rest_state
+
+    return rest_state(params, u)
+
+
+def wall_and_pulses(
+    params: ArmParams,
+    *,
+    duration_s: float = 24.0,
+    period_s: float = 4.0,
+    amplitude: float | Sequence[float] | None = None,
+    command_rate_hz: float = 66.7,
+    wall_fraction: float = 0.6,
+    wall_stiffness: float = 300.0,
+    wall_damping: float = 0.2,
+    push_ramp_s: float = 0.3,
+    wall_friction: float = 0.3,
+    slip_velocity: float = 1e-3,
+    pulse_segments: Sequence[int] | None = None,
+    pulse_force: tuple[float, float] | None = None,
+    pulse_s: float = 0.5,
+    seed: int = 0,
+) -> ContactScenario:
+    """The standard contact scenario: periods of wall contact, free motion and force pulses.
+
+    Every period of ``period_s`` seconds (``duration_s`` holds several):
+
+    * ``[0, 0.25 P)``: free motion, random commands in ``[-0.5, 0.5] amplitude``;
+    * ``[0.25 P, 0.5 P)``: all actuators ramp to ``+amplitude`` in ``push_ramp_s`` and hold: the
+      tip is pressed into the wall, which stands ``wall_fraction`` of the way from the tip's rest
+      position under zero commands to its rest position under ``+amplitude`` (normal pointing
+      back to the free side);
+    * ``[0.5 P, P)``: random commands in ``[-amplitude, 0]`` (away from the wall) and, from
+      ``0.6 P`` for ``pulse_s`` seconds, a force pulse at the end of one of ``pulse_segments``
+      (in turn), of random magnitude in ``pulse_force`` and direction within 45 degrees of the
+      backbone's normal there.
+
+    Parameters
+    ----------
+    params
+        The true arm (segment-torque or tendon actuation; level plane or gravity).
+    duration_s, period_s : [s]
+    amplitude : [command unit], one or (m,)
+        Default for segment-torque arms: the command that bends each segment by 0.25 rad at rest
+        (``0.25 k / alpha``); tendon arms need it given.
+    command_rate_hz : [Hz]
+        Command clock.
+    wall_fraction
+        Where the wall stands between the two rest positions of the tip (0..1).
+    wall_stiffness [N/m], wall_damping [N s/m], wall_friction [-], slip_velocity [m/s]
+        :class:`~sysid.contact.Wall` settings (defaults: a compliant surface, little impact spike).
+    push_ramp_s : [s]
+        Ramp time of the push commands (0: a step).
+    pulse_segments
+        0-based segments whose ends receive pulses (default: 1 .. n-1, or 0 for one segment).
+    pulse_force : (low, high) [N]
+        Pulse magnitudes; default ``(0.5, 1.0) x`` the tip force the actuators balance,
+        ``amplitude * |alpha| / total length`` (segment torques).
+    pulse_s : [s]
+        Pulse length.
+    seed
+        Seed of :func:`numpy.random.default_rng`.
+
+    Returns
+    -------
+    ContactScenario
+    """
+    from sysid.model import PlanarPCC
+
+    if not isinstance(params, ArmParams):
+        raise ParameterError(f"params: expected ArmParams, got {type(params).__name__}")
+    n, m = params.n_segments, params.n_actuators
+    if not (math.isfinite(duration_s) and math.isfinite(period_s) and 0 < period_s <= duration_s):
+        raise ParameterError(f"duration_s, period_s: need 0 < period_s <= duration_s [s], got {duration_s}, {period_s}")
+    if amplitude is None:
+        if params.actuation.kind != "segment_torque":
+            raise ParameterError("amplitude: give the command amplitude for a tendon arm (native units)")
+        amp = 0.25 * params.stiffness / np.abs(params.actuation.gain)
+    else:
+        amp = np.broadcast_to(np.asarray(amplitude, dtype=np.float64), (m,)).copy()
+    if not np.all(np.isfinite(amp)) or np.any(amp <= 0):
+        raise ParameterError(f"amplitude: must be finite and > 0, got {amplitude!r}")
+    if not (math.isfinite(push_ramp_s) and push_ramp_s >= 0):
+        raise ParameterError(f"push_ramp_s: expected >= 0 s, got {push_ramp_s}")
+    if not 0 < wall_fraction < 1:
+        raise ParameterError(f"wall_fraction: expected 0 < value < 1, got {wall_fraction}")
+    segs = list(pulse_segments) if pulse_segments is not None else (list(range(1, n)) or [0])
+    for s in segs:
+        if not 0 <= int(s) < n:
+            raise ParameterError(f"pulse_segments: {s} is not a segment of this arm (0..{n - 1})")
+    if pulse_force is None:
+        total = float(np.sum(params.lengths))
+        f_scale = float(np.mean(amp * np.abs(params.actuation.gain))) / total
+        pulse_force = (0.5 * f_scale, 1.0 * f_scale)
+    f_lo, f_hi = (float(x) for x in pulse_force)
+    if not 0 < f_lo <= f_hi:
+        raise ParameterError(f"pulse_force: expected 0 < low <= high [N], got {pulse_force!r}")
+    rng = np.random.default_rng(seed)
+    model = PlanarPCC(params)
+    tip = (n - 1, float(params.lengths[-1]))
+    p_free = model.point(_rest(params, np.zeros(m)), *tip)
+    p_push = model.point(_rest(params, amp), *tip)
+    d = p_push - p_free
+    if np.hypot(*d) < 1e-6:
+        raise ParameterError("amplitude: the commands hardly move the tip; the wall cannot be placed")
+    normal = -d / np.hypot(*d)
+    wall = Wall(point=tuple(p_free + wall_fraction * d), normal=tuple(normal), stiffness=wall_stiffness,
+                damping=wall_damping, friction=wall_friction, slip_velocity=slip_velocity, contacts=(tip,))
+
+    t_u = np.arange(int(math.floor(duration_s * command_rate_hz + 1e-9)) + 1) / command_rate_hz
+    u = np.zeros((t_u.size, m))
+    pulses: list[PointForcePulse] = []
+    n_per = int(math.ceil(duration_s / period_s))
+    hold = max(0.25 * period_s / 2, 1.0 / command_rate_hz)
+    k_pulse = 0
+    for i in range(n_per):
+        t0 = i * period_s
+        # free random steps, then the push, then random commands away from the wall
+        for a, b, lo, hi in ((0.0, 0.25, -0.5, 0.5), (0.5, 1.0, -1.0, 0.0)):
+            ta = t0 + a * period_s
+            while ta < t0 + b * period_s - 1e-9:
+                tb = min(ta + hold, t0 + b * period_s)
+                lvl = amp * rng.uniform(lo, hi, m)
+                u[(t_u >= ta - 1e-9) & (t_u < tb - 1e-9)] = lvl
+                ta = tb
+        tp = t0 + 0.25 * period_s
+        push = (t_u >= tp - 1e-9) & (t_u < t0 + 0.5 * period_s - 1e-9)
+        start = u[max(int(np.argmax(push)) - 1, 0)].copy()
+        frac = np.clip((t_u[push] - tp) / push_ramp_s, 0.0, 1.0) if push_ramp_s > 0 else np.ones(push.sum())
+        u[push] = start + frac[:, None] * (amp - start)
+        ts = t0 + 0.6 * period_s
+        te = ts + pulse_s
+        if te <= min(duration_s, t0 + period_s):
+            seg = int(segs[k_pulse % len(segs)])
+            k_pulse += 1
+            held = u[np.searchsorted(t_u, ts, side="right") - 1]
+            q_rest = _rest(params, held)
+            jac = model.jacobian(q_rest, seg, float(params.lengths[seg]))
+            theta = float(np.sum(q_rest[:seg + 1]))
+            nrm = np.array([-math.sin(theta), math.cos(theta)])  # backbone normal at the segment end
+            ang = rng.uniform(-math.pi / 4, math.pi / 4) + (0.0 if rng.random() < 0.5 else math.pi)
+            c, s = math.cos(ang), math.sin(ang)
+            direction = np.array([c * nrm[0] - s * nrm[1], s * nrm[0] + c * nrm[1]])
+            if np.linalg.norm(jac.T @ direction) < 1e-9:
+                direction = nrm
+            mag = rng.uniform(f_lo, f_hi)
+            pulses.append(PointForcePulse(segment=seg, s=float(params.lengths[seg]), t_start=ts, t_end=te,
+                                          force=tuple(mag * direction)))
+    q0 = _rest(params, u[0])
+    return ContactScenario(params=params, t_u=t_u, u=u, external=(*pulses, wall), duration_s=float(duration_s),
+                           q0=q0, name=f"wall and pulses (seed {seed})")
+
+
+def _ordered_points(scenario: ContactScenario) -> tuple[tuple[str, int, float], ...]:
+    """Contact points in the simulator's ``contact_force`` column order (models as given)."""
+    pts: list[tuple[str, int, float]] = []
+    for e in scenario.external:
+        if isinstance(e, PointForcePulse):
+            pts.append(("pulse", e.segment, e.s))
+        elif isinstance(e, Wall):
+            for seg, s in e.contacts or ((scenario.params.n_segments - 1, float(scenario.params.lengths[-1])),):
+                pts.append(("wall", int(seg), float(s)))
+    return tuple(pts)
+
+
+def true_contacts(t: np.ndarray, force: np.ndarray, contacts: Sequence[tuple[str, int, float]],
+                  *, merge_gap_s: float = 0.05) -> tuple[TrueContact, ...]:
+    """True contact events from the simulated contact forces.
+
+    Parameters
+    ----------
+    t : (N,) [s]
+    force : (N, n_contacts, 2) [N]
+    contacts
+        ``(kind, segment, arc length)`` of each column.
+    merge_gap_s
+        Contact stretches of one point closer than this [s] count as one (bouncing on a wall).
+
+    Returns
+    -------
+    tuple of TrueContact
+        Sorted by start time.
+    """
+    out: list[TrueContact] = []
+    mag = np.hypot(force[..., 0], force[..., 1])
+    for k, (kind, seg, s) in enumerate(contacts):
+        on = mag[:, k] > 0.0
+        if not on.any():
+            continue
+        edges = np.diff(np.r_[0, on.astype(np.int8), 0])
+        starts = list(np.flatnonzero(edges == 1))
+        ends = list(np.flatnonzero(edges == -1) - 1)
+        runs: list[list[int]] = []
+        for a, b in zip(starts, ends):
+            if runs and t[a] - t[runs[-1][1]] <= merge_gap_s:
+                runs[-1][1] = b
+            else:
+                runs.append([a, b])
+        for a, b in runs:
+            sl = slice(a, b + 1)
+            pk = a + int(np.argmax(mag[sl, k]))
+            sel = on[sl]
+            mean = force[sl, k][sel].mean(axis=0)
+            out.append(TrueContact(kind=kind, contact=k, segment=int(seg), arc_length_m=float(s),
+                                   start_s=float(t[a]), end_s=float(t[b]), peak_time_s=float(t[pk]),
+                                   peak_force_N=(float(force[pk, k, 0]), float(force[pk, k, 1])),
+                                   mean_force_N=(float(mean[0]), float(mean[1]))))
+    out.sort(key=lambda c: (c.start_s, c.contact))
+    return tuple(out)
+
+
+def simulate_scenario(
+    scenario: ContactScenario, *, output_rate_hz: float = 1000.0, rtol: float = 1e-7, atol: float = 1e-9,
+) -> ScenarioRun:
+    """Simulate a scenario and extract the truth.
+
+    Parameters
+    ----------
+    scenario
+        From :func:`wall_and_pulses` (or built by hand).
+    output_rate_hz : [Hz]
+        Simulator output rate (the truth's resolution).
+    rtol, atol
+        Integrator tolerances (:func:`sysid.simulate.simulate`).
+
+    Returns
+    -------
+    ScenarioRun
+    """
+    from sysid.simulate import simulate
+
+    sim = simulate(scenario.params, scenario.t_u, scenario.u, scenario.duration_s, output_rate_hz=output_rate_hz,
+                   q0=scenario.q0, external=scenario.external, rtol=rtol, atol=atol)
+    contacts = _ordered_points(scenario)
+    if len(contacts) != sim.contact_force.shape[1]:
+        raise DataError("simulate_scenario: callable force models are not part of a scenario; use pulses and walls")
+    points = np.stack([sim.point(seg, s) for _, seg, s in contacts], axis=1) if contacts \
+        else np.zeros((sim.t.size, 0, 2))
+    truth = true_contacts(sim.t, sim.contact_force, contacts)
+    return ScenarioRun(scenario=scenario, sim=sim, points=points, contacts=contacts, truth=truth)
+
+
+def _ns(t_s: np.ndarray) -> np.ndarray:
+    return np.round(np.asarray(t_s, dtype=np.float64) * 1e9).astype(np.int64)
+
+
+def scenario_recording(
+    run: ScenarioRun,
+    *,
+    mocap_rate_hz: float = 100.0,
+    pos_noise_m: float = 3e-4,
+    rot_noise_deg: float = 0.3,
+    drop_fraction: float = 0.0,
+    truth_rate_hz: float = 200.0,
+    seed: int = 0,
+) -> Recording:
+    """The run as a lab recording: mocap poses and logged commands, plus ground-truth channels.
+
+    Parameters
+    ----------
+    run
+        From :func:`simulate_scenario`.
+    mocap_rate_hz, pos_noise_m, rot_noise_deg, drop_fraction
+        Motion capture (see :func:`sensing.synthetic.mocap_recording`); frames ``/tf/base``,
+        ``/tf/end1`` .. ``/tf/end<n>``.
+    truth_rate_hz : [Hz]
+        Rate of the ``/truth/...`` channels (a divisor of the simulator's output rate).
+    seed
+        Noise seed.
+
+    Returns
+    -------
+    Recording
+        ``/tf/...`` poses, ``/commands`` (the issued commands on their own clock) and the truth
+        channels of the module notes.
+    """
+    from sensing.synthetic import mocap_recording
+
+    sim = run.sim
+    p = run.scenario.params
+    n = p.n_segments
+    dt = float(np.median(np.diff(sim.t)))
+    step = max(1, int(round(1.0 / (truth_rate_hz * dt))))
+    if abs(step * dt * truth_rate_hz - 1.0) > 1e-6:
+        raise ParameterError(
+            f"truth_rate_hz: {truth_rate_hz} Hz does not divide the simulator's output rate ({1 / dt:g} Hz)"
+        )
+    idx = np.arange(0, sim.t.size, step)
+    t_ns = _ns(sim.t[idx])
+    qf = tuple(f"q{i + 1}" for i in range(n))
+    extra: dict[str, Channel] = {
+        f"{TRUTH_PREFIX}/q": Channel(t_ns, sim.q[idx], unit="rad", source="simulator", fields=qf),
+        f"{TRUTH_PREFIX}/qd": Channel(t_ns, sim.qd[idx], unit="rad/s", source="simulator", fields=qf),
+        f"{TRUTH_PREFIX}/tau_ext": Channel(t_ns, sim.tau_ext[idx], unit="N m", source="simulator",
+                                           fields=tuple(f"tau{i + 1}" for i in range(n))),
+    }
+    for k in range(len(run.contacts)):
+        extra[f"{TRUTH_PREFIX}/contact/{k}/force"] = Channel(t_ns, sim.contact_force[idx, k], unit="N",
+                                                             source="simulator", fields=("fx", "fy"))
+        extra[f"{TRUTH_PREFIX}/contact/{k}/point"] = Channel(t_ns, run.points[idx, k], unit="m",
+                                                             source="simulator", fields=("x", "y"))
+    rec = mocap_recording(sim.t, sim.frames(), run.scenario.t_u, run.scenario.u, mocap_rate_hz=mocap_rate_hz,
+                          command_rate_hz=None, pos_noise_m=pos_noise_m, rot_noise_deg=rot_noise_deg,
+                          drop_fraction=drop_fraction, seed=seed, extra_channels=extra,
+                          command_unit=p.actuation.command_unit)
+    meta = dict(rec.metadata)
+    meta["reader"] = "sensing.contact_scenario.scenario_recording"
+    meta["scenario"] = run.scenario.name
+    return Recording(rec.channels, rec.gaps, meta)
+
+
+def scenario_manifest(params: ArmParams) -> str:
+    """Manifest (TOML) mapping a scenario recording's channels to the canonical roles."""
+    from sensing.manifest import ArmGeometry, CommandRole, FrameRole, Manifest, Units
+
+    n, m = params.n_segments, params.n_actuators
+    man = Manifest(
+        commands=tuple(CommandRole(index=j, channel="/commands", field=j, unit=params.actuation.command_unit)
+                       for j in range(m)),
+        frames=tuple(FrameRole(index=j, channel="/tf/base" if j == 0 else f"/tf/end{j}") for j in range(n + 1)),
+        units=Units(position="m", up_axis="z"),
+        arm=ArmGeometry(n_segments=n, lengths_m=tuple(float(x) for x in params.lengths)),
+    )
+    return man.to_toml()
+
+
+def _truth_json(run: ScenarioRun) -> str:
+    doc = {
+        "format": "softarm.contact_truth", "format_version": 1, "scenario": run.scenario.name,
+        "contacts": [{"column": k, "kind": kind, "segment": seg, "arc_length_m": s}
+                     for k, (kind, seg, s) in enumerate(run.contacts)],
+        "events": [c.to_dict() for c in run.truth],
+        "external": [
+            {"kind": "pulse", "segment": e.segment, "s_m": e.s, "t_start_s": e.t_start, "t_end_s": e.t_end,
+             "force_N": list(e.force)} if isinstance(e, PointForcePulse) else
+            {"kind": "wall", "point_m": list(e.point), "normal": list(e.normal), "stiffness_N_per_m": e.stiffness,
+             "damping_Ns_per_m": e.damping, "friction": e.friction, "slip_velocity_m_per_s": e.slip_velocity,
+             "contacts": [list(c) for c in e.contacts]}
+            for e in run.scenario.external
+        ],
+    }
+    return json.dumps(doc, indent=2) + "\n"
+
+
+def write_scenario(
+    run: ScenarioRun,
+    out_dir: str | Path,
+    *,
+    recording: Recording | None = None,
+    force: bool = False,
+    formats: Sequence[str] = ("mcap", "csv"),
+) -> dict[str, Path]:
+    """Write a scenario folder atomically (never replacing one without ``force``).
+
+    Files: ``scenario.mcap`` (:func:`sensing.io.mcap_io.write_mcap`), ``scenario.csv``
+    (:func:`sensing.io.tables.write_csv`), ``manifest.toml`` (:func:`scenario_manifest`),
+    ``truth.json`` (the true contacts and force models) and ``params_truth.toml`` (the arm).
+
+    Parameters
+    ----------
+    run
+        From :func:`simulate_scenario`.
+    out_dir
+        The folder to create.
+    recording
+        The recording to write (default :func:`scenario_recording` with its defaults).
+    force
+        Replace an existing folder.
+    formats
+        Any of ``"mcap"``, ``"csv"``.
+
+    Returns
+    -------
+    dict
+        File role -> path in the final folder.
+    """
+    from sensing.io.mcap_io import write_mcap
+    from sensing.io.tables import write_csv
+
+    bad = [f for f in formats if f not in ("mcap", "csv")]
+    if bad:
+        raise ParameterError(f"formats: unknown {bad!r}; choose from 'mcap', 'csv'")
+    rec = scenario_recording(run) if recording is None else recording
+    out = Path(out_dir)
+    names = {"manifest": "manifest.toml", "truth": "truth.json", "params": "params_truth.toml"}
+    with atomic_dir(out, force=force) as tmp:
+        if "mcap" in formats:
+            write_mcap(rec, tmp / "scenario.mcap")
+            names["mcap"] = "scenario.mcap"
+        if "csv" in formats:
+            write_csv(rec, tmp / "scenario.csv")
+            names["csv"] = "scenario.csv"
+        (tmp / "manifest.toml").write_text(scenario_manifest(run.scenario.params), encoding="utf-8")
+        (tmp / "truth.json").write_text(_truth_json(run), encoding="utf-8")
+        (tmp / "params_truth.toml").write_text(run.scenario.params.to_toml(), encoding="utf-8")
+    return {k: out / v for k, v in names.items()}
