@@ -39,9 +39,14 @@ Force (:func:`estimate_force`)
 ------------------------------
 ``f_hat = (J_c^T)^+ tau_hat`` (least squares over the two force components) with ``J_c`` the
 ``(2, n)`` Jacobian of the contact point (segment end unless given or searched).  Its
-conditioning ``cond(J_c)`` says how well the 2-D force is determined: a contact on the first
-segment has one residual component and determines only the force's moment (``cond = inf``, the
-minimum-norm force is returned).
+conditioning ``cond(J_c)`` says how well the 2-D force is determined.  A force along the
+backbone hardly bends a PCC arm (the segments are inextensible), so the singular direction of
+``J_c`` with the small singular value points nearly along the backbone; on a gently curved arm
+``cond`` reaches 100 and more, and the plain pseudo-inverse would amplify the residual's noise
+by that much in that direction.  The estimate therefore truncates singular values below
+``rcond = 0.05`` of the largest (:data:`RCOND`): the unobservable component is reported as zero
+and the force normal to it is kept.  A contact on the first segment has one residual component
+and determines only the force's moment (``cond = inf``; the minimum-norm force).
 
 Reading an event (:class:`ContactEvent`)
 ----------------------------------------
@@ -78,6 +83,7 @@ __all__ = [
     "events_table",
     "false_alarm_rate",
     "EVENT_COLUMNS",
+    "RCOND",
 ]
 
 
@@ -249,6 +255,10 @@ def false_alarm_rate(t: Any, tau: Any, thresholds: Thresholds) -> tuple[float, f
 
 
 # ============================================================================= forces
+RCOND = 0.05
+"""Default relative singular-value cut of the force estimate (``cond(J_c)`` above 20 truncates)."""
+
+
 def _cond(jac: np.ndarray) -> float:
     sv = np.linalg.svd(jac, compute_uv=False)
     return float(sv[0] / sv[-1]) if sv[-1] > 1e-12 * max(sv[0], 1e-300) else math.inf
@@ -256,6 +266,7 @@ def _cond(jac: np.ndarray) -> float:
 
 def estimate_force(
     model: Any, q: Any, tau: Any, segment: int, *, arc_length: float | None = None, search: int = 0,
+    rcond: float = RCOND,
 ) -> tuple[np.ndarray, float, float]:
     """Force at a contact point from the residual: ``f_hat = (J_c^T)^+ tau_hat``.
 
@@ -275,6 +286,10 @@ def estimate_force(
         If > 1 and ``arc_length`` is None: try ``search`` points evenly along the segment and keep
         the one whose ``J^T f_hat`` explains ``tau`` best (the point is identifiable from a
         contact on segment 2 or deeper).
+    rcond
+        Singular values of ``J_c`` below ``rcond`` x the largest count as zero (truncated SVD): the
+        force component along that direction is not observable through the curvature torques
+        and is set to zero instead of amplifying the residual's noise by ``cond(J_c)``.
 
     Returns
     -------
@@ -301,13 +316,14 @@ def estimate_force(
     fits = []
     for s in cands:
         jac = model.jacobian(q, seg, s)  # (2, n)
-        f, *_ = np.linalg.lstsq(jac.T, tau, rcond=None)
+        f, *_ = np.linalg.lstsq(jac.T, tau, rcond=rcond)
         fits.append((float(np.linalg.norm(jac.T @ f - tau)), f, s, _cond(jac)))
     best = min(fits, key=lambda x: x[0])  # first of equal residuals: the segment end for one candidate
     return best[1], best[2], best[3]
 
 
-def estimate_forces(model: Any, q: Any, tau: Any, segment: int, arc_length: float) -> tuple[np.ndarray, np.ndarray]:
+def estimate_forces(model: Any, q: Any, tau: Any, segment: int, arc_length: float, *, rcond: float = RCOND
+                    ) -> tuple[np.ndarray, np.ndarray]:
     """:func:`estimate_force` at a fixed contact point for many samples.
 
     Parameters
@@ -325,11 +341,12 @@ def estimate_forces(model: Any, q: Any, tau: Any, segment: int, arc_length: floa
     jac = model.jacobian(q, int(segment), float(arc_length))  # (N, 2, n)
     jt = np.swapaxes(jac, -1, -2)  # (N, n, 2)
     u, sv, vt = np.linalg.svd(jt, full_matrices=False)  # jt = u diag(sv) vt
-    tol = 1e-12 * np.maximum(sv[:, :1], 1e-300)
+    tol = max(float(rcond), 1e-12) * np.maximum(sv[:, :1], 1e-300)
     inv = np.where(sv > tol, 1.0 / np.where(sv > tol, sv, 1.0), 0.0)
     coef = np.einsum("nik,ni->nk", u, tau) * inv
     force = np.einsum("nkj,nk->nj", vt, coef)
-    cond = np.where(sv[:, -1] > tol[:, 0], sv[:, 0] / np.where(sv[:, -1] > 0, sv[:, -1], 1.0), np.inf)
+    tiny = sv[:, -1] <= 1e-12 * sv[:, 0]
+    cond = np.where(tiny, np.inf, sv[:, 0] / np.where(tiny, 1.0, sv[:, -1]))
     return force, cond
 
 
@@ -441,14 +458,21 @@ def _spans(t: np.ndarray, active: np.ndarray, quiet: np.ndarray, min_duration_s:
 
 def _isolation_costs(model: Any, q: np.ndarray, tau: np.ndarray, weights: np.ndarray, first: int
                      ) -> np.ndarray:
-    """Weighted residual of the best ``J_j^T f`` fit to ``tau``, for every end of segment ``j >= first``."""
+    """Whitened least-squares misfit of contacts at the end of segment ``j >= first``, per candidate.
+
+    For every sample ``k`` the best force ``f_k`` at the candidate point is fitted to ``tau_k``
+    (weights ``1/weights``); the cost is the summed squared misfit over the samples.
+    """
     n = model.n
     costs = np.full(n, np.inf)
+    w = tau / weights
     for j in range(first, n):
-        jac = model.jacobian(q, j, float(model.params.lengths[j]))
-        a = jac.T / weights[:, None]
-        f, *_ = np.linalg.lstsq(a, tau / weights, rcond=None)
-        costs[j] = float(np.sum((a @ f - tau / weights) ** 2))
+        jac = model.jacobian(q, j, float(model.params.lengths[j]))  # (N, 2, n)
+        a = np.swapaxes(jac, -1, -2) / weights[:, None]  # (N, n, 2)
+        u, sv, _ = np.linalg.svd(a, full_matrices=False)
+        keep = sv > 1e-12 * np.maximum(sv[:, :1], 1e-300)
+        proj = np.einsum("nik,ni->nk", u, w) * keep
+        costs[j] = float(np.sum(w * w) - np.sum(proj * proj))
     return costs
 
 
@@ -465,6 +489,7 @@ def detect_events(
     search: int = 0,
     refine_segment: bool = True,
     fit_tolerance: float = 4.0,
+    rcond: float = RCOND,
 ) -> list[ContactEvent]:
     """Contact events in a residual.
 
@@ -492,8 +517,11 @@ def detect_events(
     refine_segment
         Compare candidate segments by fit quality (module notes); otherwise the threshold rule alone.
     fit_tolerance
-        A shallower candidate is kept when its weighted fit residual exceeds the best one by at most
-        this much (in units of the thresholds' spread squared).
+        A shallower candidate is kept when its whitened misfit exceeds the best one by at most this
+        much per active sample (in units of the free-motion spread squared: one residual component
+        of noise per sample is about 1).
+    rcond
+        Truncation of the force estimate (see :func:`estimate_force`).
 
     Returns
     -------
@@ -530,15 +558,13 @@ def detect_events(
         act_idx = a + np.flatnonzero(active[sl])
         seg = seg_thr
         if refine_segment and seg_thr < n - 1 and act_idx.size:
-            mean_dev = dev[act_idx].mean(axis=0)
-            q_mid = q[act_idx[act_idx.size // 2]]
-            costs = _isolation_costs(model, q_mid, mean_dev, thresholds.spread, seg_thr)
-            ok = np.flatnonzero(costs <= np.min(costs) + fit_tolerance)
+            costs = _isolation_costs(model, q[act_idx], dev[act_idx], thresholds.spread, seg_thr)
+            ok = np.flatnonzero(costs <= np.min(costs) + fit_tolerance * act_idx.size)
             seg = int(ok.min())
         whit = np.sqrt(np.sum(ratio[sl] ** 2, axis=1))
         peak = a + int(np.argmax(whit))
-        f_peak, s_c, cond = estimate_force(model, q[peak], dev[peak], seg, search=search)
-        fs, _ = estimate_forces(model, q[act_idx], dev[act_idx], seg, s_c) if act_idx.size else (f_peak[None], None)
+        f_peak, s_c, cond = estimate_force(model, q[peak], dev[peak], seg, search=search, rcond=rcond)
+        fs, _ = estimate_forces(model, q[act_idx], dev[act_idx], seg, s_c, rcond=rcond)
         f_mean = fs.mean(axis=0)
         point = model.point(q[peak], seg, s_c)
         events.append(ContactEvent(

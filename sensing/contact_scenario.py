@@ -175,6 +175,7 @@ def wall_and_pulses(
     pulse_segments: Sequence[int] | None = None,
     pulse_force: tuple[float, float] | None = None,
     pulse_s: float = 0.5,
+    pulse_angle_deg: float = 10.0,
     seed: int = 0,
 ) -> ContactScenario:
     """The standard contact scenario: periods of wall contact, free motion and force pulses.
@@ -188,8 +189,9 @@ def wall_and_pulses(
       back to the free side);
     * ``[0.5 P, P)``: random commands in ``[-amplitude, 0]`` (away from the wall) and, from
       ``0.6 P`` for ``pulse_s`` seconds, a force pulse at the end of one of ``pulse_segments``
-      (in turn), of random magnitude in ``pulse_force`` and direction within 45 degrees of the
-      backbone's normal there.
+      (in turn), of random magnitude in ``pulse_force`` and direction within ``pulse_angle_deg``
+      of the backbone's normal there (either side): a push from the side, the force a PCC arm's
+      curvatures respond to (a force along the backbone hardly bends it).
 
     Parameters
     ----------
@@ -214,6 +216,8 @@ def wall_and_pulses(
         ``amplitude * |alpha| / total length`` (segment torques).
     pulse_s : [s]
         Pulse length.
+    pulse_angle_deg : [deg]
+        Largest angle between a pulse and the backbone's normal at its point.
     seed
         Seed of :func:`numpy.random.default_rng`.
 
@@ -238,6 +242,8 @@ def wall_and_pulses(
         raise ParameterError(f"amplitude: must be finite and > 0, got {amplitude!r}")
     if not (math.isfinite(push_ramp_s) and push_ramp_s >= 0):
         raise ParameterError(f"push_ramp_s: expected >= 0 s, got {push_ramp_s}")
+    if not (math.isfinite(pulse_angle_deg) and 0 <= pulse_angle_deg <= 90):
+        raise ParameterError(f"pulse_angle_deg: expected 0..90 deg, got {pulse_angle_deg}")
     if not 0 < wall_fraction < 1:
         raise ParameterError(f"wall_fraction: expected 0 < value < 1, got {wall_fraction}")
     segs = list(pulse_segments) if pulse_segments is not None else (list(range(1, n)) or [0])
@@ -294,7 +300,8 @@ def wall_and_pulses(
             jac = model.jacobian(q_rest, seg, float(params.lengths[seg]))
             theta = float(np.sum(q_rest[:seg + 1]))
             nrm = np.array([-math.sin(theta), math.cos(theta)])  # backbone normal at the segment end
-            ang = rng.uniform(-math.pi / 4, math.pi / 4) + (0.0 if rng.random() < 0.5 else math.pi)
+            half = math.radians(pulse_angle_deg)
+            ang = rng.uniform(-half, half) + (0.0 if rng.random() < 0.5 else math.pi)
             c, s = math.cos(ang), math.sin(ang)
             direction = np.array([c * nrm[0] - s * nrm[1], s * nrm[0] + c * nrm[1]])
             if np.linalg.norm(jac.T @ direction) < 1e-9:

@@ -409,7 +409,7 @@ class _TorchBase(_Base):
 
         opt = torch.optim.Adam(module.parameters(), lr=float(self.learning_rate),
                                weight_decay=float(self.weight_decay))
-        sched = torch.optim.lr_scheduler.ReduceLROnPlateau(opt, factor=0.5, patience=max(1, self.patience // 3))
+        sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=int(self.max_epochs), eta_min=0.02 * float(self.learning_rate))
         rng = np.random.default_rng(self.seed)
         best = (np.inf, 0, copy.deepcopy(module.state_dict()))
         history: list[tuple[int, float, float]] = []
@@ -430,7 +430,7 @@ class _TorchBase(_Base):
             with torch.no_grad():
                 vl = val_loss() if val_loss is not None else train_loss
             history.append((epoch, train_loss, vl))
-            sched.step(vl)
+            sched.step()
             if callback is not None:
                 callback(epoch, train_loss, vl)
             bar.set_postfix(train=f"{train_loss:.4f}", val=f"{vl:.4f}")
@@ -479,7 +479,11 @@ class MLPRegressor(_TorchBase):
     Parameters
     ----------
     hidden_sizes
-        Widths of the hidden layers (GELU), plus a linear skip path.
+        Widths of the hidden layers (GELU, per group), plus a linear skip path.
+    groups
+        Independent sub-networks: group ``g`` sees only input columns ``g C/G ..`` and predicts
+        only output columns ``g T/G ..`` (e.g. one group per segment: its four sensors and its
+        three coordinates).  1 = one network for everything.
     learning_rate, weight_decay
         Adam settings.
     batch_size
@@ -509,7 +513,7 @@ class MLPRegressor(_TorchBase):
                     "patience", "seed", "progress")
 
     def __init__(self, hidden_sizes: Sequence[int] = (64, 64), groups: int = 1, learning_rate: float = 3e-3,
-                 weight_decay: float = 0.0, batch_size: int = 256, max_epochs: int = 150, patience: int = 15,
+                 weight_decay: float = 0.0, batch_size: int = 512, max_epochs: int = 150, patience: int = 15,
                  seed: int = 0, progress: bool | None = None) -> None:
         self.hidden_sizes = hidden_sizes
         self.groups = groups
@@ -598,9 +602,11 @@ class TemporalRegressor(_TorchBase):
     Parameters
     ----------
     channels
-        Width of the hidden layers.
+        Width of the hidden layers (per group).
     kernel_size, levels
         Convolution kernel length and number of dilated layers.
+    groups
+        Independent sub-networks, as for :class:`MLPRegressor`.
     learning_rate, weight_decay
         Adam settings.
     batch_size
@@ -629,8 +635,8 @@ class TemporalRegressor(_TorchBase):
     _param_names = ("channels", "kernel_size", "levels", "groups", "learning_rate", "weight_decay", "batch_size",
                     "crop", "max_epochs", "patience", "seed", "progress")
 
-    def __init__(self, channels: int = 32, kernel_size: int = 3, levels: int = 5, groups: int = 1,
-                 learning_rate: float = 3e-3, weight_decay: float = 0.0, batch_size: int = 16, crop: int = 256,
+    def __init__(self, channels: int = 16, kernel_size: int = 3, levels: int = 5, groups: int = 1,
+                 learning_rate: float = 1e-2, weight_decay: float = 0.0, batch_size: int = 16, crop: int = 256,
                  max_epochs: int = 150, patience: int = 15, seed: int = 0, progress: bool | None = None) -> None:
         self.channels = channels
         self.groups = groups

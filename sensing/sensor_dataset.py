@@ -23,6 +23,7 @@ from __future__ import annotations
 import re
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
@@ -39,7 +40,10 @@ __all__ = [
     "sensor_matrix",
     "check_sensor_columns",
     "find_frames",
+    "find_sensors",
+    "sensor_inputs",
     "CONFIGURATION",
+    "DEFAULT_SENSOR_CHANNEL",
 ]
 
 CONFIGURATION = "configuration"
@@ -48,7 +52,9 @@ CONFIGURATION = "configuration"
 Split = Literal["train", "validation", "test"]
 SPLITS: tuple[Split, ...] = ("train", "validation", "test")
 
-_FRAME_RE = re.compile(r"^/tf/seg(\d+)$")
+_FRAME_RES = (re.compile(r"^frame/(\d+)$"), re.compile(r"^/tf/seg(\d+)$"))
+_SENSOR_RE = re.compile(r"^sensor/(\d+)$")
+DEFAULT_SENSOR_CHANNEL = "/sensors/raw"
 
 
 # ============================================================================ records
@@ -131,7 +137,7 @@ class SensorDataset:
     rate_hz
         Sample rate of every block [Hz].
     sensor_channel, sensor_fields, sensor_unit
-        Where the inputs came from.
+        Where the inputs came from (channel names, ``C`` column names, unit).
     target_names, target_units
         ``T`` target column names and units.
     clock_offsets
@@ -147,7 +153,7 @@ class SensorDataset:
     blocks: tuple[Block, ...]
     window: int
     rate_hz: float
-    sensor_channel: str
+    sensor_channel: tuple[str, ...]
     sensor_fields: tuple[str, ...]
     sensor_unit: str
     target_names: tuple[str, ...]
@@ -188,7 +194,7 @@ class SensorDataset:
         return {
             "window": self.window,
             "rate_hz": self.rate_hz,
-            "sensor_channel": self.sensor_channel,
+            "sensor_channel": list(self.sensor_channel),
             "sensor_fields": list(self.sensor_fields),
             "sensor_unit": self.sensor_unit,
             "target_names": list(self.target_names),
@@ -253,6 +259,49 @@ def sensor_matrix(recording: Recording, channel: str, *, rate_hz: float | None =
     return t, x, ch
 
 
+def sensor_inputs(recording: Recording, channels: str | Sequence[str] | None, *, rate_hz: float | None = None,
+                  name: str = "recording") -> tuple[np.ndarray, np.ndarray, tuple[str, ...], str, list[str]]:
+    """All sensor columns of a recording side by side on the first sensor channel's uniform clock.
+
+    Parameters
+    ----------
+    recording
+        Holds the sensor channel(s).
+    channels
+        One name, several (their columns are concatenated in order; the others are resampled
+        on the first one's clock), or ``None`` for :func:`find_sensors`.
+    rate_hz
+        See :func:`sensor_matrix`.
+    name
+        Recording name for messages.
+
+    Returns
+    -------
+    t_ns : (N,) int64 [ns]
+    x : (N, C)
+        NaN where samples were missing.
+    fields : tuple of str
+        ``C`` column names (prefixed by the channel when there are several).
+    unit : str
+        Unit of the first channel.
+    channels : list of str
+        The channels used.
+    """
+    chans = find_sensors(recording) if channels is None else ([channels] if isinstance(channels, str)
+                                                             else list(channels))
+    if not chans:
+        raise ParameterError("sensor channels: give at least one channel name")
+    t, x0, ch0 = sensor_matrix(recording, chans[0], rate_hz=rate_hz, name=name)
+    rate = 1e9 / float(np.median(np.diff(t))) if t.size > 1 else float(rate_hz or ch0.rate_hz)
+    xs = [x0]
+    fields = [f"{chans[0]}:{f}" if len(chans) > 1 else f for f in ch0.fields]
+    for c in chans[1:]:
+        _, _, ch = sensor_matrix(recording, c, rate_hz=rate, name=name)
+        xs.append(ch.resample(t, max_gap_ns=int(1.5e9 / rate)))
+        fields += [f"{c}:{f}" for f in ch.fields]
+    return t, np.concatenate(xs, axis=1), tuple(fields), ch0.unit, chans
+
+
 def check_sensor_columns(x: np.ndarray, fields: Sequence[str], *, name: str, channel: str) -> None:
     """Raise :class:`DataError` for a sensor column that is all missing or constant.
 
@@ -274,14 +323,33 @@ def check_sensor_columns(x: np.ndarray, fields: Sequence[str], *, name: str, cha
 
 
 # ============================================================================ targets
-def find_frames(recording: Recording) -> list[str]:
-    """Pose channels named ``/tf/seg<i>``, ordered by ``i``."""
-    found = []
-    for nm in recording.names:
-        m = _FRAME_RE.match(nm)
-        if m and recording[nm].kind == "pose":
-            found.append((int(m.group(1)), nm))
-    return [nm for _, nm in sorted(found)]
+def find_frames(recording: Recording) -> tuple[str | None, list[str]]:
+    """The base and segment-end pose channels, by naming convention.
+
+    Manifest roles ``frame/<j>`` (``frame/0`` the base, ``j = 1..n`` the segment ends) win over
+    ``/tf/seg<i>`` (``i = 1..n``; the mocap world frame is then the base).
+
+    Returns
+    -------
+    base : str or None
+    ends : list of str
+        Ordered from the base to the tip (empty if none is found).
+    """
+    for rx in _FRAME_RES:
+        found = sorted((int(m.group(1)), nm) for nm in recording.names
+                       if (m := rx.match(nm)) and recording[nm].kind == "pose")
+        if found:
+            base = next((nm for j, nm in found if j == 0), None)
+            return base, [nm for j, nm in found if j > 0]
+    return None, []
+
+
+def find_sensors(recording: Recording) -> list[str]:
+    """Sensor channels by convention: manifest roles ``sensor/<k>`` in order, else ``/sensors/raw``."""
+    found = sorted((int(m.group(1)), nm) for nm in recording.names if (m := _SENSOR_RE.match(nm)))
+    if found:
+        return [nm for _, nm in found]
+    return [DEFAULT_SENSOR_CHANNEL]
 
 
 def _geometry(recording: Recording, n: int, length_m: Any, radius_m: Any, name: str) -> tuple[np.ndarray, np.ndarray]:
@@ -308,7 +376,9 @@ def _target_channels(recording: Recording, targets: Sequence[str], *, frames: Se
     out: list[tuple[Channel, tuple[str, ...]]] = []
     for tgt in targets:
         if tgt == CONFIGURATION:
-            fr = list(frames) if frames else find_frames(recording)
+            auto_base, auto_ends = find_frames(recording)
+            fr = list(frames) if frames else auto_ends
+            base_frame = base_frame if (frames or base_frame) else auto_base
             if not fr:
                 raise DataError(
                     f"{name}: no target: no segment-end frames (/tf/seg<i> pose channels) found and none "
@@ -558,7 +628,8 @@ def _named(recordings: Sequence[Recording] | Mapping[str, Recording], start: int
     out = []
     for i, r in enumerate(recordings):
         meta = r.metadata
-        nm = meta.get("name") or (str(meta.get("path")).rsplit("/", 1)[-1] if meta.get("path") else f"recording{start + i}")
+        src = meta.get("path") or meta.get("source")
+        nm = meta.get("name") or (Path(str(src)).name if src else f"recording{start + i}")
         out.append((str(nm), r))
     return out
 
@@ -567,7 +638,7 @@ def build_dataset(
     recordings: Sequence[Recording] | Mapping[str, Recording],
     *,
     holdout: Sequence[Recording] | Mapping[str, Recording] = (),
-    sensor_channel: str = "/sensors/raw",
+    sensor_channel: str | Sequence[str] | None = None,
     frames: Sequence[str] | None = None,
     base_frame: str | None = None,
     targets: Sequence[str] = (CONFIGURATION,),
@@ -590,11 +661,14 @@ def build_dataset(
     holdout
         Held-out sessions: all their blocks go to the test split.
     sensor_channel
-        Channel of the raw sensors ``(N, C)``.
+        Channel(s) of the raw sensors ``(N, C)`` (default: the manifest roles ``sensor/<k>``,
+        else ``/sensors/raw``; see :func:`sensor_inputs`).
     frames
-        Pose channels of the segment ends, base to tip (default: every ``/tf/seg<i>``).
+        Pose channels of the segment ends, base to tip (default: manifest roles ``frame/1..n``,
+        else every ``/tf/seg<i>``; see :func:`find_frames`).
     base_frame
-        Pose channel of the arm's base (default: the mocap world frame is the base).
+        Pose channel of the arm's base (default: ``frame/0`` if present, else the mocap world
+        frame is the base).
     targets
         ``"configuration"`` (the 3D PCC configuration from the frames) and/or names of recorded
         channels to predict (tip position, a load cell's force), all on the reference clock.
@@ -646,6 +720,7 @@ def build_dataset(
     rng = np.random.default_rng(seed)
     fields_ref: tuple[str, ...] | None = None
     unit_ref = ""
+    chans_ref: list[str] = []
     tnames_ref: tuple[str, ...] | None = None
     tunits: tuple[str, ...] = ()
     offsets: dict[str, ClockOffset] = {}
@@ -654,14 +729,14 @@ def build_dataset(
     rate = rate_hz
     for name, rec in train_named + hold_named:
         is_hold = name in {n for n, _ in hold_named}
-        t_s, x, ch = sensor_matrix(rec, sensor_channel, rate_hz=rate, name=name)
+        t_s, x, fields, unit, chans = sensor_inputs(rec, sensor_channel, rate_hz=rate, name=name)
         rate = 1e9 / float(np.median(np.diff(t_s))) if rate is None else rate
-        check_sensor_columns(x, ch.fields, name=name, channel=sensor_channel)
+        check_sensor_columns(x, fields, name=name, channel=",".join(chans))
         if fields_ref is None:
-            fields_ref, unit_ref = tuple(ch.fields), ch.unit
+            fields_ref, unit_ref, chans_ref = fields, unit, chans
         elif x.shape[1] != len(fields_ref):
-            raise ShapeError(f"{name}: {sensor_channel!r} has {x.shape[1]} columns, the first recording "
-                             f"{len(fields_ref)}; every recording must have the same sensors")
+            raise ShapeError(f"{name}: sensor channel(s) {', '.join(chans)} have {x.shape[1]} columns, the first "
+                             f"recording {len(fields_ref)}; every recording must have the same sensors")
         tchans = _target_channels(rec, targets, frames=frames, base_frame=base_frame,
                                   length_m=length_m, radius_m=radius_m, name=name)
         tn = tuple(n for _, cols in tchans for n in cols)
@@ -675,15 +750,14 @@ def build_dataset(
         y_ref = _resample_targets(tchans, t_ref)
         if not np.isfinite(y_ref).any():
             raise DataError(f"{name}: the targets have no valid sample; check the frames/target channels")
-        ch_valid = ch.valid
-        off = estimate_clock_offset(ch.t_ns[ch_valid], ch.values[ch_valid], t_ref, y_ref, rate_hz=rate,
-                                    max_offset_s=max_offset_s)
+        x_ok = np.all(np.isfinite(x), axis=1)
+        off = estimate_clock_offset(t_s[x_ok], x[x_ok], t_ref, y_ref, rate_hz=rate, max_offset_s=max_offset_s)
         offsets[name] = off
         t_on_ref = t_s - int(round(off.offset_s * 1e9))
         y = _resample_targets(tchans, t_on_ref)
         pieces.append((name, is_hold, t_s, x, y))
         meta = rec.metadata
-        sources[name] = {k: meta[k] for k in ("path", "sha256", "name", "seed") if k in meta}
+        sources[name] = {k: meta[k] for k in ("path", "source", "sha256", "name", "seed") if k in meta}
 
     block_len = max(int(round(block_s * rate)), 2 * window)
     cut: list[tuple[str, bool, int, int, int]] = []  # (name, hold, piece index, start, stop)
@@ -719,13 +793,13 @@ def build_dataset(
     y_mean, y_scale = np.nanmean(Ytr, axis=0), np.nanstd(Ytr, axis=0)
     y_scale = np.where(y_scale > 0, y_scale, 1.0)
     settings = {
-        "sensor_channel": sensor_channel, "frames": list(frames) if frames else None, "base_frame": base_frame,
+        "sensor_channel": list(chans_ref), "frames": list(frames) if frames else None, "base_frame": base_frame,
         "targets": list(targets), "length_m": _jsonable(length_m), "radius_m": _jsonable(radius_m),
         "window": window, "rate_hz": rate, "block_s": block_s, "fractions": fr.tolist(),
         "max_offset_s": max_offset_s, "seed": seed, "holdout": [n for n, _ in hold_named],
     }
     return SensorDataset(
-        blocks=tuple(blocks), window=window, rate_hz=float(rate), sensor_channel=sensor_channel,
+        blocks=tuple(blocks), window=window, rate_hz=float(rate), sensor_channel=tuple(chans_ref),
         sensor_fields=fields_ref or (), sensor_unit=unit_ref, target_names=tnames_ref or (),
         target_units=tunits, clock_offsets=offsets, x_mean=x_mean, x_scale=x_scale, y_mean=y_mean,
         y_scale=y_scale, sources=sources, settings=settings,

@@ -7,7 +7,8 @@
   can be split into steady and moving phases (seed 000: the static map "approximates the
   configuration at steady state" and "dynamic behaviours are not fully captured");
 * :func:`evaluate`: all of it for a set of blocks, as a frozen :class:`RegressionMetrics`;
-* :func:`plot_prediction`, :func:`plot_scatter`: matplotlib figures (Agg, no pyplot state).
+* :func:`plot_prediction`, :func:`plot_scatter`, :func:`plot_training`: matplotlib figures
+  (Agg canvas, no pyplot state).
 """
 
 from __future__ import annotations
@@ -29,6 +30,7 @@ __all__ = [
     "evaluate",
     "plot_prediction",
     "plot_scatter",
+    "plot_training",
 ]
 
 
@@ -441,4 +443,31 @@ def plot_scatter(y_true: np.ndarray, y_pred: np.ndarray, *, names: Sequence[str]
         ax.set_ylabel(f"predicted{u}")
     if title:
         fig.suptitle(title)
+    return fig
+
+
+def plot_training(history: Sequence[tuple[int, float, float]], best_epoch: int | None = None) -> Any:
+    """Training and validation loss per epoch (log scale), with the kept epoch marked.
+
+    Parameters
+    ----------
+    history
+        ``(epoch, train_loss, val_loss)`` rows (a torch regressor's ``history_``).
+    best_epoch
+        The epoch whose weights were kept.
+
+    Returns
+    -------
+    matplotlib.figure.Figure
+    """
+    fig, axes = _figure(1, 1, (6.0, 3.5))
+    ax = axes[0, 0]
+    e = [h[0] for h in history]
+    ax.semilogy(e, [h[1] for h in history], label="train")
+    ax.semilogy(e, [h[2] for h in history], label="validation")
+    if best_epoch is not None:
+        ax.axvline(best_epoch, color="k", lw=0.8, ls="--", label="kept")
+    ax.set_xlabel("epoch")
+    ax.set_ylabel("MSE (standardised targets)")
+    ax.legend()
     return fig

@@ -4,6 +4,7 @@ This is the base layer: it imports nothing from :mod:`sensing` or :mod:`cli` and
 numpy arrays.
 """
 
+from sysid.contact import PointForcePulse, Wall
 from sysid.errors import (
     DataError,
     FileFormatError,
@@ -13,7 +14,6 @@ from sysid.errors import (
     ShapeError,
     SoftarmError,
 )
-from sysid.contact import PointForcePulse, Wall
 from sysid.experiment import Experiment
 from sysid.model import PlanarPCC
 from sysid.params import Actuation, ArmParams, arm_001, arm_002
@@ -38,19 +38,19 @@ __all__ = [
     "arm_001",
     "arm_002",
     "random_steps",
-    "simulate",
     "simulate_batch",
     "step_commands",
     "__version__",
 ]
 
-# The simulator compiles with numba; import it on first use so that ``import sysid`` stays light.
-_SIMULATE_NAMES = ("SimResult", "random_steps", "simulate", "simulate_batch", "step_commands")
+# The simulator compiles with numba: load it on first use so that ``import sysid`` stays light.
+# (``simulate`` itself is not exported here: it would shadow the module ``sysid.simulate``.)
+_SIMULATE_NAMES = ("SimResult", "random_steps", "simulate_batch", "step_commands")
 
 
 def __getattr__(name: str) -> object:
     if name in _SIMULATE_NAMES:
-        from sysid import simulate as _simulate
+        import importlib
 
-        return getattr(_simulate, name)
+        return getattr(importlib.import_module("sysid.simulate"), name)
     raise AttributeError(f"module 'sysid' has no attribute {name!r}")

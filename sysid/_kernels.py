@@ -2,7 +2,8 @@
 
 This module is the fast path of :mod:`sysid.simulate` and a second, independent formulation of the
 model in :mod:`sysid.model` (the tests check that the two agree).  It works on plain arrays packed
-by :func:`sysid.simulate.pack_model`; nothing here validates its input.
+by :func:`sysid.simulate.pack_model` and :func:`sysid.contact.pack_external` (layout below);
+nothing here validates its input.
 
 Formulation
 -----------
@@ -86,7 +87,7 @@ N_STATS = 5
 
 
 # ----------------------------------------------------------------------------- scalar helpers
-@njit(inline='always', **_JIT)
+@njit(inline="always", **_JIT)
 def sinc3(x: float, sx: float, cx: float) -> tuple[float, float, float]:
     """``S(x) = sin(x)/x`` and its first two derivatives given ``sx = sin x``, ``cx = cos x``.
 
@@ -109,20 +110,20 @@ def sinc3(x: float, sx: float, cx: float) -> tuple[float, float, float]:
 #           glob (3,) = [g_x, g_y, kind (0 segment torque, 1 tendon)]
 # external  pulses (n_p, 4) = [segment, s, f_x, f_y];  walls (n_w, 8) = [x, y, n_x, n_y, k, c, mu, v_s];
 #           contacts (n_c, 3) = [segment, s, wall index]
-# scratch   wv (12, width): the rows below;  jc (n+1, 2, n): mass Jacobians, row n one point's;
+# scratch   wv (11, width): the rows below;  jc (n+1, 2, n): mass Jacobians, row n one point's;
 #           bm (n, n): inertia, then its Cholesky factor
-R_A, R_A1, R_A2, R_CE, R_SE, R_CTH, R_STH, R_CQ2, R_F, R_E, R_PV, R_TMP = range(12)
+R_A, R_A1, R_A2, R_CE, R_SE, R_CTH, R_STH, R_CQ2, R_F, R_E, R_PV = range(11)
 
 
 @njit(**_JIT)
 def workspace(n: int, m: int):
     """Scratch arrays ``(wv, jc, bm)`` for ``n`` segments and ``m`` actuators."""
     width = max(n + 1, m, 4)
-    return np.zeros((12, width)), np.zeros((n + 1, 2, n)), np.zeros((n, n))
+    return np.zeros((11, width)), np.zeros((n + 1, 2, n)), np.zeros((n, n))
 
 
 # ----------------------------------------------------------------------------- kinematics
-@njit(inline='always', **_JIT)
+@njit(inline="always", **_JIT)
 def kinematics(q, seg, wv, jc) -> None:
     """Chord lengths and derivatives, chord directions and the mass Jacobians at ``q``."""
     n = q.shape[0]
@@ -221,7 +222,7 @@ def point_jacobian(q, qd, seg, k_seg, s, wv, jc) -> None:
 
 
 # ----------------------------------------------------------------------------- dynamics
-@njit(inline='always', **_JIT)
+@njit(inline="always", **_JIT)
 def inertia(seg, jc, bm) -> None:
     """``B = sum_i mu_i J_i^T J_i`` into ``bm``; needs :func:`kinematics`."""
     n = seg.shape[0]
@@ -277,7 +278,7 @@ def external_forces(q, qd, seg, pulses, walls, contacts, pon, wv, jc, cf, out) -
                 out[i] += jc[n, 0, i] * fx + jc[n, 1, i] * fy
 
 
-@njit(inline='always', **_JIT)
+@njit(inline="always", **_JIT)
 def actuation_forces(act, glob, wv, out) -> None:
     """Add the generalised actuation ``tau_act(q, e)`` of the efforts ``wv[R_E]`` to ``out (n,)``."""
     m = act.shape[0]
@@ -293,7 +294,7 @@ def actuation_forces(act, glob, wv, out) -> None:
                 out[i] += r * wv[R_CQ2, i] * e - wv[R_A1, i] * ae
 
 
-@njit(inline='always', **_JIT)
+@njit(inline="always", **_JIT)
 def generalised_forces(q, qd, seg, act, glob, pulses, walls, contacts, pon, tau_extra, wv, jc, cf) -> None:
     """``F = tau_act + tau_ext + tau_extra - C qd - D qd - G - K q`` into ``wv[R_F]``.
 
@@ -302,38 +303,42 @@ def generalised_forces(q, qd, seg, act, glob, pulses, walls, contacts, pon, tau_
     n = q.shape[0]
     gx = glob[0]
     gy = glob[1]
-    fv = wv[R_F]
     for k in range(n):
-        fv[k] = tau_extra[k] - seg[k, 3] * qd[k] - seg[k, 2] * q[k]
+        wv[R_F, k] = tau_extra[k] - seg[k, 3] * qd[k] - seg[k, 2] * q[k]
     # velocity-product acceleration of every mass (minus gravity), projected on its Jacobian
     cumx = 0.0
     cumy = 0.0
     base = 0.0  # sum of qd_k for k < i
     for i in range(n):
-        phid = base + 0.5 * qd[i]
+        qdi = qd[i]
+        phid = base + 0.5 * qdi
         a = wv[R_A, i]
-        rad = wv[R_A2, i] * qd[i] * qd[i] - a * phid * phid
-        tan = 2.0 * wv[R_A1, i] * qd[i] * phid
+        rad = wv[R_A2, i] * qdi * qdi - a * phid * phid
+        tan = 2.0 * wv[R_A1, i] * qdi * phid
         ce = wv[R_CE, i]
         se = wv[R_SE, i]
         ax = rad * ce - tan * se
         ay = rad * se + tan * ce
-        accx = cumx + 0.5 * ax - gx
-        accy = cumy + 0.5 * ay - gy
+        mi = seg[i, 1]
+        accx = mi * (cumx + 0.5 * ax - gx)
+        accy = mi * (cumy + 0.5 * ay - gy)
         cumx += ax
         cumy += ay
-        base += qd[i]
-        mi = seg[i, 1]
+        base += qdi
         for k in range(i + 1):
-            fv[k] -= mi * (jc[i, 0, k] * accx + jc[i, 1, k] * accy)
+            wv[R_F, k] -= jc[i, 0, k] * accx + jc[i, 1, k] * accy
+    fv = wv[R_F]
     actuation_forces(act, glob, wv, fv)
     if pulses.shape[0] + contacts.shape[0] > 0:
         external_forces(q, qd, seg, pulses, walls, contacts, pon, wv, jc, cf, fv)
 
 
-@njit(inline='always', **_JIT)
+@njit(inline="always", **_JIT)
 def cholesky(a) -> bool:
-    """In-place lower Cholesky factor of a symmetric positive definite ``a``; False if not SPD."""
+    """In-place lower Cholesky factor of a symmetric positive definite ``a``; False if not SPD.
+
+    The diagonal holds the reciprocals ``1 / L_jj`` (solves multiply instead of divide).
+    """
     n = a.shape[0]
     for j in range(n):
         d = a[j, j]
@@ -341,17 +346,17 @@ def cholesky(a) -> bool:
             d -= a[j, k] * a[j, k]
         if not d > 0.0:
             return False
-        d = math.sqrt(d)
-        a[j, j] = d
+        r = 1.0 / math.sqrt(d)
+        a[j, j] = r
         for i in range(j + 1, n):
             s = a[i, j]
             for k in range(j):
                 s -= a[i, k] * a[j, k]
-            a[i, j] = s / d
+            a[i, j] = s * r
     return True
 
 
-@njit(inline='always', **_JIT)
+@njit(inline="always", **_JIT)
 def cholesky_solve(lf, b, out) -> None:
     """Solve ``L L^T x = b`` with the factor of :func:`cholesky` (``out`` may not alias ``b``)."""
     n = lf.shape[0]
@@ -359,12 +364,12 @@ def cholesky_solve(lf, b, out) -> None:
         s = b[i]
         for k in range(i):
             s -= lf[i, k] * out[k]
-        out[i] = s / lf[i, i]
+        out[i] = s * lf[i, i]
     for i in range(n - 1, -1, -1):
         s = out[i]
         for k in range(i + 1, n):
             s -= lf[k, i] * out[k]
-        out[i] = s / lf[i, i]
+        out[i] = s * lf[i, i]
 
 
 @njit(**_JIT)
@@ -802,9 +807,10 @@ def outputs(seg, act, glob, pulses, walls, contacts, brk, pon_all, t_out, y_out,
     n_br = brk.shape[0] - 1
     wv, jc, bm = workspace(n, m)
     tau = np.zeros(n)
+    b = 0
     for o in range(t_out.shape[0]):
-        b = np.searchsorted(brk, t_out[o], side="right") - 1
-        b = min(max(b, 0), n_br - 1)
+        while b < n_br - 1 and t_out[o] >= brk[b + 1]:  # t_out is increasing
+            b += 1
         q = y_out[o, :n]
         qd = y_out[o, n:2 * n]
         for j in range(m):

@@ -1237,7 +1237,7 @@ class ArmIdentifier:
         eq_params = self._params_from_theta(problem, best["theta"], a_best, b_best)
         eq_diag = ident.regressor_diagnostics(
             best["phi"], best["names"], theta=best["theta"],
-            scale_mask=[_is_scale(nm) for nm in best["names"]],
+            scale_mask=None if ref is not None else [_is_scale(nm) for nm in best["names"]],
         )
         if eq_diag["rank"] < best["phi"].shape[1]:
             raise NotIdentifiableError(eq_diag["rank_message"])

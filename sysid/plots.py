@@ -168,16 +168,19 @@ def plot_intervals(
     lo: list[float] = []
     hi: list[float] = []
     tr: list[float] = []
-    seen: set[tuple[str, float, float]] = set()
+    st = result.settings
+    shared = {
+        "stiffness_Nm_per_rad": bool(st.get("share_stiffness", False)),
+        "damping_Nms_per_rad": bool(st.get("share_damping", False)),
+        "stiffness_over_damping_per_s": bool(st.get("share_stiffness", False) and st.get("share_damping", False)),
+        "gamma_s": bool(st.get("share_gamma", False)),
+        "dead_time_s": bool(st.get("share_dead_time", False)),
+    }
     for key, iv in items:
         for i in range(iv.estimate.size):
             est = float(iv.estimate[i])
-            if est == 0:
+            if est == 0 or (shared.get(key, False) and i > 0):  # a shared parameter is drawn once
                 continue
-            sig = (key, round(float(iv.low[i]), 15), round(float(iv.high[i]), 15))
-            if sig in seen:  # shared parameters repeat per segment; draw once
-                continue
-            seen.add(sig)
             labels.append(f"{key}[{i}]")
             lo.append(float(iv.low[i]) / est - 1.0)
             hi.append(float(iv.high[i]) / est - 1.0)

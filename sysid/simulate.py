@@ -30,6 +30,7 @@ import math
 from collections.abc import Mapping, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
+from types import MappingProxyType
 from typing import Any, Literal
 
 import numpy as np
@@ -91,8 +92,9 @@ class SimResult:
     params : ArmParams
         The arm simulated.
     stats : Mapping[str, Any]
-        ``method``, ``steps``, ``rejected`` (-1 where the method does not report it),
-        ``rhs_evaluations``, ``jacobian_evaluations``, ``lu_decompositions``.
+        ``method``, accepted ``steps``, ``rejected`` steps (-1 where the method does not report
+        them), ``rhs_evaluations`` (accelerations, those of the difference Jacobians included),
+        ``jacobian_evaluations``, ``lu_decompositions``.
     contact_labels : tuple[str, ...]
         What each ``contact_force`` column is.
     """
@@ -251,6 +253,41 @@ def _schedule(params: ArmParams, t_u: np.ndarray, u: np.ndarray, t0: float, t_en
     return np.ascontiguousarray(brk), ucmd, pon
 
 
+def _output_times(t0: float, t_stop: float, output_rate_hz: float, t_out: Any) -> np.ndarray:
+    if t_out is None:
+        rate = float(output_rate_hz)
+        if not math.isfinite(rate) or rate <= 0:
+            raise ParameterError(f"output_rate_hz: expected > 0 Hz, got {output_rate_hz!r}")
+        n_out = int(math.floor((t_stop - t0) * rate + 1e-9)) + 1
+        return np.minimum(t0 + np.arange(n_out) / rate, t_stop)
+    times = np.ravel(as_array("t_out", t_out)).copy()
+    if times.size < 1:
+        raise ShapeError("t_out: needs at least one output time [s]")
+    check_finite("t_out", times)
+    if np.any(np.diff(times) <= 0):
+        raise DataError("t_out: output times must be strictly increasing [s]")
+    if times[0] < t0 or times[-1] > t_stop:
+        raise DataError(
+            f"t_out: output times must lie in [{t0}, {t_stop}] s (first command .. t_end), "
+            f"got {times[0]} .. {times[-1]}"
+        )
+    return times
+
+
+def _tolerances(params: ArmParams, rtol: float, atol: float) -> tuple[float, np.ndarray]:
+    rt = float(rtol)
+    at = float(atol)
+    if not (math.isfinite(rt) and rt > 0 and math.isfinite(at) and at > 0):
+        raise ParameterError(f"rtol, atol: expected finite values > 0, got rtol={rtol!r}, atol={atol!r}")
+    if rt < 1e-13:
+        raise ParameterError(f"rtol: {rt} is below what double precision can deliver; use rtol >= 1e-13")
+    n = params.n_segments
+    gain = np.abs(params.actuation.gain)
+    # the filter states are in command units: their absolute tolerance is atol in effort units
+    at_filter = at / np.where(gain > 0, gain, 1.0)
+    return rt, np.concatenate([np.full(2 * n, at), at_filter, at_filter])
+
+
 def _prepare(params: Any, t_u: Any, u: Any, t_end: float | None, output_rate_hz: float,
              t_out: Any, q0: Any, qd0: Any, external: Sequence[Any], rtol: float, atol: float,
              method: str, max_steps: int) -> _Problem:
@@ -258,52 +295,23 @@ def _prepare(params: Any, t_u: Any, u: Any, t_end: float | None, output_rate_hz:
     n, m = params.n_segments, params.n_actuators
     t_arr, u_arr = _commands(t_u, u, m)
     t0 = float(t_arr[0])
-    if t_end is None:
-        if t_arr.size < 2:
-            raise ParameterError("t_end: give the end time [s]; one command sample does not define a duration")
-        t_stop = float(t_arr[-1])
-    else:
-        t_stop = float(t_end)
+    if t_end is None and t_arr.size < 2:
+        raise ParameterError("t_end: give the end time [s]; one command sample does not define a duration")
+    t_stop = float(t_arr[-1]) if t_end is None else float(t_end)
     if not math.isfinite(t_stop) or t_stop <= t0:
         raise ParameterError(f"t_end: must be a finite time after the first command ({t0} s), got {t_end!r}")
-    if t_out is None:
-        rate = float(output_rate_hz)
-        if not math.isfinite(rate) or rate <= 0:
-            raise ParameterError(f"output_rate_hz: expected > 0 Hz, got {output_rate_hz!r}")
-        n_out = int(math.floor((t_stop - t0) * rate + 1e-9)) + 1
-        times = t0 + np.arange(n_out) / rate
-    else:
-        times = np.ravel(as_array("t_out", t_out)).copy()
-        if times.size < 1:
-            raise ShapeError("t_out: needs at least one output time [s]")
-        check_finite("t_out", times)
-        if np.any(np.diff(times) <= 0):
-            raise DataError("t_out: output times must be strictly increasing [s]")
-        if times[0] < t0 or times[-1] > t_stop:
-            raise DataError(
-                f"t_out: output times must lie in [{t0}, {t_stop}] s (first command .. t_end), "
-                f"got {times[0]} .. {times[-1]}"
-            )
-    times = np.minimum(times, t_stop)
+    times = _output_times(t0, t_stop, output_rate_hz, t_out)
     packed = pack_external(external, params)
     brk, ucmd, pon = _schedule(params, t_arr, u_arr, t0, t_stop, packed)
-    q_init = np.zeros(n) if q0 is None else as_array("q0", q0, (n,))
-    qd_init = np.zeros(n) if qd0 is None else as_array("qd0", qd0, (n,))
-    if q_init.ndim != 1 or qd_init.ndim != 1:
-        raise ShapeError(f"q0, qd0: expected ({n},) vectors [rad], [rad/s]")
-    check_finite("q0", q_init)
-    check_finite("qd0", qd_init)
-    y0 = np.concatenate([q_init, qd_init, u_arr[0], u_arr[0]])
-    rt = float(rtol)
-    at = float(atol)
-    if not (math.isfinite(rt) and rt > 0 and math.isfinite(at) and at > 0):
-        raise ParameterError(f"rtol, atol: expected finite values > 0, got rtol={rtol!r}, atol={atol!r}")
-    if rt < 1e-13:
-        raise ParameterError(f"rtol: {rt} is below what double precision can deliver; use rtol >= 1e-13")
-    gain = np.abs(params.actuation.gain)
-    # filter states are in command units: scale their absolute tolerance to effort units
-    at_filter = np.where(gain > 0, at / np.where(gain > 0, gain, 1.0), at)
-    atol_vec = np.concatenate([np.full(2 * n, at), at_filter, at_filter])
+    init = []
+    for name, value in (("q0", q0), ("qd0", qd0)):
+        v = np.zeros(n) if value is None else as_array(name, value, (n,))
+        if v.ndim != 1:
+            raise ShapeError(f"{name}: expected a ({n},) vector, got shape {v.shape}")
+        check_finite(name, v)
+        init.append(v)
+    y0 = np.concatenate([init[0], init[1], u_arr[0], u_arr[0]])  # filters at rest at the first command
+    rt, atol_vec = _tolerances(params, rtol, atol)
     if method not in ("auto", "rodas4", "radau"):
         raise ParameterError(f"method: expected 'auto', 'rodas4' or 'radau', got {method!r}")
     if method == "auto":
@@ -313,8 +321,8 @@ def _prepare(params: Any, t_u: Any, u: Any, t_end: float | None, output_rate_hz:
             "method: a Python callable in `external` cannot run in the compiled Rodas4 path; "
             "use method='radau' or 'auto'"
         )
-    if int(max_steps) < 1:
-        raise ParameterError(f"max_steps: expected >= 1, got {max_steps!r}")
+    if isinstance(max_steps, bool) or not isinstance(max_steps, (int, np.integer)) or max_steps < 1:
+        raise ParameterError(f"max_steps: expected an integer >= 1, got {max_steps!r}")
     return _Problem(params, pack_model(params), packed, t_arr, u_arr, brk, ucmd, pon, y0,
                     np.ascontiguousarray(times), rt, atol_vec, method, int(max_steps))
 
@@ -468,7 +476,7 @@ def _finish(pr: _Problem, y_out: np.ndarray, stats: dict[str, Any]) -> SimResult
         contact_force=_frozen(np.ascontiguousarray(cf[:, pr.packed.order]) if n_cf else cf),
         filter_state=_frozen(filt),
         params=pr.params,
-        stats=stats,
+        stats=MappingProxyType(stats),
         contact_labels=pr.packed.labels,
     )
 

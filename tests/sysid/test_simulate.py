@@ -174,9 +174,10 @@ def test_matches_scipy_radau_on_numpy_model() -> None:
     assert np.max(np.abs(tight.q - ref[:, :n])) < 1e-8 * q_scale
     qd_scale = np.max(np.abs(ref[:, n:2 * n]))
     assert np.max(np.abs(tight.qd - ref[:, n:2 * n])) < 1e-7 * qd_scale
-    # accelerations are evaluated from the model at the output states: compare with the numpy model
+    # accelerations are evaluated from the model at the output states: compare with the numpy model;
+    # solving with B (condition number ~1e6) turns the formulations' round-off into ~1e-10 of max|qdd|
     qdd_ref = PlanarPCC(params).forward_dynamics(tight.q, tight.qd, tight.effort)
-    np.testing.assert_allclose(tight.qdd, qdd_ref, rtol=1e-8, atol=1e-10 * np.max(np.abs(qdd_ref)))
+    np.testing.assert_allclose(tight.qdd, qdd_ref, rtol=1e-8, atol=1e-9 * np.max(np.abs(qdd_ref)))
 
 
 def test_radau_method_agrees_with_rodas4() -> None:
@@ -363,6 +364,18 @@ def test_wall_stops_the_tip() -> None:
     np.testing.assert_allclose(params.stiffness * res.q[-1], res.tau_act[-1] + res.tau_ext[-1], atol=1e-7)
 
 
+def test_contact_forces_keep_the_order_of_the_models() -> None:
+    params = arm_001()
+    wall = Wall(point=(0.0, -0.05), normal=(0.0, 1.0), stiffness=500.0, contacts=((2, 0.03), (4, 0.063)))
+    pulse = PointForcePulse(1, 0.02, 0.0, 0.3, (0.0, 0.01))
+    res = simulate(params, [0.0], np.zeros((1, 5)), t_end=0.5, external=[wall, pulse])
+    assert res.contact_force.shape == (res.t.size, 3, 2)
+    assert [lab.split()[0] for lab in res.contact_labels] == ["wall", "wall", "pulse"]
+    on = res.t < 0.3
+    np.testing.assert_array_equal(res.contact_force[on, 2], np.tile([0.0, 0.01], (np.sum(on), 1)))
+    np.testing.assert_array_equal(res.contact_force[:, :2], 0.0)  # the wall is 5 cm below the arm
+
+
 def test_callable_force_takes_the_radau_path_and_matches_a_pulse() -> None:
     params = arm_001()
     t_u, u = step_commands(300.0, t_step=0.1, duration=0.8)
@@ -406,6 +419,21 @@ def test_result_shapes_frames_and_experiment() -> None:
     exp = res.to_experiment("step_300")
     np.testing.assert_array_equal(exp.q, res.q)
     assert exp.command_unit == "tick"
+
+
+def test_command_helpers() -> None:
+    t_u, u = step_commands([100.0, 200.0], t_step=0.5, duration=4.0, rate_hz=66.7, m=2)
+    assert t_u[0] == 0.0 and t_u[-1] == 4.0 and np.all(np.diff(t_u) > 0)
+    k = int(np.argmax(u[:, 0] > 0))
+    assert t_u[k] >= 0.5 > t_u[k - 1]  # the first controller tick at or after t_step
+    np.testing.assert_array_equal(u[k:], np.tile([100.0, 200.0], (t_u.size - k, 1)))
+    np.testing.assert_array_equal(u[:k], 0.0)
+    t_a, a = random_steps(2.0, 100.0, 0.25, low=-1.0, high=[1.0, 5.0], m=2, seed=9)
+    t_b, b = random_steps(2.0, 100.0, 0.25, low=-1.0, high=[1.0, 5.0], m=2, seed=9)
+    np.testing.assert_array_equal(a, b)  # seeded
+    assert np.all(a >= -1.0) and np.all(a[:, 0] < 1.0) and np.all(a[:, 1] < 5.0)
+    levels = np.unique(a[:, 0])
+    assert levels.size == 9  # 2 s held 0.25 s at a time (samples at 0 .. 2 s: 9 levels)
 
 
 def test_invalid_inputs_raise_clear_errors() -> None:

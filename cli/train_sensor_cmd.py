@@ -1,0 +1,164 @@
+"""``softarm train-sensor RECORDINGS... --out MODEL_DIR``: learn a sensor-to-configuration regressor.
+
+The recordings hold the raw soft-sensor channel(s) and the mocap frames of the segment ends.
+Which channels play which role comes from, in order:
+
+1. explicit options: ``--sensor-topic`` (repeatable: columns concatenated in order), ``--frames``
+   (segment ends, base to tip, repeatable), ``--base-frame``, ``--target`` (repeatable:
+   ``configuration`` or a channel name such as a tip position or a load cell);
+2. a manifest (``--manifest arm.toml``, see :mod:`sensing.manifest`): its ``sensors`` become
+   ``sensor/<k>``, its frames ``frame/<j>`` (0 = base), its loads ``load/<name>``, and its
+   ``[arm] lengths_m`` give the segment rest lengths;
+3. the conventions ``/sensors/raw`` and ``/tf/seg<i>``.
+
+The configuration target needs the segment rest lengths (``--segment-length`` or the manifest)
+and the distance of the sensors from the backbone (``--sensor-radius``).  The model folder
+(written atomically; an existing one only with ``--force``) holds the weights, the TorchScript and
+ONNX exports, ``card.json`` and ``report/`` with metrics and figures.  A JSON summary of the
+metrics goes to stdout.
+"""
+
+from __future__ import annotations
+
+import json
+import warnings
+from pathlib import Path
+from typing import Annotated, Any
+
+import typer
+
+from cli.app import app, err_console
+from sysid.errors import ParameterError
+from sysid.fileio import check_writable
+
+__all__ = ["train_sensor", "read_recordings"]
+
+
+def read_recordings(paths: list[Path], manifest: Path | None) -> dict[str, Any]:
+    """Read recordings (with the manifest applied), named by file name (full path if names repeat)."""
+    from sensing.io import read_recording
+
+    names = [p.name for p in paths]
+    use_full = len(set(names)) != len(names)
+    out = {}
+    for p in paths:
+        err_console.print(f"reading {p}", markup=False, soft_wrap=True)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # reader warnings are kept in the recording's metadata
+            rec = read_recording(p, manifest=manifest) if manifest is not None else read_recording(p)
+        key = str(p) if use_full else p.name
+        if key in out:
+            raise ParameterError(f"{p} is given twice; list each recording once")
+        out[key] = rec
+    return out
+
+
+def _lengths(segment_length: list[float] | None, manifest: Path | None) -> list[float] | None:
+    if segment_length:
+        return [float(x) for x in segment_length]
+    if manifest is not None:
+        from sensing.manifest import Manifest
+
+        m = Manifest.load(manifest)
+        if m.arm.lengths_m:
+            return list(m.arm.lengths_m)
+    return None
+
+
+def _one_or_many(v: list[float] | None) -> float | list[float] | None:
+    if not v:
+        return None
+    return float(v[0]) if len(v) == 1 else [float(x) for x in v]
+
+
+@app.command("train-sensor")
+def train_sensor(
+    recordings: Annotated[list[Path], typer.Argument(help="Training recordings (.mcap, .csv, ...).")],
+    out: Annotated[Path, typer.Option("--out", help="Model folder to create.")],
+    manifest: Annotated[Path | None, typer.Option("--manifest", help="Manifest TOML naming the roles.")] = None,
+    model: Annotated[str, typer.Option("--model", help="temporal (causal TCN), mlp (static) or ridge.")] = "temporal",
+    force: Annotated[bool, typer.Option("--force", help="Replace an existing model folder.")] = False,
+    sensor_topic: Annotated[list[str] | None, typer.Option(
+        "--sensor-topic", help="Raw sensor channel (repeatable; default sensor/<k> or /sensors/raw).")] = None,
+    frames: Annotated[list[str] | None, typer.Option(
+        "--frames", help="Segment-end pose channels, base to tip (repeatable; default frame/<j> or /tf/seg<i>).")] = None,
+    base_frame: Annotated[str | None, typer.Option(
+        "--base-frame", help="Pose channel of the arm's base (default frame/0, else the mocap world).")] = None,
+    target: Annotated[list[str] | None, typer.Option(
+        "--target", help="'configuration' (default) or a channel to predict (repeatable).")] = None,
+    segment_length: Annotated[list[float] | None, typer.Option(
+        "--segment-length", help="Rest length of each segment [m] (one value, or one per segment).")] = None,
+    sensor_radius: Annotated[list[float] | None, typer.Option(
+        "--sensor-radius", help="Distance of the sensors from the backbone [m] (one, or one per segment).")] = None,
+    holdout: Annotated[list[Path] | None, typer.Option(
+        "--holdout", help="Held-out recordings: scored only, never trained on (repeatable).")] = None,
+    block_s: Annotated[float, typer.Option("--block-s", help="Length of the time blocks of the splits [s].")] = 10.0,
+    seed: Annotated[int, typer.Option("--seed", help="Seed of the splits and of the training.")] = 0,
+    max_epochs: Annotated[int | None, typer.Option("--max-epochs", help="Training epochs at most.")] = None,
+    groups: Annotated[str, typer.Option(
+        "--groups", help="'auto' (one sub-network per segment for configuration targets) or a number.")] = "auto",
+    no_onnx: Annotated[bool, typer.Option("--no-onnx", help="Skip the ONNX export.")] = False,
+    threads: Annotated[int, typer.Option(
+        "--threads", help="torch CPU threads (1 is fastest for these small models on a busy machine).")] = 1,
+) -> None:
+    """Train a regressor from raw sensors to the configuration (or other targets) and save it."""
+    import torch
+
+    from sensing.sensor_export import save_trained, train_sensor_model
+
+    if threads < 1:
+        raise ParameterError(f"--threads: expected >= 1, got {threads}")
+    torch.set_num_threads(int(threads))
+
+    check_writable(out, force)  # fail before reading and training
+    if model not in ("temporal", "mlp", "ridge"):
+        raise ParameterError(f"--model: expected temporal, mlp or ridge, got {model!r}")
+    if groups != "auto" and not groups.isdigit():
+        raise ParameterError(f"--groups: expected 'auto' or a positive integer, got {groups!r}")
+    recs = read_recordings(list(recordings), manifest)
+    held = read_recordings(list(holdout), manifest) if holdout else {}
+    clash = set(recs) & set(held)
+    if clash:
+        raise ParameterError(f"{', '.join(sorted(clash))} given both as training and --holdout recording")
+    params: dict[str, Any] = {}
+    if max_epochs is not None and model != "ridge":
+        params["max_epochs"] = int(max_epochs)
+    if model != "ridge":
+        params["seed"] = int(seed)
+    options: dict[str, Any] = {
+        "targets": list(target) if target else ["configuration"],
+        "length_m": _one_or_many(_lengths(segment_length, manifest)),
+        "radius_m": _one_or_many(sensor_radius),
+        "block_s": block_s, "seed": seed,
+    }
+    if sensor_topic:
+        options["sensor_channel"] = list(sensor_topic)
+    if frames:
+        options["frames"] = list(frames)
+    if base_frame:
+        options["base_frame"] = base_frame
+    if held:
+        options["fractions"] = (0.8, 0.2, 0.0)
+
+    def progress(epoch: int, train_loss: float, val_loss: float) -> None:
+        if epoch == 1 or epoch % 10 == 0:
+            err_console.print(f"epoch {epoch}: train {train_loss:.4g}, validation {val_loss:.4g}", markup=False)
+
+    err_console.print(f"training {model} on {len(recs)} recording(s)", markup=False)
+    result = train_sensor_model(recs, kind=model, params=params, groups=groups if groups == "auto" else int(groups),
+                                holdout=held, callback=progress, **options)
+    for name, off in result.dataset.clock_offsets.items():
+        err_console.print(f"clock offset {name}: {1e3 * off.offset_s:+.2f} ms (score {off.score:.3f})", markup=False)
+    extra = {"command": "train-sensor", "recordings": [str(p) for p in recordings],
+             "holdout": [str(p) for p in holdout or []], "manifest": str(manifest) if manifest else None}
+    save_trained(result, out, force=force, onnx=not no_onnx, extra=extra)
+    m, b = result.metrics, result.baseline
+    err_console.print(
+        f"{model}: normalised RMSE {m.overall_nrmse:.4f} (ridge {b.overall_nrmse:.4f}), lag {1e3 * m.lag_s:+.1f} ms "
+        f"on the {result.split} split; wrote {out}", markup=False, soft_wrap=True)
+    typer.echo(json.dumps({
+        "model_dir": str(out), "model": model, "split": result.split,
+        "overall_nrmse": m.overall_nrmse, "ridge_overall_nrmse": b.overall_nrmse, "lag_s": m.lag_s,
+        "rmse": dict(zip(m.names, map(float, m.rmse))), "training_s": result.training_s,
+        "clock_offsets_s": {k: v.offset_s for k, v in result.dataset.clock_offsets.items()},
+    }))
