@@ -14,11 +14,14 @@ Measured, all in this process:
 * the baseline: a straightforward loop that assembles the regressor at a grid point and calls
   :func:`numpy.linalg.lstsq`, timed on ``--sample`` random grid points and extrapolated to the
   whole grid; the ratio baseline / softarm (grid evaluation alone, and including preparation);
-* agreement of the two at the sampled points (largest relative difference).
+* agreement of the two at the sampled points (largest relative difference);
+* with ``--full``: the complete :class:`sysid.identify.ArmIdentifier` fit (grid, selection,
+  output-error refinement from 1 and from 5 starts, intervals) with 1 and 2 worker threads, and the
+  errors of its ratios against the truth.
 
 Targets on the 2-core machine: the whole grid <= 10 s; ratio >= 100x.  Nothing is asserted.
 
-Run: ``python benchmarks/fit.py [--repeat 3] [--sample 400]``.
+Run: ``python benchmarks/fit.py [--repeat 3] [--sample 400] [--full]``.
 """
 
 from __future__ import annotations
@@ -30,7 +33,7 @@ import time
 import numpy as np
 
 from sysid.experiment import Experiment
-from sysid.identify import GridProblem, SavitzkyGolay, _prepare, build_regressor
+from sysid.identify import ArmIdentifier, GridProblem, SavitzkyGolay, _prepare, build_regressor
 from sysid.params import arm_001
 from sysid.simulate import simulate, step_commands
 
@@ -55,6 +58,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeat", type=int, default=3, help="timed repetitions of the grid evaluation")
     ap.add_argument("--sample", type=int, default=400, help="grid points timed for the lstsq baseline")
+    ap.add_argument("--full", action="store_true", help="also time complete fits (output-error refinement)")
     args = ap.parse_args()
 
     truth = arm_001()
@@ -107,6 +111,27 @@ def main() -> None:
     ib = np.unravel_index(int(np.argmin(cost)), cost.shape)
     print(f"best grid point: gamma = {[round(float(gammas[0, i]), 3) for i in ib[1:]]} s "
           f"(truth {truth.actuation.gamma.tolist()})")
+    if args.full:
+        full_fits(truth, exps, cmds)
+
+
+def full_fits(truth, exps, cmds) -> None:
+    """Complete identifications on the same data: wall time and errors against the truth."""
+    grid = np.linspace(0.02, 0.4, N_GAMMA)
+    for n_refine, workers in ((1, 1), (1, 2), (5, 1)):
+        a = time.perf_counter()
+        est = ArmIdentifier(truth, gamma_grid=grid, n_refine=n_refine, n_workers=workers).fit(exps, commands=cmds)
+        wall = time.perf_counter() - a
+        p = est.params_
+        kd = p.stiffness[0] / p.damping[0] / (truth.stiffness[0] / truth.damping[0]) - 1
+        ak = np.max(np.abs(p.actuation.gain / p.stiffness[0] / (truth.actuation.gain / truth.stiffness[0]) - 1))
+        g = np.max(np.abs(p.actuation.gamma / truth.actuation.gamma - 1))
+        n_sim = sum(r["nfev"] + r["njev"] * 12 for r in est.refinements_)
+        print(f"full fit, n_refine={n_refine}, n_workers={workers}: {wall:6.2f} s "
+              f"(~{n_sim} simulated parameter sets in the refinement); k/d error {100 * kd:+.2f} %, "
+              f"max alpha/k error {100 * ak:.2f} %, max gamma error {100 * g:.2f} %, "
+              f"k error {100 * (p.stiffness[0] / truth.stiffness[0] - 1):+.1f} % "
+              f"(scale weakly identified: {est.result_.diagnostics['scale_weakly_identified']})")
 
 
 if __name__ == "__main__":

@@ -16,7 +16,12 @@ Measured, all in this process unless said otherwise:
   straightforward per-call numpy right-hand side (:class:`sysid.model.PlanarPCC` forward dynamics
   plus the filter states), restarted at the command change; the time ratio baseline / softarm;
 * accuracy of both against a tight reference (the same scipy Radau baseline at rtol 1e-10,
-  atol 1e-12).
+  atol 1e-12);
+* the same single-run comparison for random steps (a new level in [0, 900] ticks every 0.1 s,
+  100 command changes in 10 s, seed 1), where every change is a break for both integrators.
+
+softarm's times include the outputs at all 10,001 samples (accelerations, efforts, generalised
+forces); the baseline only interpolates its states there.
 
 Targets on the 2-core machine: one 10-s simulation <= 0.1 s; a batch of 256 >= 1,000 simulated
 seconds per wall second.  Nothing is asserted.
@@ -39,7 +44,7 @@ from scipy.integrate import solve_ivp
 
 from sysid.model import PlanarPCC
 from sysid.params import ArmParams, arm_001
-from sysid.simulate import simulate, simulate_batch, step_commands
+from sysid.simulate import random_steps, simulate, simulate_batch, step_commands
 
 REPO = Path(__file__).resolve().parents[1]
 DURATION = 10.0
@@ -167,6 +172,22 @@ def main(argv: list[str] | None = None) -> int:
           f"over 10 s (|q| <= {q_scale:.3f} rad):")
     print(f"  softarm Rodas4 rtol {RTOL:g}: {err_soft:.2e} rad   scipy Radau rtol {RTOL:g}: {err_base:.2e} rad   "
           f"softarm Rodas4 rtol 1e-10: {err_tight:.2e} rad ({tight.stats['steps']} steps)")
+
+    t_u, u = random_steps(DURATION, 66.7, 0.1, 0.0, 900.0, params.n_actuators, seed=1)
+    res = simulate(params, t_u, u, rtol=RTOL, atol=ATOL)
+    times = []
+    for _ in range(args.repeat):
+        t0 = time.perf_counter()
+        res = simulate(params, t_u, u, rtol=RTOL, atol=ATOL)
+        times.append(time.perf_counter() - t0)
+    t0 = time.perf_counter()
+    base_y, base_nfev = numpy_baseline(params, t_u, u, res.t, RTOL, ATOL)
+    t_base = time.perf_counter() - t0
+    ref, _ = numpy_baseline(params, t_u, u, res.t, 1e-10, 1e-12)
+    print(f"\nrandom steps every 0.1 s: softarm best {min(times) * 1e3:.1f} ms ({res.stats['steps']} steps), "
+          f"baseline {t_base:.2f} s ({base_nfev} right-hand sides)  ->  softarm is {t_base / min(times):.0f}x faster")
+    print(f"  max |q error| vs rtol 1e-10 reference: softarm {np.max(np.abs(res.q - ref[:, :n])):.2e} rad, "
+          f"baseline {np.max(np.abs(base_y[:, :n] - ref[:, :n])):.2e} rad")
     return 0
 
 

@@ -38,9 +38,9 @@ def summary_rows(amplitude: float, res: SimResult, t_change: float) -> list[list
 @app.command("demo")
 def demo(
     amplitude: Annotated[list[float] | None, typer.Option(
-        "--amplitude", help="Step height [ticks] of one experiment (repeat the option); default 300, 600, 900.")] = None,
-    duration: Annotated[float, typer.Option("--duration", help="Length of each experiment [s].")] = 4.0,
-    t_step: Annotated[float, typer.Option("--t-step", help="When the step is commanded [s].")] = 0.5,
+        "--amplitude", help="Step height in ticks of one experiment (repeat the option); default 300, 600, 900.")] = None,
+    duration: Annotated[float, typer.Option("--duration", help="Length of each experiment in s.")] = 4.0,
+    t_step: Annotated[float, typer.Option("--t-step", help="When the step is commanded, in s.")] = 0.5,
 ) -> None:
     """Simulate 001's five-segment arm for its all-actuator step experiments and print a summary."""
     amplitudes = list(amplitude) if amplitude else [300.0, 600.0, 900.0]

@@ -12,6 +12,7 @@ from sysid.errors import SoftarmError
 COMMAND_MODULES: tuple[str, ...] = (
     "cli.inspect_cmd",
     "cli.demo_cmd",
+    "cli.simulate_cmd",
     "cli.train_sensor_cmd",
     "cli.estimate_cmd",
 )

@@ -52,9 +52,12 @@ Reading an event (:class:`ContactEvent`)
 ----------------------------------------
 ``start_s``/``end_s`` bound the event (first active sample; first sample back below
 ``release * h`` on every segment), ``segment`` and ``arc_length_m`` say where the force acts,
-``peak_force_N`` is ``f_hat`` at the sample where the residual stands highest above its thresholds
-(``peak_time_s``), ``mean_force_N`` its mean over the active samples, ``condition`` the
-conditioning at the peak and ``point_m`` the contact point there (base frame).
+``peak_force_N`` is ``f_hat`` averaged over a short window (``peak_window_s``) where the residual
+stands highest above its thresholds (``peak_time_s``), ``mean_force_N`` its mean over the active
+samples, ``condition`` the conditioning at the peak and ``point_m`` the contact point there
+(base frame).  The force is the band-limited one the residual sees: ``tau_hat`` follows
+``tau_ext`` through the observer's first-order low-pass, so an impact shorter than the observer's
+time constant shows with a lower peak.
 """
 
 from __future__ import annotations
@@ -490,6 +493,8 @@ def detect_events(
     refine_segment: bool = True,
     fit_tolerance: float = 4.0,
     rcond: float = RCOND,
+    skip_s: float = 0.2,
+    peak_window_s: float = 0.05,
 ) -> list[ContactEvent]:
     """Contact events in a residual.
 
@@ -522,6 +527,12 @@ def detect_events(
         of noise per sample is about 1).
     rcond
         Truncation of the force estimate (see :func:`estimate_force`).
+    skip_s
+        Start-up of the observer (and of a causal state estimator) during which no event starts [s].
+    peak_window_s
+        The peak is the maximum of the thresholds-whitened residual norm averaged over this window
+        [s]; the peak force is the mean estimate over the window (one noisy sample would overstate
+        it).
 
     Returns
     -------
@@ -545,10 +556,14 @@ def detect_events(
         )
     if not 0 < release <= 1:
         raise ParameterError(f"release: expected 0 < release <= 1, got {release}")
+    if not (math.isfinite(skip_s) and skip_s >= 0 and math.isfinite(peak_window_s) and peak_window_s >= 0):
+        raise ParameterError(f"skip_s, peak_window_s: expected >= 0 s, got {skip_s}, {peak_window_s}")
     model = PlanarPCC(params)
+    dt = float(np.median(np.diff(t))) if t.size > 1 else 1.0
     dev = tau - thresholds.offset
     ratio = np.abs(dev) / thresholds.values
-    active = np.any(ratio > 1.0, axis=1)
+    start_up = t - t[0] < skip_s
+    active = np.any(ratio > 1.0, axis=1) & ~start_up
     quiet = np.all(ratio < release, axis=1)
     events: list[ContactEvent] = []
     for a, b in _spans(t, active, quiet, min_duration_s, merge_gap_s):
@@ -562,8 +577,12 @@ def detect_events(
             ok = np.flatnonzero(costs <= np.min(costs) + fit_tolerance * act_idx.size)
             seg = int(ok.min())
         whit = np.sqrt(np.sum(ratio[sl] ** 2, axis=1))
-        peak = a + int(np.argmax(whit))
-        f_peak, s_c, cond = estimate_force(model, q[peak], dev[peak], seg, search=search, rcond=rcond)
+        w = min(max(1, int(round(peak_window_s / dt))), whit.size)
+        smooth = np.convolve(whit, np.ones(w) / w, mode="same")
+        peak = a + int(np.argmax(smooth))
+        win = np.arange(max(a, peak - w // 2), min(b, peak - w // 2 + w - 1) + 1)
+        _, s_c, cond = estimate_force(model, q[peak], dev[peak], seg, search=search, rcond=rcond)
+        f_peak = estimate_forces(model, q[win], dev[win], seg, s_c, rcond=rcond)[0].mean(axis=0)
         fs, _ = estimate_forces(model, q[act_idx], dev[act_idx], seg, s_c, rcond=rcond)
         f_mean = fs.mean(axis=0)
         point = model.point(q[peak], seg, s_c)

@@ -182,16 +182,17 @@ def wall_and_pulses(
 
     Every period of ``period_s`` seconds (``duration_s`` holds several):
 
-    * ``[0, 0.25 P)``: free motion, random commands in ``[-0.5, 0.5] amplitude``;
+    * ``[0, 0.25 P)``: free motion, random commands in ``[-0.5, 0.5] amplitude`` held ``P / 8``;
     * ``[0.25 P, 0.5 P)``: all actuators ramp to ``+amplitude`` in ``push_ramp_s`` and hold: the
       tip is pressed into the wall, which stands ``wall_fraction`` of the way from the tip's rest
       position under zero commands to its rest position under ``+amplitude`` (normal pointing
       back to the free side);
-    * ``[0.5 P, P)``: random commands in ``[-amplitude, 0]`` (away from the wall) and, from
+    * ``[0.5 P, P)``: one random command in ``[-amplitude, 0]`` (away from the wall) and, from
       ``0.6 P`` for ``pulse_s`` seconds, a force pulse at the end of one of ``pulse_segments``
       (in turn), of random magnitude in ``pulse_force`` and direction within ``pulse_angle_deg``
-      of the backbone's normal there (either side): a push from the side, the force a PCC arm's
-      curvatures respond to (a force along the backbone hardly bends it).
+      of the direction the arm yields to most there (either sense; the leading singular vector of
+      the contact Jacobian at rest, a push from the side: a push towards the base hardly bends a
+      PCC arm and is not observable through its curvatures).
 
     Parameters
     ----------
@@ -217,7 +218,7 @@ def wall_and_pulses(
     pulse_s : [s]
         Pulse length.
     pulse_angle_deg : [deg]
-        Largest angle between a pulse and the backbone's normal at its point.
+        Largest angle between a pulse and that direction.
     seed
         Seed of :func:`numpy.random.default_rng`.
 
@@ -278,10 +279,10 @@ def wall_and_pulses(
     for i in range(n_per):
         t0 = i * period_s
         # free random steps, then the push, then random commands away from the wall
-        for a, b, lo, hi in ((0.0, 0.25, -0.5, 0.5), (0.5, 1.0, -1.0, 0.0)):
+        for a, b, lo, hi, step in ((0.0, 0.25, -0.5, 0.5, hold), (0.5, 1.0, -1.0, 0.0, 0.5 * period_s)):
             ta = t0 + a * period_s
             while ta < t0 + b * period_s - 1e-9:
-                tb = min(ta + hold, t0 + b * period_s)
+                tb = min(ta + step, t0 + b * period_s)
                 lvl = amp * rng.uniform(lo, hi, m)
                 u[(t_u >= ta - 1e-9) & (t_u < tb - 1e-9)] = lvl
                 ta = tb
@@ -298,14 +299,13 @@ def wall_and_pulses(
             held = u[np.searchsorted(t_u, ts, side="right") - 1]
             q_rest = _rest(params, held)
             jac = model.jacobian(q_rest, seg, float(params.lengths[seg]))
-            theta = float(np.sum(q_rest[:seg + 1]))
-            nrm = np.array([-math.sin(theta), math.cos(theta)])  # backbone normal at the segment end
+            # the force direction the arm's curvatures respond to most: leading left singular
+            # vector of J_c (a side push; a push towards the base hardly bends the arm)
+            lead = np.linalg.svd(jac)[0][:, 0]
             half = math.radians(pulse_angle_deg)
             ang = rng.uniform(-half, half) + (0.0 if rng.random() < 0.5 else math.pi)
             c, s = math.cos(ang), math.sin(ang)
-            direction = np.array([c * nrm[0] - s * nrm[1], s * nrm[0] + c * nrm[1]])
-            if np.linalg.norm(jac.T @ direction) < 1e-9:
-                direction = nrm
+            direction = np.array([c * lead[0] - s * lead[1], s * lead[0] + c * lead[1]])
             mag = rng.uniform(f_lo, f_hi)
             pulses.append(PointForcePulse(segment=seg, s=float(params.lengths[seg]), t_start=ts, t_end=te,
                                           force=tuple(mag * direction)))

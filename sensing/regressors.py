@@ -409,7 +409,7 @@ class _TorchBase(_Base):
 
         opt = torch.optim.Adam(module.parameters(), lr=float(self.learning_rate),
                                weight_decay=float(self.weight_decay))
-        sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=int(self.max_epochs), eta_min=0.02 * float(self.learning_rate))
+        sched = torch.optim.lr_scheduler.ReduceLROnPlateau(opt, factor=0.5, patience=max(1, self.patience // 3))
         rng = np.random.default_rng(self.seed)
         best = (np.inf, 0, copy.deepcopy(module.state_dict()))
         history: list[tuple[int, float, float]] = []
@@ -430,7 +430,7 @@ class _TorchBase(_Base):
             with torch.no_grad():
                 vl = val_loss() if val_loss is not None else train_loss
             history.append((epoch, train_loss, vl))
-            sched.step()
+            sched.step(vl)
             if callback is not None:
                 callback(epoch, train_loss, vl)
             bar.set_postfix(train=f"{train_loss:.4f}", val=f"{vl:.4f}")

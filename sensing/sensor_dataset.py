@@ -390,9 +390,7 @@ def _target_channels(recording: Recording, targets: Sequence[str], *, frames: Se
                                 f"available: {', '.join(recording.names)}")
             L, d = _geometry(recording, len(fr), length_m, radius_m, name)
             chain = ([base_frame] if base_frame else []) + fr
-            rates = [recording[f].rate_hz for f in fr]
-            gap = 1.5 / float(np.nanmin(rates)) if np.all(np.isfinite(rates)) else None
-            res = configuration_from_recording(recording, chain, L, model="3d", chamber_distance=d, max_gap_s=gap)
+            res = configuration_from_recording(recording, chain, L, model="3d", chamber_distance=d)
             out.append((res.q, tuple(res.q.fields)))
         else:
             if tgt not in recording:

@@ -51,6 +51,7 @@ parameters and seed give the same recording, bit for bit.
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import asdict, dataclass
 
 import numpy as np
@@ -64,6 +65,9 @@ __all__ = [
     "SensorArmParams",
     "SENSOR_ANGLES_DEG",
     "fibre_strains",
+    "second_order_response",
+    "sensor_voltages",
+    "SENSOR_KEYS",
     "simulate_sensor_arm",
 ]
 
@@ -221,19 +225,35 @@ class SensorArmParams:
         return 4 * self.n_segments
 
 
-def _closed_form(q0: np.ndarray, v0: np.ndarray, r: np.ndarray, wn: np.ndarray, zeta: np.ndarray,
-                 s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Underdamped response of ``q̈ + 2ζω q̇ + ω² (q - r) = 0`` after ``s`` seconds.
+def second_order_response(q0: np.ndarray, v0: np.ndarray, q_ref: np.ndarray, wn: np.ndarray, zeta: np.ndarray,
+                          s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Exact response of ``q̈ + 2 ζ ω_n q̇ + ω_n² (q - q_ref) = 0`` (underdamped, ``0 < ζ < 1``).
 
-    Shapes broadcast: ``q0, v0, r, wn, zeta`` ``(m,)``; ``s`` ``(k, 1)``; returns ``(k, m)`` pairs.
+    Parameters
+    ----------
+    q0, v0 : (m,)
+        State at ``s = 0`` [m], [m/s].
+    q_ref : (m,)
+        Constant set point [m].
+    wn : (m,)
+        Natural angular frequencies [rad/s].
+    zeta : (m,)
+        Damping ratios [1].
+    s : (k, 1)
+        Times since the start [s].
+
+    Returns
+    -------
+    q, v : (k, m)
+        Position [m] and velocity [m/s].
     """
     wd = wn * np.sqrt(1.0 - zeta * zeta)
     sig = zeta * wn
-    e0 = q0 - r
+    e0 = q0 - q_ref
     B = (v0 + sig * e0) / wd
     ex = np.exp(-sig * s)
     c, sn = np.cos(wd * s), np.sin(wd * s)
-    q = r + ex * (e0 * c + B * sn)
+    q = q_ref + ex * (e0 * c + B * sn)
     v = ex * ((-sig * e0 + wd * B) * c + (-sig * B - wd * e0) * sn)
     return q, v
 
@@ -260,9 +280,9 @@ def _trajectory(p: SensorArmParams, t_s: np.ndarray, rng: np.random.Generator) -
         t_start = h * p.hold_s
         sel = k == h
         if np.any(sel):
-            q[sel], v[sel] = _closed_form(q0, v0, ref[h], wn, zeta, (t_s[sel] - t_start)[:, None])
+            q[sel], v[sel] = second_order_response(q0, v0, ref[h], wn, zeta, (t_s[sel] - t_start)[:, None])
         # state at the end of this hold, the start of the next one
-        qe, ve = _closed_form(q0, v0, ref[h], wn, zeta, np.array([[p.hold_s]]))
+        qe, ve = second_order_response(q0, v0, ref[h], wn, zeta, np.array([[p.hold_s]]))
         q0, v0 = qe[0], ve[0]
     return q, v, ref, k
 
@@ -281,27 +301,64 @@ def _sensor_params(p: SensorArmParams, rng: np.random.Generator) -> dict[str, np
     }
 
 
-def _sensor_response(p: SensorArmParams, sp: dict[str, np.ndarray], eps: np.ndarray, dt: float,
-                     rng: np.random.Generator) -> np.ndarray:
-    """Voltages ``(N, 4n)`` from strains ``(N, 4n)`` sampled every ``dt`` seconds."""
+SENSOR_KEYS: tuple[str, ...] = ("gain_V", "offset_V", "saturation_strain", "quadratic", "play_strain",
+                               "visco_fraction", "visco_tau_s", "drift_V_per_s")
+"""Per-sensor parameters of :func:`sensor_voltages` (each an array with one value per sensor)."""
+
+
+def sensor_voltages(strain: np.ndarray, dt_s: float, sensors: Mapping[str, np.ndarray], *,
+                    drift_walk_V: float = 0.0, noise_V: float = 0.0,
+                    rng: np.random.Generator | None = None) -> np.ndarray:
+    """Voltages of resistive sensors from their strains (the sensor model of the module docstring).
+
+    The state starts at rest at the first sample (play output and relaxing part equal to the
+    first strain).
+
+    Parameters
+    ----------
+    strain : (N, m)
+        Fibre strains [1] sampled every ``dt_s``.
+    dt_s
+        Sample interval [s].
+    sensors
+        :data:`SENSOR_KEYS` -> ``(m,)`` arrays: gain [V per strain], offset [V], saturation
+        strain ``ε_s`` [1], quadratic coefficient ``c`` [1], play half-width ``r`` [strain],
+        relaxing fraction ``a`` [1], relaxation time ``τ`` [s], linear drift [V/s].
+    drift_walk_V
+        Random-walk drift step [V per sqrt(s)].
+    noise_V
+        White noise standard deviation [V].
+    rng
+        Needed when ``drift_walk_V`` or ``noise_V`` is non-zero.
+
+    Returns
+    -------
+    numpy.ndarray
+        ``(N, m)`` voltages [V].
+    """
+    eps = np.asarray(strain, dtype=np.float64)
     N, m = eps.shape
+    sp = {k: np.broadcast_to(np.asarray(sensors[k], dtype=np.float64), (m,)) for k in SENSOR_KEYS}
     r = sp["play_strain"]
     a = sp["visco_fraction"]
-    decay = np.exp(-dt / sp["visco_tau_s"])
-    h = np.clip(0.0, eps[0] - r, eps[0] + r)
+    decay = np.exp(-dt_s / sp["visco_tau_s"])
+    h = eps[0].copy()
     x = h.copy()
     y = np.empty_like(eps)
     for i in range(N):
         h = np.minimum(np.maximum(h, eps[i] - r), eps[i] + r)  # play operator
         y[i] = (1.0 - a) * h + a * x
-        x = decay * x + (1.0 - decay) * h  # zero-order-hold exact step of τ ẋ = h - x
+        x = decay * x + (1.0 - decay) * h  # exact zero-order-hold step of τ ẋ = h - x
     es = sp["saturation_strain"]
     g = es * np.tanh(y / es) + sp["quadratic"] * y * y
-    t = np.arange(N) * dt
-    walk = np.cumsum(rng.normal(0.0, p.drift_walk_V * np.sqrt(dt), size=(N, m)), axis=0)
-    drift = sp["drift_V_per_s"] * t[:, None] + walk
-    noise = rng.normal(0.0, p.noise_V, size=(N, m))
-    return sp["offset_V"] + sp["gain_V"] * g + drift + noise
+    t = np.arange(N) * dt_s
+    out = sp["offset_V"] + sp["gain_V"] * g + sp["drift_V_per_s"] * t[:, None]
+    if drift_walk_V or noise_V:
+        if rng is None:
+            raise ParameterError("sensor_voltages: drift_walk_V/noise_V need an rng (np.random.default_rng(seed))")
+        out = out + np.cumsum(rng.normal(0.0, drift_walk_V * np.sqrt(dt_s), size=(N, m)), axis=0)
+        out = out + rng.normal(0.0, noise_V, size=(N, m))
+    return out
 
 
 def simulate_sensor_arm(params: SensorArmParams | None = None, duration_s: float = 60.0, *, seed: int,
@@ -348,7 +405,7 @@ def simulate_sensor_arm(params: SensorArmParams | None = None, duration_s: float
 
     # sensors (their own clock: stamp = true time + offset)
     eps = fibre_strains(q_sen, p.length_m)
-    volts = _sensor_response(p, sp, eps, dt_s, rng_noise)
+    volts = sensor_voltages(eps, dt_s, sp, drift_walk_V=p.drift_walk_V, noise_V=p.noise_V, rng=rng_noise)
     t_sen_ns = EPOCH_NS + np.round((t_sen + offset_s) * 1e9).astype(np.int64)
 
     # cameras: exact frames plus noise

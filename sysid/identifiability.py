@@ -160,9 +160,10 @@ def regressor_diagnostics(
         "rank_message": "",
     }
     if rank < phi.shape[1]:
-        null = vt[-1]
-        order = np.argsort(-np.abs(null))
-        involved = [names[i] for i in order if abs(null[i]) > 0.1 * np.max(np.abs(null))]
+        null = vt[rank:]  # every unidentifiable direction
+        weight = np.max(np.abs(null), axis=0)
+        order = np.argsort(-weight)
+        involved = [names[i] for i in order if weight[i] > 0.1 * np.max(weight)]
         out["rank_message"] = (
             f"the regressor is rank deficient ({rank} of {phi.shape[1]}): the data cannot separate "
             f"{', '.join(involved)}; add experiments that excite them differently (separate steps per "
@@ -330,6 +331,7 @@ def interval_check(
     *,
     level: float = 0.95,
     tolerance: float = 0.5,
+    batch: Callable[[np.ndarray], np.ndarray] | None = None,
 ) -> dict[str, Any]:
     """Test the linearisation behind the intervals by evaluating the cost at their ends.
 
@@ -353,6 +355,8 @@ def interval_check(
         Level of the intervals.
     tolerance
         Ratios below ``tolerance`` or above ``1 / tolerance`` flag the interval (``reliable = False``).
+    batch
+        Optional residuals of many coordinate vectors at once, ``(B, p) -> (B, N)`` (faster).
 
     Returns
     -------
@@ -366,21 +370,22 @@ def interval_check(
     r0 = fun(x)
     c0 = float(r0 @ r0)
     lo, hi = (np.full(x.size, -np.inf), np.full(x.size, np.inf)) if bounds is None else bounds
-    ratios: dict[str, list[float]] = {}
-    bad = []
+    ends: list[np.ndarray] = []
+    which: list[str] = []
     for k, name in enumerate(an["names"]):
         sd = math.sqrt(max(cov[k, k], 0.0))
         if sd == 0 or not math.isfinite(sd):
             continue
         delta = z * cov[:, k] / sd
-        pair = []
-        for sign in (-1.0, 1.0):
-            xe = np.clip(x + sign * delta, lo, hi)
-            r = fun(xe)
-            pair.append(float((float(r @ r) - c0) / (sigma2 * z * z)))
-        ratios[name] = pair
-        if min(pair) < tolerance or max(pair) > 1.0 / tolerance:
-            bad.append(name)
+        ends += [np.clip(x - delta, lo, hi), np.clip(x + delta, lo, hi)]
+        which.append(name)
+    if ends:
+        res = batch(np.array(ends)) if batch is not None else np.array([fun(e) for e in ends])
+        rise = (np.sum(res * res, axis=1) - c0) / (sigma2 * z * z)
+    else:
+        rise = np.zeros(0)
+    ratios = {name: [float(rise[2 * i]), float(rise[2 * i + 1])] for i, name in enumerate(which)}
+    bad = [name for name, pair in ratios.items() if min(pair) < tolerance or max(pair) > 1.0 / tolerance]
     return {
         "ratio_low": {k: v[0] for k, v in ratios.items()},
         "ratio_high": {k: v[1] for k, v in ratios.items()},
@@ -532,6 +537,7 @@ def bootstrap_intervals(
     *,
     seed: int | None,
     level: float = 0.95,
+    families: Sequence[str] = ("stiffness", "damping", "gain", "gamma"),
 ) -> dict[str, Interval]:
     """Percentile intervals from refits on experiments resampled with replacement.
 
@@ -549,6 +555,9 @@ def bootstrap_intervals(
         Seed of ``numpy.random.default_rng``.
     level
         Coverage.
+    families
+        Parameter families that the refits estimate (``"stiffness"``, ``"damping"``, ``"mass"``,
+        ``"gain"``, ``"gamma"``, ``"dead_time"``).
 
     Returns
     -------
@@ -557,7 +566,7 @@ def bootstrap_intervals(
         positive families (of the value for gamma and dead time).
     """
     rng = np.random.default_rng(seed)
-    fams = ("stiffness", "damping", "mass", "gain", "gamma", "dead_time")
+    fams = tuple(families)
     draws: dict[str, list[np.ndarray]] = {f: [] for f in fams}
     for _ in range(int(n_resamples)):
         idx = rng.integers(0, n_experiments, size=n_experiments)

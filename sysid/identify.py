@@ -65,6 +65,7 @@ __all__ = [
     "ArmIdentifier",
     "EquationFilter",
     "GridProblem",
+    "Regressor",
     "SavitzkyGolay",
     "ScaleReference",
     "build_regressor",
@@ -1000,6 +1001,104 @@ def _simulate_q(params: ArmParams, prepared: Sequence[_Prepared], initial_state:
     return out
 
 
+class _OutputError:
+    """Output-error residuals ``q_sim(x) - q_meas`` of a set of experiments, batched over ``x``.
+
+    Perturbed parameter sets (finite-difference Jacobians) are simulated together with
+    :func:`sysid.simulate.simulate_batch`, on ``n_workers`` threads.
+    """
+
+    _PENALTY = 1e3  # [rad] residual of a parameter set that cannot be simulated
+
+    def __init__(self, layout: _Layout, prepared: Sequence[_Prepared], initial_state: str, n_workers: int,
+                 lo: np.ndarray, hi: np.ndarray, step: float = 1e-4) -> None:
+        self.layout = layout
+        self.prepared = list(prepared)
+        self.initial_state = initial_state
+        self.n_workers = n_workers
+        self.lo, self.hi = lo, hi
+        self.step = step
+        self.meas = np.concatenate([p.exp.q.ravel() for p in self.prepared])
+        self._cache: tuple[bytes, np.ndarray] | None = None
+
+    def batch(self, xs: np.ndarray) -> np.ndarray:
+        """Residuals ``(B, N_res)`` for coordinate vectors ``xs`` ``(B, p)``."""
+        from sysid.simulate import simulate_batch
+
+        xs = np.atleast_2d(xs)
+        out = np.full((xs.shape[0], self.meas.size), self._PENALTY)
+        params: list[ArmParams | None] = []
+        for x in xs:
+            try:
+                params.append(self.layout.unpack(x))
+            except ParameterError:
+                params.append(None)
+        offset = 0
+        for pr in self.prepared:
+            e = pr.exp
+            size = e.q.size
+            ok, q0s, qd0s = [], [], []
+            for i, par in enumerate(params):
+                if par is None:
+                    continue
+                try:
+                    q0, qd0 = _initial_state(par, pr, self.initial_state)
+                except DataError:
+                    params[i] = None
+                    continue
+                ok.append(i)
+                q0s.append(q0)
+                qd0s.append(qd0)
+            if ok:
+                kw = {"t_out": e.t, "external": _external_pulses(e), "rtol": SIM_RTOL, "atol": SIM_ATOL}
+                try:
+                    res = simulate_batch([params[i] for i in ok], pr.t_u, pr.u, float(e.t[-1]), q0=np.array(q0s),
+                                         qd0=np.array(qd0s), n_workers=self.n_workers, **kw)
+                except (ParameterError, DataError):  # one run failed: run them one by one
+                    res = []
+                    for k, i in enumerate(ok):
+                        try:
+                            res.append(simulate_batch([params[i]], pr.t_u, pr.u, float(e.t[-1]), q0=q0s[k],
+                                                      qd0=qd0s[k], **kw)[0])
+                        except (ParameterError, DataError):
+                            res.append(None)
+                for i, r in zip(ok, res):
+                    if r is not None:
+                        out[i, offset:offset + size] = np.asarray(r.q).ravel() - e.q.ravel()
+            offset += size
+        return np.where(np.isfinite(out), out, self._PENALTY)
+
+    def fun(self, x: np.ndarray) -> np.ndarray:
+        """Residual at one ``x`` (cached for the Jacobian that follows)."""
+        key = np.asarray(x, dtype=np.float64).tobytes()
+        if self._cache is not None and self._cache[0] == key:
+            return self._cache[1]
+        r = self.batch(x[None, :])[0]
+        self._cache = (key, r)
+        return r
+
+    def jac(self, x: np.ndarray, *_: Any) -> np.ndarray:
+        """Forward differences (step ``step`` in each coordinate, backwards at an upper bound)."""
+        f0 = self.fun(x)
+        h = np.where(x + self.step <= self.hi, self.step, -self.step)
+        xs = x[None, :] + np.diag(h)
+        return ((self.batch(xs) - f0[None, :]) / h[:, None]).T
+
+    def central_jac(self, x: np.ndarray) -> np.ndarray:
+        """Central differences (one-sided where a bound is in the way), for the covariance."""
+        xp = np.minimum(x + self.step, self.hi)
+        xm = np.maximum(x - self.step, self.lo)
+        p = x.size
+        xs = np.concatenate([np.tile(x, (p, 1)), np.tile(x, (p, 1))])
+        xs[np.arange(p), np.arange(p)] = xp
+        xs[p + np.arange(p), np.arange(p)] = xm
+        r = self.batch(xs)
+        den = xp - xm
+        jac = (r[:p] - r[p:]) / np.where(den > 0, den, 1.0)[:, None]
+        jac[den <= 0] = 0.0
+        return jac.T
+
+
 # --------------------------------------------------------------------------- the estimator
 class ArmIdentifier:
     """Identify stiffness, damping, actuator gains and time constants (and optionally masses).
@@ -1022,7 +1121,8 @@ class ArmIdentifier:
     share_dead_time
         One dead time for all actuators.
     identify_masses
-        Also identify the segment masses (needs gravity, a known load or a scale reference).
+        Also identify the segment masses (needs a static experiment with a known load or a scale
+        reference: otherwise every term, gravity included, scales with the unknowns).
     refine
         Refine by output error (simulation).  Without it the equation-error optimum is returned and
         its intervals are the (optimistic) linear least-squares ones.
@@ -1043,7 +1143,10 @@ class ArmIdentifier:
     gamma_bounds, dead_time_bounds : (low, high) [s]
         Bounds of the refinement; default ``[0, 1.5 max(grid)]`` and ``[0, max(grid) + step]``.
     max_nfev
-        Simulation budget per refinement (least-squares function evaluations).
+        Iterations per refinement (least-squares function evaluations; each iteration also
+        simulates one perturbed parameter set per coordinate for the Jacobian).
+    n_workers
+        Threads simulating the perturbed parameter sets of a Jacobian together.
     n_bootstrap
         Bootstrap resamples over experiments for extra intervals (0: none).
     level
@@ -1089,7 +1192,8 @@ class ArmIdentifier:
         equation_filter: EquationFilter | None = None,
         gamma_bounds: tuple[float, float] | None = None,
         dead_time_bounds: tuple[float, float] | None = None,
-        max_nfev: int = 60,
+        max_nfev: int = 30,
+        n_workers: int = 1,
         n_bootstrap: int = 0,
         level: float = 0.95,
         random_state: int | None = None,
@@ -1112,6 +1216,7 @@ class ArmIdentifier:
         self.gamma_bounds = gamma_bounds
         self.dead_time_bounds = dead_time_bounds
         self.max_nfev = max_nfev
+        self.n_workers = n_workers
         self.n_bootstrap = n_bootstrap
         self.level = level
         self.random_state = random_state
@@ -1122,7 +1227,7 @@ class ArmIdentifier:
         """Hyperparameters (scikit-learn convention)."""
         keys = ("gamma_grid", "dead_time_grid", "share_stiffness", "share_damping", "share_gamma",
                 "share_dead_time", "identify_masses", "refine", "n_refine", "scale_reference", "initial_state", "smoother", "equation_filter",
-                "gamma_bounds", "dead_time_bounds", "max_nfev", "n_bootstrap", "level", "random_state",
+                "gamma_bounds", "dead_time_bounds", "max_nfev", "n_workers", "n_bootstrap", "level", "random_state",
                 "keep_landscape")
         return {"params_guess": self.params_guess} | {k: getattr(self, k) for k in keys}
 
@@ -1173,6 +1278,8 @@ class ArmIdentifier:
             raise ParameterError(f"n_refine: expected an integer >= 1, got {self.n_refine!r}")
         if self.initial_state not in ("rest", "measured"):
             raise ParameterError(f"initial_state: expected 'rest' or 'measured', got {self.initial_state!r}")
+        if isinstance(self.n_workers, bool) or not isinstance(self.n_workers, int) or self.n_workers < 1:
+            raise ParameterError(f"n_workers: expected an integer >= 1, got {self.n_workers!r}")
         if not 0 < self.level < 1:
             raise ParameterError(f"level: expected a probability in (0, 1), got {self.level!r}")
         if self.scale_reference is not None and not isinstance(self.scale_reference, ScaleReference):
@@ -1345,7 +1452,6 @@ class ArmIdentifier:
         g_bounds: tuple[float, float],
         d_bounds: tuple[float, float],
     ) -> tuple[ArmParams, dict[str, Any]]:
-        meas = np.concatenate([p.exp.q.ravel() for p in prepared])
         lo, hi = [], []
         for nm in layout.names:
             f = nm.split("[")[0]
@@ -1359,39 +1465,30 @@ class ArmIdentifier:
                 lo.append(d_bounds[0])
                 hi.append(d_bounds[1])
         lo_a, hi_a = np.array(lo), np.array(hi)
-
-        def resid(p: np.ndarray) -> np.ndarray:
-            try:
-                sim = _simulate_q(layout.unpack(p), prepared, self.initial_state)
-            except (ParameterError, DataError):
-                return np.full(meas.size, 1e3)
-            r = np.concatenate([s.ravel() for s in sim]) - meas
-            return np.where(np.isfinite(r), r, 1e3)
-
-        best: tuple[float, np.ndarray, Any] | None = None
+        oe = _OutputError(layout, prepared, self.initial_state, self.n_workers, lo_a, hi_a)
+        best: tuple[float, np.ndarray] | None = None
         for s in starts:
             a, b = problem.decode(s["flat"])
             p_start = self._params_from_theta(problem, s["theta"], a, b)
-            x0 = layout.pack(_floor_positive(p_start))
-            x0 = np.clip(x0, lo_a, hi_a)
-            diff_step = np.where([layout.is_log(nm) for nm in layout.names], 1e-4, 1e-4)
-            sol = least_squares(resid, x0, bounds=(lo_a, hi_a), method="trf", x_scale=_x_scale(layout, g_bounds),
-                                diff_step=diff_step, max_nfev=self.max_nfev, xtol=1e-10, ftol=1e-10)
+            x0 = np.clip(layout.pack(_floor_positive(p_start)), lo_a, hi_a)
+            sol = least_squares(oe.fun, x0, jac=oe.jac, bounds=(lo_a, hi_a), method="trf",
+                                x_scale=_x_scale(layout, g_bounds), max_nfev=self.max_nfev, xtol=1e-10, ftol=1e-10)
             self.refinements_.append({
                 "start_grid_cost": float(s["cost"]),
                 "start": layout.unpack(x0).to_toml_dict()["arm"],
                 "output_cost": float(2 * sol.cost),
                 "nfev": int(sol.nfev),
+                "njev": int(sol.njev) if sol.njev is not None else 0,
                 "status": int(sol.status),
             })
             if best is None or 2 * sol.cost < best[0]:
-                best = (2 * sol.cost, sol.x, sol)
+                best = (2 * sol.cost, sol.x)
         x = best[1] if best is not None else layout.pack(_floor_positive(self.equation_error_params_))
-        r = resid(x)
-        jac = _fd_jacobian(resid, x, r, layout, lo_a, hi_a)
+        r = oe.fun(x)
+        jac = oe.central_jac(x)
         return layout.unpack(x), {"x": x, "residual": r, "jacobian": jac, "names": list(layout.names),
-                                  "n_per_exp": [p.exp.q.size for p in prepared], "fun": resid,
-                                  "bounds": (lo_a, hi_a)}
+                                  "n_per_exp": [p.exp.q.size for p in prepared], "fun": oe.fun,
+                                  "batch": oe.batch, "bounds": (lo_a, hi_a)}
 
     # ------------------------------------------------------------------ results
     def _finish(
@@ -1432,7 +1529,8 @@ class ArmIdentifier:
         }
         diag.update(an["diagnostics"])
         if oe is not None:
-            diag["interval_check"] = ident.interval_check(oe["fun"], an, oe["bounds"], level=self.level)
+            diag["interval_check"] = ident.interval_check(oe["fun"], an, oe["bounds"], level=self.level,
+                                                          batch=oe["batch"])
         metrics: dict[str, Any] = {
             "equation_error_sse": float(best["cost"]),
             "equation_error_rms_Nm": float(math.sqrt(best["cost"] / max(problem.reg.y.size, 1))),
@@ -1474,25 +1572,19 @@ class ArmIdentifier:
 
     def _bootstrap(self, layout: _Layout, prepared: Sequence[_Prepared], final: ArmParams,
                    exps: list[Experiment]) -> dict[str, Interval]:
+        lo = np.array([-np.inf if layout.is_log(nm) else 0.0 for nm in layout.names])
+        hi = np.full(lo.size, np.inf)
+
         def refit(idx: np.ndarray) -> ArmParams:
-            sub = [prepared[i] for i in idx]
-            meas = np.concatenate([p.exp.q.ravel() for p in sub])
-
-            def resid(p: np.ndarray) -> np.ndarray:
-                try:
-                    sim = _simulate_q(layout.unpack(p), sub, self.initial_state)
-                except (ParameterError, DataError):
-                    return np.full(meas.size, 1e3)
-                return np.concatenate([s.ravel() for s in sim]) - meas
-
-            x0 = layout.pack(final)
-            lo = np.array([-np.inf if layout.is_log(nm) else 0.0 for nm in layout.names])
-            sol = least_squares(resid, x0, bounds=(lo, np.inf), method="trf", diff_step=1e-4,
+            oe = _OutputError(layout, [prepared[i] for i in idx], self.initial_state, self.n_workers, lo, hi)
+            sol = least_squares(oe.fun, layout.pack(final), jac=oe.jac, bounds=(lo, hi), method="trf",
                                 max_nfev=self.max_nfev, xtol=1e-10, ftol=1e-10)
             return layout.unpack(sol.x)
 
+        fams = ["stiffness", "damping", "gain", "gamma"] + (["mass"] if self.identify_masses else []) + (
+            ["dead_time"] if layout.fit_dead_time else [])
         return ident.bootstrap_intervals(refit, len(exps), self.n_bootstrap, final,
-                                         seed=self.random_state, level=self.level)
+                                         seed=self.random_state, level=self.level, families=fams)
 
 
 # --------------------------------------------------------------------------- helpers
@@ -1529,21 +1621,6 @@ def _floor_positive(p: ArmParams) -> ArmParams:
 
 def _x_scale(layout: _Layout, g_bounds: tuple[float, float]) -> np.ndarray:
     return np.array([1.0 if layout.is_log(nm) else max(0.1 * g_bounds[1], 1e-3) for nm in layout.names])
-
-
-def _fd_jacobian(fun: Any, x: np.ndarray, f0: np.ndarray, layout: _Layout, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
-    """Central differences of the output residual (log-parameters: step 1e-4; gamma/dead time: 1e-4 s)."""
-    jac = np.empty((f0.size, x.size))
-    for k in range(x.size):
-        h = 1e-4
-        xp, xm = x.copy(), x.copy()
-        xp[k] = min(x[k] + h, hi[k])
-        xm[k] = max(x[k] - h, lo[k])
-        if xp[k] == xm[k]:
-            jac[:, k] = 0.0
-            continue
-        jac[:, k] = (fun(xp) - fun(xm)) / (xp[k] - xm[k])
-    return jac
 
 
 def _marginals(problem: GridProblem, cost: np.ndarray, m: int) -> np.ndarray:

@@ -290,7 +290,7 @@ def _tolerances(params: ArmParams, rtol: float, atol: float) -> tuple[float, np.
 
 def _prepare(params: Any, t_u: Any, u: Any, t_end: float | None, output_rate_hz: float,
              t_out: Any, q0: Any, qd0: Any, external: Sequence[Any], rtol: float, atol: float,
-             method: str, max_steps: int) -> _Problem:
+             method: str, max_steps: int, filter0: Any = None) -> _Problem:
     params = _check_params(params)
     n, m = params.n_segments, params.n_actuators
     t_arr, u_arr = _commands(t_u, u, m)
@@ -310,7 +310,14 @@ def _prepare(params: Any, t_u: Any, u: Any, t_end: float | None, output_rate_hz:
             raise ShapeError(f"{name}: expected a ({n},) vector, got shape {v.shape}")
         check_finite(name, v)
         init.append(v)
-    y0 = np.concatenate([init[0], init[1], u_arr[0], u_arr[0]])  # filters at rest at the first command
+    if filter0 is None:
+        x0 = np.stack([u_arr[0], u_arr[0]], axis=1)  # the filters at rest at the first command
+    else:
+        x0 = as_array("filter0", filter0, (m, 2), hint="pass (x1, x2) per actuator, e.g. a SimResult's filter_state[-1]")
+        if x0.shape != (m, 2):
+            raise ShapeError(f"filter0: expected ({m}, 2) filter states [command unit], got shape {x0.shape}")
+        check_finite("filter0", x0)
+    y0 = np.concatenate([init[0], init[1], x0[:, 0], x0[:, 1]])
     rt, atol_vec = _tolerances(params, rtol, atol)
     if method not in ("auto", "rodas4", "radau"):
         raise ParameterError(f"method: expected 'auto', 'rodas4' or 'radau', got {method!r}")
@@ -502,6 +509,7 @@ def simulate(
     atol: float = 1e-8,
     method: Method = "auto",
     max_steps: int = _MAX_STEPS,
+    filter0: Any = None,
 ) -> SimResult:
     """Simulate the arm from rest (or ``q0, qd0``) under held commands.
 
@@ -520,7 +528,10 @@ def simulate(
     t_out : (N,) [s]
         Explicit output times inside ``[t_u[0], t_end]``, strictly increasing.
     q0, qd0 : (n,) [rad], [rad/s]
-        Initial state; default zeros.  The filters start at rest at ``u[0]``.
+        Initial state; default zeros.
+    filter0 : (m, 2) [command unit]
+        Initial filter states ``(x1, x2)`` (for instance ``filter_state[-1]`` of a previous run, to
+        continue it); default at rest at ``u[0]``.  Pass-through actuators (``gamma = 0``) ignore it.
     external
         Force models: :class:`~sysid.contact.PointForcePulse`, :class:`~sysid.contact.Wall`, or
         callables ``f(t, q, qd) -> [(segment, s, force (2,)), ...]`` (slower: scipy Radau).
@@ -543,7 +554,7 @@ def simulate(
         Invalid arm, commands, times or force models; or an integration that fails.
     """
     pr = _prepare(params, t_u, u, t_end, output_rate_hz, t_out, q0, qd0, external, rtol, atol,
-                  method, max_steps)
+                  method, max_steps, filter0)
     return _run(pr)
 
 
@@ -562,6 +573,7 @@ def simulate_batch(
     atol: float = 1e-8,
     method: Method = "auto",
     max_steps: int = _MAX_STEPS,
+    filter0: Any = None,
     n_workers: int = 1,
 ) -> list[SimResult]:
     """Simulate many parameter sets on the same command times (threads; the kernels drop the GIL).
@@ -576,6 +588,8 @@ def simulate_batch(
         Commands shared by all runs, or one set per run.
     q0, qd0 : (n,) or (B, n)
         Shared or per-run initial state.
+    filter0 : (m, 2) or (B, m, 2)
+        Shared or per-run initial filter states.
     n_workers
         Threads running the compiled integrator in parallel (1 = in the calling thread).
     t_end, output_rate_hz, t_out, external, rtol, atol, method, max_steps
@@ -604,22 +618,23 @@ def simulate_batch(
     if per_run_u and u_arr.shape[0] != n_b:
         raise ShapeError(f"u: expected (B={n_b}, N_u, m) per-run commands or (N_u, m) shared, got {u_arr.shape}")
 
-    def per_run(x: Any, name: str) -> list[Any]:
+    def per_run(x: Any, name: str, shape: tuple[int, ...]) -> list[Any]:
         if x is None:
             return [None] * n_b
         arr = np.asarray(x, dtype=np.float64)
-        if arr.ndim == 2:
+        if arr.ndim == len(shape) + 1:
             if arr.shape[0] != n_b:
-                raise ShapeError(f"{name}: expected ({n}) shared or (B={n_b}, {n}) per run, got {arr.shape}")
+                raise ShapeError(f"{name}: expected {shape} shared or (B={n_b}, ...) per run, got {arr.shape}")
             return list(arr)
         return [arr] * n_b
 
-    q0s, qd0s = per_run(q0, "q0"), per_run(qd0, "qd0")
+    q0s, qd0s = per_run(q0, "q0", (n,)), per_run(qd0, "qd0", (n,))
+    filt0s = per_run(filter0, "filter0", (m, 2))
     if not isinstance(n_workers, (int, np.integer)) or isinstance(n_workers, bool) or n_workers < 1:
         raise ParameterError(f"n_workers: expected an integer >= 1, got {n_workers!r}")
     problems = [
         _prepare(p, t_u, u_arr[i] if per_run_u else u_arr, t_end, output_rate_hz, t_out, q0s[i], qd0s[i],
-                 external, rtol, atol, method, max_steps)
+                 external, rtol, atol, method, max_steps, filt0s[i])
         for i, p in enumerate(plist)
     ]
     if n_workers == 1 or n_b == 1:

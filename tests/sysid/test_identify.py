@@ -291,3 +291,32 @@ def test_tendon_arm_under_gravity():
     np.testing.assert_allclose(p.actuation.gain, 1.0, rtol=0.03)
     np.testing.assert_allclose(p.actuation.gamma, truth.actuation.gamma, rtol=0.10)
     assert est.result_.diagnostics["scale_weakly_identified"] is False
+
+
+@pytest.mark.slow
+def test_dead_time_and_bootstrap():
+    truth = arm_001().replace(actuation_dead_time=0.03)
+    exps, cmds = steps_001(truth, seed=51, amps=(300.0, 900.0), duration=3.0)
+    est = ArmIdentifier(truth, gamma_grid=np.linspace(0.02, 0.4, 12), dead_time_grid=[0.0, 0.02, 0.04, 0.06],
+                        n_refine=1, n_bootstrap=3, random_state=0).fit(exps, commands=cmds)
+    p = est.params_
+    # a 30 ms delay against gamma = 0.1 s and d/k = 0.19 s: resolved to a few ms by the refinement
+    np.testing.assert_allclose(p.actuation.dead_time, 0.03, atol=0.005)
+    assert est.result_.intervals["dead_time_s"].contains(p.actuation.dead_time).all()
+    boot = est.bootstrap_intervals_
+    assert set(boot) == {"stiffness_Nm_per_rad", "damping_Nms_per_rad", "gain_Nm_per_unit", "gamma_s", "dead_time_s"}
+    assert all(iv.method == "bootstrap" and np.all(iv.low <= iv.estimate) for iv in boot.values())
+    assert est.result_.bootstrap_intervals["gamma_s"] is boot["gamma_s"]
+
+
+def test_rank_deficient_fit_names_the_parameters():
+    """A segment that never bends (clamped) leaves its own stiffness and damping undetermined."""
+    truth = arm_001()
+    exps, cmds = steps_001(truth, amps=(300.0,), duration=1.5)
+    q = exps[0].q.copy()
+    q[:, 2] = 0.0
+    clamped = Experiment(t=exps[0].t, u=exps[0].u, q=q)
+    with pytest.raises(NotIdentifiableError, match=r"rank deficient.*stiffness\[2\].*damping\[2\]|"
+                                                   r"rank deficient.*damping\[2\].*stiffness\[2\]"):
+        ArmIdentifier(truth, gamma_grid=[0.1, 0.2], share_stiffness=False, share_damping=False,
+                      refine=False).fit([clamped], commands=cmds)

@@ -301,6 +301,19 @@ def test_dead_time_shifts_the_response_exactly() -> None:
     assert np.max(diff) < 1e-12
 
 
+def test_continuing_from_a_saved_state_matches_one_run() -> None:
+    params = arm_001()
+    t_u = np.array([0.0, 0.2, 0.7])
+    u = np.array([np.zeros(5), np.full(5, 600.0), np.full(5, 200.0)])
+    whole = simulate(params, t_u, u, t_end=1.0, rtol=1e-9, atol=1e-11)
+    first = simulate(params, t_u[:2], u[:2], t_end=0.45, rtol=1e-9, atol=1e-11)
+    second = simulate(params, [0.45, 0.7], u[1:], t_end=1.0, q0=first.q[-1], qd0=first.qd[-1],
+                      filter0=first.filter_state[-1], rtol=1e-9, atol=1e-11)
+    # two step sequences at rtol 1e-9: the same solution to ~1e-9 of |q| ~ 0.27 rad
+    np.testing.assert_allclose(second.q, whole.q[450:], atol=2e-9)
+    np.testing.assert_allclose(second.filter_state, whole.filter_state[450:], rtol=1e-8, atol=1e-6)
+
+
 def test_batch_equals_single_runs() -> None:
     base = arm_001()
     rng = np.random.default_rng(5)

@@ -1,0 +1,751 @@
+"""The bundled datasets: small recordings made by softarm's simulator, in the formats a lab records.
+
+Every dataset is a folder with ROS 2 MCAP recordings (uncompressed, so that the bytes do not depend
+on a compression library's version), the manifest that maps their topics to softarm's roles
+(:mod:`sensing.manifest`), the ground truth, and a card (``README.md``: what it is, how it was made,
+rates, units, noise, truth and the SHA-256 of every file).  :func:`generate_dataset` makes one
+from scratch, deterministically (fixed seeds), so ``softarm simulate NAME --out DIR`` reproduces a
+bundled folder byte for byte.
+
+=====================  =====================================================================
+name                   content
+=====================  =====================================================================
+``arm001-steps``       001 §IV-B's identification protocol: steps of 300, 600 and 900 ticks
+                       on all five actuators, 4 s each, mocap at 100 Hz, commands at 66.7 Hz
+``arm001-validation``  a 12 s random-step record (held-out validation)
+``arm001-known-load``  a static record with a known 0.2 N force at the tip (``/load/tip``),
+                       which fixes the absolute scale of stiffness, damping and gains
+``sensorarm``          sessions of the synthetic sensorised 3D arm (:mod:`sensing.sensorarm`):
+                       raw sensor voltages beside mocap, for the curvature regressors
+``arm001-contact``     wall contacts and known force pulses (:mod:`sensing.contact_scenario`),
+                       with the true external torques and contact events
+=====================  =====================================================================
+
+The truth arm of the ``arm001-*`` sets is :func:`sysid.params.arm_001` (001's identified values):
+the plant that identification must recover.
+
+Bit-for-bit reproduction across machines: the simulator's floating-point results may differ in the
+last bits between CPUs and library builds, so every stored value is rounded to a fixed resolution far
+below its noise (positions 1 µm, quaternion components 1e-8, angles 1e-7 rad, forces 1e-7 N,
+voltages stored as float32) before writing; commands are whole encoder ticks.  A different
+softarm version writes its own version string into the files and so changes their checksums.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import re
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from sensing.recording import Channel, Recording
+from sysid.errors import DataError, ParameterError
+from sysid.fileio import atomic_dir, sha256_file
+
+__all__ = [
+    "DatasetInfo",
+    "GeneratedDataset",
+    "DATASETS",
+    "dataset_names",
+    "generate_dataset",
+    "bundled_root",
+    "dataset_folder",
+    "card_checksums",
+    "verify_dataset",
+    "arm_experiments",
+    "read_dataset_recording",
+    "quantise_recording",
+    "CARD_NAME",
+    "MANIFEST_NAME",
+]
+
+CARD_NAME = "README.md"
+MANIFEST_NAME = "manifest.toml"
+TRUTH_PARAMS_NAME = "truth.toml"
+
+_STEP_AMPLITUDES = (300.0, 600.0, 900.0)
+_COMMAND_RATE_HZ = 66.7
+_MOCAP_RATE_HZ = 100.0
+_POS_NOISE_M = 3e-4
+_ROT_NOISE_DEG = 0.3
+_DROP_FRACTION = 0.01
+_SIM_RTOL, _SIM_ATOL = 1e-8, 1e-10
+_LOAD_N = (0.0, 0.2)  # known tip force [N], base frame
+
+
+# ============================================================================ public types
+@dataclass(frozen=True)
+class DatasetInfo:
+    """A bundled dataset's registry entry.
+
+    Attributes
+    ----------
+    name
+        What ``softarm simulate`` takes.
+    title
+        One line.
+    summary
+        A few sentences: what it is for.
+    """
+
+    name: str
+    title: str
+    summary: str
+    _build: Callable[[Path], _Card]
+
+
+@dataclass(frozen=True)
+class GeneratedDataset:
+    """A dataset folder written by :func:`generate_dataset`.
+
+    Attributes
+    ----------
+    name : str
+    folder : Path
+    files : Mapping[str, str]
+        File name -> SHA-256 (hex) of every file but the card.
+    """
+
+    name: str
+    folder: Path
+    files: Mapping[str, str]
+
+
+@dataclass
+class _Card:
+    """What a builder tells the card writer."""
+
+    what: str
+    how: list[str]
+    noise: list[str]
+    truth: list[str]
+    use: list[str]
+    roles: dict[str, str]  # file -> what it is
+
+
+# ============================================================================ quantisation
+_DECIMALS_BY_UNIT = {"m": 6, "rad": 7, "rad/s": 6, "N": 7, "N m": 7, "N, N m": 7, "tick": 0}
+
+
+def quantise_recording(recording: Recording, decimals: Mapping[str, int] | None = None) -> Recording:
+    """Round every channel to a fixed resolution (see the module notes on reproduction).
+
+    Pose channels: position to 1e-6 m, quaternion components to 1e-8; other channels by unit
+    (``m`` 1e-6, ``rad`` 1e-7, ``rad/s`` 1e-6, ``N`` and ``N m`` 1e-7, ``tick`` whole numbers,
+    anything else 1e-7).
+
+    Parameters
+    ----------
+    recording
+        The recording.
+    decimals
+        Channel name -> decimals, overriding the rules.
+
+    Returns
+    -------
+    Recording
+        The same channels, gaps and metadata with rounded values.
+    """
+    over = dict(decimals or {})
+    chans = {}
+    for name, ch in recording.channels.items():
+        v = np.array(ch.values)
+        if name in over:
+            v = np.round(v, over[name])
+        elif ch.kind == "pose" and ch.width >= 7:
+            v[:, :3] = np.round(v[:, :3], 6)
+            v[:, 3:7] = np.round(v[:, 3:7], 8)
+        else:
+            v = np.round(v, _DECIMALS_BY_UNIT.get(ch.unit, 7))
+        chans[name] = replace(ch, values=v)
+    return Recording(chans, recording.gaps, recording.metadata)
+
+
+# ============================================================================ helpers
+def _manifest_001(load: bool = False) -> str:
+    from sensing.manifest import ArmGeometry, CommandRole, FrameRole, LoadRole, Manifest, Units
+
+    man = Manifest(
+        commands=tuple(CommandRole(index=j, channel="/commands", field=j, unit="tick") for j in range(5)),
+        frames=tuple(FrameRole(index=j, channel="/tf/base" if j == 0 else f"/tf/end{j}") for j in range(6)),
+        loads=(LoadRole(name="tip", channel="/load/tip", fields=("fx", "fy", "fz"), segment=5,
+                        arc_length_m=0.063),) if load else (),
+        units=Units(position="m", up_axis="z"),
+        arm=ArmGeometry(n_segments=5, lengths_m=(0.063,) * 5),
+    )
+    return man.to_toml()
+
+
+def _truth_toml(params: Any, extra: Mapping[str, Any]) -> str:
+    return params.to_toml(extra={"dataset": dict(extra)})
+
+
+def _mocap_run(truth: Any, t_u: np.ndarray, u: np.ndarray, duration: float, seed: int, *,
+               q0: np.ndarray | None = None, external: Sequence[Any] = (),
+               extra: Mapping[str, Channel] | None = None) -> tuple[Recording, Any]:
+    """Simulate ``truth`` and record it as mocap + commands (+ the true q at the mocap times)."""
+    from sensing.synthetic import mocap_recording
+    from sysid.simulate import simulate
+
+    sim = simulate(truth, t_u, u, duration, output_rate_hz=1000.0, q0=q0, external=external,
+                   rtol=_SIM_RTOL, atol=_SIM_ATOL)
+    idx = np.arange(0, sim.t.size, int(round(1000.0 / _MOCAP_RATE_HZ)))
+    t_ns = np.round(sim.t[idx] * 1e9).astype(np.int64)
+    chans = {"/truth/q": Channel(t_ns, sim.q[idx], unit="rad", source="simulator",
+                                 fields=tuple(f"q{i + 1}" for i in range(truth.n_segments)))}
+    chans.update(extra or {})
+    rec = mocap_recording(sim.t, sim.frames(), t_u, u, mocap_rate_hz=_MOCAP_RATE_HZ, command_rate_hz=None,
+                          pos_noise_m=_POS_NOISE_M, rot_noise_deg=_ROT_NOISE_DEG, drop_fraction=_DROP_FRACTION,
+                          seed=seed, extra_channels=chans, command_unit="tick")
+    return rec, sim
+
+
+def _write_mcap(rec: Recording, path: Path, layout: Mapping[str, str] | None = None) -> None:
+    from sensing.io.mcap_io import write_mcap
+
+    write_mcap(quantise_recording(rec), path, compression="none", layout=layout)
+
+
+_MOCAP_NOISE_LINES = [
+    f"motion capture at {_MOCAP_RATE_HZ:g} Hz: position noise {_POS_NOISE_M * 1e3:g} mm (1 sigma per axis), "
+    f"orientation noise {_ROT_NOISE_DEG:g}° (1 sigma per axis, a random body rotation), "
+    f"{100 * _DROP_FRACTION:g} % of the frames of every body dropped at random (absent messages, "
+    "listed as gaps)",
+    "commands: exact, whole encoder ticks",
+    "`/truth/q`: the simulator's noiseless curvatures at the mocap times (not for fitting; for checks)",
+]
+
+_ARM001_TRUTH = [
+    "the arm of 001 (`sysid.params.arm_001()`, also in `truth.toml`): 5 segments, L = 0.063 m, "
+    "mu = 0.034 kg, k = 0.56 N m/rad, d = 0.1066 N m s/rad, alpha = 1e-3 [0.16, 0.24, 0.2, 0.25, 0.23] "
+    "N m/tick, gamma = [0.1, 0.25, 0.1, 0.1, 0.1] s, level plane (no gravity), no dead time",
+    "mocap world = the arm's base frame (z up, the arm in the x-y plane, straight along +x)",
+]
+
+
+# ============================================================================ builders
+def _build_steps(out: Path) -> _Card:
+    from sysid.params import arm_001
+    from sysid.simulate import step_commands
+
+    truth = arm_001()
+    roles = {}
+    for k, amp in enumerate(_STEP_AMPLITUDES):
+        t_u, u = step_commands(amp, t_step=0.5, duration=4.0, rate_hz=_COMMAND_RATE_HZ, m=5)
+        rec, _ = _mocap_run(truth, t_u, u, 4.0, seed=1000 + k)
+        name = f"step_{int(amp)}.mcap"
+        _write_mcap(rec, out / name)
+        roles[name] = f"step of {amp:g} ticks on all actuators at t = 0.5 s (first command sample at or after it)"
+    (out / MANIFEST_NAME).write_text(_manifest_001(), encoding="utf-8")
+    (out / TRUTH_PARAMS_NAME).write_text(_truth_toml(truth, {
+        "name": "arm001-steps", "seeds": [1000, 1001, 1002], "step_time_s": 0.5, "duration_s": 4.0,
+        "amplitudes_tick": list(_STEP_AMPLITUDES), "command_rate_hz": _COMMAND_RATE_HZ,
+        "mocap_rate_hz": _MOCAP_RATE_HZ, "position_noise_m": _POS_NOISE_M, "rotation_noise_deg": _ROT_NOISE_DEG,
+        "drop_fraction": _DROP_FRACTION}), encoding="utf-8")
+    roles[MANIFEST_NAME] = "manifest: `/commands` fields 0-4 -> command/0-4 [tick], `/tf/base`, `/tf/end1..5` -> frame/0-5"
+    roles[TRUTH_PARAMS_NAME] = "the truth arm (softarm params.toml format) and the generation settings"
+    return _Card(
+        what="The identification experiments of 001 §IV-B, simulated: for each of three records a step "
+             "input of 300, 600 or 900 encoder ticks is injected into all five actuators of 001's arm.",
+        how=["`sysid.simulate.step_commands(A, t_step=0.5, duration=4.0, rate_hz=66.7)` for A in 300, 600, 900",
+             "`sysid.simulate.simulate(arm_001(), ...)` from rest (rtol 1e-8), output at 1 kHz",
+             "`sensing.synthetic.mocap_recording` (seeds 1000, 1001, 1002) turns the segment-end frames into "
+             "noisy TF poses at 100 Hz", "`sensing.io.write_mcap(..., compression='none')`"],
+        noise=list(_MOCAP_NOISE_LINES), truth=list(_ARM001_TRUTH),
+        use=["fit: `softarm fit step_*.mcap --manifest manifest.toml --out fit/` (with the known-load record to fix "
+             "the absolute scale)", "Python: `sensing.datasets.arm_experiments(folder)`"],
+        roles=roles,
+    )
+
+
+def _build_validation(out: Path) -> _Card:
+    from sysid.identify import rest_state
+    from sysid.params import arm_001
+    from sysid.simulate import random_steps
+
+    truth = arm_001()
+    t_u, u = random_steps(12.0, _COMMAND_RATE_HZ, 0.75, -900.0, 900.0, 5, seed=2000)
+    u = np.round(u)  # encoder ticks are whole numbers
+    rec, _ = _mocap_run(truth, t_u, u, 12.0, seed=2001, q0=rest_state(truth, u[0]))
+    _write_mcap(rec, out / "random_steps.mcap")
+    (out / MANIFEST_NAME).write_text(_manifest_001(), encoding="utf-8")
+    (out / TRUTH_PARAMS_NAME).write_text(_truth_toml(truth, {
+        "name": "arm001-validation", "command_seed": 2000, "mocap_seed": 2001, "duration_s": 12.0,
+        "hold_s": 0.75, "levels_tick": [-900.0, 900.0], "command_rate_hz": _COMMAND_RATE_HZ,
+        "mocap_rate_hz": _MOCAP_RATE_HZ}), encoding="utf-8")
+    return _Card(
+        what="A 12 s held-out validation record of 001's arm: every 0.75 s all five actuators jump to new "
+             "independent random levels (uniform in [-900, 900] ticks, whole ticks).",
+        how=["`sysid.simulate.random_steps(12.0, 66.7, 0.75, -900, 900, 5, seed=2000)`, rounded to whole ticks",
+             "simulated from rest in the equilibrium of the first command (`sysid.identify.rest_state`)",
+             "`sensing.synthetic.mocap_recording` (seed 2001), 100 Hz, then MCAP without compression"],
+        noise=list(_MOCAP_NOISE_LINES), truth=list(_ARM001_TRUTH),
+        use=["validate: `softarm validate fit/params.toml random_steps.mcap --manifest manifest.toml`",
+             "a contact-free record: the observer's noise floor (contact thresholds)"],
+        roles={"random_steps.mcap": "12 s of random steps", MANIFEST_NAME: "manifest (as arm001-steps)",
+               TRUTH_PARAMS_NAME: "the truth arm and the generation settings"},
+    )
+
+
+def _build_known_load(out: Path) -> _Card:
+    from sysid.contact import PointForcePulse
+    from sysid.identify import rest_state
+    from sysid.params import arm_001
+
+    truth = arm_001()
+    duration = 3.0
+    t_u = np.arange(int(math.floor(duration * _COMMAND_RATE_HZ + 1e-9)) + 1) / _COMMAND_RATE_HZ
+    u = np.zeros((t_u.size, 5))
+    f = np.asarray(_LOAD_N)
+    point = (4, 0.063)
+    q0 = rest_state(truth, u[0], f, point)
+    pulse = PointForcePulse(segment=point[0], s=point[1], t_start=0.0, t_end=math.inf, force=tuple(f))
+    t_load = np.arange(int(round(duration * _MOCAP_RATE_HZ)) + 1) / _MOCAP_RATE_HZ
+    load = Channel(np.round(t_load * 1e9).astype(np.int64),
+                   np.tile([f[0], f[1], 0.0, 0.0, 0.0, 0.0], (t_load.size, 1)), unit="N, N m",
+                   source="/load/tip", fields=("fx", "fy", "fz", "tx", "ty", "tz"))
+    rec, _ = _mocap_run(truth, t_u, u, duration, seed=3000, q0=q0, external=(pulse,),
+                        extra={"/load/tip": load})
+    _write_mcap(rec, out / "known_load.mcap", layout={"/load/tip": "WrenchStamped"})
+    (out / MANIFEST_NAME).write_text(_manifest_001(load=True), encoding="utf-8")
+    (out / TRUTH_PARAMS_NAME).write_text(_truth_toml(truth, {
+        "name": "arm001-known-load", "mocap_seed": 3000, "duration_s": duration, "load_N": list(f),
+        "load_segment": 5, "load_arc_length_m": 0.063, "q_static_rad": np.round(q0, 9).tolist()}), encoding="utf-8")
+    return _Card(
+        what="A static record of 001's arm with all commands at zero and a known constant force of "
+             "(0, 0.2) N (base frame) at the tip (end of segment 5), e.g. a calibrated weight over a pulley. "
+             "On a level plane the step records fix only the ratios of stiffness, damping and gains; this "
+             "record fixes their absolute scale.",
+        how=["the static equilibrium under the load (`sysid.identify.rest_state`) is the initial state; "
+             "`simulate` with a `PointForcePulse` acting throughout confirms it stays there",
+             "`/load/tip`: `geometry_msgs/WrenchStamped` at 100 Hz holding the applied force (exact: a known "
+             "weight, not a noisy sensor)", "`sensing.synthetic.mocap_recording` (seed 3000)"],
+        noise=list(_MOCAP_NOISE_LINES) + ["`/load/tip`: noise-free (the known load)"],
+        truth=list(_ARM001_TRUTH) + [f"static curvatures under the load: {np.round(q0, 5).tolist()} rad"],
+        use=["fit together with arm001-steps; the manifest's `[load.tip]` names the application point "
+             "(segment 5, arc length 0.063 m)"],
+        roles={"known_load.mcap": "3 s at rest under the known tip load",
+               MANIFEST_NAME: "manifest with `[load.tip]` -> load/tip (segment 5 at 0.063 m)",
+               TRUTH_PARAMS_NAME: "the truth arm, the load and the static curvatures"},
+    )
+
+
+_SENSOR_SESSIONS = (("train_a", 25.0, 11), ("train_b", 25.0, 12), ("test", 15.0, 13))
+
+
+def _sensor_params() -> Any:
+    from sensing.sensorarm import SensorArmParams
+
+    return SensorArmParams(mocap_rate_hz=60.0, sensor_rate_hz=100.0)
+
+
+def _build_sensorarm(out: Path) -> _Card:
+    from dataclasses import asdict
+
+    from sensing.sensorarm import simulate_sensor_arm
+
+    p = _sensor_params()
+    roles = {}
+    truth: dict[str, Any] = {"format": "softarm.sensorarm_truth", "format_version": 1, "params": asdict(p),
+                             "sessions": {}}
+    for name, dur, seed in _SENSOR_SESSIONS:
+        rec = simulate_sensor_arm(p, dur, seed=seed, name=name)
+        chans = {}
+        for k, ch in rec.channels.items():
+            if k == "/truth/tip" or (k == "/truth/q" and name != "test"):
+                continue  # kept small: the tip follows from q, and training uses mocap as a lab would
+            if k.startswith("/tf/"):
+                ch = replace(ch, source="/tf")  # one TFMessage per stamp on /tf
+            chans[k] = ch
+        rec = Recording(chans, rec.gaps, rec.metadata)
+        _write_mcap(rec, out / f"{name}.mcap", layout={"/sensors/raw": "Float32MultiArray"})
+        roles[f"{name}.mcap"] = f"{dur:g} s session (seed {seed})" + (", held out for testing" if name == "test" else "")
+        sensors = rec.metadata["truth"]["sensors"]
+        truth["sessions"][name] = {"seed": seed, "duration_s": dur,
+                                   "clock_offset_s": _rounded(float(rec.metadata["truth"]["clock_offset_s"])),
+                                   "offset_V": _rounded(list(sensors["offset_V"]))}
+        truth["sensors"] = {k: _rounded(list(v)) for k, v in sensors.items() if k != "offset_V"}
+    from sensing.manifest import ArmGeometry, FrameRole, Manifest, Units
+
+    man = Manifest(sensors=("/sensors/raw",),
+                   frames=tuple(FrameRole(index=j, channel=f"/tf/seg{j}") for j in range(1, p.n_segments + 1)),
+                   units=Units(position="m", up_axis="z"),
+                   arm=ArmGeometry(n_segments=p.n_segments, lengths_m=(p.length_m,) * p.n_segments))
+    (out / MANIFEST_NAME).write_text(man.to_toml(), encoding="utf-8")
+    (out / "truth.json").write_text(json.dumps(truth, indent=2, sort_keys=True) + "\n", encoding="utf-8")
+    roles[MANIFEST_NAME] = "manifest: `/sensors/raw` -> sensor/0, `/tf/seg1..3` -> frame/1..3 (base = mocap world)"
+    roles["truth.json"] = "simulator settings, per-session sensor-clock offsets and the sensors' true parameters"
+    return _Card(
+        what="Sessions of the synthetic sensorised 3D PCC arm of `sensing.sensorarm` (a documented test "
+             "fixture, not a model of a particular skin): three segments with four resistive sensors each "
+             "(hysteresis, viscoelastic lag, saturation, drift, noise) beside motion capture of the segment "
+             "ends, moving through random set points held 3 s with lightly damped dynamics.",
+        how=["`sensing.sensorarm.simulate_sensor_arm(SensorArmParams(mocap_rate_hz=60, sensor_rate_hz=100), "
+             "duration, seed=...)` for the sessions train_a (25 s, seed 11), train_b (25 s, seed 12), test "
+             "(15 s, seed 13); the sensors themselves come from `sensor_seed = 0` (the same skin in every session)",
+             "`/tf/seg<i>` written as TF (`/tf` topic), `/sensors/raw` as `std_msgs/Float32MultiArray`"],
+        noise=["sensors at 100 Hz on their own clock, offset from the mocap clock by 40-150 ms (sign random; "
+               "the true offsets are in truth.json): white noise 2 mV, drift, hysteresis and lag",
+               "mocap at 60 Hz: 0.1 mm position noise, 0.5 mrad orientation noise (1 sigma)"],
+        truth=["`/truth/q` (test session only): the noiseless configuration (dx_i, dy_i, dL_i) [m] of "
+               "000's improved parametrisation at the mocap times", "geometry: L0 = 0.10 m, sensor radius d = 0.01 m per "
+               "segment", "`/command/q_ref`: the set points"],
+        use=["train a curvature regressor on train_a + train_b, test it on test: "
+             "`softarm train-sensor`, `softarm estimate` (lengths 0.1 m, radius 0.01 m)"],
+        roles=roles,
+    )
+
+
+def _build_contact(out: Path) -> _Card:
+    from sensing.contact_scenario import (
+        TRUTH_PREFIX,
+        scenario_manifest,
+        scenario_recording,
+        simulate_scenario,
+        wall_and_pulses,
+    )
+    from sysid.params import arm_001
+
+    truth = arm_001()
+    scen = wall_and_pulses(truth, duration_s=12.0, period_s=4.0, seed=4000)
+    run = simulate_scenario(scen, rtol=_SIM_RTOL, atol=_SIM_ATOL)
+    rec = scenario_recording(run, mocap_rate_hz=_MOCAP_RATE_HZ, drop_fraction=_DROP_FRACTION,
+                             truth_rate_hz=_MOCAP_RATE_HZ, seed=4001)
+    keep = {k: (replace(c, values=np.round(c.values)) if k == "/commands" else c)
+            for k, c in rec.channels.items()
+            if not (k == f"{TRUTH_PREFIX}/qd" or (k.startswith(f"{TRUTH_PREFIX}/contact/") and k.endswith("/point")))}
+    rec = Recording(keep, rec.gaps, rec.metadata)
+    _write_mcap(rec, out / "contact.mcap")
+    (out / MANIFEST_NAME).write_text(scenario_manifest(truth), encoding="utf-8")
+    events = {
+        "format": "softarm.contact_truth", "format_version": 1, "scenario": scen.name,
+        "contacts": [{"column": k, "kind": kind, "segment": seg, "arc_length_m": s}
+                     for k, (kind, seg, s) in enumerate(run.contacts)],
+        "events": [_rounded(c.to_dict()) for c in run.truth],
+    }
+    (out / "truth.json").write_text(json.dumps(events, indent=2) + "\n", encoding="utf-8")
+    (out / TRUTH_PARAMS_NAME).write_text(_truth_toml(truth, {"name": "arm001-contact", "scenario_seed": 4000,
+                                                            "mocap_seed": 4001, "duration_s": 12.0}),
+                                         encoding="utf-8")
+    n_pulse = sum(1 for c in run.truth if c.kind == "pulse")
+    n_wall = sum(1 for c in run.truth if c.kind == "wall")
+    return _Card(
+        what=f"001's arm driven by random steps into a compliant wall every 4 s, with known force pulses "
+             f"at segment ends in between: {n_wall} wall contacts and {n_pulse} pulses in 12 s.  For the "
+             "contact observer and the event detector.",
+        how=["`sensing.contact_scenario.wall_and_pulses(arm_001(), duration_s=12, period_s=4, seed=4000)` "
+             "(wall 300 N/m, damping 0.2 N s/m, friction 0.3; pulses 0.5 s)",
+             "`simulate_scenario` (rtol 1e-8), `scenario_recording` (mocap seed 4001, truth at 100 Hz), commands "
+             "rounded to whole ticks after simulating (they differ by < 0.5 tick from the simulated ones)"],
+        noise=list(_MOCAP_NOISE_LINES[:2]),
+        truth=list(_ARM001_TRUTH) + [
+            f"`{TRUTH_PREFIX}/q`: the noiseless curvatures at 100 Hz",
+            f"`{TRUTH_PREFIX}/tau_ext`: the true generalised external torque J^T f [N m]",
+            f"`{TRUTH_PREFIX}/contact/<k>/force`: each contact's force [N] (base frame; contact k's segment "
+            "and arc length in truth.json)", "`truth.json`: the true contact events (start, end, peak force)"],
+        use=["observe: `softarm observe fit/params.toml contact.mcap --manifest manifest.toml`; compare the "
+             "events with truth.json"],
+        roles={"contact.mcap": "12 s with wall contacts and force pulses, plus the ground truth channels",
+               MANIFEST_NAME: "manifest (commands and frames)", "truth.json": "the true contact events",
+               TRUTH_PARAMS_NAME: "the truth arm"},
+    )
+
+
+def _rounded(obj: Any) -> Any:
+    if isinstance(obj, float):
+        return float(np.round(obj, 7)) if math.isfinite(obj) else obj
+    if isinstance(obj, Mapping):
+        return {k: _rounded(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_rounded(v) for v in obj]
+    return obj
+
+
+# ============================================================================ registry
+DATASETS: dict[str, DatasetInfo] = {
+    d.name: d for d in (
+        DatasetInfo("arm001-steps", "001's step experiments (300/600/900 ticks)",
+                    "Identification records of 001's five-segment arm: all-actuator steps, mocap and commands.",
+                    _build_steps),
+        DatasetInfo("arm001-validation", "12 s of random steps (held out)",
+                    "A validation record of 001's arm that no fit uses.", _build_validation),
+        DatasetInfo("arm001-known-load", "static record under a known tip force",
+                    "Fixes the absolute scale of stiffness, damping and gains.", _build_known_load),
+        DatasetInfo("sensorarm", "sensorised 3D arm sessions (raw sensors + mocap)",
+                    "Training and test sessions for the sensor-to-curvature regressors.", _build_sensorarm),
+        DatasetInfo("arm001-contact", "wall contacts and force pulses with true external torques",
+                    "For the contact observer and event detection.", _build_contact),
+    )
+}
+"""Every bundled dataset by name."""
+
+
+def dataset_names() -> list[str]:
+    """Names of the bundled datasets, in the order of :data:`DATASETS`."""
+    return list(DATASETS)
+
+
+def _info(name: str) -> DatasetInfo:
+    try:
+        return DATASETS[name]
+    except KeyError as err:
+        raise ParameterError(
+            f"unknown dataset {name!r}; the datasets are {', '.join(DATASETS)} (softarm simulate --list)"
+        ) from err
+
+
+# ============================================================================ generation and card
+def generate_dataset(name: str, out_dir: str | Path, *, force: bool = False) -> GeneratedDataset:
+    """Make dataset ``name`` in the folder ``out_dir`` (atomically; never replaces one without ``force``).
+
+    Parameters
+    ----------
+    name
+        One of :func:`dataset_names`.
+    out_dir
+        The folder to create (``datasets/<name>`` regenerates the bundled copy).
+    force
+        Replace an existing folder (only once the new one is complete).
+
+    Returns
+    -------
+    GeneratedDataset
+
+    Raises
+    ------
+    OutputExistsError
+        ``out_dir`` exists and ``force`` is false.
+    """
+    info = _info(name)
+    out = Path(out_dir)
+    with atomic_dir(out, force=force) as tmp:
+        card = info._build(tmp)
+        files = {p.name: sha256_file(p) for p in sorted(tmp.iterdir()) if p.is_file() and p.name != CARD_NAME}
+        (tmp / CARD_NAME).write_text(_card_text(info, card, tmp, files), encoding="utf-8")
+    return GeneratedDataset(name=name, folder=out, files=files)
+
+
+def _channel_rows(folder: Path) -> list[str]:
+    from sensing.io.mcap_io import mcap_summary
+
+    rows = []
+    for p in sorted(folder.glob("*.mcap")):
+        import contextlib
+        import io
+
+        with contextlib.redirect_stderr(io.StringIO()):
+            topics = mcap_summary(p)
+        for t in topics:
+            rate = "-" if not math.isfinite(t.rate_hz) else f"{t.rate_hz:.4g}"
+            rows.append(f"| `{p.name}` | `{t.topic}` | `{t.message_type}` | {t.count} | {rate} |")
+    return rows
+
+
+def _units_rows(folder: Path) -> list[str]:
+    rows = []
+    for p in sorted(folder.glob("*.mcap")):
+        specs = _stored_specs(p)
+        for name, spec in specs.items():
+            fields = ", ".join(spec["fields"])
+            if len(fields) > 60:
+                fields = fields[:57] + "..."
+            rows.append(f"| `{p.name}` | `{name}` | {spec['unit'] or '-'} | {fields} |")
+    return rows
+
+
+def _stored_specs(path: Path) -> dict[str, Any]:
+    """Channel specs from the file's ``softarm.recording`` metadata record."""
+    from mcap.reader import make_reader
+
+    from sensing.io.mcap_io import METADATA_RECORD
+
+    with open(path, "rb") as fh:
+        for rec in make_reader(fh).iter_metadata():
+            if rec.name == METADATA_RECORD:
+                return json.loads(rec.metadata["channels"])
+    return {}
+
+
+def _card_text(info: DatasetInfo, card: _Card, folder: Path, files: Mapping[str, str]) -> str:
+    import sysid
+
+    lines = [f"# {info.name}: {info.title}", "", card.what, "",
+             "## Regenerate", "", "```", f"softarm simulate {info.name} --out datasets/{info.name} --force", "```",
+             "", f"Made by softarm {sysid.__version__}; the same command gives the same bytes (the checksums "
+             "below); see `sensing/datasets.py` for the resolution every value is rounded to.", "",
+             "## How it was generated", ""]
+    lines += [f"- {h}" for h in card.how]
+    lines += ["", "## Rates, units and noise", ""]
+    lines += [f"- {x}" for x in card.noise]
+    lines += ["", "| file | topic | type | messages | rate [Hz] |", "|---|---|---|---|---|"]
+    lines += _channel_rows(folder)
+    lines += ["", "| file | channel | unit | fields |", "|---|---|---|---|"]
+    lines += _units_rows(folder)
+    lines += ["", "## Ground truth", ""]
+    lines += [f"- {x}" for x in card.truth]
+    lines += ["", "## Use", ""]
+    lines += [f"- {x}" for x in card.use]
+    lines += ["", "## Files", "", "| file | what | bytes | sha256 |", "|---|---|---|---|"]
+    for fname, digest in files.items():
+        size = (folder / fname).stat().st_size
+        lines.append(f"| `{fname}` | {card.roles.get(fname, '')} | {size} | `{digest}` |")
+    return "\n".join(lines) + "\n"
+
+
+_ROW = re.compile(r"^\|\s*`([^`]+)`\s*\|.*\|\s*(\d+)\s*\|\s*`([0-9a-f]{64})`\s*\|\s*$")
+
+
+def card_checksums(card: str | Path) -> dict[str, str]:
+    """File name -> SHA-256 listed in a dataset card (its "Files" table).
+
+    Parameters
+    ----------
+    card
+        The card's text, or the path of a card file.
+    """
+    text = Path(card).read_text(encoding="utf-8") if isinstance(card, Path) else card
+    out = {}
+    for line in text.splitlines():
+        m = _ROW.match(line)
+        if m:
+            out[m.group(1)] = m.group(3)
+    return out
+
+
+def verify_dataset(folder: str | Path) -> list[str]:
+    """Problems of a dataset folder against its card: missing, extra or changed files (empty: all good)."""
+    folder = Path(folder)
+    card = folder / CARD_NAME
+    if not card.is_file():
+        return [f"{folder}: no {CARD_NAME} (dataset card)"]
+    listed = card_checksums(card)
+    problems = []
+    present = {p.name for p in folder.iterdir() if p.is_file() and p.name != CARD_NAME}
+    for fname, digest in listed.items():
+        p = folder / fname
+        if not p.is_file():
+            problems.append(f"{fname}: listed in the card but missing")
+        elif sha256_file(p) != digest:
+            problems.append(f"{fname}: sha256 differs from the card")
+    problems += [f"{fname}: not listed in the card" for fname in sorted(present - set(listed))]
+    return problems
+
+
+# ============================================================================ locating and reading
+def bundled_root() -> Path | None:
+    """The ``datasets/`` folder beside the package (a source checkout), or None when absent."""
+    root = Path(__file__).resolve().parent.parent / "datasets"
+    return root if (root / CARD_NAME).is_file() else None
+
+
+def dataset_folder(name: str, root: str | Path | None = None) -> Path:
+    """The folder of dataset ``name`` under ``root`` (default :func:`bundled_root`).
+
+    Raises
+    ------
+    DataError
+        If it is not there (the message says how to make it).
+    """
+    _info(name)
+    base = Path(root) if root is not None else bundled_root()
+    folder = None if base is None else base / name
+    if folder is None or not (folder / CARD_NAME).is_file():
+        where = "the bundled datasets folder is missing" if base is None else f"{base / name} is missing"
+        raise DataError(f"dataset {name!r}: {where}; make it with 'softarm simulate {name} --out DIR' "
+                        "and pass that folder")
+    return folder
+
+
+def read_dataset_recording(folder: str | Path, file: str) -> Recording:
+    """One recording of a dataset folder, read with the folder's manifest applied."""
+    from sensing.io import read_recording
+
+    folder = Path(folder)
+    return read_recording(folder / file, manifest=folder / MANIFEST_NAME)
+
+
+def _commands_on_clock(recording: Recording, t0_ns: int, t_end: float) -> tuple[np.ndarray, np.ndarray]:
+    """``(t_u, u)``: the command channels on their own clock, seconds from ``t0_ns``."""
+    names = sorted((n for n in recording.channels if re.fullmatch(r"command/\d+", n)),
+                   key=lambda s: int(s.split("/")[1]))
+    if not names:
+        raise DataError("recording has no command/<i> channels; apply a manifest with [command.<i>] tables")
+    ref = recording[names[0]]
+    t_ns = ref.t_ns
+    u = np.concatenate([recording[n].resample(t_ns) for n in names], axis=1)
+    t = (t_ns - t0_ns) * 1e-9
+    k0 = max(int(np.searchsorted(t, 0.0, side="right")) - 1, 0)  # the command held at the first sample
+    keep = np.arange(k0, int(np.searchsorted(t, t_end, side="right")))
+    return t[keep], u[keep]
+
+
+def _load_on_clock(recording: Recording, t0_ns: int, t: np.ndarray) -> tuple[np.ndarray, tuple[int, float]] | None:
+    loads = [n for n in recording.channels if n.startswith("load/")]
+    if not loads:
+        return None
+    if len(loads) > 1:
+        raise DataError(f"recording has {len(loads)} loads ({', '.join(loads)}); one known load per experiment")
+    name = loads[0]
+    role = recording.metadata.get("manifest", {}).get("load", {}).get(name.split("/", 1)[1], {})
+    try:
+        point = (int(role["segment"]) - 1, float(role["arc_length_m"]))
+    except (KeyError, TypeError, ValueError) as err:
+        raise DataError(f"{name}: the manifest does not say where the load acts (segment, arc_length_m)") from err
+    ch = recording[name]
+    idx = np.clip(np.searchsorted(ch.t_ns, t0_ns + np.round(t * 1e9).astype(np.int64), side="right") - 1,
+                  0, ch.n_samples - 1)
+    return ch.values[idx, :2], point
+
+
+def arm_experiments(folder: str | Path, files: Sequence[str] | None = None, *, lengths: Sequence[float] | None = None,
+                    ) -> tuple[list[Any], list[tuple[np.ndarray, np.ndarray]]]:
+    """Experiments and exact command records of a dataset folder's recordings, ready for identification.
+
+    Each recording is read with the folder's manifest, turned into an experiment
+    (:func:`sensing.estimate.experiment_from_recording`: mocap -> q, RTS smoother for q', q''), given
+    its known load as ``f_ext`` (a ``load/<name>`` channel; the manifest says where it acts) and its
+    commands on their own clock (for :meth:`sysid.identify.ArmIdentifier.fit` ``commands=``).
+
+    Parameters
+    ----------
+    folder
+        A dataset folder (``dataset_folder("arm001-steps")``) or any folder with a manifest.
+    files
+        Recording file names (default: every ``*.mcap``, sorted).
+    lengths : (n,) [m]
+        Segment lengths (default: the manifest's ``[arm] lengths_m``).
+
+    Returns
+    -------
+    experiments : list of sysid.Experiment
+    commands : list of (t_u (N_u,) [s], u (N_u, m))
+    """
+    from sensing.estimate import experiment_from_recording
+    from sensing.manifest import Manifest
+    from sysid.experiment import Experiment
+
+    folder = Path(folder)
+    names = list(files) if files is not None else sorted(p.name for p in folder.glob("*.mcap"))
+    if not names:
+        raise DataError(f"{folder}: no .mcap recordings")
+    ell = list(lengths) if lengths is not None else list(Manifest.load(folder / MANIFEST_NAME).arm.lengths_m)
+    if not ell:
+        raise ParameterError("lengths: the manifest has no [arm] lengths_m; pass lengths=[...] [m]")
+    exps, cmds = [], []
+    for fname in names:
+        rec = read_dataset_recording(folder, fname)
+        for e in experiment_from_recording(rec, lengths=ell, name=Path(fname).stem):
+            t0_ns = int(e.source["t0_ns"])
+            load = _load_on_clock(rec, t0_ns, e.t)
+            if load is not None:
+                e = Experiment(t=e.t, u=e.u, q=e.q, qd=e.qd, qdd=e.qdd, q_var=e.q_var,
+                               command_unit=e.command_unit, f_ext=load[0], f_ext_point=load[1],
+                               source=e.source, name=e.name)
+            exps.append(e)
+            cmds.append(_commands_on_clock(rec, t0_ns, float(e.t[-1])))
+    return exps, cmds
