@@ -191,8 +191,9 @@ def wall_and_pulses(
       ``0.6 P`` for ``pulse_s`` seconds, a force pulse at the end of one of ``pulse_segments``
       (in turn), of random magnitude in ``pulse_force`` and direction within ``pulse_angle_deg``
       of the direction the arm yields to most there (either sense; the leading singular vector of
-      the contact Jacobian at rest, a push from the side: a push towards the base hardly bends a
-      PCC arm and is not observable through its curvatures).
+      the contact Jacobian on the configuration at the pulse's start, found by a first run with
+      the wall alone): a push from the side.  A push towards the base hardly bends a PCC arm and
+      is not observable through its curvatures.
 
     Parameters
     ----------
@@ -272,13 +273,12 @@ def wall_and_pulses(
 
     t_u = np.arange(int(math.floor(duration_s * command_rate_hz + 1e-9)) + 1) / command_rate_hz
     u = np.zeros((t_u.size, m))
-    pulses: list[PointForcePulse] = []
     n_per = int(math.ceil(duration_s / period_s))
     hold = max(0.25 * period_s / 2, 1.0 / command_rate_hz)
-    k_pulse = 0
+    plan: list[tuple[int, float, float, float, float]] = []  # segment, start, end, magnitude, angle
     for i in range(n_per):
         t0 = i * period_s
-        # free random steps, then the push, then random commands away from the wall
+        # free random steps, then the push, then one command away from the wall
         for a, b, lo, hi, step in ((0.0, 0.25, -0.5, 0.5, hold), (0.5, 1.0, -1.0, 0.0, 0.5 * period_s)):
             ta = t0 + a * period_s
             while ta < t0 + b * period_s - 1e-9:
@@ -294,22 +294,25 @@ def wall_and_pulses(
         ts = t0 + 0.6 * period_s
         te = ts + pulse_s
         if te <= min(duration_s, t0 + period_s):
-            seg = int(segs[k_pulse % len(segs)])
-            k_pulse += 1
-            held = u[np.searchsorted(t_u, ts, side="right") - 1]
-            q_rest = _rest(params, held)
-            jac = model.jacobian(q_rest, seg, float(params.lengths[seg]))
-            # the force direction the arm's curvatures respond to most: leading left singular
-            # vector of J_c (a side push; a push towards the base hardly bends the arm)
-            lead = np.linalg.svd(jac)[0][:, 0]
             half = math.radians(pulse_angle_deg)
             ang = rng.uniform(-half, half) + (0.0 if rng.random() < 0.5 else math.pi)
+            plan.append((int(segs[len(plan) % len(segs)]), ts, te, rng.uniform(f_lo, f_hi), ang))
+    q0 = _rest(params, u[0])
+    pulses: list[PointForcePulse] = []
+    if plan:
+        from sysid.simulate import simulate
+
+        # the pulse directions are set on the arm's configuration at each pulse's start, from a
+        # run with the wall alone: the force direction the curvatures respond to most (leading
+        # left singular vector of J_c; a push towards the base hardly bends a PCC arm)
+        free = simulate(params, t_u, u, float(duration_s), t_out=[p[1] for p in plan], q0=q0, external=(wall,))
+        for (seg, ts, te, mag, ang), q_at in zip(plan, free.q):
+            jac = model.jacobian(q_at, seg, float(params.lengths[seg]))
+            lead = np.linalg.svd(jac)[0][:, 0]
             c, s = math.cos(ang), math.sin(ang)
             direction = np.array([c * lead[0] - s * lead[1], s * lead[0] + c * lead[1]])
-            mag = rng.uniform(f_lo, f_hi)
             pulses.append(PointForcePulse(segment=seg, s=float(params.lengths[seg]), t_start=ts, t_end=te,
                                           force=tuple(mag * direction)))
-    q0 = _rest(params, u[0])
     return ContactScenario(params=params, t_u=t_u, u=u, external=(*pulses, wall), duration_s=float(duration_s),
                            q0=q0, name=f"wall and pulses (seed {seed})")
 
@@ -327,7 +330,7 @@ def _ordered_points(scenario: ContactScenario) -> tuple[tuple[str, int, float], 
 
 
 def true_contacts(t: np.ndarray, force: np.ndarray, contacts: Sequence[tuple[str, int, float]],
-                  *, merge_gap_s: float = 0.05) -> tuple[TrueContact, ...]:
+                  *, merge_gap_s: float = 0.1) -> tuple[TrueContact, ...]:
     """True contact events from the simulated contact forces.
 
     Parameters

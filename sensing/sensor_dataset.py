@@ -494,8 +494,8 @@ def estimate_clock_offset(sensor_t_ns: np.ndarray, sensor_x: np.ndarray, target_
     change the data in the same way.  The estimate is therefore the alignment at which the
     sensors best explain the targets instantaneously; what a model still lags behind it is what
     :func:`sensing.sensor_metrics.prediction_lag` reports.  For one sensor set the delay part
-    is the same in every session, so the offsets of different sessions agree to about a
-    millisecond (``benchmarks/sensor.py`` reports the figures on the synthetic arm).
+    is the same in every session, so the offsets of different sessions agree within a few
+    milliseconds (``benchmarks/sensor.py`` reports the figures on the synthetic arm).
 
     Parameters
     ----------

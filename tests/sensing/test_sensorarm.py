@@ -110,9 +110,9 @@ def test_play_operator_is_rate_independent_and_lags_on_reversal():
     # back 2 r from its peak) it is r above it; in between it stays flat (exact arithmetic)
     up = (t > 0.05) & (t < 0.2)
     np.testing.assert_allclose(v_fast[up, 0], eps[up, 0] - 0.002, atol=1e-15)
-    down = (t > 0.35) & (t < 0.7)
-    np.testing.assert_allclose(v_fast[down, 0], eps[down, 0] + 0.002, atol=1e-15)
     peak = int(np.argmax(eps[:, 0]))
+    down = (t > t[peak]) & (t < 0.7) & (eps[:, 0] < eps[peak, 0] - 0.004)
+    np.testing.assert_allclose(v_fast[down, 0], eps[down, 0] + 0.002, atol=1e-15)
     flat = (t >= t[peak]) & (eps[:, 0] > eps[peak, 0] - 0.004)
     assert np.all(v_fast[flat, 0] == v_fast[peak, 0])
 
