@@ -15,6 +15,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "cli.simulate_cmd",
     "cli.train_sensor_cmd",
     "cli.estimate_cmd",
+    "cli.observe_cmd",
 )
 
 

@@ -87,6 +87,8 @@ __all__ = [
     "false_alarm_rate",
     "EVENT_COLUMNS",
     "RCOND",
+    "ContactReport",
+    "observe_recording",
 ]
 
 
@@ -486,7 +488,7 @@ def detect_events(
     thresholds: Thresholds,
     params: ArmParams,
     *,
-    min_duration_s: float = 0.02,
+    min_duration_s: float = 0.05,
     release: float = 0.5,
     merge_gap_s: float = 0.05,
     search: int = 0,
@@ -494,7 +496,7 @@ def detect_events(
     fit_tolerance: float = 4.0,
     rcond: float = RCOND,
     skip_s: float = 0.2,
-    peak_window_s: float = 0.05,
+    peak_window_s: float = 0.1,
 ) -> list[ContactEvent]:
     """Contact events in a residual.
 
@@ -614,3 +616,343 @@ def _json_default(o: Any) -> Any:
         return o.item()
     raise TypeError(f"not JSON serialisable: {type(o).__name__}")
 
+
+
+# ============================================================================= recordings
+@dataclass(frozen=True, eq=False)
+class ContactReport:
+    """Everything :func:`observe_recording` found, on the recording's clock.
+
+    Attributes
+    ----------
+    t_ns : (N,) int64 [ns]
+        Sample stamps (the state estimator's clock, gap-free stretches concatenated).
+    t_ref_ns : int [ns]
+        Stamp of ``t_s = 0``: the first sample.
+    q, qd : (N, n) [rad], [rad/s]
+        Configuration and rates used (from the state estimator).
+    tau_ext : (N, n) [N m]
+        Observer residual (restarts at 0 at the start of every stretch).
+    effort : (N, m) [N m] or [N]
+        Actuator efforts from the commands.
+    ratio : (N, n)
+        ``|tau_ext - offset| / threshold``.
+    active : (N,) bool
+        Inside a detected event.
+    segment : (N,) int
+        Contact segment inside events, -1 elsewhere.
+    force : (N, 2) [N]
+        Force estimate at the event's contact point inside events, NaN elsewhere.
+    thresholds : Thresholds
+    events : tuple of ContactEvent
+        Times in seconds from ``t_ref_ns``.
+    stretches : tuple of (int, int)
+        Sample index ranges ``[a, b)`` of the gap-free stretches.
+    settings : dict
+        Observer, gain, smoother, calibration and detection settings.
+    """
+
+    t_ns: np.ndarray
+    t_ref_ns: int
+    q: np.ndarray
+    qd: np.ndarray
+    tau_ext: np.ndarray
+    effort: np.ndarray
+    ratio: np.ndarray
+    active: np.ndarray
+    segment: np.ndarray
+    force: np.ndarray
+    thresholds: Thresholds
+    events: tuple[ContactEvent, ...]
+    stretches: tuple[tuple[int, int], ...]
+    settings: dict[str, Any]
+
+    @property
+    def t_s(self) -> np.ndarray:
+        """``(N,)`` seconds from ``t_ref_ns``."""
+        return (self.t_ns - self.t_ref_ns).astype(np.float64) * 1e-9
+
+    def to_recording(self) -> Any:
+        """The per-sample results as a :class:`~sensing.recording.Recording` (for MCAP/CSV).
+
+        Channels: ``observer/tau_ext`` [N m], ``observer/ratio`` [-], ``observer/effort``,
+        ``observer/q`` [rad], ``observer/qd`` [rad/s], ``contact/active`` [-] (0/1),
+        ``contact/segment`` [-] (-1 outside events), ``contact/force`` [N] (fx, fy; NaN outside).
+        """
+        from sensing.recording import Channel, Recording
+
+        n = self.tau_ext.shape[1]
+        m = self.effort.shape[1]
+        t = self.t_ns
+        seg_f = tuple(f"s{i}" for i in range(n))
+        ch = {
+            "observer/tau_ext": Channel(t, self.tau_ext, unit="N m", source="observer", fields=seg_f),
+            "observer/ratio": Channel(t, self.ratio, unit="1", source="observer", fields=seg_f),
+            "observer/effort": Channel(t, self.effort, unit="N m" if self.settings.get("actuation") != "tendon" else "N",
+                                       source="observer", fields=tuple(f"e{j}" for j in range(m))),
+            "observer/q": Channel(t, self.q, unit="rad", source="state estimate", fields=seg_f),
+            "observer/qd": Channel(t, self.qd, unit="rad/s", source="state estimate", fields=seg_f),
+            "contact/active": Channel(t, self.active.astype(np.float64), unit="1", source="detector",
+                                      fields=("active",)),
+            "contact/segment": Channel(t, self.segment.astype(np.float64), unit="1", source="detector",
+                                       fields=("segment",)),
+            "contact/force": Channel(t, self.force, unit="N", source="detector", fields=("fx", "fy")),
+        }
+        return Recording(ch, (), {"reader": "sensing.contact_detect.observe_recording",
+                                  "t_ref_ns": int(self.t_ref_ns)})
+
+
+def _command_arrays(recording: Any, names: Sequence[str]) -> tuple[np.ndarray, np.ndarray, str]:
+    """Command channels on the union of their stamps (zero-order hold), ``(t_ns, u, unit)``."""
+    chans = [recording[c] for c in names]
+    t_all = np.unique(np.concatenate([c.t_ns for c in chans]))
+    if t_all.size == 0:
+        raise DataError("the command channels hold no samples; check the recording's command topic")
+    cols = []
+    for c in chans:
+        v = c.resample(t_all)
+        for j in range(v.shape[1]):
+            ok = np.isfinite(v[:, j])
+            if not ok.any():
+                raise DataError(f"command channel {c.source or '?'}: no valid sample; check the recording")
+            first = int(np.argmax(ok))
+            v[:first, j] = v[first, j]  # held at the first command before it (the actuators' rest)
+            if not np.all(np.isfinite(v[:, j])):
+                raise DataError(
+                    f"command channel {c.source or '?'} holds NaN inside the run; fill or cut the gap"
+                )
+        cols.append(v)
+    units = {c.unit for c in chans}
+    return t_all, np.concatenate(cols, axis=1), units.pop() if len(units) == 1 else "mixed"
+
+
+def _numbered(recording: Any, prefix: str) -> list[str]:
+    import re
+
+    pat = re.compile(re.escape(prefix) + r"(\d+)$")
+    found = sorted((int(mt.group(1)), name) for name in recording.names if (mt := pat.match(name)))
+    return [name for _, name in found]
+
+
+def _states(recording: Any, params: ArmParams, *, smoother: str, commands: Sequence[str] | None,
+            frames: Sequence[str] | None, configuration: str | None, min_duration_s: float
+            ) -> tuple[list[Any], np.ndarray, np.ndarray, list[str]]:
+    from sensing.estimate import experiment_from_recording
+
+    n, m = params.n_segments, params.n_actuators
+    cmd = list(commands) if commands is not None else _numbered(recording, "command/")
+    if not cmd:
+        raise DataError(
+            "the recording has no actuator commands (no command/<i> channels); the observer needs them: "
+            "give a manifest with [command.<i>] roles (--manifest) or name the channels (commands=[...])"
+        )
+    t_u_ns, u, _ = _command_arrays(recording, cmd)
+    if u.shape[1] != m:
+        raise ShapeError(
+            f"the recording has {u.shape[1]} command columns but the params describe {m} actuators; "
+            "use the params identified for this arm (or fix the manifest's [command.<i>] roles)"
+        )
+    if configuration is None:
+        fr = list(frames) if frames is not None else _numbered(recording, "frame/")
+        if fr and len(fr) not in (n, n + 1):
+            raise ShapeError(
+                f"the recording has {len(fr)} frames (base and segment ends) but the params describe "
+                f"{n} segments ({n + 1} frames); use the params identified for this arm"
+            )
+        frames_arg = fr or None
+    else:
+        frames_arg = None
+        width = recording[configuration].width
+        if width != n:
+            raise ShapeError(
+                f"configuration channel {configuration!r} has {width} columns but the params describe {n} "
+                "segments; use the params identified for this arm"
+            )
+    exps = experiment_from_recording(recording, lengths=params.lengths, smoother=smoother, commands=cmd,
+                                     frames=frames_arg, configuration=configuration, min_duration_s=min_duration_s)
+    for e in exps:
+        if e.q.shape[1] != n:
+            raise ShapeError(
+                f"the recording's configuration has {e.q.shape[1]} segments but the params describe {n}; "
+                "use the params identified for this arm"
+            )
+    return exps, t_u_ns, u, cmd
+
+
+def _observer(params: ArmParams, kind: str, gain: Any) -> Any:
+    from sensing.observer import MomentumObserver, QuasiStaticObserver
+
+    if kind == "momentum":
+        return MomentumObserver(params, gain)
+    if kind in ("quasi-static", "quasi_static", "quasistatic"):
+        return QuasiStaticObserver(params, gain)
+    raise ParameterError(f"observer: expected 'momentum' or 'quasi-static', got {kind!r}")
+
+
+def _residuals(recording: Any, params: ArmParams, *, observer: str, gain: Any, smoother: str,
+               commands: Sequence[str] | None, frames: Sequence[str] | None, configuration: str | None,
+               min_duration_s: float) -> dict[str, Any]:
+    exps, t_u_ns, u, cmd = _states(recording, params, smoother=smoother, commands=commands, frames=frames,
+                                   configuration=configuration, min_duration_s=min_duration_s)
+    obs = _observer(params, observer, gain)
+    parts: dict[str, list[np.ndarray]] = {k: [] for k in ("t_ns", "q", "qd", "tau", "effort")}
+    stretches = []
+    k0 = 0
+    for e in exps:
+        t0_ns = int(e.source["t0_ns"])
+        t_ns = t0_ns + np.round(e.t * 1e9).astype(np.int64)
+        t_u = (t_u_ns - t0_ns).astype(np.float64) * 1e-9
+        if observer == "momentum":
+            res = obs.run(e.t, e.q, e.qd, t_u, u)
+        else:
+            res = obs.run(e.t, e.q, t_u, u)
+        for key, val in (("t_ns", t_ns), ("q", e.q), ("qd", e.qd), ("tau", res.tau_ext), ("effort", res.effort)):
+            parts[key].append(np.asarray(val))
+        stretches.append((k0, k0 + e.t.size))
+        k0 += e.t.size
+    out = {k: np.concatenate(v) for k, v in parts.items()}
+    out["stretches"] = tuple(stretches)
+    out["commands"] = cmd
+    out["gain"] = obs.gain
+    return out
+
+
+def observe_recording(
+    params: ArmParams | str | Any,
+    recording: Any,
+    *,
+    observer: str = "momentum",
+    gain: float | Any = 30.0,
+    thresholds: Thresholds | None = None,
+    calibration: Any = None,
+    method: str = "max",
+    margin: float = 1.5,
+    false_alarm_per_s: float = 1e-3,
+    smoother: str = "rts",
+    commands: Sequence[str] | None = None,
+    frames: Sequence[str] | None = None,
+    configuration: str | None = None,
+    min_duration_s: float = 1.0,
+    **detect_options: Any,
+) -> ContactReport:
+    """Residuals, force estimates and contact events of a recording.
+
+    The configuration comes from the recording's frames (``frame/<j>`` after a manifest, base and
+    segment ends, through :func:`sensing.mocap.configuration_from_recording`) or a configuration
+    channel, and ``q, q'`` from :func:`sensing.estimate.experiment_from_recording` (one stretch per
+    gap-free part); the commands from ``command/<i>``; the efforts from the identified actuator
+    model.  Each stretch is observed from its start (the residual restarts at 0).
+
+    Parameters
+    ----------
+    params
+        Identified :class:`~sysid.params.ArmParams` or the path of ``params.toml``.
+    recording
+        A :class:`~sensing.recording.Recording` with canonical roles (see :mod:`sensing.manifest`).
+    observer
+        ``"momentum"`` (003) or ``"quasi-static"`` (000).
+    gain
+        Observer gain [1/s] (one or ``(n,)``).
+    thresholds
+        Use these (from a previous calibration) instead of calibrating.
+    calibration
+        A free-motion :class:`~sensing.recording.Recording` of the same arm (observed the same way),
+        or ``(start_s, end_s)``: a contact-free window of this recording, seconds from its first
+        sample.  Needed unless ``thresholds`` is given.
+    method, margin, false_alarm_per_s
+        Threshold rule (:func:`calibrate_thresholds`).
+    smoother
+        State estimator of :func:`~sensing.estimate.experiment_from_recording` (``"rts"`` offline,
+        ``"kalman"`` causal, ``"savgol"``).
+    commands, frames, configuration
+        Channel names overriding the canonical ones.
+    min_duration_s
+        Shortest gap-free stretch observed [s].
+    **detect_options
+        Passed to :func:`detect_events`.
+
+    Returns
+    -------
+    ContactReport
+
+    Raises
+    ------
+    DataError
+        No commands or no configuration in the recording; too little calibration data.
+    ShapeError
+        The params describe another number of segments or actuators than the recording holds.
+    FileFormatError
+        ``params`` names a file that is missing or not a params file.
+    """
+    from sensing.observer import load_params
+
+    p = load_params(params)
+    kw = {"observer": observer, "gain": gain, "smoother": smoother, "commands": commands, "frames": frames,
+          "configuration": configuration, "min_duration_s": min_duration_s}
+    r = _residuals(recording, p, **kw)
+    t_ref = int(r["t_ns"][0])
+    t_s = (r["t_ns"] - t_ref).astype(np.float64) * 1e-9
+    calib_desc: dict[str, Any]
+    if thresholds is not None:
+        if not isinstance(thresholds, Thresholds):
+            raise ParameterError("thresholds: expected a Thresholds (Thresholds.from_dict of thresholds.json)")
+        thr = thresholds
+        calib_desc = {"source": "given"}
+    elif calibration is None:
+        raise ParameterError(
+            "no thresholds: give calibration= (a free-motion recording, or a contact-free window "
+            "(start_s, end_s) of this one) or thresholds= from an earlier calibration"
+        )
+    else:
+        if isinstance(calibration, tuple | list) and len(calibration) == 2 and all(
+                isinstance(x, int | float) for x in calibration):
+            a_s, b_s = float(calibration[0]), float(calibration[1])
+            if not b_s > a_s:
+                raise ParameterError(f"calibration window: expected start < end [s], got {calibration!r}")
+            sel = (t_s >= a_s) & (t_s <= b_s)
+            if np.count_nonzero(sel) < 10:
+                raise DataError(
+                    f"calibration window {a_s:g}..{b_s:g} s holds {int(np.count_nonzero(sel))} samples; the "
+                    f"recording spans 0..{t_s[-1]:.3f} s; give a longer contact-free window"
+                )
+            thr = calibrate_thresholds(t_s[sel], r["tau"][sel], method=method, margin=margin,
+                                       false_alarm_per_s=false_alarm_per_s,
+                                       skip_s=0.2 if a_s <= t_s[0] + 1e-9 else 0.0)
+            calib_desc = {"source": "window", "window_s": [a_s, b_s]}
+        else:
+            rc = _residuals(calibration, p, **kw)
+            tc = (rc["t_ns"] - rc["t_ns"][0]).astype(np.float64) * 1e-9
+            thr = calibrate_thresholds(tc, rc["tau"], method=method, margin=margin,
+                                       false_alarm_per_s=false_alarm_per_s)
+            calib_desc = {"source": "recording", "metadata_sha256": (calibration.metadata or {}).get("sha256")}
+    if thr.n_segments != p.n_segments:
+        raise ShapeError(
+            f"thresholds are for {thr.n_segments} segments, the params describe {p.n_segments}; "
+            "calibrate for this arm"
+        )
+    events: list[ContactEvent] = []
+    n_t = t_s.size
+    active = np.zeros(n_t, dtype=bool)
+    segment = np.full(n_t, -1, dtype=np.int64)
+    force = np.full((n_t, 2), np.nan)
+    from sysid.model import PlanarPCC
+
+    model = PlanarPCC(p)
+    for a, b in r["stretches"]:
+        sl = slice(a, b)
+        evs = detect_events(t_s[sl], r["q"][sl], r["tau"][sl], thr, p, **detect_options)
+        for e in evs:
+            idx = a + np.flatnonzero((t_s[sl] >= e.start_s) & (t_s[sl] <= e.end_s))
+            active[idx] = True
+            segment[idx] = e.segment
+            force[idx] = estimate_forces(model, r["q"][idx], r["tau"][idx] - thr.offset, e.segment,
+                                         e.arc_length_m, rcond=detect_options.get("rcond", RCOND))[0]
+        events.extend(evs)
+    ratio = np.abs(r["tau"] - thr.offset) / thr.values
+    settings = {"observer": observer, "gain_per_s": np.asarray(r["gain"]).tolist(), "smoother": smoother,
+                "commands": list(r["commands"]), "calibration": calib_desc, "method": thr.method,
+                "detect": {k: v for k, v in detect_options.items()}, "actuation": p.actuation.kind,
+                "params_name": p.name}
+    return ContactReport(t_ns=r["t_ns"], t_ref_ns=t_ref, q=r["q"], qd=r["qd"], tau_ext=r["tau"],
+                         effort=r["effort"], ratio=ratio, active=active, segment=segment, force=force,
+                         thresholds=thr, events=tuple(events), stretches=r["stretches"], settings=settings)

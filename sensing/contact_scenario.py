@@ -164,6 +164,7 @@ def wall_and_pulses(
     *,
     duration_s: float = 24.0,
     period_s: float = 4.0,
+    free_s: float = 5.0,
     amplitude: float | Sequence[float] | None = None,
     command_rate_hz: float = 66.7,
     wall_fraction: float = 0.6,
@@ -175,12 +176,14 @@ def wall_and_pulses(
     pulse_segments: Sequence[int] | None = None,
     pulse_force: tuple[float, float] | None = None,
     pulse_s: float = 0.5,
-    pulse_angle_deg: float = 10.0,
+    pulse_angle_deg: float = 5.0,
     seed: int = 0,
 ) -> ContactScenario:
     """The standard contact scenario: periods of wall contact, free motion and force pulses.
 
-    Every period of ``period_s`` seconds (``duration_s`` holds several):
+    The first ``free_s`` seconds are free motion: random commands in ``[-1, 0.4] amplitude`` held
+    0.5 s each (a contact-free stretch to calibrate thresholds on).  Then every period of
+    ``period_s`` seconds (the rest of ``duration_s`` holds several):
 
     * ``[0, 0.25 P)``: free motion, random commands in ``[-0.5, 0.5] amplitude`` held ``P / 8``;
     * ``[0.25 P, 0.5 P)``: all actuators ramp to ``+amplitude`` in ``push_ramp_s`` and hold: the
@@ -199,7 +202,8 @@ def wall_and_pulses(
     ----------
     params
         The true arm (segment-torque or tendon actuation; level plane or gravity).
-    duration_s, period_s : [s]
+    duration_s, period_s, free_s : [s]
+        Total length, period of the contact pattern, contact-free lead-in.
     amplitude : [command unit], one or (m,)
         Default for segment-torque arms: the command that bends each segment by 0.25 rad at rest
         (``0.25 k / alpha``); tendon arms need it given.
@@ -232,8 +236,12 @@ def wall_and_pulses(
     if not isinstance(params, ArmParams):
         raise ParameterError(f"params: expected ArmParams, got {type(params).__name__}")
     n, m = params.n_segments, params.n_actuators
-    if not (math.isfinite(duration_s) and math.isfinite(period_s) and 0 < period_s <= duration_s):
-        raise ParameterError(f"duration_s, period_s: need 0 < period_s <= duration_s [s], got {duration_s}, {period_s}")
+    if not (math.isfinite(duration_s) and math.isfinite(period_s) and math.isfinite(free_s) and free_s >= 0
+            and 0 < period_s <= duration_s - free_s):
+        raise ParameterError(
+            f"duration_s, period_s, free_s: need free_s >= 0 and 0 < period_s <= duration_s - free_s [s], got "
+            f"{duration_s}, {period_s}, {free_s}"
+        )
     if amplitude is None:
         if params.actuation.kind != "segment_torque":
             raise ParameterError("amplitude: give the command amplitude for a tendon arm (native units)")
@@ -273,11 +281,18 @@ def wall_and_pulses(
 
     t_u = np.arange(int(math.floor(duration_s * command_rate_hz + 1e-9)) + 1) / command_rate_hz
     u = np.zeros((t_u.size, m))
-    n_per = int(math.ceil(duration_s / period_s))
+    n_per = int(math.ceil((duration_s - free_s) / period_s))
     hold = max(0.25 * period_s / 2, 1.0 / command_rate_hz)
+    hold_free = max(0.5, 1.0 / command_rate_hz)
+    # lead-in: free motion, short of the wall (the calibration stretch)
+    ta = 0.0
+    while ta < free_s - 1e-9:
+        tb = min(ta + hold_free, free_s)
+        u[(t_u >= ta - 1e-9) & (t_u < tb - 1e-9)] = amp * rng.uniform(-1.0, 0.4, m)
+        ta = tb
     plan: list[tuple[int, float, float, float, float]] = []  # segment, start, end, magnitude, angle
     for i in range(n_per):
-        t0 = i * period_s
+        t0 = free_s + i * period_s
         # free random steps, then the push, then one command away from the wall
         for a, b, lo, hi, step in ((0.0, 0.25, -0.5, 0.5, hold), (0.5, 1.0, -1.0, 0.0, 0.5 * period_s)):
             ta = t0 + a * period_s
@@ -302,17 +317,30 @@ def wall_and_pulses(
     if plan:
         from sysid.simulate import simulate
 
-        # the pulse directions are set on the arm's configuration at each pulse's start, from a
-        # run with the wall alone: the force direction the curvatures respond to most (leading
-        # left singular vector of J_c; a push towards the base hardly bends a PCC arm)
-        free = simulate(params, t_u, u, float(duration_s), t_out=[p[1] for p in plan], q0=q0, external=(wall,))
-        for (seg, ts, te, mag, ang), q_at in zip(plan, free.q):
-            jac = model.jacobian(q_at, seg, float(params.lengths[seg]))
-            lead = np.linalg.svd(jac)[0][:, 0]
-            c, s = math.cos(ang), math.sin(ang)
-            direction = np.array([c * lead[0] - s * lead[1], s * lead[0] + c * lead[1]])
-            pulses.append(PointForcePulse(segment=seg, s=float(params.lengths[seg]), t_start=ts, t_end=te,
-                                          force=tuple(mag * direction)))
+        # Pulse directions: the force direction the curvatures respond to most (leading left
+        # singular vector of J_c; a push towards the base hardly bends a PCC arm), on the
+        # configuration the arm has during the pulse: first from a run with the wall alone (at
+        # each pulse's start), then once more from a run with those pulses (at their middle),
+        # since a pulse bends the arm and turns that direction.
+        def directed(q_at: np.ndarray) -> list[PointForcePulse]:
+            out = []
+            for (seg, ts, te, mag, ang), qk in zip(plan, q_at):
+                lead = np.linalg.svd(model.jacobian(qk, seg, float(params.lengths[seg])))[0][:, 0]
+                c, s = math.cos(ang), math.sin(ang)
+                direction = np.array([c * lead[0] - s * lead[1], s * lead[0] + c * lead[1]])
+                out.append(PointForcePulse(segment=seg, s=float(params.lengths[seg]), t_start=ts, t_end=te,
+                                           force=tuple(mag * direction)))
+            return out
+
+        first = simulate(params, t_u, u, float(duration_s), t_out=[p[1] for p in plan], q0=q0, external=(wall,))
+        pulses = directed(first.q)
+        mid = simulate(params, t_u, u, float(duration_s), t_out=[0.5 * (p[1] + p[2]) for p in plan], q0=q0,
+                       external=(*pulses, wall))
+        again = directed(mid.q)
+        # keep each pulse's sense: singular vectors are defined up to sign
+        pulses = [b if np.dot(a.force, b.force) >= 0 else PointForcePulse(
+            segment=b.segment, s=b.s, t_start=b.t_start, t_end=b.t_end, force=(-b.force[0], -b.force[1]))
+            for a, b in zip(pulses, again)]
     return ContactScenario(params=params, t_u=t_u, u=u, external=(*pulses, wall), duration_s=float(duration_s),
                            q0=q0, name=f"wall and pulses (seed {seed})")
 

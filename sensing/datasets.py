@@ -409,17 +409,25 @@ def _build_contact(out: Path) -> _Card:
         simulate_scenario,
         wall_and_pulses,
     )
+    from sysid.contact import Wall
+    from sysid.identify import rest_state
     from sysid.params import arm_001
 
     truth = arm_001()
-    scen = wall_and_pulses(truth, duration_s=12.0, period_s=4.0, seed=4000)
+    duration = 13.0
+    free_s = 5.0  # contact-free lead-in: the thresholds' calibration stretch
+    scen = wall_and_pulses(truth, duration_s=duration, period_s=4.0, free_s=free_s, seed=4000)
+    u = np.round(scen.u)  # whole encoder ticks, simulated as recorded
+    scen = replace(scen, u=u, q0=rest_state(truth, u[0]))
     run = simulate_scenario(scen, rtol=_SIM_RTOL, atol=_SIM_ATOL)
     rec = scenario_recording(run, mocap_rate_hz=_MOCAP_RATE_HZ, drop_fraction=_DROP_FRACTION,
                              truth_rate_hz=_MOCAP_RATE_HZ, seed=4001)
-    keep = {k: (replace(c, values=np.round(c.values)) if k == "/commands" else c)
-            for k, c in rec.channels.items()
+    keep = {k: c for k, c in rec.channels.items()
             if not (k == f"{TRUTH_PREFIX}/qd" or (k.startswith(f"{TRUTH_PREFIX}/contact/") and k.endswith("/point")))}
     rec = Recording(keep, rec.gaps, rec.metadata)
+    wall = next(e for e in scen.external if isinstance(e, Wall))
+    pulses = [e for e in scen.external if not isinstance(e, Wall)]
+    pulse_s = pulses[0].t_end - pulses[0].t_start if pulses else 0.0
     _write_mcap(rec, out / "contact.mcap")
     (out / MANIFEST_NAME).write_text(scenario_manifest(truth), encoding="utf-8")
     events = {
@@ -430,27 +438,30 @@ def _build_contact(out: Path) -> _Card:
     }
     (out / "truth.json").write_text(json.dumps(events, indent=2) + "\n", encoding="utf-8")
     (out / TRUTH_PARAMS_NAME).write_text(_truth_toml(truth, {"name": "arm001-contact", "scenario_seed": 4000,
-                                                            "mocap_seed": 4001, "duration_s": 12.0}),
+                                                            "mocap_seed": 4001, "duration_s": duration,
+                                                            "contact_free_s": free_s}),
                                          encoding="utf-8")
     n_pulse = sum(1 for c in run.truth if c.kind == "pulse")
     n_wall = sum(1 for c in run.truth if c.kind == "wall")
     return _Card(
-        what=f"001's arm driven by random steps into a compliant wall every 4 s, with known force pulses "
-             f"at segment ends in between: {n_wall} wall contacts and {n_pulse} pulses in 12 s.  For the "
-             "contact observer and the event detector.",
-        how=["`sensing.contact_scenario.wall_and_pulses(arm_001(), duration_s=12, period_s=4, seed=4000)` "
-             "(wall 300 N/m, damping 0.2 N s/m, friction 0.3; pulses 0.5 s)",
-             "`simulate_scenario` (rtol 1e-8), `scenario_recording` (mocap seed 4001, truth at 100 Hz), commands "
-             "rounded to whole ticks after simulating (they differ by < 0.5 tick from the simulated ones)"],
+        what=f"001's arm moving freely, then driven by random steps into a compliant wall every 4 s, with known "
+             f"force pulses at segment ends in between: {n_wall} wall contacts and {n_pulse} pulses in "
+             f"{duration:g} s (the first contact-free stretch calibrates thresholds).  For the contact observer and "
+             "the event detector.",
+        how=[f"`sensing.contact_scenario.wall_and_pulses(arm_001(), duration_s={duration:g}, period_s=4, "
+             f"free_s={free_s:g}, seed=4000)` "
+             f"(wall {wall.stiffness:g} N/m, damping {wall.damping:g} N s/m, friction {wall.friction:g}; pulses "
+             f"{pulse_s:g} s), its commands rounded to whole ticks",
+             "`simulate_scenario` (rtol 1e-8), `scenario_recording` (mocap seed 4001, truth at 100 Hz)"],
         noise=list(_MOCAP_NOISE_LINES[:2]),
         truth=list(_ARM001_TRUTH) + [
             f"`{TRUTH_PREFIX}/q`: the noiseless curvatures at 100 Hz",
             f"`{TRUTH_PREFIX}/tau_ext`: the true generalised external torque J^T f [N m]",
             f"`{TRUTH_PREFIX}/contact/<k>/force`: each contact's force [N] (base frame; contact k's segment "
             "and arc length in truth.json)", "`truth.json`: the true contact events (start, end, peak force)"],
-        use=["observe: `softarm observe fit/params.toml contact.mcap --manifest manifest.toml`; compare the "
-             "events with truth.json"],
-        roles={"contact.mcap": "12 s with wall contacts and force pulses, plus the ground truth channels",
+        use=[f"observe: `softarm observe fit/params.toml contact.mcap --manifest manifest.toml --free 0:{free_s:g}`; "
+             "compare the events with truth.json (its times count from the simulation's start, the stamps' zero)"],
+        roles={"contact.mcap": f"{duration:g} s with wall contacts and force pulses, plus the ground truth channels",
                MANIFEST_NAME: "manifest (commands and frames)", "truth.json": "the true contact events",
                TRUTH_PARAMS_NAME: "the truth arm"},
     )
@@ -661,12 +672,24 @@ def dataset_folder(name: str, root: str | Path | None = None) -> Path:
     return folder
 
 
-def read_dataset_recording(folder: str | Path, file: str) -> Recording:
-    """One recording of a dataset folder, read with the folder's manifest applied."""
+def read_dataset_recording(folder: str | Path, file: str, *, manifest: bool = True) -> Recording:
+    """One recording of a dataset folder.
+
+    Parameters
+    ----------
+    folder
+        The dataset folder.
+    file
+        Recording file name in it.
+    manifest
+        Apply the folder's manifest (channels renamed to their roles: ``command/<i>``,
+        ``frame/<j>``, ...; unmapped channels such as the ``/truth/...`` ones are left out), or
+        read every channel under its topic name (``False``).
+    """
     from sensing.io import read_recording
 
     folder = Path(folder)
-    return read_recording(folder / file, manifest=folder / MANIFEST_NAME)
+    return read_recording(folder / file, manifest=folder / MANIFEST_NAME) if manifest else read_recording(folder / file)
 
 
 def _commands_on_clock(recording: Recording, t0_ns: int, t_end: float) -> tuple[np.ndarray, np.ndarray]:

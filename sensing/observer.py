@@ -44,9 +44,10 @@ exactly, stable and free of ringing for any ``K_O h``, and works on uneven sampl
 Efforts
 -------
 Commands ``u`` become efforts ``e = alpha * x`` through the identified actuator model (dead time,
-double pole ``1/(gamma s + 1)^2``, :mod:`sysid.actuator`): offline through
-:func:`sysid.actuator.filter_commands`, online through the same exact discretisation advanced
-command change by command change.  Measured efforts can be given instead (``effort=``).
+double pole ``1/(gamma s + 1)^2``, :mod:`sysid.actuator`), with the exact discretisation of
+:mod:`sysid.actuator` advanced command change by command change (compiled; the tests check it
+against :func:`sysid.actuator.filter_commands` and the simulator).  Measured efforts can be given
+instead (``effort=``).
 
 The model terms are evaluated by compiled O(n) recursions (numba), checked in the tests against
 :class:`sysid.model.PlanarPCC`.
@@ -242,6 +243,30 @@ def _filter_advance(x1, x2, v, gamma, h) -> None:  # pragma: no cover - compiled
 
 
 @njit(**_JIT)
+def _filter_batch(t, ev_t, ev_j, ev_v, u0, gamma, gain, out) -> None:  # pragma: no cover - compiled
+    """Efforts ``out (N, m)`` at the times ``t`` from command changes (sorted ``ev_t``; input ``ev_j``
+    becomes ``ev_v``), the filters at rest at ``u0`` before the first: the online recursion, batched."""
+    m = u0.shape[0]
+    x1 = u0.copy()
+    x2 = u0.copy()
+    v = u0.copy()
+    tc = t[0]
+    if ev_t.shape[0] > 0 and ev_t[0] < tc:
+        tc = ev_t[0]
+    k_ev = 0
+    for k in range(t.shape[0]):
+        while k_ev < ev_t.shape[0] and ev_t[k_ev] <= t[k]:
+            _filter_advance(x1, x2, v, gamma, ev_t[k_ev] - tc)
+            tc = ev_t[k_ev]
+            v[ev_j[k_ev]] = ev_v[k_ev]
+            k_ev += 1
+        _filter_advance(x1, x2, v, gamma, t[k] - tc)
+        tc = t[k]
+        for j in range(m):
+            out[k, j] = gain[j] * (v[j] if gamma[j] <= _GAMMA_ZERO else x2[j])
+
+
+@njit(**_JIT)
 def _online_step(t, q, qd, effort_in, use_effort, ev_t, ev_j, ev_v, seg, act, glob, gain, quasi,
                  st, wk, out) -> int:  # pragma: no cover - compiled
     """One online update.  ``st`` = ``[t_prev, y (n), b (n), r (n), x1 (m), x2 (m), v (m), e (m)]``.
@@ -324,28 +349,10 @@ def _pack(params: ArmParams) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return np.ascontiguousarray(seg), np.ascontiguousarray(act), np.ascontiguousarray(glob)
 
 
-def actuator_efforts(params: ArmParams, t_s: Any, t_u_s: Any, u: Any) -> np.ndarray:
-    """Actuator efforts ``e(t)`` from commands through the identified actuator model.
-
-    Parameters
-    ----------
-    params
-        Identified arm (``actuation.gain`` alpha, ``gamma``, ``dead_time``).
-    t_s : (N,) [s]
-        Times at which efforts are wanted, strictly increasing.
-    t_u_s : (M,) [s]
-        Command sample times (zero-order hold between them; held at ``u[0]`` before the first).
-    u : (M, m) [command unit]
-        Commands.
-
-    Returns
-    -------
-    (N, m) [N m] or [N]
-        ``alpha_j * (u_j delayed by dead_time_j, filtered by 1/(gamma_j s + 1)^2)``.
-    """
-    from sysid.actuator import filter_commands
-
+def _command_events(params: ArmParams, t_u: Any, u: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Validated commands as change events ``(t_eff, actuator, value)`` (time order) and ``u[0]``."""
     m = params.n_actuators
+    t_arr = np.ravel(as_array("t_u", t_u))
     u_arr = as_array("commands", u)
     if u_arr.ndim == 1 and m == 1:
         u_arr = u_arr[:, None]
@@ -354,9 +361,57 @@ def actuator_efforts(params: ArmParams, t_s: Any, t_u_s: Any, u: Any) -> np.ndar
             f"commands: expected (M, {m}) values, one column per actuator of these params, got "
             f"{u_arr.shape}; were the params identified for another arm?"
         )
-    x = filter_commands(np.asarray(t_s, float), np.asarray(t_u_s, float), u_arr,
-                        params.actuation.gamma, params.actuation.dead_time)
-    return x * params.actuation.gain[None, :]
+    if t_arr.size < 1 or u_arr.shape[0] != t_arr.size:
+        raise ShapeError(f"commands: t_u (M,) and u (M, {m}) must share M >= 1, got {t_arr.shape}, {u_arr.shape}")
+    if not np.all(np.isfinite(t_arr)) or np.any(np.diff(t_arr) <= 0):
+        raise DataError("t_u: command times must be finite and strictly increasing [s]; sort and de-duplicate them")
+    if not np.all(np.isfinite(u_arr)):
+        raise DataError("commands hold NaN/inf; fill or cut the gap before observing")
+    dead = params.actuation.dead_time
+    ts, js, vs = [], [], []
+    for j in range(m):
+        k = np.flatnonzero(np.diff(u_arr[:, j]) != 0.0) + 1
+        ts.append(t_arr[k] + float(dead[j]))
+        js.append(np.full(k.size, j, dtype=np.int64))
+        vs.append(u_arr[k, j])
+    ev_t = np.concatenate(ts)
+    order = np.argsort(ev_t, kind="stable")
+    return (np.ascontiguousarray(ev_t[order]), np.ascontiguousarray(np.concatenate(js)[order]),
+            np.ascontiguousarray(np.concatenate(vs)[order]), np.ascontiguousarray(u_arr[0], dtype=np.float64))
+
+
+def actuator_efforts(params: ArmParams, t_s: Any, t_u_s: Any, u: Any) -> np.ndarray:
+    """Actuator efforts ``e(t)`` from commands through the identified actuator model.
+
+    The exact discretisation of :mod:`sysid.actuator` (the same numbers as
+    :func:`sysid.actuator.filter_commands` times the gains; compiled, advanced command change by
+    command change as the online observer does).
+
+    Parameters
+    ----------
+    params
+        Identified arm (``actuation.gain`` alpha, ``gamma``, ``dead_time``).
+    t_s : (N,) [s]
+        Times at which efforts are wanted, strictly increasing.
+    t_u_s : (M,) [s]
+        Command sample times (zero-order hold between them; held at ``u[0]`` before the first,
+        the actuators at rest there).
+    u : (M, m) [command unit]
+        Commands.
+
+    Returns
+    -------
+    (N, m) [N m] or [N]
+        ``alpha_j * (u_j delayed by dead_time_j, filtered by 1/(gamma_j s + 1)^2)``.
+    """
+    t = np.ascontiguousarray(np.ravel(as_array("t", t_s)), dtype=np.float64)
+    if t.size == 0 or not np.all(np.isfinite(t)) or np.any(np.diff(t) <= 0):
+        raise DataError("t: sample times must be finite and strictly increasing [s]")
+    ev_t, ev_j, ev_v, u0 = _command_events(params, t_u_s, u)
+    out = np.empty((t.size, params.n_actuators))
+    _filter_batch(t, ev_t, ev_j, ev_v, u0, np.ascontiguousarray(params.actuation.gamma),
+                  np.ascontiguousarray(params.actuation.gain), out)
+    return out
 
 
 def model_terms(params: ArmParams, q: Any, qd: Any, effort: Any, *, quasi_static: bool = False
@@ -436,7 +491,7 @@ class _ResidualObserver:
     _quasi = False
     kind = ""
 
-    def __init__(self, params: ArmParams | str | Path, gain: float | Any = 50.0) -> None:
+    def __init__(self, params: ArmParams | str | Path, gain: float | Any = 30.0) -> None:
         p = load_params(params)
         self.params = p
         self.n = p.n_segments
@@ -642,13 +697,13 @@ class MomentumObserver(_ResidualObserver):
         Identified :class:`~sysid.params.ArmParams` or the path of its ``params.toml``.
     gain
         ``K_O`` [1/s], one value or ``(n,)``: the residual follows ``tau_ext`` with time constant
-        ``1/K_O`` (default 50 1/s: 20 ms).
+        ``1/K_O`` (default 30 1/s: 33 ms; higher reacts faster and passes more sensor noise).
 
     Examples
     --------
     >>> import numpy as np
     >>> from sysid.params import arm_001
-    >>> obs = MomentumObserver(arm_001(), gain=50.0)
+    >>> obs = MomentumObserver(arm_001(), gain=30.0)
     >>> t = np.arange(5) * 0.01
     >>> q = np.zeros((5, 5)); qd = np.zeros((5, 5))
     >>> res = obs.run(t, q, qd, t_u=[0.0], u=np.zeros((1, 5)))
@@ -704,13 +759,13 @@ class QuasiStaticObserver(_ResidualObserver):
         Identified :class:`~sysid.params.ArmParams` (damping > 0 on every segment) or its path.
     gain
         ``gamma`` [1/s], one value or ``(n,)``: the estimate follows ``tau_ext`` with time constant
-        ``1/gamma`` (default 50 1/s).
+        ``1/gamma`` (default 30 1/s).
     """
 
     kind = "quasi-static"
     _quasi = True
 
-    def __init__(self, params: ArmParams | str | Path, gain: float | Any = 50.0) -> None:
+    def __init__(self, params: ArmParams | str | Path, gain: float | Any = 30.0) -> None:
         super().__init__(params, gain)
         if np.any(self.params.damping <= 0):
             raise ParameterError(

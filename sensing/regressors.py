@@ -315,7 +315,7 @@ def _torch_modules() -> Any:
             return out.reshape(z.shape[0], -1)
 
     class TCN(nn.Module):
-        """Causal dilated convolutions: ``(B, C, L) -> (B, T, L - window + 1)`` (no padding)."""
+        """Causal dilated convolutions plus a linear FIR path: ``(B, C, L) -> (B, T, L - window + 1)``."""
 
         def __init__(self, n_in: int, n_out: int, channels: int, kernel_size: int, levels: int,
                      groups: int = 1) -> None:
@@ -328,15 +328,16 @@ def _torch_modules() -> Any:
             self.mix = nn.ModuleList(nn.Conv1d(w, w, 1, groups=groups) for _ in range(levels))
             self.act = nn.GELU()
             self.head = nn.Conv1d(w, n_out, 1, groups=groups)
-            self.skip = nn.Conv1d(n_in, n_out, 1, groups=groups)
             self.crops = [(kernel_size - 1) * 2 ** i for i in range(levels)]
             self.window = 1 + sum(self.crops)
+            # a linear causal filter over the whole window (delays, linear relaxation inverse)
+            self.skip = nn.Conv1d(n_in, n_out, self.window, groups=groups)
 
         def forward(self, z: torch.Tensor) -> torch.Tensor:
             h = self.act(self.inp(z))
             for conv, mix, crop in zip(self.convs, self.mix, self.crops):
                 h = h[:, :, crop:] + mix(self.act(conv(h)))
-            return self.head(h) + self.skip(z[:, :, self.window - 1:])
+            return self.head(h) + self.skip(z)
 
     class LastSample(nn.Module):
         """Apply a per-sample map to the last sample of a ``(B, C, W)`` window."""
@@ -597,7 +598,10 @@ class TemporalRegressor(_TorchBase):
     ``levels`` residual layers of dilated convolutions (dilations 1, 2, 4, ...) see a window of
     ``1 + (kernel_size - 1)(2^levels - 1)`` samples (63 for the defaults: 0.31 s at 200 Hz),
     long enough to undo a relaxation of a few tenths of a second and to remember from which
-    side a hysteresis loop was entered.  A linear skip path maps the current sample directly.
+    side a hysteresis loop was entered.  In parallel, a linear causal filter over the same
+    window maps the raw history directly: it carries the linear part (a delay, the inverse of a
+    linear relaxation), which the small nonlinear network would otherwise learn only slowly
+    (without it, models trained on little data led the truth by ~10 ms).
 
     Parameters
     ----------

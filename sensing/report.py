@@ -311,11 +311,19 @@ def plot_surface(run: Any, *, title: str = "") -> Any:
     ax1.set_ylabel("y [m]")
     ax1.legend(fontsize="x-small")
     ax1.grid(True, alpha=0.3)
-    along = task.along_surface_error(tip)
-    ax2.plot(res.t, 1e3 * along, "C0", lw=1.0, label="error along the surface [mm]")
-    ax2.plot(res.t, 1e3 * task.penetration(tip), "C1", lw=1.0, label="depth behind the surface [mm]")
+    along = 1e3 * task.along_surface_error(tip)
+    depth = 1e3 * task.penetration(tip)
+    ax2.plot(res.t, along, "C0", lw=1.0, label="error along the surface [mm]")
+    ax2.plot(res.t, depth, "C1", lw=1.0, label="depth behind the surface [mm]")
+    after = res.t >= (run.contact_time_s if run.contact_time_s is not None else 0.0) + 0.5
+    if np.any(after):  # scale to the sliding phase; the approach from far away would flatten it
+        lo = float(min(along[after].min(), depth[after].min(), -task.epsilon * 1e3))
+        hi = float(max(along[after].max(), depth[after].max(), task.epsilon * 1e3))
+        pad = 0.2 * (hi - lo)
+        ax2.set_ylim(lo - pad, hi + pad)
+    ax2.axhspan(-1e3 * task.epsilon, 1e3 * task.epsilon, color="C0", alpha=0.08, lw=0)
     ax2.set_xlabel("t [s]")
-    ax2.set_ylabel("[mm]")
+    ax2.set_ylabel("[mm] (band: +-epsilon)")
     ax2.grid(True, alpha=0.3)
     if run.contact_time_s is not None:
         ax2.axvline(run.contact_time_s, color="r", lw=0.8, ls="--", label="contact detected")

@@ -116,7 +116,7 @@ def sliding_windows(x: np.ndarray, window: int) -> np.ndarray:
     x = np.asarray(x, dtype=np.float32)
     if x.ndim != 2 or x.shape[0] < window:
         raise ShapeError(f"sliding_windows: need (N >= {window}, C) samples, got {x.shape}")
-    return np.ascontiguousarray(np.lib.stride_tricks.sliding_window_view(x, (window, x.shape[1]))[:, 0])
+    return np.array(np.lib.stride_tricks.sliding_window_view(x, (window, x.shape[1]))[:, 0], order="C", copy=True)
 
 
 # ================================================================================== export

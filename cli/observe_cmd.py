@@ -1,0 +1,148 @@
+"""``softarm observe PARAMS RECORDING``: contact residuals, force estimates and events of a recording."""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+import warnings
+from pathlib import Path
+from typing import Annotated, Any
+
+import typer
+
+from cli.app import app, err_console
+from sysid.errors import FileFormatError, ParameterError
+from sysid.fileio import atomic_dir, check_writable, sha256_file
+
+__all__ = ["observe", "parse_window"]
+
+OUTPUT_FILES = ("residuals.mcap", "residuals.csv", "events.csv", "events.json", "thresholds.json")
+"""What ``--out`` receives."""
+
+
+def parse_window(text: str) -> tuple[float, float]:
+    """``"START:END"`` [s] -> ``(start, end)``; a clear error otherwise."""
+    try:
+        a, b = (float(x) for x in text.split(":"))
+    except ValueError as err:
+        raise ParameterError(f"--free {text!r}: expected START:END in seconds, e.g. --free 0:5") from err
+    if not (math.isfinite(a) and math.isfinite(b) and b > a >= 0):
+        raise ParameterError(f"--free {text!r}: expected 0 <= START < END [s]")
+    return a, b
+
+
+def _events_csv(events: Any) -> str:
+    from sensing.contact_detect import EVENT_COLUMNS, events_table
+
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=list(EVENT_COLUMNS), lineterminator="\n")
+    w.writeheader()
+    for row in events_table(events):
+        w.writerow({k: (repr(float(v)) if isinstance(v, float) else v) for k, v in row.items()})
+    return buf.getvalue()
+
+
+def _fmt(x: float, digits: int = 3) -> str:
+    return "inf" if not math.isfinite(x) else f"{x:.{digits}f}"
+
+
+@app.command("observe")
+def observe(
+    params: Annotated[Path, typer.Argument(help="Identified arm: params.toml (from 'softarm fit').")],
+    recording: Annotated[Path, typer.Argument(help="Recording with commands and frames (.mcap, .csv, ...).")],
+    manifest: Annotated[Path | None, typer.Option(
+        "--manifest", help="Manifest (TOML) naming the command and frame channels.")] = None,
+    out: Annotated[Path | None, typer.Option(
+        "--out", help="Output folder (default: <recording stem>.observe in the current folder).")] = None,
+    force: Annotated[bool, typer.Option("--force", help="Replace an existing output folder.")] = False,
+    observer: Annotated[str, typer.Option(
+        "--observer", help="momentum (generalised momentum, 003) or quasi-static (000).")] = "momentum",
+    gain: Annotated[float, typer.Option("--gain", help="Observer gain K_O [1/s] (time constant 1/K_O).")] = 30.0,
+    free: Annotated[str | None, typer.Option(
+        "--free", help="Contact-free window START:END [s from the start] to calibrate thresholds on "
+                       "(default 0:5 unless --calibration or --thresholds is given).")] = None,
+    calibration: Annotated[Path | None, typer.Option(
+        "--calibration", help="A free-motion recording of the same arm to calibrate thresholds on.")] = None,
+    thresholds: Annotated[Path | None, typer.Option(
+        "--thresholds", help="thresholds.json of an earlier run (no calibration).")] = None,
+    margin: Annotated[float, typer.Option(
+        "--margin", help="Threshold = margin x largest free-motion deviation.")] = 1.5,
+    smoother: Annotated[str, typer.Option(
+        "--smoother", help="State estimator: rts (offline), kalman (causal) or savgol.")] = "rts",
+    configuration: Annotated[str | None, typer.Option(
+        "--configuration", help="Use this channel as q [rad] instead of the frames.")] = None,
+) -> None:
+    """Residuals, contact forces and contact events of RECORDING with the arm of PARAMS.
+
+    Writes OUT/residuals.mcap and residuals.csv (observer/tau_ext, observer/ratio, contact/active,
+    contact/segment, contact/force, ...), events.csv, events.json (events, thresholds, settings,
+    input checksums) and thresholds.json, all at once (nothing is left half-written) and never over
+    an existing folder without --force.
+    """
+    from sensing.contact_detect import Thresholds, events_json, observe_recording
+    from sensing.io import read_recording
+    from sensing.io.mcap_io import write_mcap
+    from sensing.io.tables import write_csv
+    from sensing.observer import load_params
+
+    out_dir = out if out is not None else Path(f"{recording.stem}.observe")
+    check_writable(out_dir, force)  # fail before the (possibly long) work
+    given = [x for x in (free, calibration, thresholds) if x is not None]
+    if len(given) > 1:
+        raise ParameterError("give only one of --free, --calibration and --thresholds")
+    arm = load_params(params)
+    err_console.print(f"params {params}: {arm.name or 'arm'}, {arm.n_segments} segments", markup=False)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # reader warnings are kept in the recording's metadata
+        rec = read_recording(recording, manifest=manifest)
+        cal = read_recording(calibration, manifest=manifest) if calibration is not None else None
+    kw: dict[str, Any] = {"observer": observer, "gain": gain, "margin": margin, "smoother": smoother,
+                          "configuration": configuration}
+    if thresholds is not None:
+        try:
+            doc = json.loads(Path(thresholds).read_text(encoding="utf-8"))
+        except (OSError, json.JSONDecodeError) as err:
+            raise FileFormatError(f"{thresholds}: cannot read thresholds JSON ({err}); use a thresholds.json "
+                                  "written by 'softarm observe'") from err
+        kw["thresholds"] = Thresholds.from_dict(doc.get("thresholds", doc), source=str(thresholds))
+        calib_note = f"thresholds from {thresholds}"
+    elif cal is not None:
+        kw["calibration"] = cal
+        calib_note = f"thresholds calibrated on {calibration}"
+    else:
+        window = parse_window(free if free is not None else "0:5")
+        kw["calibration"] = window
+        calib_note = f"thresholds calibrated on {window[0]:g}..{window[1]:g} s (assumed contact-free)"
+    err_console.print(f"observing {recording} ({observer}, K_O = {gain:g} 1/s); {calib_note}", markup=False)
+    report = observe_recording(arm, rec, **kw)
+    inputs = [("params", params), ("recording", recording)] + [
+        (k, p) for k, p in (("manifest", manifest), ("calibration", calibration), ("thresholds", thresholds))
+        if p is not None]
+    import sysid
+
+    extra = {
+        "provenance": {"softarm_version": sysid.__version__,
+                       "inputs": {k: {"path": str(p), "sha256": sha256_file(p) if Path(p).is_file() else None}
+                                  for k, p in inputs}},
+        "settings": report.settings,
+        "t_ref_ns": int(report.t_ref_ns),
+    }
+    res_rec = report.to_recording()
+    with atomic_dir(out_dir, force=force) as tmp:
+        write_mcap(res_rec, tmp / "residuals.mcap")
+        write_csv(res_rec, tmp / "residuals.csv")
+        (tmp / "events.csv").write_text(_events_csv(report.events), encoding="utf-8")
+        (tmp / "events.json").write_text(events_json(report.events, report.thresholds, extra), encoding="utf-8")
+        (tmp / "thresholds.json").write_text(
+            json.dumps({"format": "softarm.thresholds", "format_version": 1,
+                        "thresholds": report.thresholds.to_dict()}, indent=2) + "\n", encoding="utf-8")
+    typer.echo(f"{len(report.events)} contact events")
+    if report.events:
+        from cli.inspect_cmd import format_table
+
+        rows = [[_fmt(e.start_s), _fmt(e.end_s), str(e.segment), _fmt(e.peak_force_N[0]), _fmt(e.peak_force_N[1]),
+                 _fmt(e.peak_force_norm_N), _fmt(e.condition, 1)] for e in report.events]
+        typer.echo(format_table(rows, ["start_s", "end_s", "segment", "peak_fx_N", "peak_fy_N", "peak_N", "cond"]))
+    err_console.print(f"wrote {out_dir}/ ({', '.join(OUTPUT_FILES)})", markup=False)
