@@ -28,22 +28,25 @@ Isolation
 A point force ``f`` at arc length ``s`` of segment ``j`` (0-based) enters as
 ``tau_ext = J(q; j, s)^T f`` and the Jacobian of a point on segment ``j`` has zero columns beyond
 ``j``: **a contact on segment j shows in the residuals of segments 0..j and not beyond**.  The
-contact segment of an event is therefore the deepest segment whose residual crossed its
-threshold during the event.  Where the deepest residual is weak (a force nearly along the
-backbone there), :func:`detect_events` with ``refine_segment=True`` also compares the candidate
-segments ``j`` at or beyond it by how well ``J_j^T f`` explains the mean residual of the event
-(weighted by the thresholds) and keeps the shallowest candidate that explains it within
-``fit_tolerance`` of the best one.
+threshold rule takes the deepest segment whose residual crossed its threshold during the event
+(``ContactEvent.segment_by_threshold``).  That residual is the weakest of the ``j + 1`` (its lever
+is the shortest, about ``L_j / 2``), so the rule alone tends to stop short of the true segment.
+With ``refine_segment=True`` (default) :func:`detect_events` therefore also fits, at every active
+sample, a force at the end of each candidate segment ``j`` at or beyond the threshold rule's and
+sums the misfits, whitened by the free-motion spread: a candidate shallower than the contact
+cannot explain the residuals beyond it, a deeper one has to produce zeros it cannot produce with
+two force components.  The contact segment is the shallowest candidate whose misfit is within
+``fit_tolerance`` (per active sample, in noise units) of the best one.
 
 Force (:func:`estimate_force`)
 ------------------------------
 ``f_hat = (J_c^T)^+ tau_hat`` (least squares over the two force components) with ``J_c`` the
 ``(2, n)`` Jacobian of the contact point (segment end unless given or searched).  Its
-conditioning ``cond(J_c)`` says how well the 2-D force is determined.  A force along the
-backbone hardly bends a PCC arm (the segments are inextensible), so the singular direction of
-``J_c`` with the small singular value points nearly along the backbone; on a gently curved arm
-``cond`` reaches 100 and more, and the plain pseudo-inverse would amplify the residual's noise
-by that much in that direction.  The estimate therefore truncates singular values below
+conditioning ``cond(J_c)`` says how well the 2-D force is determined.  A force whose line of
+action runs close to the segments it acts through (for a contact near the base: a push towards
+the base, along the backbone) hardly bends a PCC arm, whose segments are inextensible; on a
+gently curved arm ``cond`` reaches 100 and more, and the plain pseudo-inverse would amplify the
+residual's noise by that much in that direction.  The estimate therefore truncates singular values below
 ``rcond = 0.05`` of the largest (:data:`RCOND`): the unobservable component is reported as zero
 and the force normal to it is kept.  A contact on the first segment has one residual component
 and determines only the force's moment (``cond = inf``; the minimum-norm force).
