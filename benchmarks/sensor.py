@@ -9,7 +9,9 @@ Measured, all in this process:
 * dataset building (clock offsets by cross-correlation, blocks) and the estimated offsets
   against the simulator's true ones;
 * training time of ridge, the static MLP and the temporal TCN (one sub-network per segment)
-  with ``--threads`` torch threads (default 2, the 2-core target: TCN <= 3 min);
+  with ``--threads`` torch threads (default 1, fastest for these small models when the other
+  core is busy; the 2-core target: TCN <= 3 min), wall clock and process CPU time (on a busy
+  shared machine the CPU time is what an idle one would take, with one thread);
 * on the held-out sessions: overall normalised RMSE, steady / moving split, lag behind the
   truth, and the ratios TCN / ridge (target <= 0.5) and TCN / MLP (target <= 0.7), TCN lag
   (target <= 10 ms); also the same against the simulator's noiseless truth at the true sensor
@@ -19,7 +21,7 @@ Measured, all in this process:
   onnxruntime (1 thread each), with the ratio to eager (target: <= 100 us per sample at
   batch 1 for an export).
 
-Nothing is asserted.  Run: ``python benchmarks/sensor.py [--threads 2] [--quick]``.
+Nothing is asserted.  Run: ``python benchmarks/sensor.py [--threads 1] [--quick]``.
 """
 
 from __future__ import annotations
@@ -45,7 +47,7 @@ def _latency(fn, x, repeat: int) -> float:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--threads", type=int, default=2, help="torch threads for training")
+    ap.add_argument("--threads", type=int, default=1, help="torch threads for training")
     ap.add_argument("--quick", action="store_true", help="4 x 40 s of training data, 1 held-out session")
     ap.add_argument("--repeat", type=int, default=2000, help="calls per latency measurement")
     args = ap.parse_args()
@@ -86,18 +88,18 @@ def main() -> None:
     models = {"ridge": RidgeRegressor(), "mlp": MLPRegressor(groups=3, progress=False),
               "temporal": TemporalRegressor(groups=3, progress=False)}
     res = {}
-    print(f"\n{'model':9s} {'train s':>8s} {'epochs':>7s} {'nRMSE':>7s} {'steady':>7s} {'moving':>7s} "
+    print(f"\n{'model':9s} {'train s':>8s} {'cpu s':>7s} {'epochs':>7s} {'nRMSE':>7s} {'steady':>7s} {'moving':>7s} "
           f"{'lag ms':>7s} | vs noiseless truth at true times: {'nRMSE':>7s} {'lag ms':>7s}")
     for name, m in models.items():
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         m.fit(xs, ys, validation=val)
-        dt = time.perf_counter() - t0
+        dt, dc = time.perf_counter() - t0, time.process_time() - c0
         pred = m.predict(xt)
         met = evaluate(yt, pred, rate_hz=ds.rate_hz, skip=ds.window - 1)
         tru = evaluate(truth, pred, rate_hz=ds.rate_hz, skip=ds.window - 1)
         res[name] = (met, dt)
         ep = f"{m.n_epochs_}/{m.best_epoch_}" if hasattr(m, "n_epochs_") else "-"
-        print(f"{name:9s} {dt:8.1f} {ep:>7s} {met.overall_nrmse:7.4f} {met.overall_nrmse_steady:7.4f} "
+        print(f"{name:9s} {dt:8.1f} {dc:7.1f} {ep:>7s} {met.overall_nrmse:7.4f} {met.overall_nrmse_steady:7.4f} "
               f"{met.overall_nrmse_moving:7.4f} {1e3 * met.lag_s:7.1f} | {'':34s}{tru.overall_nrmse:7.4f} "
               f"{1e3 * tru.lag_s:7.1f}")
     t, r, p = res["temporal"][0], res["ridge"][0], res["mlp"][0]

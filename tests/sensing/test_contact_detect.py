@@ -246,7 +246,10 @@ def _truth_arm():
                         damping=0.1066 * np.array([0.95, 1.05, 1.0, 1.02, 0.97]))
 
 
-def _measure(sim, rng, rate_hz=RATE_HZ, sigma=SIGMA_Q):
+def _measure(sim, rng, rate_hz=None, sigma=None):
+    """Configuration samples at ``rate_hz`` with white noise of ``sigma`` [rad] (module settings)."""
+    rate_hz = RATE_HZ if rate_hz is None else rate_hz
+    sigma = SIGMA_Q if sigma is None else sigma
     step = int(round(1.0 / (rate_hz * float(np.median(np.diff(sim.t))))))
     idx = np.arange(0, sim.t.size, step)
     return sim.t[idx], sim.q[idx] + rng.normal(scale=sigma, size=sim.q[idx].shape)
