@@ -166,8 +166,10 @@ class Channel:
         t_ns
             ``(M,)`` int64 target times [ns].
         max_gap_ns
-            If given, targets farther than this from a valid sample on either side (interpolating
-            kinds) or after the last valid one (hold) become NaN.
+            If given: for interpolating kinds, a target whose two bracketing samples are more than
+            this apart becomes NaN (a hole is not interpolated across; a target exactly on a sample
+            keeps it); for held kinds, a target more than this after the last sample becomes NaN.
+            Choose it above the channel's normal sample spacing (e.g. 1.5 intervals).
 
         Returns
         -------
