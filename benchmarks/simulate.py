@@ -146,12 +146,13 @@ def main(argv: list[str] | None = None) -> int:
 
     plist = perturbed(params, args.batch)
     simulate_batch(plist[:2], t_u, u, n_workers=2)  # warm the thread path
-    for workers in (1, 2):
-        t0 = time.perf_counter()
-        simulate_batch(plist, t_u, u, rtol=RTOL, atol=ATOL, n_workers=workers)
-        wall = time.perf_counter() - t0
-        print(f"batch of {args.batch}, {workers} worker(s): {wall:.2f} s  ->  "
-              f"{args.batch * DURATION / wall:.0f} simulated s per wall s (target: >= 1000)")
+    for derived, label in ((True, "all outputs"), (False, "states only (derived=False)")):
+        for workers in (1, 2):
+            t0 = time.perf_counter()
+            simulate_batch(plist, t_u, u, rtol=RTOL, atol=ATOL, n_workers=workers, derived=derived)
+            wall = time.perf_counter() - t0
+            print(f"batch of {args.batch}, {workers} worker(s), {label}: {wall:.2f} s  ->  "
+                  f"{args.batch * DURATION / wall:.0f} simulated s per wall s (target: >= 1000)")
 
     t_out = res.t
     t0 = time.perf_counter()

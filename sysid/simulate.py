@@ -451,12 +451,12 @@ def _run_radau(pr: _Problem) -> tuple[np.ndarray, dict[str, Any]]:
     return y_out, {"method": "radau", "rejected": -1, **counts}
 
 
-def _finish(pr: _Problem, y_out: np.ndarray, stats: dict[str, Any]) -> SimResult:
+def _finish(pr: _Problem, y_out: np.ndarray, stats: dict[str, Any], derived: bool = True) -> SimResult:
     n, m = pr.params.n_segments, pr.params.n_actuators
     n_t = pr.t_out.size
     n_cf = pr.packed.order.size
     extra = np.zeros((n_t, n))
-    if pr.packed.callables:
+    if pr.packed.callables and derived:
         for k in range(n_t):
             extra[k] = _callable_forces(pr, float(pr.t_out[k]), y_out[k])
     qdd = np.empty((n_t, n))
@@ -464,8 +464,12 @@ def _finish(pr: _Problem, y_out: np.ndarray, stats: dict[str, Any]) -> SimResult
     tau_act = np.empty((n_t, n))
     tau_ext = np.empty((n_t, n))
     cf = np.zeros((n_t, pr.packed.arrays[0].shape[0] + pr.packed.arrays[2].shape[0], 2))
-    kern.outputs(*pr.model, *pr.packed.arrays, pr.brk, pr.pon, pr.t_out, y_out, extra,
-                 qdd, effort, tau_act, tau_ext, cf)
+    if derived:
+        kern.outputs(*pr.model, *pr.packed.arrays, pr.brk, pr.pon, pr.t_out, y_out, extra,
+                     qdd, effort, tau_act, tau_ext, cf)
+    else:  # states only: the model is not evaluated at the output times
+        for a in (qdd, effort, tau_act, tau_ext, cf):
+            a.fill(np.nan)
     idx = np.searchsorted(pr.t_u, pr.t_out, side="right") - 1
     u_out = pr.u[np.maximum(idx, 0)]
     filt = np.empty((n_t, m, 2))
@@ -488,9 +492,9 @@ def _finish(pr: _Problem, y_out: np.ndarray, stats: dict[str, Any]) -> SimResult
     )
 
 
-def _run(pr: _Problem) -> SimResult:
+def _run(pr: _Problem, derived: bool = True) -> SimResult:
     y_out, stats = _run_rodas(pr) if pr.method == "rodas4" else _run_radau(pr)
-    return _finish(pr, y_out, stats)
+    return _finish(pr, y_out, stats, derived)
 
 
 # ----------------------------------------------------------------------------- public API
@@ -510,6 +514,7 @@ def simulate(
     method: Method = "auto",
     max_steps: int = _MAX_STEPS,
     filter0: Any = None,
+    derived: bool = True,
 ) -> SimResult:
     """Simulate the arm from rest (or ``q0, qd0``) under held commands.
 
@@ -543,6 +548,11 @@ def simulate(
         compiled right-hand side) or ``"auto"`` (Rodas4 unless a callable needs Radau).
     max_steps
         Limit of attempted steps (Rodas4).
+    derived
+        Evaluate the model at every output time for ``qdd``, ``effort``, ``tau_act``, ``tau_ext``
+        and ``contact_force`` (default).  ``False`` returns the states only (``q``, ``qd``,
+        ``filter_state``; the others are NaN): at a 1 kHz output this output stage is more than
+        half of a run's time, so parameter sweeps that only compare ``q`` should turn it off.
 
     Returns
     -------
@@ -555,7 +565,7 @@ def simulate(
     """
     pr = _prepare(params, t_u, u, t_end, output_rate_hz, t_out, q0, qd0, external, rtol, atol,
                   method, max_steps, filter0)
-    return _run(pr)
+    return _run(pr, bool(derived))
 
 
 def simulate_batch(
@@ -575,6 +585,7 @@ def simulate_batch(
     max_steps: int = _MAX_STEPS,
     filter0: Any = None,
     n_workers: int = 1,
+    derived: bool = True,
 ) -> list[SimResult]:
     """Simulate many parameter sets on the same command times (threads; the kernels drop the GIL).
 
@@ -592,6 +603,8 @@ def simulate_batch(
         Shared or per-run initial filter states.
     n_workers
         Threads running the compiled integrator in parallel (1 = in the calling thread).
+    derived
+        As for :func:`simulate`.
     t_end, output_rate_hz, t_out, external, rtol, atol, method, max_steps
         As for :func:`simulate`.
 
@@ -637,10 +650,11 @@ def simulate_batch(
                  external, rtol, atol, method, max_steps, filt0s[i])
         for i, p in enumerate(plist)
     ]
+    derived = bool(derived)
     if n_workers == 1 or n_b == 1:
-        return [_run(pr) for pr in problems]
+        return [_run(pr, derived) for pr in problems]
     with ThreadPoolExecutor(max_workers=int(n_workers)) as pool:
-        return list(pool.map(_run, problems))
+        return list(pool.map(lambda pr: _run(pr, derived), problems))
 
 
 # ----------------------------------------------------------------------------- command helpers

@@ -474,3 +474,20 @@ def test_invalid_inputs_raise_clear_errors() -> None:
         PointForcePulse(0, 0.01, 1.0, 1.0, (0.0, 1.0))
     with pytest.raises(ShapeError, match="one shape"):
         simulate_batch([params, arm_002()], t_u, u)
+
+
+def test_states_only_output_matches_the_full_run():
+    # derived=False skips only the output-time model evaluations: the states must be bit-identical
+    from sysid.params import arm_001
+    from sysid.simulate import simulate, simulate_batch, step_commands
+
+    p = arm_001()
+    t_u, u = step_commands(300.0, duration=1.0)
+    full = simulate(p, t_u, u)
+    light = simulate(p, t_u, u, derived=False)
+    np.testing.assert_array_equal(light.q, full.q)
+    np.testing.assert_array_equal(light.qd, full.qd)
+    np.testing.assert_array_equal(light.filter_state, full.filter_state)
+    assert np.all(np.isnan(light.qdd)) and np.all(np.isnan(light.tau_act))
+    batch = simulate_batch([p, p.replace(stiffness=0.7)], t_u, u, derived=False, n_workers=2)
+    np.testing.assert_array_equal(batch[0].q, full.q)
