@@ -16,6 +16,8 @@ COMMAND_MODULES: tuple[str, ...] = (
     "cli.train_sensor_cmd",
     "cli.estimate_cmd",
     "cli.observe_cmd",
+    "cli.fit_cmd",
+    "cli.validate_cmd",
 )
 
 

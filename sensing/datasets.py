@@ -692,47 +692,15 @@ def read_dataset_recording(folder: str | Path, file: str, *, manifest: bool = Tr
     return read_recording(folder / file, manifest=folder / MANIFEST_NAME) if manifest else read_recording(folder / file)
 
 
-def _commands_on_clock(recording: Recording, t0_ns: int, t_end: float) -> tuple[np.ndarray, np.ndarray]:
-    """``(t_u, u)``: the command channels on their own clock, seconds from ``t0_ns``."""
-    names = sorted((n for n in recording.channels if re.fullmatch(r"command/\d+", n)),
-                   key=lambda s: int(s.split("/")[1]))
-    if not names:
-        raise DataError("recording has no command/<i> channels; apply a manifest with [command.<i>] tables")
-    ref = recording[names[0]]
-    t_ns = ref.t_ns
-    u = np.concatenate([recording[n].resample(t_ns) for n in names], axis=1)
-    t = (t_ns - t0_ns) * 1e-9
-    k0 = max(int(np.searchsorted(t, 0.0, side="right")) - 1, 0)  # the command held at the first sample
-    keep = np.arange(k0, int(np.searchsorted(t, t_end, side="right")))
-    return t[keep], u[keep]
-
-
-def _load_on_clock(recording: Recording, t0_ns: int, t: np.ndarray) -> tuple[np.ndarray, tuple[int, float]] | None:
-    loads = [n for n in recording.channels if n.startswith("load/")]
-    if not loads:
-        return None
-    if len(loads) > 1:
-        raise DataError(f"recording has {len(loads)} loads ({', '.join(loads)}); one known load per experiment")
-    name = loads[0]
-    role = recording.metadata.get("manifest", {}).get("load", {}).get(name.split("/", 1)[1], {})
-    try:
-        point = (int(role["segment"]) - 1, float(role["arc_length_m"]))
-    except (KeyError, TypeError, ValueError) as err:
-        raise DataError(f"{name}: the manifest does not say where the load acts (segment, arc_length_m)") from err
-    ch = recording[name]
-    idx = np.clip(np.searchsorted(ch.t_ns, t0_ns + np.round(t * 1e9).astype(np.int64), side="right") - 1,
-                  0, ch.n_samples - 1)
-    return ch.values[idx, :2], point
-
-
 def arm_experiments(folder: str | Path, files: Sequence[str] | None = None, *, lengths: Sequence[float] | None = None,
                     ) -> tuple[list[Any], list[tuple[np.ndarray, np.ndarray]]]:
     """Experiments and exact command records of a dataset folder's recordings, ready for identification.
 
-    Each recording is read with the folder's manifest, turned into an experiment
-    (:func:`sensing.estimate.experiment_from_recording`: mocap -> q, RTS smoother for q', q''), given
-    its known load as ``f_ext`` (a ``load/<name>`` channel; the manifest says where it acts) and its
-    commands on their own clock (for :meth:`sysid.identify.ArmIdentifier.fit` ``commands=``).
+    A convenience over :func:`sensing.pipeline.load_experiments` (the path ``softarm fit`` takes):
+    each recording is read with the folder's manifest, turned into experiments (mocap -> q, RTS
+    smoother for q', q''), given its known load as ``f_ext`` (a ``load/<name>`` channel; the
+    manifest says where it acts) and its commands on their own clock (for
+    :meth:`sysid.identify.ArmIdentifier.fit` ``commands=``).
 
     Parameters
     ----------
@@ -748,27 +716,12 @@ def arm_experiments(folder: str | Path, files: Sequence[str] | None = None, *, l
     experiments : list of sysid.Experiment
     commands : list of (t_u (N_u,) [s], u (N_u, m))
     """
-    from sensing.estimate import experiment_from_recording
-    from sensing.manifest import Manifest
-    from sysid.experiment import Experiment
+    from sensing.pipeline import load_experiments
 
     folder = Path(folder)
     names = list(files) if files is not None else sorted(p.name for p in folder.glob("*.mcap"))
     if not names:
         raise DataError(f"{folder}: no .mcap recordings")
-    ell = list(lengths) if lengths is not None else list(Manifest.load(folder / MANIFEST_NAME).arm.lengths_m)
-    if not ell:
-        raise ParameterError("lengths: the manifest has no [arm] lengths_m; pass lengths=[...] [m]")
-    exps, cmds = [], []
-    for fname in names:
-        rec = read_dataset_recording(folder, fname)
-        for e in experiment_from_recording(rec, lengths=ell, name=Path(fname).stem):
-            t0_ns = int(e.source["t0_ns"])
-            load = _load_on_clock(rec, t0_ns, e.t)
-            if load is not None:
-                e = Experiment(t=e.t, u=e.u, q=e.q, qd=e.qd, qdd=e.qdd, q_var=e.q_var,
-                               command_unit=e.command_unit, f_ext=load[0], f_ext_point=load[1],
-                               source=e.source, name=e.name)
-            exps.append(e)
-            cmds.append(_commands_on_clock(rec, t0_ns, float(e.t[-1])))
-    return exps, cmds
+    data = load_experiments([folder / n for n in names], folder / MANIFEST_NAME, lengths=lengths,
+                            names=[Path(n).stem for n in names])
+    return list(data.experiments), list(data.commands)

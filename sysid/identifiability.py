@@ -332,6 +332,7 @@ def interval_check(
     level: float = 0.95,
     tolerance: float = 0.5,
     batch: Callable[[np.ndarray], np.ndarray] | None = None,
+    max_log_step: float = math.log(100.0),
 ) -> dict[str, Any]:
     """Test the linearisation behind the intervals by evaluating the cost at their ends.
 
@@ -357,6 +358,11 @@ def interval_check(
         Ratios below ``tolerance`` or above ``1 / tolerance`` flag the interval (``reliable = False``).
     batch
         Optional residuals of many coordinate vectors at once, ``(B, p) -> (B, N)`` (faster).
+    max_log_step
+        An interval whose end moves a log-scale coordinate by more than this (default: a factor
+        100) is flagged without evaluating its ends (ratios NaN): it says the parameter is not
+        determined, and its ends may lie where the model cannot even be simulated in reasonable
+        time (a stiffness of 1e5 N m/rad makes the arm's equations extremely stiff).
 
     Returns
     -------
@@ -370,13 +376,18 @@ def interval_check(
     r0 = fun(x)
     c0 = float(r0 @ r0)
     lo, hi = (np.full(x.size, -np.inf), np.full(x.size, np.inf)) if bounds is None else bounds
+    log_mask = np.asarray(an.get("log_mask", [False] * x.size), dtype=bool)
     ends: list[np.ndarray] = []
     which: list[str] = []
+    undetermined: list[str] = []
     for k, name in enumerate(an["names"]):
         sd = math.sqrt(max(cov[k, k], 0.0))
         if sd == 0 or not math.isfinite(sd):
             continue
         delta = z * cov[:, k] / sd
+        if np.any(np.abs(delta[log_mask]) > max_log_step):
+            undetermined.append(name)
+            continue
         ends += [np.clip(x - delta, lo, hi), np.clip(x + delta, lo, hi)]
         which.append(name)
     if ends:
@@ -386,6 +397,9 @@ def interval_check(
         rise = np.zeros(0)
     ratios = {name: [float(rise[2 * i]), float(rise[2 * i + 1])] for i, name in enumerate(which)}
     bad = [name for name, pair in ratios.items() if min(pair) < tolerance or max(pair) > 1.0 / tolerance]
+    for name in undetermined:
+        ratios[name] = [math.nan, math.nan]
+        bad.append(name)
     return {
         "ratio_low": {k: v[0] for k, v in ratios.items()},
         "ratio_high": {k: v[1] for k, v in ratios.items()},

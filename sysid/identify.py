@@ -900,6 +900,13 @@ def _make_layout(
 #: with a 1e-4 step are smooth (steps of 1e-4 and 2e-4 agree to ~5e-5 of the derivative on 001).
 SIM_RTOL = 1e-7
 SIM_ATOL = 1e-9
+#: Step budget of one output-error simulation: ``OE_MAX_STEPS + OE_MAX_STEPS_PER_S * duration``.
+#: Plausible parameters need a few hundred steps per record (a 4 s step: ~220; random steps every
+#: 0.1 s: ~200 per second); a parameter set far outside (a stiffness of 1e5 N m/rad, reached by a
+#: wide interval end or a long trust-region step) can need millions and minutes.  Past the budget
+#: the run fails and gets the penalty residual, like any set that cannot be simulated.
+OE_MAX_STEPS = 20_000
+OE_MAX_STEPS_PER_S = 5_000
 
 
 def _external_pulses(e: Experiment) -> tuple[Any, ...]:
@@ -1050,7 +1057,8 @@ class _OutputError:
                 q0s.append(q0)
                 qd0s.append(qd0)
             if ok:
-                kw = {"t_out": e.t, "external": _external_pulses(e), "rtol": SIM_RTOL, "atol": SIM_ATOL}
+                kw = {"t_out": e.t, "external": _external_pulses(e), "rtol": SIM_RTOL, "atol": SIM_ATOL,
+                      "max_steps": int(OE_MAX_STEPS + OE_MAX_STEPS_PER_S * max(float(e.t[-1] - pr.t_u[0]), 0.0))}
                 try:
                     res = simulate_batch([params[i] for i in ok], pr.t_u, pr.u, float(e.t[-1]), q0=np.array(q0s),
                                          qd0=np.array(qd0s), n_workers=self.n_workers, **kw)

@@ -127,7 +127,10 @@ def test_step_experiments_follow_the_truth(steps):
 def test_known_load_experiment_carries_the_force_and_its_point():
     exps, cmds = arm_experiments(dataset_folder("arm001-known-load"))
     (e,) = exps
-    np.testing.assert_array_equal(e.f_ext, np.tile([0.0, 0.2], (e.t.size, 1)))
+    # the load is recorded in the world frame and turned into the base frame with the measured base
+    # pose (0.3 deg noise per frame, averaged over ~300 frames: ~0.02 deg); 1e-3 rad of heading error
+    # on 0.2 N is 2e-4 N
+    np.testing.assert_allclose(e.f_ext, np.tile([0.0, 0.2], (e.t.size, 1)), atol=2e-4)
     assert e.f_ext_point == (4, 0.063)  # the manifest's 1-based segment 5, at its tip
     np.testing.assert_array_equal(cmds[0][1], 0.0)
     # at rest under the load the arm holds the static curvatures of truth.toml

@@ -1,0 +1,145 @@
+"""``softarm fit RECORDINGS... --out DIR``: identify the arm; write ``params.toml`` and a report.
+
+The recordings (any format ``softarm inspect`` reads) go through the manifest (``--manifest``, or
+``manifest.toml`` beside each file), mocap -> q, the RTS smoother and into the identification of
+:func:`sensing.pipeline.fit_arm`.  Settings come from, in order: the defaults, ``--settings
+FILE.toml`` (its ``[fit]`` table; keys as :class:`sensing.pipeline.FitSettings`), then the options
+given.  The absolute scale of stiffness, damping and gains needs a reference on a level plane:
+``--known-load REC`` (a recording with a known load role in its manifest) or
+``--known-stiffness K``.  Data that cannot identify what was asked (no excitation, an actuator
+never commanded, ...) are refused with one line and exit code 2.
+
+``DIR`` is built in a temporary sibling and moved into place when complete; an existing ``DIR``
+is replaced only with ``--force``.  Progress goes to stderr, a JSON summary to stdout.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+from typing import Annotated, Any
+
+import typer
+
+from cli.app import app, err_console
+
+__all__ = ["fit", "Stage", "settings_from_options"]
+
+
+class Stage:
+    """Progress lines with the elapsed time, on stderr."""
+
+    def __init__(self) -> None:
+        self.t0 = time.perf_counter()
+
+    def __call__(self, msg: str) -> None:
+        err_console.print(f"[{time.perf_counter() - self.t0:6.1f} s] {msg}", markup=False, soft_wrap=True)
+
+
+def settings_from_options(settings_file: Path | None, options: dict[str, Any]) -> Any:
+    """:class:`~sensing.pipeline.FitSettings`: defaults, then the file, then the options that were given."""
+    from sensing.pipeline import FitSettings
+
+    base = FitSettings.load(settings_file) if settings_file is not None else FitSettings()
+    return FitSettings.from_dict({k: v for k, v in options.items() if v is not None}, base=base)
+
+
+def _manifest_arg(manifest: list[Path] | None) -> Any:
+    if not manifest:
+        return None
+    return manifest[0] if len(manifest) == 1 else list(manifest)
+
+
+@app.command("fit")
+def fit(
+    recordings: Annotated[list[Path], typer.Argument(help="Step-response recordings (.mcap, .csv, ...).")],
+    out: Annotated[Path, typer.Option("--out", help="Output folder to create (params.toml + report/).")],
+    manifest: Annotated[list[Path] | None, typer.Option(
+        "--manifest", help="Manifest TOML: once for all recordings or once per recording "
+                           "(default: manifest.toml beside each).")] = None,
+    known_load: Annotated[list[Path] | None, typer.Option(
+        "--known-load", help="Recording with a known load (its manifest has a \\[load.<name>] role); repeatable.")] = None,
+    load_manifest: Annotated[Path | None, typer.Option(
+        "--load-manifest", help="Manifest of the --known-load recordings (default: manifest.toml beside each).")] = None,
+    mass_kg: Annotated[list[float] | None, typer.Option(
+        "--mass-kg", help="Segment mass \\[kg]: once for all segments or once per segment.")] = None,
+    gravity: Annotated[tuple[float, float] | None, typer.Option(
+        "--gravity", help="Gravity (gx, gy) in the base frame \\[m/s^2]; default: level plane.")] = None,
+    arm: Annotated[Path | None, typer.Option(
+        "--arm", help="params.toml with the geometry, masses, gravity and actuation (tendon routing).")] = None,
+    settings_file: Annotated[Path | None, typer.Option(
+        "--settings", help="TOML with a \\[fit] table of settings (see the docs); options override it.")] = None,
+    gamma_grid: Annotated[str | None, typer.Option(
+        "--gamma-grid", help='Actuator time constants to search \\[s]: "start:stop:count" or "a,b,c".')] = None,
+    dead_time_grid: Annotated[str | None, typer.Option(
+        "--dead-time-grid", help='Dead times to search \\[s] (default "0": none).')] = None,
+    per_segment_stiffness: Annotated[bool | None, typer.Option(
+        "--per-segment-stiffness/--shared-stiffness", help="One stiffness per segment (default: shared).")] = None,
+    per_segment_damping: Annotated[bool | None, typer.Option(
+        "--per-segment-damping/--shared-damping", help="One damping per segment (default: shared).")] = None,
+    share_gamma: Annotated[bool | None, typer.Option(
+        "--share-gamma/--per-actuator-gamma", help="One actuator time constant for all actuators.")] = None,
+    known_stiffness: Annotated[float | None, typer.Option(
+        "--known-stiffness", help="Known stiffness \\[N m/rad] fixing the absolute scale.")] = None,
+    known_damping: Annotated[float | None, typer.Option(
+        "--known-damping", help="Known damping \\[N m s/rad] fixing the absolute scale.")] = None,
+    known_segment: Annotated[int | None, typer.Option(
+        "--known-segment", help="Segment (1-based) of the known value with per-segment parameters.")] = None,
+    q_source: Annotated[str | None, typer.Option(
+        "--q-source", help="measured (default: q at each mocap frame) or smoothed (the RTS estimate).")] = None,
+    n_refine: Annotated[int | None, typer.Option(
+        "--n-refine", help="Best grid points refined by output error (default 2).")] = None,
+    max_nfev: Annotated[int | None, typer.Option("--max-nfev", help="Evaluations per refinement (default 60).")] = None,
+    bootstrap: Annotated[int | None, typer.Option(
+        "--bootstrap", help="Bootstrap refits over the records for extra intervals (default 0).")] = None,
+    seed: Annotated[int | None, typer.Option("--seed", help="Seed of the bootstrap (default 0).")] = None,
+    initial_state: Annotated[str | None, typer.Option(
+        "--initial-state", help="rest (records start at rest, default) or measured.")] = None,
+    swap_check: Annotated[bool | None, typer.Option(
+        "--swap-check/--no-swap-check", help="Also refine from d/k and gamma exchanged (default: on).")] = None,
+    smoother: Annotated[str, typer.Option("--smoother", help="rts (default), kalman or savgol.")] = "rts",
+    figures: Annotated[bool, typer.Option("--figures/--no-figures", help="Draw the report figures.")] = True,
+    force: Annotated[bool, typer.Option("--force", help="Replace an existing output folder.")] = False,
+) -> None:
+    """Identify stiffness, damping, actuator gains and time constants from RECORDINGS."""
+    from sensing.pipeline import arm_guess, fit_arm, load_experiments, write_fit_outputs
+    from sysid.errors import DataError
+    from sysid.fileio import check_writable
+
+    check_writable(out, force)  # refuse before the long work
+    say = Stage()
+    settings = settings_from_options(settings_file, {
+        "gamma_grid": gamma_grid, "dead_time_grid": dead_time_grid,
+        "share_stiffness": None if per_segment_stiffness is None else not per_segment_stiffness,
+        "share_damping": None if per_segment_damping is None else not per_segment_damping,
+        "share_gamma": share_gamma, "known_stiffness": known_stiffness, "known_damping": known_damping,
+        "known_segment": known_segment, "q_source": q_source, "n_refine": n_refine, "max_nfev": max_nfev,
+        "n_bootstrap": bootstrap, "seed": seed, "initial_state": initial_state, "swap_check": swap_check,
+    })
+    estimation = {"smoother": smoother}
+    data = load_experiments(recordings, _manifest_arg(manifest), smoother=smoother, progress=say)
+    if known_load:
+        loads = load_experiments(known_load, load_manifest, smoother=smoother, progress=say)
+        if loads.n_known_load < len(loads):
+            bad = [e.name for e in loads.experiments if e.f_ext is None]
+            raise DataError(f"--known-load {', '.join(bad)}: no load role; its manifest needs a [load.<name>] table "
+                            "with channel, segment and arc_length_m (or give it as an ordinary recording)")
+        data = data + loads
+    guess = arm_guess(data, masses_kg=(mass_kg[0] if mass_kg and len(mass_kg) == 1 else mass_kg),
+                      gravity=gravity, params=arm)
+    result = fit_arm(data, guess, settings, progress=say)
+    paths = write_fit_outputs(out, result, data, force=force, figures=figures, extra_settings={
+        "command": "softarm fit", "estimation_options": estimation,
+        "masses_from": str(arm) if arm is not None else "--mass-kg",
+    })
+    say(f"wrote {paths.params} and {paths.report}/")
+    p = result.params
+    typer.echo(json.dumps({
+        "params": str(paths.params), "report": str(paths.report),
+        "stiffness_Nm_per_rad": p.stiffness.tolist(), "damping_Nms_per_rad": p.damping.tolist(),
+        "gain_per_unit": p.actuation.gain.tolist(), "gamma_s": p.actuation.gamma.tolist(),
+        "scale_weakly_identified": result.result.scale_weakly_identified,
+        "fit_records_fit_percent": result.fit_report.fit_percent.tolist(),
+        "warnings": list(result.warnings), "seconds": result.seconds,
+    }, indent=2))
