@@ -2,7 +2,7 @@
 
 A ``.db3`` file is read with the standard library's :mod:`sqlite3`.  It stores each topic's type
 name but no usable schema (newer bags have a ``message_definitions`` table, often with
-placeholders), so the known types are decoded from the definitions in
+empty entries), so the known types are decoded from the definitions in
 :mod:`sensing.io.ros2_schemas`; other types are decoded from the bag's own definitions where those
 parse, and otherwise reported in ``metadata["skipped_topics"]`` with their message counts.
 

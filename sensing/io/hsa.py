@@ -12,8 +12,8 @@ One experiment is a folder of headerless CSV files, one row per control step (ab
     mocap_frame_data_history.csv     frame, body id, qx, qy, qz, qw, x, y, z  (3N, 9)
 
 Every file is headerless: reading it with a header row drops the first step.  The first row of
-``present_*`` is a zero placeholder written before the first servo read: it becomes NaN with a gap
-of reason ``"placeholder"``.  Mocap frame ``k`` (1-based) belongs to step ``k - 1``; bodies 2, 3
+``present_*`` is a row of zeros written before the first servo read: it becomes NaN with a gap
+of reason ``"zero first row"``.  Mocap frame ``k`` (1-based) belongs to step ``k - 1``; bodies 2, 3
 and 4 are the base, the moving platform and the marker ring on one rod.
 
 Channels
@@ -166,20 +166,20 @@ def read_hsa(path: str | Path, *, z_up: bool = True, zeros_as_missing: bool = Tr
     chans: dict[str, Channel] = {}
     gaps: list[Gap] = []
     types: dict[str, str] = {}
-    placeholder = False
+    zero_first_row = False
     pp = step.get("present_positions_history.csv")
     if pp is not None and m > 1 and np.all(pp[0] == 0) and np.any(pp[1] != 0):
-        placeholder = True
+        zero_first_row = True
     for fname, (name, unit, kind, k) in _STEP_FILES.items():
         if fname not in step:
             continue
         v = step[fname][:m].copy()
         fields = tuple(f"motor{i}" for i in range(k)) if k == 4 else ("value",)
         held = np.zeros(m, dtype=bool)
-        if placeholder and fname.startswith("present_"):
+        if zero_first_row and fname.startswith("present_"):
             held[0] = True
             v[0] = np.nan
-            gaps.append(Gap(name, int(t_ns[0]), int(t_ns[0]), 1, "placeholder"))
+            gaps.append(Gap(name, int(t_ns[0]), int(t_ns[0]), 1, "zero first row"))
         gaps += gaps_from_mask(name, t_ns, ~np.all(np.isfinite(v), axis=1) & ~held, "nan")
         chans[name] = Channel(t_ns, v, unit=unit, source=f"{folder.name}/{fname}", fields=fields, kind=kind)
         types[name] = "HSA servo log" if name.startswith("servo") else "HSA clock"

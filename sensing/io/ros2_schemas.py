@@ -1,6 +1,6 @@
 """ROS 2 message definitions (``.msg`` texts) of the types softarm reads and writes.
 
-MCAP files carry their schemas, but rosbag2 SQLite (``.db3``) bags do not (or carry placeholders),
+MCAP files carry their schemas, but rosbag2 SQLite (``.db3``) bags do not (or carry empty ones),
 and writers must embed a complete schema.  This module holds the standard definitions of the types
 softarm decodes natively, plus their dependencies, and assembles them in the ``ros2msg`` schema
 format: the type's own text, then every dependency, each after a line of 80 ``=`` and a line

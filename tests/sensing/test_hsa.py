@@ -49,8 +49,8 @@ def test_handwritten_run(tmp_path):
     assert goal.t_ns[0] == 1_665_510_316_702_000_000 and goal.t_ns[1] == 1_665_510_316_810_000_000
     pres = rec["servo/present_position"]
     assert np.isnan(pres.values[0]).all() and pres.values[1, 0] == 11
-    assert Gap("servo/present_position", int(pres.t_ns[0]), int(pres.t_ns[0]), 1, "placeholder") in rec.gaps
-    assert Gap("servo/present_load", int(pres.t_ns[0]), int(pres.t_ns[0]), 1, "placeholder") in rec.gaps
+    assert Gap("servo/present_position", int(pres.t_ns[0]), int(pres.t_ns[0]), 1, "zero first row") in rec.gaps
+    assert Gap("servo/present_load", int(pres.t_ns[0]), int(pres.t_ns[0]), 1, "zero first row") in rec.gaps
     plat = rec["rigid_body/platform"]
     assert plat.kind == "pose" and plat.n_samples == 5
     # Y-up (1, 2, 3) -> Z-up (x, -z, y) = (1, -3, 2); 90 deg about world Y (up) -> 90 deg about Z
@@ -98,7 +98,7 @@ def test_real_run_counts_rates_and_units(realdata):
     assert (goal.t_ns[-1] - goal.t_ns[0]) * 1e-9 == pytest.approx(exp[-1] - exp[0], abs=2e-3)
     assert len(rec.metadata["files"]) == 8 and len(rec.metadata["sha256"]) == 64  # provenance of every file
     assert rec.gaps_of("servo/present_position") == [
-        Gap("servo/present_position", int(goal.t_ns[0]), int(goal.t_ns[0]), 1, "placeholder")]
+        Gap("servo/present_position", int(goal.t_ns[0]), int(goal.t_ns[0]), 1, "zero first row")]
     base, plat = rec["rigid_body/base"].values, rec["rigid_body/platform"].values
     np.testing.assert_allclose(np.linalg.norm(plat[:, 3:], axis=1), 1.0, atol=1e-5)  # float32-logged quaternions
     # Z up: the platform is about 12 cm above the base and nearly centred over it
