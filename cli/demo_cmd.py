@@ -3,8 +3,8 @@
 Stages, each a call of the same library functions the single commands use:
 
 1. **fit** — the step records and the known-load record (``arm001-steps``, ``arm001-known-load``)
-   -> :func:`sensing.datasets.arm_experiments` -> :class:`sysid.identify.ArmIdentifier` ->
-   ``params.toml`` (:func:`sysid.results.write_params_toml`);
+   -> :func:`sensing.pipeline.load_experiments` -> :func:`sensing.pipeline.fit_arm` (what
+   ``softarm fit`` runs) -> ``params.toml`` (:func:`sysid.results.write_params_toml`);
 2. **validate** — the held-out random-step record -> :func:`sysid.validate.validate`;
 3. **train-sensor** — the sensorised-arm sessions -> :func:`sensing.sensor_export.train_sensor_model`
    -> ``sensor_model/`` (:func:`sensing.sensor_export.save_trained`);
@@ -82,24 +82,10 @@ def _fmt(x: float, digits: int = 4) -> str:
     return "-" if x is None or not math.isfinite(float(x)) else f"{float(x):.{digits}g}"
 
 
-def _guess(folder: Path) -> Any:
-    """The fit's starting arm: geometry from the manifest, 001's measured mass; nothing identified."""
-    from sensing.manifest import Manifest
-    from sysid.params import Actuation, ArmParams
-
-    man = Manifest.load(folder / "manifest.toml")
-    n = man.arm.n_segments or len(man.arm.lengths_m)
-    unit = man.commands[0].unit if man.commands and man.commands[0].unit else "unit"
-    return ArmParams(n_segments=n, lengths=list(man.arm.lengths_m), masses=GUESS_MASS_KG, stiffness=1.0,
-                     damping=1.0, actuation=Actuation(kind="segment_torque", gain=np.full(n, 1e-4),
-                                                      gamma=np.full(n, 0.1), command_unit=unit),
-                     name="identified from the arm001 datasets")
-
-
 # ============================================================================ stages
 def _stage_fit(root: Path, out: Path, report: Any, quick: bool, say: _Progress, ctx: dict[str, Any]) -> None:
-    from sensing.datasets import arm_experiments, dataset_folder
-    from sysid.identify import ArmIdentifier
+    from sensing.datasets import dataset_folder
+    from sensing.pipeline import FitSettings, arm_guess, fit_arm, load_experiments
     from sysid.params import arm_001
     from sysid.plots import plot_cost_landscape, plot_intervals, plot_measured_vs_predicted
     from sysid.results import write_params_toml
@@ -107,18 +93,19 @@ def _stage_fit(root: Path, out: Path, report: Any, quick: bool, say: _Progress, 
 
     steps, load = dataset_folder("arm001-steps", root), dataset_folder("arm001-known-load", root)
     say(f"fit: reading {steps.name} and {load.name} (mocap -> q, RTS smoother)")
-    e1, c1 = _quiet(arm_experiments, steps)
-    e2, c2 = _quiet(arm_experiments, load)
-    exps, cmds = e1 + e2, c1 + c2
-    guess = _guess(steps)
+    inputs = sorted(steps.glob("*.mcap")) + sorted(load.glob("*.mcap"))
+    data = _quiet(load_experiments, inputs)  # each folder's manifest.toml; the known load becomes f_ext
+    exps, cmds = list(data.experiments), list(data.commands)
+    guess = arm_guess(data, masses_kg=GUESS_MASS_KG)
     grid = np.linspace(0.02, 0.4, 8 if quick else 20)
     say(f"fit: grid of {grid.size}^5 = {grid.size ** 5:,} actuator time constants, then output-error refinement")
-    est = ArmIdentifier(guess, gamma_grid=grid, n_refine=1 if quick else 2, max_nfev=30 if quick else 60,
-                        keep_landscape=True).fit(exps, commands=cmds)
-    inputs = sorted(steps.glob("*.mcap")) + sorted(load.glob("*.mcap"))
-    write_params_toml(out / "params.toml", est.result_, inputs=inputs,
-                      settings={"command": "softarm demo", "datasets": ["arm001-steps", "arm001-known-load"]})
-    p = est.params_
+    settings = FitSettings(gamma_grid=tuple(grid), n_refine=1 if quick else 2, max_nfev=30 if quick else 60)
+    fit = _quiet(fit_arm, data, guess, settings)
+    est = fit.estimator
+    write_params_toml(out / "params.toml", fit.result, inputs=inputs,
+                      settings={"command": "softarm demo", "datasets": ["arm001-steps", "arm001-known-load"],
+                                "fit": settings.to_dict()})
+    p = fit.params
     truth = arm_001()
     ctx.update(params=p, truth=truth, fit_experiments=exps, fit_commands=cmds)
     say(f"fit: k = {p.stiffness[0]:.4f} N m/rad, d = {p.damping[0]:.4f} N m s/rad -> params.toml")
@@ -129,7 +116,7 @@ def _stage_fit(root: Path, out: Path, report: Any, quick: bool, say: _Progress, 
                          "gains alpha and time constants gamma: a grid over the gammas with least squares for the "
                          "rest (001's procedure), then an output-error refinement.  The masses are 001's "
                          f"measured {GUESS_MASS_KG} kg.  The truth column is the simulator's arm (001's values).")
-    iv = est.result_.intervals
+    iv = fit.result.intervals
     rows = []
 
     def row(label: str, key: str, value: float, true: float, i: int = 0) -> None:
@@ -146,26 +133,26 @@ def _stage_fit(root: Path, out: Path, report: Any, quick: bool, say: _Progress, 
     sec.table(["parameter", "identified", "95 % interval", "truth", "error [%]"], rows,
               caption="Identified parameters with their linearised 95 % intervals (from the output-error "
                       "Jacobian) against the simulator's truth.  Error = identified / truth - 1.")
-    d = est.result_.diagnostics
+    d = fit.result.diagnostics
     sec.items([
         f"grid point chosen by the equation error: gamma = {np.round(est.grid_point_['gamma_s'], 3).tolist()} s",
         f"absolute scale weakly identified: {bool(d.get('scale_weakly_identified', False))} (the known load fixes "
         "it; without it only the ratios k/d and alpha/k would be sharp)",
-        f"grid evaluation: {est.result_.landscape.n_points:,} points in {est.result_.landscape.seconds:.2f} s",
+        f"grid evaluation: {fit.result.landscape.n_points:,} points in {fit.result.landscape.seconds:.2f} s",
     ])
     fit_rep = _quiet(validate, p, exps, commands=cmds)
     fig = plot_measured_vs_predicted(exps, fit_rep.predictions, title="fit records: measured q (dots), model (lines)")
     sec.figure(_save_fig(fig, out / "figures", "fit_measured_vs_predicted"),
                "Measured (dots) and simulated (lines) curvature of each segment on the four fit records, with "
                "the identified parameters.")
-    fig = plot_cost_landscape(est.result_.landscape, cost=est.cost_landscape_, axes_names=est.landscape_axes_,
+    fig = plot_cost_landscape(fit.result.landscape, cost=est.cost_landscape_, axes_names=est.landscape_axes_,
                               pair=(0, 1))
     sec.figure(_save_fig(fig, out / "figures", "fit_cost_landscape"),
                "Grid-search landscape: the equation-error cost as a function of each actuator's gamma (minimum "
                "over the other gammas; dashed: chosen point), and over gamma[0] x gamma[1] at the chosen point.")
     truth_map = {"stiffness_Nm_per_rad": truth.stiffness, "damping_Nms_per_rad": truth.damping,
                  "gain_Nm_per_unit": truth.actuation.gain, "gamma_s": truth.actuation.gamma}
-    fig = plot_intervals(est.result_, truth=truth_map)
+    fig = plot_intervals(fit.result, truth=truth_map)
     sec.figure(_save_fig(fig, out / "figures", "fit_intervals"),
                "95 % intervals relative to each estimate (bars) with the truth (crosses): a cross inside its bar "
                "is a parameter recovered within its stated uncertainty.")
