@@ -46,6 +46,7 @@ from sensing.io.tables import (
     mark_missing,
     seconds_to_ns,
     si_scale,
+    split_rows,
     warn,
 )
 from sensing.recording import Channel, Gap, Recording
@@ -147,22 +148,7 @@ def read_motive_csv(path: str | Path, *, zeros_as_missing: bool = True) -> Recor
         return row[j].strip() if j < len(row) else ""
 
     # data rows
-    rows: list[list[str]] = []
-    malformed = truncated = 0
-    body = lines[axis_row + 1:]
-    for k, ln in enumerate(body):
-        if not ln.strip():
-            continue
-        toks = ln.split(",")
-        if len(toks) > ncol and not any(t.strip() for t in toks[ncol:]):
-            toks = toks[:ncol]
-        if len(toks) != ncol:
-            if k == len(body) - 1 and truncated_tail:
-                truncated += 1
-            else:
-                malformed += 1
-            continue
-        rows.append(toks)
+    rows, malformed, truncated = split_rows(lines[axis_row + 1:], ncol, ",", truncated_tail, skip_blank=True)
     if not rows:
         raise DataError(f"{path}: no data rows below the header; the export is empty")
     arr = np.array(rows, dtype=str)

@@ -757,23 +757,42 @@ def _fast_parse(lines: list[str], k: int, delim: str) -> tuple[np.ndarray, np.nd
     return vals, absent, column_text
 
 
-def _tolerant_parse(
-    lines: list[str], k: int, delim: str, truncated_tail: bool
-) -> tuple[np.ndarray, np.ndarray, Any, int, int]:
-    """Row by row: rows with the wrong field count or a non-number are skipped and counted."""
+def split_rows(
+    lines: list[str], ncol: int, delim: str = ",", truncated_tail: bool = False, *, skip_blank: bool = False
+) -> tuple[list[list[str]], int, int]:
+    """Split text rows into ``ncol`` fields each, counting the rows that do not fit.
+
+    Trailing empty fields beyond ``ncol`` are dropped; a row with another field count is skipped and
+    counted as malformed, or as truncated when it is the last line and ``truncated_tail`` says the
+    file ends mid-line.  Quoted fields are honoured.
+
+    Returns
+    -------
+    rows, n_malformed, n_truncated
+    """
     rows: list[list[str]] = []
     malformed = truncated = 0
     for n_line, ln in enumerate(lines):
+        if skip_blank and not ln.strip():
+            continue
         toks = next(csv.reader([ln], delimiter=delim)) if '"' in ln else ln.split(delim)
-        if len(toks) > k and not any(t.strip() for t in toks[k:]):
-            toks = toks[:k]
-        if len(toks) != k:
+        if len(toks) > ncol and not any(t.strip() for t in toks[ncol:]):
+            toks = toks[:ncol]
+        if len(toks) != ncol:
             if n_line == len(lines) - 1 and truncated_tail:
                 truncated += 1
             else:
                 malformed += 1
             continue
         rows.append(toks)
+    return rows, malformed, truncated
+
+
+def _tolerant_parse(
+    lines: list[str], k: int, delim: str, truncated_tail: bool
+) -> tuple[np.ndarray, np.ndarray, Any, int, int]:
+    """Row by row: rows with the wrong field count or a non-number are skipped and counted."""
+    rows, malformed, truncated = split_rows(lines, k, delim, truncated_tail)
     if not rows:
         return np.zeros((0, k)), np.zeros((0, k), dtype=bool), None, malformed, truncated
     arr = np.array(rows, dtype=str)
