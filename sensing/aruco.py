@@ -29,7 +29,7 @@ from typing import Any
 
 import numpy as np
 
-from sensing.mocap import POSE_FIELDS, gaps_from_mask, matrix_to_quat
+from sensing.mocap import POSE_FIELDS, gaps_from_mask, homogeneous, matrix_to_quat
 from sensing.recording import Channel, Gap, Recording
 from sysid._validation import as_array, check_positive
 from sysid.errors import DataError, FileFormatError, ParameterError
@@ -104,11 +104,7 @@ class MarkerTrack:
     @property
     def frames(self) -> np.ndarray:
         """``(N, M, 4, 4)`` marker-to-camera transforms."""
-        t = np.zeros(self.position.shape[:-1] + (4, 4))
-        t[..., :3, :3] = self.rotation
-        t[..., :3, 3] = self.position
-        t[..., 3, 3] = 1.0
-        return t
+        return homogeneous(self.rotation, self.position)
 
     def channels(self) -> dict[str, Channel]:
         """Pose channels (kind ``"pose"``, unit m, camera frame) and ``<name>/reprojection_px``."""

@@ -64,6 +64,7 @@ from sysid.errors import DataError, ParameterError, ShapeError
 
 __all__ = [
     "RigidFit",
+    "homogeneous",
     "MarkerCluster",
     "MarkerPoses",
     "PCCConsistency",
@@ -169,6 +170,15 @@ def matrix_to_quat(rot: np.ndarray) -> np.ndarray:
     return out / np.linalg.norm(out, axis=-1, keepdims=True)
 
 
+def homogeneous(rotation: np.ndarray, position: np.ndarray) -> np.ndarray:
+    """``(..., 4, 4)`` homogeneous transforms from rotations ``(..., 3, 3)`` and positions ``(..., 3)`` [m]."""
+    t = np.zeros(np.shape(position)[:-1] + (4, 4))
+    t[..., :3, :3] = rotation
+    t[..., :3, 3] = position
+    t[..., 3, 3] = 1.0
+    return t
+
+
 def poses_to_matrices(poses: np.ndarray) -> np.ndarray:
     """Homogeneous transforms from pose rows ``(x, y, z, qx, qy, qz, qw)``.
 
@@ -183,11 +193,7 @@ def poses_to_matrices(poses: np.ndarray) -> np.ndarray:
         ``(..., 4, 4)``; NaN where the pose is NaN.
     """
     p = as_array("poses", poses, (7,), hint="rows are (x, y, z, qx, qy, qz, qw)")
-    t = np.zeros(p.shape[:-1] + (4, 4))
-    t[..., :3, :3] = quat_to_matrix(p[..., 3:7])
-    t[..., :3, 3] = p[..., :3]
-    t[..., 3, 3] = 1.0
-    return t
+    return homogeneous(quat_to_matrix(p[..., 3:7]), p[..., :3])
 
 
 def matrices_to_poses(frames: np.ndarray) -> np.ndarray:
@@ -310,11 +316,7 @@ class RigidFit:
     @property
     def frames(self) -> np.ndarray:
         """``(N, 4, 4)`` homogeneous transforms (NaN where missing)."""
-        t = np.zeros(self.position.shape[:-1] + (4, 4))
-        t[..., :3, :3] = self.rotation
-        t[..., :3, 3] = self.position
-        t[..., 3, 3] = 1.0
-        return t
+        return homogeneous(self.rotation, self.position)
 
     @property
     def missing(self) -> dict[str, np.ndarray]:
