@@ -39,7 +39,6 @@ from __future__ import annotations
 import json
 import math
 import re
-import threading
 import time
 import tomllib
 import warnings
@@ -69,7 +68,6 @@ __all__ = [
     "arm_guess",
     "fit_arm",
     "grid_from_spec",
-    "heartbeat",
     "load_experiments",
     "measured_fit_percent",
     "validate_arm",
@@ -296,8 +294,8 @@ class FitSettings:
             return ScaleReference("damping", float(self.known_damping), self.known_segment - 1)
         return None
 
-    def identifier(self, guess: ArmParams) -> ArmIdentifier:
-        """The configured (unfitted) :class:`~sysid.identify.ArmIdentifier`."""
+    def identifier(self, guess: ArmParams, progress: Progress | None = None) -> ArmIdentifier:
+        """The configured (unfitted) :class:`~sysid.identify.ArmIdentifier` (``progress``: its stage lines)."""
         from sysid.identify import ArmIdentifier
 
         if self.known_segment > guess.n_segments:
@@ -308,6 +306,7 @@ class FitSettings:
             share_dead_time=self.share_dead_time, n_refine=self.n_refine, scale_reference=self.scale_reference(),
             initial_state=self.initial_state, max_nfev=self.max_nfev, n_workers=self.n_workers,
             n_bootstrap=self.n_bootstrap, level=self.level, random_state=self.seed, keep_landscape=True,
+            progress=progress,
         )
 
     def grid_points(self, n_actuators: int) -> int:
@@ -420,10 +419,8 @@ class ExperimentSet:
         for e, mq in zip(self.experiments, self.measured_q):
             have = np.all(np.isfinite(mq), axis=1)
             q = np.where(have[:, None], mq, e.q)
-            out.append(Experiment(t=e.t, u=e.u, q=q, qd=e.qd, qdd=e.qdd, q_var=e.q_var,
-                                  command_unit=e.command_unit, f_ext=e.f_ext, f_ext_point=e.f_ext_point,
-                                  source={**e.source, "q_source": "measured", "n_smoothed_q": int((~have).sum())},
-                                  name=e.name))
+            out.append(replace(e, q=q, source={**e.source, "q_source": "measured",
+                                               "n_smoothed_q": int((~have).sum())}))
         return tuple(out)
 
     def rows(self) -> list[list[str]]:
@@ -544,6 +541,21 @@ def _known_load(rec: Recording, man: Any, e: Experiment, notes: list[str]) -> Ex
     rot = _base_rotation(rec, t_ns)
     if rot is not None:
         f = f @ rot  # rows: R^T f, the force in the base frame
+    # the same force on the load channel's own stamps (held from each to the next): a load released
+    # between two frames is simulated as released then, not at the next frame
+    ch = rec[name]
+    t_f = e.t[0] + (ch.t_ns - t_ns[0]) * 1e-9
+    f_own = ch.values[:, :3] if ch.values.shape[1] >= 3 else np.pad(ch.values, ((0, 0), (0, 3 - ch.values.shape[1])))
+    if rot is not None:
+        f_own = f_own @ rot
+    k0 = max(int(np.searchsorted(t_f, e.t[0], side="right")) - 1, 0)  # the value held at the first frame
+    keep = np.arange(k0, int(np.searchsorted(t_f, e.t[-1], side="right")))
+    keep = keep[np.all(np.isfinite(f_own[keep]), axis=1)]
+    record = None
+    if keep.size:
+        t_rec, f_rec = t_f[keep].copy(), f_own[keep, :2]
+        t_rec[0] = min(t_rec[0], e.t[0])
+        record = (t_rec, f_rec)
     out_of_plane = float(np.max(np.abs(f[:, 2]))) if f.shape[1] > 2 else 0.0
     in_plane = float(np.max(np.linalg.norm(f[:, :2], axis=1)))
     if out_of_plane > 0.05 * max(in_plane, 1e-12):
@@ -552,7 +564,7 @@ def _known_load(rec: Recording, man: Any, e: Experiment, notes: list[str]) -> Ex
                      "in-plane part acts on the planar model")
     return Experiment(t=e.t, u=e.u, q=e.q, qd=e.qd, qdd=e.qdd, q_var=e.q_var, command_unit=e.command_unit,
                       f_ext=f[:, :2], f_ext_point=(role.segment - 1, float(role.arc_length_m)),
-                      source={**e.source, "load": name}, name=e.name)
+                      f_ext_record=record, source={**e.source, "load": name}, name=e.name)
 
 
 def _measured_on_clock(q_ch: Any, e: Experiment) -> np.ndarray:
@@ -795,8 +807,9 @@ def _fit_warnings(result: FitResult, settings: FitSettings, data: ExperimentSet 
         wide = [i + 1 for i, h in enumerate(hw) if math.isfinite(h) and h > 0.10]
         if wide and not (settings.share_stiffness and settings.share_damping):
             out.append(f"k/d of segment(s) {wide} is poorly determined (95 % interval wider than +-10 %): each "
-                       "segment's d/k trades off against its actuator time constant; add a record with more "
-                       "command changes (random steps), or --share-gamma for identical actuators")
+                       "segment's d/k trades off against its actuator time constant; add a known load held ~10 s "
+                       "and then released (--known-load), a record with more command changes (random "
+                       "steps), or --share-gamma for identical actuators")
     return out
 
 
@@ -825,6 +838,7 @@ def _swap_check(est: Any, guess: ArmParams, settings: FitSettings, exps: list[Ex
         initial_state=settings.initial_state, gamma_bounds=(0.0, hi), max_nfev=settings.max_nfev,
         n_workers=settings.n_workers, n_bootstrap=settings.n_bootstrap, level=settings.level,
         random_state=settings.seed, keep_landscape=False,
+        progress=None if progress is None else (lambda msg: progress(f"fit: swap check: {msg}")),
     )
     try:
         alt.fit(exps, commands=cmds)
@@ -847,33 +861,6 @@ def _swap_check(est: Any, guess: ArmParams, settings: FitSettings, exps: list[Ex
     return alt, new
 
 
-def heartbeat(progress: Progress | None, label: str, every_s: float = 15.0) -> Any:
-    """Context manager: while its block runs, ``progress("<label>: still working (N s)")`` every ``every_s``."""
-    import contextlib
-
-    @contextlib.contextmanager
-    def _cm() -> Any:
-        if progress is None:
-            yield
-            return
-        stop = threading.Event()
-        t0 = time.perf_counter()
-
-        def beat() -> None:
-            while not stop.wait(every_s):
-                progress(f"{label}: still working ({time.perf_counter() - t0:.0f} s)")
-
-        th = threading.Thread(target=beat, daemon=True)
-        th.start()
-        try:
-            yield
-        finally:
-            stop.set()
-            th.join()
-
-    return _cm()
-
-
 def fit_arm(
     data: ExperimentSet | Sequence[Experiment],
     guess: ArmParams,
@@ -894,7 +881,8 @@ def fit_arm(
     settings
         :class:`FitSettings` (default: 001's procedure, shared stiffness and damping).
     progress
-        Called with one line per stage, and every 15 s while the fit runs.
+        Called with one line per stage (grid, each refinement, intervals, swap check) and, while a
+        refinement runs, every 5 s with its simulation count and output RMS.
 
     Returns
     -------
@@ -917,13 +905,13 @@ def fit_arm(
         exps = list(data)
         cmds = list(commands) if commands is not None else None
         dset = None
-    est = settings.identifier(guess)
+    est = settings.identifier(guess, progress=None if progress is None else (lambda msg: progress(f"fit: {msg}")))
     m = guess.n_actuators
     dur = sum(e.duration for e in exps)
     _say(progress, f"fit: {len(exps)} experiment(s), {dur:.1f} s; grid of {settings.grid_points(m):,} actuator "
                    f"time-constant points, then output-error refinement from the best {settings.n_refine}")
     t0 = time.perf_counter()
-    with heartbeat(progress, "fit"), warnings.catch_warnings():
+    with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
         est.fit(exps, commands=cmds)
         res = est.result_

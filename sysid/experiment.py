@@ -49,6 +49,11 @@ class Experiment:
         Optional ``(N, 2)`` known external point force [N] in the base frame.
     f_ext_point
         ``(segment, s)``: where ``f_ext`` acts (0-based segment index, arc length [m] along it).
+    f_ext_record
+        Optional ``(t_f (K,) [s], f (K, 2) [N])``: the same force on its own clock (a load cell's
+        samples, each held until the next, on the clock of ``t``).  The output-error simulations
+        then apply it at its own change times instead of at the samples of ``t`` (a load released
+        between two mocap frames is released when it was); ``f_ext`` still serves the equations.
     source
         Provenance: file name, checksum, topics, any free-form metadata.
     name
@@ -64,6 +69,7 @@ class Experiment:
     command_unit: str = "unit"
     f_ext: np.ndarray | None = None
     f_ext_point: tuple[int, float] | None = None
+    f_ext_record: tuple[np.ndarray, np.ndarray] | None = None
     source: Mapping[str, Any] = field(default_factory=dict)
     name: str = ""
 
@@ -105,6 +111,20 @@ class Experiment:
             raise DataError(
                 f"experiment {self.name!r}: f_ext given without f_ext_point=(segment, arc length [m])"
             )
+        if self.f_ext_record is not None:
+            if self.f_ext is None:
+                raise DataError(f"experiment {self.name!r}: f_ext_record given without f_ext (the force on t)")
+            t_f, f = (_ro(np.ravel(self.f_ext_record[0])), _ro(self.f_ext_record[1]))
+            if f.ndim != 2 or f.shape != (t_f.size, 2):
+                raise ShapeError(
+                    f"experiment {self.name!r}: f_ext_record must be (t_f (K,), f (K, 2)), got "
+                    f"{np.shape(self.f_ext_record[0])} and {np.shape(self.f_ext_record[1])}"
+                )
+            if t_f.size < 1 or not np.all(np.isfinite(t_f)) or np.any(np.diff(t_f) <= 0) or not np.all(np.isfinite(f)):
+                raise DataError(
+                    f"experiment {self.name!r}: f_ext_record needs finite forces at strictly increasing times"
+                )
+            object.__setattr__(self, "f_ext_record", (t_f, f))
         object.__setattr__(self, "source", dict(self.source))
 
     @property
@@ -140,5 +160,5 @@ class Experiment:
         return Experiment(
             t=self.t[m], u=self.u[m], q=self.q[m], qd=pick(self.qd), qdd=pick(self.qdd),
             q_var=pick(self.q_var), command_unit=self.command_unit, f_ext=pick(self.f_ext),
-            f_ext_point=self.f_ext_point, source=self.source, name=self.name,
+            f_ext_point=self.f_ext_point, f_ext_record=self.f_ext_record, source=self.source, name=self.name,
         )

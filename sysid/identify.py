@@ -45,7 +45,7 @@ from __future__ import annotations
 import itertools
 import math
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
@@ -71,6 +71,7 @@ __all__ = [
     "build_regressor",
     "grid_costs",
     "rest_state",
+    "simulate_experiments",
 ]
 
 _RANK_TOL = 1e-10  # squared sine of the angle below which a column counts as dependent
@@ -910,13 +911,16 @@ OE_MAX_STEPS_PER_S = 5_000
 
 
 def _external_pulses(e: Experiment) -> tuple[Any, ...]:
-    """A recorded point force as zero-order-held :class:`~sysid.contact.PointForcePulse` pieces."""
+    """A recorded point force as zero-order-held :class:`~sysid.contact.PointForcePulse` pieces.
+
+    On the force's own clock (``Experiment.f_ext_record``) where there is one, else on ``t``.
+    """
     if e.f_ext is None:
         return ()
     from sysid.contact import PointForcePulse
 
     seg, s = int(e.f_ext_point[0]), float(e.f_ext_point[1])
-    f = e.f_ext
+    t, f = (e.t, e.f_ext) if e.f_ext_record is None else e.f_ext_record
     change = np.flatnonzero(np.any(np.diff(f, axis=0) != 0, axis=1)) + 1
     starts = np.concatenate([[0], change])
     ends = np.concatenate([change, [f.shape[0]]])
@@ -924,8 +928,8 @@ def _external_pulses(e: Experiment) -> tuple[Any, ...]:
     for a, b in zip(starts, ends):
         if not np.any(f[a] != 0):
             continue
-        t1 = math.inf if b >= f.shape[0] else float(e.t[b])
-        pulses.append(PointForcePulse(segment=seg, s=s, t_start=float(e.t[a]), t_end=t1,
+        t1 = math.inf if b >= f.shape[0] else float(t[b])
+        pulses.append(PointForcePulse(segment=seg, s=s, t_start=float(t[a]), t_end=t1,
                                       force=(float(f[a, 0]), float(f[a, 1]))))
     return tuple(pulses)
 
@@ -1008,6 +1012,36 @@ def _simulate_q(params: ArmParams, prepared: Sequence[_Prepared], initial_state:
     return out
 
 
+def simulate_experiments(
+    params: ArmParams,
+    experiments: Sequence[Experiment],
+    commands: Sequence[tuple[Any, Any] | None] | None = None,
+    initial_state: Literal["rest", "measured"] = "rest",
+) -> list[np.ndarray]:
+    """The arm simulated on each experiment's commands and known load, as the output-error fit does.
+
+    Parameters
+    ----------
+    params
+        The arm.
+    experiments
+        Recorded experiments (their ``t``, commands and ``f_ext``/``f_ext_record``).
+    commands
+        Optional exact command records per experiment, as for :meth:`ArmIdentifier.fit`.
+    initial_state
+        ``"rest"``: each starts at rest in the model's equilibrium under its first command and
+        load; ``"measured"``: from the smoothed ``q, q'`` at its first sample.
+
+    Returns
+    -------
+    list of (N_i, n) [rad]
+        Simulated ``q`` at each experiment's sample times.
+    """
+    if initial_state not in ("rest", "measured"):
+        raise ParameterError(f"initial_state: expected 'rest' or 'measured', got {initial_state!r}")
+    return _simulate_q(params, _prepare(list(experiments), SavitzkyGolay(), commands), initial_state)
+
+
 class _OutputError:
     """Output-error residuals ``q_sim(x) - q_meas`` of a set of experiments, batched over ``x``.
 
@@ -1027,6 +1061,11 @@ class _OutputError:
         self.step = step
         self.meas = np.concatenate([p.exp.q.ravel() for p in self.prepared])
         self._cache: tuple[bytes, np.ndarray] | None = None
+        #: parameter sets simulated so far, and the output RMS [rad] at the latest :meth:`fun` point
+        self.n_simulated = 0
+        self.last_rms = math.nan
+        #: called after every batch (progress reporting)
+        self.monitor: Callable[[], None] | None = None
 
     def batch(self, xs: np.ndarray) -> np.ndarray:
         """Residuals ``(B, N_res)`` for coordinate vectors ``xs`` ``(B, p)``."""
@@ -1074,6 +1113,9 @@ class _OutputError:
                     if r is not None:
                         out[i, offset:offset + size] = np.asarray(r.q).ravel() - e.q.ravel()
             offset += size
+        self.n_simulated += xs.shape[0]
+        if self.monitor is not None:
+            self.monitor()
         return np.where(np.isfinite(out), out, self._PENALTY)
 
     def fun(self, x: np.ndarray) -> np.ndarray:
@@ -1083,6 +1125,7 @@ class _OutputError:
             return self._cache[1]
         r = self.batch(x[None, :])[0]
         self._cache = (key, r)
+        self.last_rms = float(math.sqrt(np.mean(r**2))) if r.size else math.nan
         return r
 
     def jac(self, x: np.ndarray, *_: Any) -> np.ndarray:
@@ -1163,6 +1206,12 @@ class ArmIdentifier:
         Seed of the bootstrap.
     keep_landscape
         Keep the full cost array in :attr:`cost_landscape_` (else only its summary).
+    progress
+        Called with one line of text at each stage (grid search, each refinement's start and end,
+        the interval check, each bootstrap resample) and, during a refinement, at most every
+        ``progress_every_s`` seconds with the number of simulations run and the current output RMS.
+    progress_every_s
+        Minimum time between two progress lines within one refinement [s].
 
     Attributes
     ----------
@@ -1206,6 +1255,8 @@ class ArmIdentifier:
         level: float = 0.95,
         random_state: int | None = None,
         keep_landscape: bool = True,
+        progress: Callable[[str], None] | None = None,
+        progress_every_s: float = 5.0,
     ) -> None:
         self.params_guess = params_guess
         self.gamma_grid = gamma_grid
@@ -1229,6 +1280,8 @@ class ArmIdentifier:
         self.level = level
         self.random_state = random_state
         self.keep_landscape = keep_landscape
+        self.progress = progress
+        self.progress_every_s = progress_every_s
 
     # ------------------------------------------------------------------ settings
     def get_params(self) -> dict[str, Any]:
@@ -1236,8 +1289,26 @@ class ArmIdentifier:
         keys = ("gamma_grid", "dead_time_grid", "share_stiffness", "share_damping", "share_gamma",
                 "share_dead_time", "identify_masses", "refine", "n_refine", "scale_reference", "initial_state", "smoother", "equation_filter",
                 "gamma_bounds", "dead_time_bounds", "max_nfev", "n_workers", "n_bootstrap", "level", "random_state",
-                "keep_landscape")
+                "keep_landscape", "progress", "progress_every_s")
         return {"params_guess": self.params_guess} | {k: getattr(self, k) for k in keys}
+
+    def _say(self, msg: str) -> None:
+        if self.progress is not None:
+            self.progress(msg)
+
+    def _monitor(self, oe: _OutputError, label: str) -> Callable[[], None] | None:
+        """A rate-limited progress line for a refinement (None without ``progress``)."""
+        if self.progress is None:
+            return None
+        last = [time.perf_counter()]
+
+        def tick() -> None:
+            now = time.perf_counter()
+            if now - last[0] >= self.progress_every_s:
+                last[0] = now
+                self._say(f"{label}: {oe.n_simulated} simulations, output RMS {1e3 * oe.last_rms:.4f} mrad")
+
+        return tick
 
     def _settings(self, gammas: np.ndarray, taus: np.ndarray) -> dict[str, Any]:
         s = {k: v for k, v in self.get_params().items() if k not in ("params_guess", "smoother", "equation_filter", "scale_reference")}
@@ -1349,6 +1420,9 @@ class ArmIdentifier:
         starts = self._select(problem, cost, deficient)
         best = starts[0]
         a_best, b_best = problem.decode(best["flat"])
+        self._say(f"grid: {cost.size:,} point{'s' if cost.size != 1 else ''} in {grid_seconds:.2f} s; best gamma = "
+                  f"{np.round([gammas[j, b_best[j]] for j in range(base.n_actuators)], 4).tolist()} s, "
+                  f"equation-error RMS {math.sqrt(best['cost'] / max(reg.y.size, 1)):.3g} N m")
         eq_params = self._params_from_theta(problem, best["theta"], a_best, b_best)
         eq_diag = ident.regressor_diagnostics(
             best["phi"], best["names"], theta=best["theta"],
@@ -1475,12 +1549,19 @@ class ArmIdentifier:
         lo_a, hi_a = np.array(lo), np.array(hi)
         oe = _OutputError(layout, prepared, self.initial_state, self.n_workers, lo_a, hi_a)
         best: tuple[float, np.ndarray] | None = None
-        for s in starts:
+        for i, s in enumerate(starts, 1):
             a, b = problem.decode(s["flat"])
             p_start = self._params_from_theta(problem, s["theta"], a, b)
             x0 = np.clip(layout.pack(_floor_positive(p_start)), lo_a, hi_a)
+            label = f"refine {i}/{len(starts)}"
+            self._say(f"{label}: output error from the grid point of equation-error cost {s['cost']:.4g}, "
+                      f"{len(layout.names)} parameters, at most {self.max_nfev} iterations")
+            oe.monitor = self._monitor(oe, label)
             sol = least_squares(oe.fun, x0, jac=oe.jac, bounds=(lo_a, hi_a), method="trf",
                                 x_scale=_x_scale(layout, g_bounds), max_nfev=self.max_nfev, xtol=1e-10, ftol=1e-10)
+            oe.monitor = None
+            self._say(f"{label}: output RMS {1e3 * math.sqrt(2 * sol.cost / max(sol.fun.size, 1)):.4f} mrad after "
+                      f"{sol.nfev} iterations, {oe.n_simulated} simulations in all")
             self.refinements_.append({
                 "start_grid_cost": float(s["cost"]),
                 "start": layout.unpack(x0).to_toml_dict()["arm"],
@@ -1493,10 +1574,11 @@ class ArmIdentifier:
                 best = (2 * sol.cost, sol.x)
         x = best[1] if best is not None else layout.pack(_floor_positive(self.equation_error_params_))
         r = oe.fun(x)
+        self._say(f"intervals: central-difference Jacobian ({2 * x.size} simulations)")
         jac = oe.central_jac(x)
         return layout.unpack(x), {"x": x, "residual": r, "jacobian": jac, "names": list(layout.names),
                                   "n_per_exp": [p.exp.q.size for p in prepared], "fun": oe.fun,
-                                  "batch": oe.batch, "bounds": (lo_a, hi_a)}
+                                  "batch": oe.batch, "bounds": (lo_a, hi_a), "model": oe}
 
     # ------------------------------------------------------------------ results
     def _finish(
@@ -1537,8 +1619,11 @@ class ArmIdentifier:
         }
         diag.update(an["diagnostics"])
         if oe is not None:
+            self._say("intervals: checking the interval ends by simulation")
+            oe["model"].monitor = self._monitor(oe["model"], "intervals")
             diag["interval_check"] = ident.interval_check(oe["fun"], an, oe["bounds"], level=self.level,
                                                           batch=oe["batch"])
+            oe["model"].monitor = None
         metrics: dict[str, Any] = {
             "equation_error_sse": float(best["cost"]),
             "equation_error_rms_Nm": float(math.sqrt(best["cost"] / max(problem.reg.y.size, 1))),
@@ -1583,7 +1668,11 @@ class ArmIdentifier:
         lo = np.array([-np.inf if layout.is_log(nm) else 0.0 for nm in layout.names])
         hi = np.full(lo.size, np.inf)
 
+        count = [0]
+
         def refit(idx: np.ndarray) -> ArmParams:
+            count[0] += 1
+            self._say(f"bootstrap {count[0]}/{self.n_bootstrap}: refit on records {idx.tolist()}")
             oe = _OutputError(layout, [prepared[i] for i in idx], self.initial_state, self.n_workers, lo, hi)
             sol = least_squares(oe.fun, layout.pack(final), jac=oe.jac, bounds=(lo, hi), method="trf",
                                 max_nfev=self.max_nfev, xtol=1e-10, ftol=1e-10)

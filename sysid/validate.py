@@ -183,7 +183,7 @@ def validate(
     -------
     ValidationReport
     """
-    from sysid.identify import SavitzkyGolay, _prepare, _simulate_q
+    from sysid.identify import simulate_experiments
 
     if not isinstance(params, ArmParams):
         raise ParameterError(f"params: expected ArmParams, got {type(params).__name__}")
@@ -198,8 +198,7 @@ def validate(
             )
     if initial_state not in ("rest", "measured"):
         raise ParameterError(f"initial_state: expected 'rest' or 'measured', got {initial_state!r}")
-    prepared = _prepare(exps, SavitzkyGolay(), commands)
-    sims = _simulate_q(params, prepared, initial_state)
+    sims = simulate_experiments(params, exps, commands, initial_state)
     per = []
     for e, s in zip(exps, sims):
         r = e.q - s

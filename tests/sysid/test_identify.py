@@ -256,6 +256,36 @@ def test_001_static_load_fixes_the_scale():
     assert est.result_.intervals["stiffness_Nm_per_rad"].contains(0.56).all()
 
 
+def test_load_on_its_own_clock_is_simulated_at_its_own_times():
+    """A tip load released between two frames: the output-error simulation releases it then."""
+    from sysid.contact import PointForcePulse
+    from sysid.identify import _external_pulses
+
+    truth = arm_001()
+    f, t_rel = np.array([0.0, 0.3]), 0.504  # [N], [s]: a load-cell stamp between the frames at 0.50 and 0.51 s
+    t = np.arange(0.0, 1.5 + 1e-9, 0.01)
+    t_f = np.arange(0.0, 1.5 + 1e-9, 0.001)
+    f_cell = np.where((t_f < t_rel - 1e-9)[:, None], f, 0.0)
+    q0 = rest_state(truth, np.zeros(5), f, (4, 0.063))
+    exact = simulate(truth, [0.0], np.zeros((1, 5)), 1.5, t_out=t, q0=q0, rtol=1e-9, atol=1e-11,
+                     external=(PointForcePulse(segment=4, s=0.063, t_start=0.0, t_end=t_rel, force=tuple(f)),)).q
+    on_frames = np.where((t < t_rel)[:, None], f, 0.0)
+    kw = {"t": t, "u": np.zeros((t.size, 5)), "q": exact, "f_ext": on_frames, "f_ext_point": (4, 0.063)}
+    own = Experiment(**kw, f_ext_record=(t_f, f_cell))
+    pulses = _external_pulses(own)
+    assert len(pulses) == 1 and pulses[0].t_end == pytest.approx(0.504, abs=1e-12)
+    assert _external_pulses(Experiment(**kw))[0].t_end == pytest.approx(0.51, abs=1e-12)  # the next frame
+    from sysid.identify import _simulate_q
+
+    prep = _prepare([own, Experiment(**kw)], SavitzkyGolay(), None)
+    q_own, q_frames = _simulate_q(truth, prep)
+    # on its own clock: the same simulation to the integrators' tolerances (rtol 1e-7 on ~0.2 rad,
+    # bounded with margin at 1e-5 rad); on the frame clock released 6 ms late, at q' ~ 0.9 rad/s
+    # just after the release: ~5e-3 rad off
+    assert np.max(np.abs(q_own - exact)) < 1e-5
+    assert np.max(np.abs(q_frames - exact)) > 2e-3
+
+
 @pytest.mark.slow
 def test_001_scale_reference():
     truth = arm_001()
@@ -297,8 +327,10 @@ def test_tendon_arm_under_gravity():
 def test_dead_time_and_bootstrap():
     truth = arm_001().replace(actuation_dead_time=0.03)
     exps, cmds = steps_001(truth, seed=51, amps=(300.0, 900.0), duration=3.0)
+    lines: list[str] = []
     est = ArmIdentifier(truth, gamma_grid=np.linspace(0.02, 0.4, 12), dead_time_grid=[0.0, 0.02, 0.04, 0.06],
-                        n_refine=1, n_bootstrap=3, random_state=0).fit(exps, commands=cmds)
+                        n_refine=1, n_bootstrap=3, random_state=0, progress=lines.append,
+                        progress_every_s=0.0).fit(exps, commands=cmds)
     p = est.params_
     # a 30 ms delay against gamma = 0.1 s and d/k = 0.19 s: resolved to a few ms by the refinement
     np.testing.assert_allclose(p.actuation.dead_time, 0.03, atol=0.005)
@@ -307,6 +339,14 @@ def test_dead_time_and_bootstrap():
     assert set(boot) == {"stiffness_Nm_per_rad", "damping_Nms_per_rad", "gain_Nm_per_unit", "gamma_s", "dead_time_s"}
     assert all(iv.method == "bootstrap" and np.all(iv.low <= iv.estimate) for iv in boot.values())
     assert est.result_.bootstrap_intervals["gamma_s"] is boot["gamma_s"]
+    # progress: every stage in order, and (rate limit 0) a line per simulated batch inside the refinement
+    stages = [ln.split(":")[0] for ln in lines]
+    assert stages[0] == "grid" and f"{12**5 * 4**1:,} points" in lines[0]
+    order = [stages.index(s) for s in ("grid", "refine 1/1", "intervals", "bootstrap 1/3", "bootstrap 3/3")]
+    assert order == sorted(order)
+    counts = [int(ln.split(": ")[1].split()[0]) for ln in lines if ln.startswith("refine 1/1: ") and "simulations," in ln]
+    assert len(counts) >= 2 and counts == sorted(counts)
+    assert f"{counts[-1]} simulations in all" in next(ln for ln in lines if "after" in ln)
 
 
 def test_rank_deficient_fit_names_the_parameters():

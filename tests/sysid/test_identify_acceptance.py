@@ -9,8 +9,9 @@ was simulated.  The protocol is 001 §IV-B's: steps of 300, 600 and 900 ticks on
 each, plus a 12 s random-step record held out for validation (never fitted).
 
 Random truths (per-segment stiffness, the rest +-50 % around 001's values) and the coverage of the
-intervals are at the end; what the issue's exact protocol can and cannot deliver there is stated in
-the docstrings with the measured figures.
+intervals are at the end.  There the known load is two hold-and-release records (+-0.5 N at the tip,
+10 s each, then released): per-segment stiffness needs that much scale information, as the
+docstring there measures.
 """
 
 from __future__ import annotations
@@ -88,6 +89,28 @@ def known_load_record(truth, seed, duration=3.0):
     t_load = np.arange(int(round(duration * 100.0)) + 1) / 100.0
     load = Channel(np.round(t_load * 1e9).astype(np.int64), np.tile([f[0], f[1], 0.0], (t_load.size, 1)),
                    unit="N", source="/load/tip", fields=("fx", "fy", "fz"))
+    return record(truth, t_u, u, duration, seed, q0=q0, external=(pulse,), extra={"/load/tip": load})
+
+
+def hold_and_release_record(truth, seed, force_y, hold=10.0, decay=4.0):
+    """A known tip force held, then released: a weight on a string over a pulley, cut at ``hold`` [s].
+
+    Zero commands throughout; the arm starts at rest under the load.  The string's load cell logs
+    at 1 kHz on the recording's clock; the release falls between two mocap frames (3.7 ms after one).
+    """
+    from sensing.recording import Channel
+
+    duration = hold + decay
+    t_release = hold + 0.0037
+    t_u = np.arange(int(math.floor(duration * 66.7 + 1e-9)) + 1) / 66.7
+    u = np.zeros((t_u.size, truth.n_actuators))
+    f = np.array([0.0, force_y])
+    q0 = rest_state(truth, u[0], f, TIP)
+    pulse = PointForcePulse(segment=TIP[0], s=TIP[1], t_start=0.0, t_end=t_release, force=tuple(f))
+    t_cell = np.arange(int(round(duration * 1000.0)) + 1) / 1000.0
+    f_cell = np.where((t_cell < t_release)[:, None], [f[0], f[1], 0.0], 0.0)
+    load = Channel(np.round(t_cell * 1e9).astype(np.int64), f_cell, unit="N", source="/load/tip",
+                   fields=("fx", "fy", "fz"))
     return record(truth, t_u, u, duration, seed, q0=q0, external=(pulse,), extra={"/load/tip": load})
 
 
@@ -232,16 +255,22 @@ def random_truth(seed: int):
 PER_SEGMENT = FitSettings(share_stiffness=False, share_damping=True, n_refine=1, swap_check=True)
 
 
-def random_trial(seed: int, root: Path | None):
-    """Fit one random truth from the issue's protocol plus a known-load record (0.2 N at the tip, 3 s).
+LOAD_RANDOM_N = 0.5  # [N] tip force of the hold-and-release records (a 51 g weight over a pulley)
 
-    ``root`` given: the records go through MCAP files; else the same recordings stay in memory.
+
+def random_trial(seed: int, root: Path | None):
+    """Fit one random truth: the issue's three steps plus two known-load records.
+
+    The known-load records hold +-0.5 N at the tip for 10 s each and then release it (4 s of free
+    decay).  ``root`` given: the records go through MCAP files; else the same recordings stay in
+    memory.
     """
     truth = random_truth(seed)
     man = manifest_for(5, 5, "tick", 0.063)
     recs = step_records(truth, 10 * seed)
-    load = {"known_load": known_load_record(truth, 10 * seed + 5)}
-    val = {"random_steps": validation_record(truth, 10 * seed + 7)}
+    load = {"load_pos": hold_and_release_record(truth, 10 * seed + 5, LOAD_RANDOM_N),
+            "load_neg": hold_and_release_record(truth, 10 * seed + 6, -LOAD_RANDOM_N)}
+    val = {"random_steps": validation_record(truth, 10 * seed + 8)}
     man_load = manifest_for(5, 5, "tick", 0.063, load=True)
     if root is not None:
         data = load_experiments(write_set(root / "steps", recs, man)) + load_experiments(
@@ -249,7 +278,7 @@ def random_trial(seed: int, root: Path | None):
         held_out = load_experiments(write_set(root / "validation", val, man))
     else:
         data = load_experiments(list(recs.values()), man, names=list(recs)) + load_experiments(
-            list(load.values()), man_load, names=["known_load"])
+            list(load.values()), man_load, names=list(load))
         held_out = load_experiments(list(val.values()), man, names=["random_steps"])
     fit = fit_arm(data, arm_guess(data, masses_kg=MASS_001), PER_SEGMENT)
     return truth, fit, validate_arm(fit.params, held_out)
@@ -267,32 +296,36 @@ def random_fits(tmp_path_factory):
 
 @pytest.mark.slow
 def test_random_per_segment_truths_mcap(random_fits):
-    """The issue's protocol on random arms with per-segment stiffness, through MCAP.
+    """The issue's protocol on random arms with per-segment stiffness, at the issue's tolerances.
 
-    What holds in every trial measured (asserted at the issue's tolerances): alpha_i/k_i within 3 %,
-    gamma_i within 10 %, d within 5 % (with the known-load record), validation fit >= 95 % per
-    segment.
+    k_i/d and alpha_i/k_i within 3 %, gamma_i within 10 %, k_i and d within 5 %, validation fit
+    >= 95 % per segment, in every trial (two through MCAP, three in memory).
 
-    What does not: k_i/d within 3 % and k_i within 5 % for every segment.  Each segment's
-    stiffness rests on the known load (0.2 N at the tip bends the tip segment by only ~0.02 rad
-    against ~7 mrad of q noise per frame) and on its step response, in which d/k and gamma trade
-    off (their sum is sharp, not which pole is which).  Measured over 13 seeded trials of this
-    protocol (besides these): k_i/d errors up to 6.8 %, over 3 % in 4 trials (3.1-6.8 %, mostly
-    the tip segment); k_i up to 5.4 %, over 5 % in 1 trial.  The bounds asserted for those two,
-    7 % and 6 %, are that measured capability, not the issue's tolerances.
+    The known-load records are what make k_i/d reachable.  With per-segment stiffness each k_i
+    needs its own scale; a tip load bends the tip segment least (0.02 rad at 0.5 N against 7 mrad
+    of q noise per frame), and in the steps each segment's d/k trades off against its actuator's
+    gamma.  A single 3-s static hold of 0.2 N left k_i/d at 3.1-6.8 % in 4 of 13 trials (95 %
+    half-widths up to 6 %).  Holding +-0.5 N for 10 s each pins the tip segment's k (half-width
+    ~1.5 %), and the release that ends each hold shows the free decay, d/k without any actuator
+    in the way (d's half-width halves).  Measured over 17 other seeded trials of this protocol:
+    k_i/d within 1.8 %, k_i within 1.4 %, d within 1.3 %, alpha_i/k_i within 0.41 %, gamma_i
+    within 3.4 %, validation fit >= 95.6 %; over these five: 2.05 %, 1.7 %, 0.36 %, 0.6 %, 4.1 %,
+    >= 97.0 %.
     """
-    for seed, via_mcap, truth, fit, rep in random_fits:
-        if not via_mcap:
-            continue
+    assert sum(via for _, via, *_ in random_fits) == 2
+    for seed, _, truth, fit, rep in random_fits:
         p = fit.params
         kd, ak = ratios(p)
         kd_t, ak_t = ratios(truth)
+        # the issue's tolerances; the 95 % half-widths the fits report are <= ~2 % (k_i/d, tip),
+        # <= 0.8 % (alpha_i/k_i), <= ~4 % (gamma_i)
+        np.testing.assert_allclose(kd, kd_t, rtol=0.03, err_msg=f"seed {seed}")
         np.testing.assert_allclose(ak, ak_t, rtol=0.03, err_msg=f"seed {seed}")
         np.testing.assert_allclose(p.actuation.gamma, truth.actuation.gamma, rtol=0.10, err_msg=f"seed {seed}")
+        np.testing.assert_allclose(p.stiffness, truth.stiffness, rtol=0.05, err_msg=f"seed {seed}")
         np.testing.assert_allclose(p.damping, truth.damping, rtol=0.05, err_msg=f"seed {seed}")
-        np.testing.assert_allclose(p.stiffness, truth.stiffness, rtol=0.06, err_msg=f"seed {seed}")  # issue: 5 %
-        np.testing.assert_allclose(kd, kd_t, rtol=0.07, err_msg=f"seed {seed}")  # issue: 3 %, see the docstring
         assert np.all(rep.fit_percent >= 95.0), f"seed {seed}"
+        assert not fit.result.scale_weakly_identified
 
 
 @pytest.mark.slow
