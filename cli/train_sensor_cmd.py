@@ -12,7 +12,8 @@ Which channels play which role comes from, in order:
 3. the conventions ``/sensors/raw`` and ``/tf/seg<i>``.
 
 The configuration target needs the segment rest lengths (``--segment-length`` or the manifest)
-and the distance of the sensors from the backbone (``--sensor-radius``).  The model folder
+and the distance of the sensors from the backbone (``--sensor-radius`` or the manifest's
+``[arm] sensor_radius_m``).  The model folder
 (written atomically; an existing one only with ``--force``) holds the weights, the TorchScript and
 ONNX exports, ``card.json`` and ``report/`` with metrics and figures.  A JSON summary of the
 metrics goes to stdout.
@@ -65,6 +66,18 @@ def _lengths(segment_length: list[float] | None, manifest: Path | None) -> list[
     return None
 
 
+def _radii(sensor_radius: list[float] | None, manifest: Path | None) -> list[float] | None:
+    if sensor_radius:
+        return [float(x) for x in sensor_radius]
+    if manifest is not None:
+        from sensing.manifest import Manifest
+
+        m = Manifest.load(manifest)
+        if m.arm.sensor_radius_m:
+            return list(m.arm.sensor_radius_m)
+    return None
+
+
 def _one_or_many(v: list[float] | None) -> float | list[float] | None:
     if not v:
         return None
@@ -89,7 +102,8 @@ def train_sensor(
     segment_length: Annotated[list[float] | None, typer.Option(
         "--segment-length", help="Rest length of each segment [m] (one value, or one per segment).")] = None,
     sensor_radius: Annotated[list[float] | None, typer.Option(
-        "--sensor-radius", help="Distance of the sensors from the backbone [m] (one, or one per segment).")] = None,
+        "--sensor-radius", help="Distance of the sensors from the backbone [m] (one, or one per segment; "
+                                "default: the manifest's [arm] sensor_radius_m).")] = None,
     holdout: Annotated[list[Path] | None, typer.Option(
         "--holdout", help="Held-out recordings: scored only, never trained on (repeatable).")] = None,
     block_s: Annotated[float, typer.Option("--block-s", help="Length of the time blocks of the splits [s].")] = 10.0,
@@ -128,7 +142,7 @@ def train_sensor(
     options: dict[str, Any] = {
         "targets": list(target) if target else ["configuration"],
         "length_m": _one_or_many(_lengths(segment_length, manifest)),
-        "radius_m": _one_or_many(sensor_radius),
+        "radius_m": _one_or_many(_radii(sensor_radius, manifest)),
         "block_s": block_s, "seed": seed,
     }
     if sensor_topic:

@@ -15,7 +15,7 @@ canonical channel         from                                                  
 ``frame/<j>/marker/<k>``  ``[frame.<j>]`` ``markers``: each marker in m, Z up                continuous
 ``sensor/<k>``            ``sensors = [...]`` (k-th entry), unchanged                        as recorded
 ``actuator_output/<i>``   ``[actuator_output.<i>]``: one field x ``scale``                   continuous
-``load/<name>``           ``[load.<name>]``: force vector x ``scale`` [N]                    continuous
+``load/<name>``           ``[load.<name>]``: world force vector x ``scale`` [N], Z up        continuous
 ========================  =================================================================  ===========
 
 Frame 0 is the base, frame ``j`` the end of segment ``j``.  A marker cluster's marker positions in
@@ -30,6 +30,7 @@ Complete example::
     n_segments = 2
     lengths_m = [0.063, 0.063]                # rest length of each segment [m]
     plane = "detect"                          # or the bending plane's normal, e.g. [0.0, 1.0, 0.0]
+    sensor_radius_m = 0.01                    # soft sensors' distance from the backbone [m] (or one per segment)
 
     [units]
     position = "mm"                           # unit of positions as recorded: "m", "mm" or "cm"
@@ -236,11 +237,13 @@ class Units:
 
 @dataclass(frozen=True)
 class ArmGeometry:
-    """Number of segments, rest lengths [m] and bending plane (normal vector or ``"detect"``)."""
+    """Number of segments, rest lengths [m], bending plane (normal vector or ``"detect"``), and the
+    distance of the soft sensors from the backbone [m] (one for all segments, or one per segment)."""
 
     n_segments: int | None = None
     lengths_m: tuple[float, ...] = ()
     plane: str | tuple[float, float, float] | None = None
+    sensor_radius_m: tuple[float, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -446,7 +449,7 @@ class Manifest:
         a = data.get("arm", {})
         if not isinstance(a, Mapping):
             raise _err("[arm]", "expected a table", "write [arm] with n_segments/lengths_m/plane")
-        _keys(a, {"n_segments", "lengths_m", "plane"}, "[arm]")
+        _keys(a, {"n_segments", "lengths_m", "plane", "sensor_radius_m"}, "[arm]")
         lengths = a.get("lengths_m", [])
         if not isinstance(lengths, list):
             raise _err("[arm] lengths_m", f"expected a list of lengths in metres, got {lengths!r}",
@@ -454,9 +457,15 @@ class Manifest:
         plane = a.get("plane")
         if isinstance(plane, list):
             plane = tuple(_num(x, "[arm] plane") for x in plane)
+        radius = a.get("sensor_radius_m", [])
+        radius = [radius] if isinstance(radius, (int, float)) and not isinstance(radius, bool) else radius
+        if not isinstance(radius, list):
+            raise _err("[arm] sensor_radius_m", f"expected a distance in metres or a list of them, got {radius!r}",
+                       "write sensor_radius_m = 0.01")
         arm = ArmGeometry(
             n_segments=a.get("n_segments"),
             lengths_m=tuple(_num(x, "[arm] lengths_m", positive=True) for x in lengths), plane=plane,
+            sensor_radius_m=tuple(_num(x, "[arm] sensor_radius_m", positive=True) for x in radius),
         )
         r = data.get("reader", {})
         if not isinstance(r, Mapping):
@@ -487,6 +496,9 @@ class Manifest:
             arm["lengths_m"] = list(self.arm.lengths_m)
         if self.arm.plane is not None:
             arm["plane"] = self.arm.plane if isinstance(self.arm.plane, str) else list(self.arm.plane)
+        if self.arm.sensor_radius_m:
+            r = list(self.arm.sensor_radius_m)
+            arm["sensor_radius_m"] = r[0] if len(r) == 1 else r
         if arm:
             d["arm"] = arm
         units: dict[str, Any] = {}
@@ -615,6 +627,11 @@ def _validate(m: Manifest) -> None:
                    "give one rest length in metres per segment")
     if any(not (math.isfinite(x) and x > 0) for x in a.lengths_m):
         raise _err("[arm] lengths_m", "lengths must be finite and > 0", "write lengths in metres")
+    if any(not (math.isfinite(x) and x > 0) for x in a.sensor_radius_m):
+        raise _err("[arm] sensor_radius_m", "radii must be finite and > 0", "write the distance in metres")
+    if len(a.sensor_radius_m) > 1 and a.n_segments is not None and len(a.sensor_radius_m) != a.n_segments:
+        raise _err("[arm] sensor_radius_m", f"{len(a.sensor_radius_m)} radii for n_segments = {a.n_segments}",
+                   "give one radius for all segments or one per segment")
     n_seg = a.n_segments if a.n_segments is not None else (len(a.lengths_m) or None)
     if n_seg is not None:
         for f in m.frames:
@@ -838,7 +855,8 @@ def apply_manifest(recording: Recording, manifest: Manifest) -> Recording:
         else:
             raise DataError(f"manifest {where}: channel {src!r} has {ch.width} fields; a force needs 3")
         name = f"load/{ld.name}"
-        out[name] = Channel(ch.t_ns, ch.values[:, cols] * ld.scale, unit="N", source=src,
+        # a force in the recording's world, turned to Z up with the poses (base frame: sensing.pipeline)
+        out[name] = Channel(ch.t_ns, ch.values[:, cols] * ld.scale @ C.T, unit="N", source=src,
                             fields=("fx", "fy", "fz"))
         gaps += [Gap(name, g.start_ns, g.end_ns, g.n_missing, g.reason) for g in src_gaps]
         roles[name] = src
@@ -966,6 +984,9 @@ def draft_manifest(recording_or_path: Recording | str | Path) -> str:
     else:
         lines.append("# lengths_m = [0.063]  # rest length of each segment [m]")
     lines.append('plane = "detect"  # or the normal of the bending plane, e.g. [0.0, 1.0, 0.0]')
+    if sensors:
+        lines.append("# sensor_radius_m = 0.01  # the soft sensors' distance from the backbone [m] "
+                     "(softarm train-sensor)")
     lines.append("")
     units = {rec.channels[n].unit for n in poses + markers} - {""}
     lines.append("[units]")

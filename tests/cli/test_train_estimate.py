@@ -84,14 +84,16 @@ def test_estimate_writes_mcap_and_csv_beside_the_input(ridge_model, logs, tmp_pa
 def test_manifest_names_the_roles(logs, tmp_path, capsys):
     man = tmp_path / "arm.toml"
     man.write_text('version = 1\nsensors = ["/sensors/raw"]\n[arm]\nn_segments = 3\nlengths_m = [0.1, 0.1, 0.1]\n'
+                   'sensor_radius_m = [0.01, 0.01, 0.01]\n'
                    + "".join(f'[frame.{i}]\nchannel = "/tf/seg{i}"\n' for i in (1, 2, 3)))
     out = tmp_path / "m"
     code = main(["train-sensor", str(logs[0]), str(logs[1]), "--manifest", str(man), "--out", str(out),
-                 "--model", "ridge", "--block-s", "5", "--sensor-radius", "0.01"])
+                 "--model", "ridge", "--block-s", "5"])  # lengths and sensor radii from the manifest
     assert code == 0, capsys.readouterr().err
     card = json.loads((out / "card.json").read_text())
     assert card["inputs"]["channels"] == ["sensor/0"]
     assert card["outputs"]["geometry"]["length_m"] == [0.1, 0.1, 0.1]
+    assert card["outputs"]["geometry"]["radius_m"] == [0.01, 0.01, 0.01]
     log = tmp_path / "x.mcap"
     log.write_bytes(logs[2].read_bytes())
     assert main(["estimate", str(out), str(log), "--manifest", str(man)]) == 0

@@ -33,8 +33,11 @@ def test_documented_complete_example_loads_and_round_trips():
     assert m.frames[1].marker_positions_m[1] == (0.01, -0.005, 0.0)
     assert m.loads[0].name == "tip" and m.loads[0].arc_length_m == 0.063
     assert m.units.position == "mm" and m.units.up_axis == "y"
+    assert m.arm.sensor_radius_m == (0.01,)
     assert m.reader_options() == {"time_column": "t", "time_unit": "ms"}
     assert Manifest.from_toml(m.to_toml()) == m
+    per_segment = Manifest.from_toml("[arm]\nn_segments = 2\nsensor_radius_m = [0.01, 0.012]")
+    assert per_segment.arm.sensor_radius_m == (0.01, 0.012) and Manifest.from_toml(per_segment.to_toml()) == per_segment
 
 
 def test_load_from_file_and_syntax_errors(tmp_path):
@@ -67,6 +70,9 @@ def test_load_from_file_and_syntax_errors(tmp_path):
         ('[arm]\nlengths_m = [0.1]\n[load.tip]\nchannel = "f"\nsegment = 1\narc_length_m = 0.5',
          "outside segment 1"),
         ('[arm]\nplane = "flat"', r'write plane = "detect"'),
+        ("[arm]\nn_segments = 3\nsensor_radius_m = [0.01, 0.01]", r"2 radii for n_segments = 3.*one per segment"),
+        ("[arm]\nsensor_radius_m = -0.01", r"\[arm\] sensor_radius_m: must be > 0"),
+        ('[arm]\nsensor_radius_m = "1 cm"', r"sensor_radius_m: expected a distance in metres"),
         ('[reader]\ntime_unit = "hours"', r"\[reader\] time_unit"),
     ],
 )
@@ -156,7 +162,7 @@ def test_apply_renames_converts_and_keeps_gaps():
     want = c @ Rotation.from_quat(rec["/tf/mid"].values[:, 3:]).as_matrix() @ c.T
     np.testing.assert_allclose(Rotation.from_quat(mid.values[:, 3:]).as_matrix(), want, atol=1e-12)
     np.testing.assert_allclose(out["frame/2/marker/2"].values[0], [0.0, -0.01, 0.2], atol=1e-15)
-    np.testing.assert_array_equal(out["load/tip"].values, rec["/ft/wrench"].values[:, :3])
+    np.testing.assert_allclose(out["load/tip"].values, rec["/ft/wrench"].values[:, :3] @ c.T, atol=1e-15)  # a world vector
     assert out["sensor/0"].values is rec["kirigami/raw"].values
     assert out.metadata["roles"]["frame/1"] == "/tf/mid"
     assert out.metadata["manifest"]["frame"]["2"]["marker_positions_m"][0] == [0.01, 0, 0]
@@ -276,6 +282,8 @@ arc_length_m = 0.0
     base = rec["frame/0"]
     assert base.kind == "pose"
     np.testing.assert_allclose(base.values[:, 2], 0.1 * np.arange(5), atol=1e-15)  # world y is up -> z
-    np.testing.assert_array_equal(rec["load/push"].values[:, 2], np.arange(5.0))
+    # the force turns with the world: its world-y column (2 N) is the new z; its z column is now -y
+    np.testing.assert_allclose(rec["load/push"].values, np.column_stack([np.ones(5), -np.arange(5.0), np.full(5, 2.0)]),
+                               atol=1e-15)
     with pytest.raises(ParameterError, match="needs one of channel"):
         Manifest.from_toml('[frame.0]\nchannel = "a"\ncolumns = ["x", "y", "z"]')

@@ -207,6 +207,35 @@ def test_known_load_arrives_in_the_base_frame():
         load_experiments([canonical], lengths=[0.063, 0.063])
 
 
+def test_known_load_in_a_y_up_world():
+    """A y-up recording (Motive's default) gives the same base-frame load and q as the z-up one."""
+    from dataclasses import replace
+
+    from scipy.spatial.transform import Rotation
+
+    from sensing.manifest import up_axis_rotation
+
+    z_up = load_recording()
+    c = up_axis_rotation("y")  # y-up coordinates -> z-up coordinates
+    chans = {}
+    for name, ch in z_up.channels.items():
+        v = np.array(ch.values)
+        if ch.kind == "pose":  # the convention of apply_manifest, inverted: p_y = C^T p_z, R_y = C^T R_z C
+            v[:, :3] = v[:, :3] @ c
+            v[:, 3:7] = Rotation.from_matrix(c.T @ Rotation.from_quat(v[:, 3:7]).as_matrix() @ c).as_quat()
+        elif name == "/load/tip":
+            v[:, :3] = v[:, :3] @ c  # the world force, written in the y-up world
+        chans[name] = Channel(ch.t_ns, v, unit=ch.unit, source=ch.source, fields=ch.fields, kind=ch.kind)
+    y_up = Recording(chans, z_up.gaps, z_up.metadata)
+    ez = load_experiments([z_up], MAN_LOAD).experiments[0]
+    ey = load_experiments([y_up], replace(MAN_LOAD, units=Units(position="m", up_axis="y"))).experiments[0]
+    # the same numbers up to rounding (the conversion is exact in exact arithmetic)
+    np.testing.assert_allclose(ey.f_ext, ez.f_ext, atol=1e-9)
+    np.testing.assert_allclose(ey.f_ext_record[1], ez.f_ext_record[1], atol=1e-9)
+    np.testing.assert_allclose(ey.q, ez.q, atol=1e-9)
+    np.testing.assert_allclose(ez.f_ext, np.tile([0.0, 0.2], (ez.n_samples, 1)), atol=1e-3)
+
+
 def test_known_load_keeps_its_own_clock():
     """A load cell at 1 kHz released between two frames: the experiment keeps its stamps and force."""
     f = np.array([0.0, 0.2])
