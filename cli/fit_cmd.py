@@ -6,7 +6,10 @@ The recordings (any format ``softarm inspect`` reads) go through the manifest (`
 FILE.toml`` (its ``[fit]`` table; keys as :class:`sensing.pipeline.FitSettings`), then the options
 given.  The absolute scale of stiffness, damping and gains needs a reference on a level plane:
 ``--known-load REC`` (a recording with a known load role in its manifest) or
-``--known-stiffness K``.  Data that cannot identify what was asked (no excitation, an actuator
+``--known-stiffness K``.  Where the manifest names every actuator's output
+(``[actuator_output.<j>]``: chamber pressure, tendon force, servo position), each actuator's
+``alpha/(gamma s + 1)^2`` is first fitted from command to output and the arm fit holds those time
+constants (``--actuator-outputs off`` to ignore them).  Data that cannot identify what was asked (no excitation, an actuator
 never commanded, ...) are refused with one line and exit code 2.
 
 ``DIR`` is built in a temporary sibling and moved into place when complete; an existing ``DIR``
@@ -98,6 +101,9 @@ def fit(
         "--initial-state", help="rest (records start at rest, default) or measured.")] = None,
     swap_check: Annotated[bool | None, typer.Option(
         "--swap-check/--no-swap-check", help="Also refine from d/k and gamma exchanged (default: on).")] = None,
+    actuator_outputs: Annotated[str | None, typer.Option(
+        "--actuator-outputs", help="auto (default: fit gamma from the recorded actuator outputs, "
+                                   "[actuator_output.j] roles, when every actuator has one) or off.")] = None,
     smoother: Annotated[str, typer.Option("--smoother", help="rts (default), kalman or savgol.")] = "rts",
     figures: Annotated[bool, typer.Option("--figures/--no-figures", help="Draw the report figures.")] = True,
     force: Annotated[bool, typer.Option("--force", help="Replace an existing output folder.")] = False,
@@ -116,6 +122,7 @@ def fit(
         "share_gamma": share_gamma, "known_stiffness": known_stiffness, "known_damping": known_damping,
         "known_segment": known_segment, "q_source": q_source, "n_refine": n_refine, "max_nfev": max_nfev,
         "n_bootstrap": bootstrap, "seed": seed, "initial_state": initial_state, "swap_check": swap_check,
+        "actuator_outputs": actuator_outputs,
     })
     estimation = {"smoother": smoother}
     data = load_experiments(recordings, _manifest_arg(manifest), smoother=smoother, progress=say)
@@ -141,5 +148,6 @@ def fit(
         "gain_per_unit": p.actuation.gain.tolist(), "gamma_s": p.actuation.gamma.tolist(),
         "scale_weakly_identified": result.result.scale_weakly_identified,
         "fit_records_fit_percent": result.fit_report.fit_percent.tolist(),
+        "gamma_from_actuator_outputs": result.actuators is not None,
         "warnings": list(result.warnings), "seconds": result.seconds,
     }, indent=2))

@@ -70,6 +70,7 @@ __all__ = [
     "grid_from_spec",
     "load_experiments",
     "measured_fit_percent",
+    "step_response_metrics",
     "validate_arm",
     "write_fit_outputs",
     "write_validation_outputs",
@@ -197,6 +198,12 @@ class FitSettings:
         stiffness) every grid start sat in the wrong valley (k/d off by +370 % to +560 %); the
         restart from ``gamma' = d/k``, ``d' = k gamma`` finds the other valley and the lower output
         error picks the right one.  Costs one more refinement.
+    actuator_outputs
+        ``"auto"``: where every actuator's output is recorded (``[actuator_output.<j>]`` roles),
+        fit ``alpha_j / (gamma_j s + 1)^2`` from command to that output first
+        (:func:`sysid.actuator.fit_actuator_records`) and hold the arm fit's ``gamma_j`` at those
+        values: the step responses then no longer have to tell ``d/k`` from ``gamma``.
+        ``"off"``: ignore recorded outputs (``--actuator-outputs off``).
     """
 
     gamma_grid: tuple[float, ...] = _DEFAULT_GAMMA
@@ -217,6 +224,7 @@ class FitSettings:
     seed: int = 0
     initial_state: Literal["rest", "measured"] = "rest"
     swap_check: bool = True
+    actuator_outputs: Literal["auto", "off"] = "auto"
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "gamma_grid", grid_from_spec(self.gamma_grid, "gamma_grid"))
@@ -243,6 +251,8 @@ class FitSettings:
             raise ParameterError(f"q_source: expected 'measured' or 'smoothed', got {self.q_source!r}")
         if self.initial_state not in ("rest", "measured"):
             raise ParameterError(f"initial_state: expected 'rest' or 'measured', got {self.initial_state!r}")
+        if self.actuator_outputs not in ("auto", "off"):
+            raise ParameterError(f"actuator_outputs: expected 'auto' or 'off', got {self.actuator_outputs!r}")
 
     # ------------------------------------------------------------------ conversions
     @classmethod
@@ -294,15 +304,20 @@ class FitSettings:
             return ScaleReference("damping", float(self.known_damping), self.known_segment - 1)
         return None
 
-    def identifier(self, guess: ArmParams, progress: Progress | None = None) -> ArmIdentifier:
-        """The configured (unfitted) :class:`~sysid.identify.ArmIdentifier` (``progress``: its stage lines)."""
+    def identifier(self, guess: ArmParams, progress: Progress | None = None,
+                   fixed_gamma: np.ndarray | None = None) -> ArmIdentifier:
+        """The configured (unfitted) :class:`~sysid.identify.ArmIdentifier` (``progress``: its stage
+        lines; ``fixed_gamma`` (m,) [s]: actuator time constants held at known values)."""
         from sysid.identify import ArmIdentifier
 
         if self.known_segment > guess.n_segments:
             raise ParameterError(f"known_segment: {self.known_segment} > {guess.n_segments} segments; use 1..n")
+        fixed = fixed_gamma is not None
         return ArmIdentifier(
-            guess, gamma_grid=np.asarray(self.gamma_grid), dead_time_grid=np.asarray(self.dead_time_grid),
-            share_stiffness=self.share_stiffness, share_damping=self.share_damping, share_gamma=self.share_gamma,
+            guess, gamma_grid=np.asarray(fixed_gamma, dtype=np.float64)[:, None] if fixed else np.asarray(self.gamma_grid),
+            dead_time_grid=np.asarray(self.dead_time_grid), fix_gamma=fixed,
+            share_stiffness=self.share_stiffness, share_damping=self.share_damping,
+            share_gamma=self.share_gamma and not fixed,
             share_dead_time=self.share_dead_time, n_refine=self.n_refine, scale_reference=self.scale_reference(),
             initial_state=self.initial_state, max_nfev=self.max_nfev, n_workers=self.n_workers,
             n_bootstrap=self.n_bootstrap, level=self.level, random_state=self.seed, keep_landscape=True,
@@ -342,6 +357,11 @@ class ExperimentSet:
         How the experiments were made (smoother, bridging, ...).
     notes : tuple of str
         Reader warnings and other remarks worth showing.
+    actuator_outputs : tuple of (t (K,) [s], y (K, m)) or None
+        Per experiment, the actuators' recorded outputs (manifest roles ``[actuator_output.<j>]``:
+        chamber pressure, tendon force, servo position) on their own stamps, seconds on the
+        experiment's clock; NaN in the column of an actuator whose output is not recorded.
+        Empty: none anywhere.
     """
 
     experiments: tuple[Experiment, ...]
@@ -352,6 +372,7 @@ class ExperimentSet:
     lengths_m: tuple[float, ...] = ()
     settings: Mapping[str, Any] = field(default_factory=dict)
     notes: tuple[str, ...] = ()
+    actuator_outputs: tuple[tuple[np.ndarray, np.ndarray] | None, ...] = ()
 
     def __post_init__(self) -> None:
         n = len(self.experiments)
@@ -361,6 +382,10 @@ class ExperimentSet:
             raise ParameterError("ExperimentSet: commands and measured_q need one entry per experiment")
         if self.sources and len(self.sources) != n:
             raise ParameterError("ExperimentSet: sources needs one entry per experiment")
+        if self.actuator_outputs and len(self.actuator_outputs) != n:
+            raise ParameterError("ExperimentSet: actuator_outputs needs one entry (or None) per experiment")
+        if self.actuator_outputs and all(a is None for a in self.actuator_outputs):
+            object.__setattr__(self, "actuator_outputs", ())
         shapes = {(e.n_segments, e.n_actuators) for e in self.experiments}
         if len(shapes) != 1:
             raise DataError(f"experiments disagree on (segments, actuators): {sorted(shapes)}; "
@@ -386,12 +411,34 @@ class ExperimentSet:
             sources=(self.sources or ("",) * len(self)) + (other.sources or ("",) * len(other)),
             lengths_m=self.lengths_m or other.lengths_m, settings={**other.settings, **self.settings},
             notes=self.notes + other.notes,
+            actuator_outputs=(self.actuator_outputs or (None,) * len(self))
+            + (other.actuator_outputs or (None,) * len(other)),
         )
 
     @property
     def n_segments(self) -> int:
         """Number of segments ``n``."""
         return self.experiments[0].n_segments
+
+    @property
+    def actuators_with_outputs(self) -> list[int]:
+        """Actuators (0-based) whose output is recorded in at least one experiment."""
+        have = np.zeros(self.n_actuators, dtype=bool)
+        for a in self.actuator_outputs:
+            if a is not None:
+                have |= np.any(np.isfinite(a[1]), axis=0)
+        return np.flatnonzero(have).tolist()
+
+    def actuator_records(self) -> list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]]:
+        """``(t, y, t_u, u)`` of every experiment with recorded actuator outputs, for
+        :func:`sysid.actuator.fit_actuator_records`."""
+        out = []
+        for e, cmd, a in zip(self.experiments, self.commands, self.actuator_outputs or (None,) * len(self)):
+            if a is None:
+                continue
+            t_u, u = cmd if cmd is not None else (e.t, e.u)
+            out.append((a[0], a[1], t_u, u))
+        return out
 
     @property
     def n_actuators(self) -> int:
@@ -567,6 +614,28 @@ def _known_load(rec: Recording, man: Any, e: Experiment, notes: list[str]) -> Ex
                       f_ext_record=record, source={**e.source, "load": name}, name=e.name)
 
 
+def _actuator_outputs_on_clock(rec: Recording, m: int, e: Experiment) -> tuple[np.ndarray, np.ndarray] | None:
+    """The ``actuator_output/<j>`` channels on the union of their stamps within the experiment
+    (seconds on its clock), NaN for actuators without one; None when there is none."""
+    names = {j: f"actuator_output/{j}" for j in range(m) if f"actuator_output/{j}" in rec.channels}
+    if not names:
+        return None
+    t0_ns = int(e.source["t0_ns"])
+    t1_ns = t0_ns + int(round((e.t[-1] - e.t[0]) * 1e9))
+    stamps = np.unique(np.concatenate([rec[n].t_ns for n in names.values()]))
+    stamps = stamps[(stamps >= t0_ns) & (stamps <= t1_ns)]
+    if stamps.size < 2:
+        return None
+    y = np.full((stamps.size, m), np.nan)
+    for j, n in names.items():
+        ch = rec[n]
+        # each channel at its own stamps only (no interpolation across another channel's clock)
+        idx = np.clip(np.searchsorted(ch.t_ns, stamps), 0, ch.t_ns.size - 1)
+        hit = ch.t_ns[idx] == stamps
+        y[hit, j] = ch.values[idx[hit], 0]
+    return e.t[0] + (stamps - t0_ns) * 1e-9, y
+
+
 def _measured_on_clock(q_ch: Any, e: Experiment) -> np.ndarray:
     grid_ns = int(e.source["t0_ns"]) + np.round((e.t - e.t[0]) * 1e9).astype(np.int64)
     out = np.full(e.q.shape, np.nan)
@@ -639,6 +708,7 @@ def load_experiments(
     exps: list[Experiment] = []
     cmds: list[tuple[np.ndarray, np.ndarray]] = []
     meas: list[np.ndarray] = []
+    outs: list[tuple[np.ndarray, np.ndarray] | None] = []
     srcs: list[str] = []
     inputs: list[Path] = []
     notes: list[str] = []
@@ -682,6 +752,7 @@ def load_experiments(
             e = _known_load(rec, man, e, notes)
             exps.append(e)
             cmds.append(_commands_on_clock(rec, cmd_names, int(e.source["t0_ns"]), float(e.t[-1])))
+            outs.append(_actuator_outputs_on_clock(rec, len(cmd_names), e))
             meas.append(_measured_on_clock(conf.q, e))
             srcs.append(src)
         total = sum(e.duration for e in stretch)
@@ -691,7 +762,7 @@ def load_experiments(
     settings = {"smoother": smoother, "max_bridge_s": max_bridge_s, "min_duration_s": min_duration_s,
                 "lengths_m": list(ell_all)}
     return ExperimentSet(tuple(exps), tuple(cmds), tuple(meas), tuple(inputs), tuple(srcs), ell_all, settings,
-                         tuple(notes))
+                         tuple(notes), tuple(outs))
 
 
 def arm_guess(
@@ -774,6 +845,9 @@ class ArmFit:
         Wall time of the fit [s].
     warnings : tuple of str
         Weakly identified scale, intervals whose linearisation failed, poorly determined ratios.
+    actuators : ActuatorFit or None
+        The fit from commands to the recorded actuator outputs, when it was made
+        (``FitSettings.actuator_outputs``); its time constants are the arm's.
     """
 
     params: ArmParams
@@ -783,6 +857,7 @@ class ArmFit:
     settings: FitSettings
     seconds: float
     warnings: tuple[str, ...] = ()
+    actuators: Any = None
 
 
 def _fit_warnings(result: FitResult, settings: FitSettings, data: ExperimentSet | None) -> list[str]:
@@ -905,12 +980,18 @@ def fit_arm(
         exps = list(data)
         cmds = list(commands) if commands is not None else None
         dset = None
-    est = settings.identifier(guess, progress=None if progress is None else (lambda msg: progress(f"fit: {msg}")))
     m = guess.n_actuators
-    dur = sum(e.duration for e in exps)
-    _say(progress, f"fit: {len(exps)} experiment(s), {dur:.1f} s; grid of {settings.grid_points(m):,} actuator "
-                   f"time-constant points, then output-error refinement from the best {settings.n_refine}")
     t0 = time.perf_counter()
+    act = _actuator_fit(dset, settings, progress) if dset is not None else None
+    est = settings.identifier(guess, progress=None if progress is None else (lambda msg: progress(f"fit: {msg}")),
+                              fixed_gamma=None if act is None else act.gamma)
+    dur = sum(e.duration for e in exps)
+    if act is None:
+        _say(progress, f"fit: {len(exps)} experiment(s), {dur:.1f} s; grid of {settings.grid_points(m):,} actuator "
+                       f"time-constant points, then output-error refinement from the best {settings.n_refine}")
+    else:
+        _say(progress, f"fit: {len(exps)} experiment(s), {dur:.1f} s; time constants held at the actuator fit's, "
+                       f"then output-error refinement")
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
         est.fit(exps, commands=cmds)
@@ -918,7 +999,7 @@ def fit_arm(
         _say(progress, f"fit: grid search and refinement done in {time.perf_counter() - t0:.1f} s "
                        f"({res.landscape.n_points:,} grid points in {res.landscape.seconds:.2f} s, "
                        f"{sum(r['nfev'] for r in est.refinements_)} refinement steps)")
-        if settings.swap_check:
+        if settings.swap_check and act is None:  # with gamma known there is nothing to swap
             est, res = _swap_check(est, guess, settings, exps, cmds, progress)
     seconds = time.perf_counter() - t0
     _say(progress, f"fit: done in {seconds:.1f} s")
@@ -927,7 +1008,26 @@ def fit_arm(
     for w in warn:
         _say(progress, f"note: {w}")
     return ArmFit(params=est.params_, result=res, estimator=est, fit_report=rep, settings=settings,
-                  seconds=seconds, warnings=tuple(warn))
+                  seconds=seconds, warnings=tuple(warn), actuators=act)
+
+
+def _actuator_fit(data: ExperimentSet, settings: FitSettings, progress: Progress | None) -> Any:
+    """The command-to-output fit of every actuator, when ``settings`` and the data allow it."""
+    if settings.actuator_outputs == "off" or not data.actuator_outputs:
+        return None
+    from sysid.actuator import fit_actuator_records
+
+    have = data.actuators_with_outputs
+    if len(have) < data.n_actuators:
+        missing = sorted(set(range(data.n_actuators)) - set(have))
+        _say(progress, f"note: actuator outputs recorded for actuator(s) {[j + 1 for j in have]} only (not "
+                       f"{[j + 1 for j in missing]}): the time constants are fitted with the arm instead")
+        return None
+    recs = data.actuator_records()
+    act = fit_actuator_records(recs, dead_time_grid=np.asarray(settings.dead_time_grid), offset=True)
+    _say(progress, f"fit: actuators from their recorded outputs ({len(recs)} record(s)): gamma = "
+                   f"{np.round(act.gamma, 4).tolist()} s, output fit {np.round(act.fit_percent, 2).tolist()} %")
+    return act
 
 
 # ============================================================================ outputs
@@ -1008,7 +1108,57 @@ def _parameter_rows(fit: ArmFit) -> list[list[str]]:
     return rows
 
 
-def _fit_figures(fit: ArmFit, exps: Sequence[Experiment]) -> dict[str, Any]:
+def step_response_metrics(params: ArmParams, data: ExperimentSet,
+                          predictions: Sequence[np.ndarray]) -> list[dict[str, Any]]:
+    """002's step metrics (§4.2) of every single-step record, measured and as the model predicts.
+
+    A record counts as a step when all its command changes happen at one instant and it carries
+    no known load.  Per segment: rise time (10-90 %), settling time (2 % band), overshoot of the
+    smoothed measured ``q`` and of the simulated ``q``, and the measured steady-state error against
+    the model's static equilibrium under the final command.
+
+    Parameters
+    ----------
+    params
+        The identified arm.
+    data
+        The records (smoothed ``q`` and their commands).
+    predictions
+        Simulated ``q`` per experiment ``(N_e, n)`` [rad], e.g. ``ArmFit.fit_report.predictions``.
+
+    Returns
+    -------
+    list of dict
+        ``{"name", "t_step_s", "segments": [{"measured": {...}, "model": {...}}, ...]}`` per step record.
+    """
+    from sysid.actuator import step_metrics_table
+    from sysid.identify import rest_state
+
+    out = []
+    for e, cmd, pred in zip(data.experiments, data.commands, predictions):
+        if e.f_ext is not None and np.any(e.f_ext != 0):
+            continue
+        t_u, u = cmd if cmd is not None else (e.t, e.u)
+        change = np.flatnonzero(np.any(np.diff(u, axis=0) != 0, axis=1)) + 1
+        if change.size != 1:
+            continue
+        t_step = float(t_u[change[0]])
+        before = e.t < t_step
+        if before.sum() < 3 or (e.t > t_step).sum() < 10:
+            continue
+        y0 = e.q[before].mean(axis=0)
+        try:
+            ref = rest_state(params, u[-1])
+        except SoftarmError:
+            continue
+        meas = step_metrics_table(e.t, e.q, t_step, y0, ref)
+        model = step_metrics_table(e.t, np.asarray(pred), t_step, np.asarray(pred)[before].mean(axis=0), ref)
+        out.append({"name": e.name, "t_step_s": t_step,
+                    "segments": [{"measured": a.to_dict(), "model": b.to_dict()} for a, b in zip(meas, model)]})
+    return out
+
+
+def _fit_figures(fit: ArmFit, exps: Sequence[Experiment], data: ExperimentSet | None = None) -> dict[str, Any]:
     from sensing.report import plot_residuals
     from sysid.plots import plot_cost_landscape, plot_intervals, plot_measured_vs_predicted
 
@@ -1019,10 +1169,17 @@ def _fit_figures(fit: ArmFit, exps: Sequence[Experiment]) -> dict[str, Any]:
     figs["residuals"] = plot_residuals(exps, preds, title="fit records: measured minus simulated q")
     est = fit.estimator
     m = fit.params.n_actuators
-    pair = (0, 1) if (m >= 2 and not fit.settings.share_gamma and est.cost_landscape_ is not None) else None
+    pair = (0, 1) if (m >= 2 and not fit.settings.share_gamma and est.cost_landscape_ is not None
+                      and fit.actuators is None) else None  # with gamma held there is no gamma grid to show
     figs["cost_landscape"] = plot_cost_landscape(fit.result.landscape, cost=est.cost_landscape_,
                                                  axes_names=est.landscape_axes_, pair=pair)
     figs["intervals"] = plot_intervals(fit.result)
+    if fit.actuators is not None and data is not None:
+        from sysid.plots import plot_actuator_fit
+
+        names = [e.name for e, a in zip(data.experiments, data.actuator_outputs) if a is not None]
+        figs["actuators"] = plot_actuator_fit(fit.actuators, data.actuator_records(), labels=names,
+                                              title="actuator outputs: recorded (dots), alpha/(gamma s + 1)^2 fit (lines)")
     return figs
 
 
@@ -1085,12 +1242,15 @@ def write_fit_outputs(
         if data is not None else []
     settings = {"fit": fit.settings.to_dict(), **({"estimation": dict(data.settings)} if data is not None else {}),
                 **dict(extra_settings or {})}
+    if fit.actuators is not None:  # where the time constants came from
+        settings["actuator_fit"] = {**fit.actuators.to_dict(), "source": "recorded actuator outputs"}
     with atomic_dir(out, force=force) as tmp:
         write_params_toml(tmp / "params.toml", fit.result, inputs=inputs, settings=settings)
         rep_dir = tmp / "report"
         rep_dir.mkdir()
         files = {"params.toml": out / "params.toml"}
         res = fit.result
+        steps = step_response_metrics(fit.params, data, fit.fit_report.predictions) if data is not None else []
         metrics = {
             "softarm_version": sysid.__version__,
             "params": fit.params.to_toml_dict(),
@@ -1103,7 +1263,9 @@ def write_fit_outputs(
             "grid_point": fit.estimator.grid_point_,
             "refinements": [{k: v for k, v in r.items() if k != "start"} for r in fit.estimator.refinements_],
             "fit_records": fit.fit_report.to_dict(),
+            "step_metrics": steps,
             "warnings": list(fit.warnings),
+            "actuator_fit": fit.actuators.to_dict() if fit.actuators is not None else None,
             "seconds": fit.seconds,
             "settings": settings,
             "inputs": [{"file": str(p), "sha256": sha256_file(p)} for p in inputs],
@@ -1122,6 +1284,25 @@ def write_fit_outputs(
                  _md_table(["parameter", "value", "interval"], param_rows), "",
                  "## Fit records: simulated versus measured q", "",
                  _md_table(["segment", "RMSE [mrad]", "fit [%]"], seg_rows), ""]
+        if fit.actuators is not None:
+            a = fit.actuators
+            act_rows = [[str(j + 1), _fmt(a.gain[j], 5), _fmt(a.offset[j], 5), _fmt(a.gamma[j], 4),
+                         _fmt(a.dead_time[j], 3), _fmt(a.fit_percent[j], 4)] for j in range(a.gain.size)]
+            lines += ["## Actuators, from their recorded outputs (time constants held in the arm fit)", "",
+                      _md_table(["actuator", "gain [output/command]", "offset [output]", "gamma [s]",
+                                 "dead time [s]", "fit [%]"], act_rows), ""]
+        step_rows = [[st["name"], str(i + 1),
+                      f"{_fmt(g['measured']['rise_time_s'], 3)} / {_fmt(g['model']['rise_time_s'], 3)}",
+                      f"{_fmt(g['measured']['settling_time_s'], 3)} / {_fmt(g['model']['settling_time_s'], 3)}",
+                      f"{_fmt(g['measured']['overshoot_percent'], 2)} / {_fmt(g['model']['overshoot_percent'], 2)}",
+                      _fmt(g["measured"]["steady_state_error_percent"], 2)]
+                     for st in steps for i, g in enumerate(st["segments"])]
+        if step_rows:
+            lines += ["## Step responses, measured / model (002 §4.2)", "",
+                      _md_table(["record", "segment", "rise 10-90 % [s]", "settling 2 % [s]", "overshoot [%]",
+                                 "steady-state error vs model [%]"], step_rows), "",
+                      "Measured figures come from the smoothed q and carry its noise: where the noise is near 2 % "
+                      "of the step, the settling time and the overshoot are inflated; the model's are noise-free.", ""]
         if data is not None:
             lines += ["## Experiments", "", _md_table(["name", "file", "duration [s]", "samples", "bridged",
                                                         "known load"], data.rows()), ""]
@@ -1143,7 +1324,7 @@ def write_fit_outputs(
             if fit.warnings:
                 for w in fit.warnings:
                     sec.status(w, "note")
-            figs = _fit_figures(fit, exps)
+            figs = _fit_figures(fit, exps, data)
             captions = {
                 "measured_vs_predicted": "Measured q (dots) and the identified model simulated from rest (lines), "
                                          "on the fit records.",
@@ -1152,12 +1333,19 @@ def write_fit_outputs(
                 "cost_landscape": "Equation-error cost over each actuator's time constant (minimum over the "
                                   "others; dashed: the chosen grid point).",
                 "intervals": "Each interval relative to its estimate.",
+                "actuators": "Each actuator's recorded output and its fitted alpha/(gamma s + 1)^2 response to "
+                             "the command; the arm fit holds these time constants.",
             }
             sec2 = html.section("Figures")
             for key, fig in figs.items():
                 save_figure(fig, rep_dir / f"{key}.png", dpi=100)
                 files[f"{key}.png"] = out / "report" / f"{key}.png"
                 sec2.figure(fig, captions[key])
+            if step_rows:
+                sec.table(["record", "segment", "rise 10-90 % [s]", "settling 2 % [s]", "overshoot [%]",
+                           "steady-state error vs model [%]"], step_rows,
+                          caption="Step metrics of the smoothed measured q and of the model's q (002 §4.2); the "
+                                  "steady-state error is against the model's equilibrium under the final command.")
             sec3 = html.section("Records")
             if data is not None:
                 sec3.table(["name", "file", "duration [s]", "samples", "bridged", "known load"], data.rows())

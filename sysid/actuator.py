@@ -40,6 +40,7 @@ __all__ = [
     "double_pole_step",
     "filter_bank",
     "filter_commands",
+    "fit_actuator_records",
     "fit_actuators",
     "step_metrics",
     "step_metrics_table",
@@ -261,30 +262,6 @@ class ActuatorFit:
         }
 
 
-def _ls_gain(x: np.ndarray, y: np.ndarray, offset: bool) -> tuple[np.ndarray, np.ndarray]:
-    """Least-squares gain (and offset) of ``y ~ a x + b`` over the last axis; returns (coef, sse)."""
-    if not offset:
-        xx = np.einsum("...i,...i->...", x, x)
-        xy = x @ y
-        safe = np.where(xx > 0, xx, 1.0)
-        a = np.where(xx > 0, xy / safe, 0.0)
-        sse = y @ y - a * xy
-        return a[..., None], sse
-    n = x.shape[-1]
-    sx = x.sum(-1)
-    xx = np.einsum("...i,...i->...", x, x)
-    xy = x @ y
-    sy = y.sum()
-    det = n * xx - sx * sx
-    ok = det > 1e-12 * max(n * np.max(xx), 1e-300)
-    det_s = np.where(ok, det, 1.0)
-    a = np.where(ok, (n * xy - sx * sy) / det_s, 0.0)
-    b = np.where(ok, (xx * sy - sx * xy) / det_s, sy / n)
-    res = y - (a[..., None] * x + b[..., None])
-    sse = np.einsum("...i,...i->...", res, res)
-    return np.stack([a, b], axis=-1), sse
-
-
 def fit_actuators(
     t: Any,
     y: Any,
@@ -303,6 +280,7 @@ def fit_actuators(
     For each actuator the (dead time, gamma) grid is searched exhaustively with the gain (and
     offset) solved by least squares at every point; the best point is then refined by
     :func:`scipy.optimize.least_squares` over (gain, gamma, dead time[, offset]) within bounds.
+    Several records at once: :func:`fit_actuator_records`.
 
     Parameters
     ----------
@@ -316,7 +294,7 @@ def fit_actuators(
     u : (N_u, m) [command unit]
         Commands.
     gamma_grid : (G,) [s]
-        Candidate time constants; default 40 values from 0 to 0.5 s.
+        Candidate time constants; default 41 values from 0 to 0.5 s.
     dead_time_grid : (T,) [s]
         Candidate dead times; default ``(0,)``.
     offset
@@ -336,18 +314,68 @@ def fit_actuators(
         When a command never changes (no excitation): the gain and time constant of that
         actuator cannot be told apart from an offset.
     """
-    t_arr = _check_times("t", t)
-    t_u_arr = _check_times("t_u", t_u)
-    u_arr = _check_commands(t_u_arr, u)
     y_arr = as_array("y", y)
-    if y_arr.ndim == 1:
-        y_arr = y_arr[:, None]
-    if y_arr.shape != (t_arr.size, u_arr.shape[1]):
-        raise ShapeError(
-            f"y: expected (N={t_arr.size}, m={u_arr.shape[1]}) outputs, one per command, got {np.shape(y)}"
-        )
     if not np.all(np.isfinite(y_arr)):
         raise DataError("y: outputs hold NaN/inf; drop those samples first")
+    return fit_actuator_records([(t, y, t_u, u)], gamma_grid=gamma_grid, dead_time_grid=dead_time_grid,
+                                offset=offset, refine=refine, gamma_bounds=gamma_bounds,
+                                dead_time_bounds=dead_time_bounds)
+
+
+def fit_actuator_records(
+    records: Sequence[tuple[Any, Any, Any, Any]],
+    *,
+    gamma_grid: Any = None,
+    dead_time_grid: Any = (0.0,),
+    offset: bool = False,
+    refine: bool = True,
+    gamma_bounds: tuple[float, float] | None = None,
+    dead_time_bounds: tuple[float, float] | None = None,
+) -> ActuatorFit:
+    """:func:`fit_actuators` over several records at once (one gain, gamma, dead time per actuator).
+
+    Parameters
+    ----------
+    records
+        ``(t (N_r,) [s], y (N_r, m) [output unit], t_u (N_u,) [s], u (N_u, m) [command unit])`` per
+        record, each starting at rest (its filters at its first command).  NaN in ``y`` marks a
+        sample (or a whole column: an actuator whose output this record lacks) that is not used.
+    gamma_grid, dead_time_grid, offset, refine, gamma_bounds, dead_time_bounds
+        As for :func:`fit_actuators`; with ``offset`` one offset per actuator, shared by the records.
+
+    Returns
+    -------
+    ActuatorFit
+        ``rmse`` and ``fit_percent`` over the used samples of all records.
+
+    Raises
+    ------
+    NotIdentifiableError
+        An actuator with no recorded output, or whose command never changes where its output is
+        recorded.
+    """
+    if not records:
+        raise ParameterError("records: give at least one (t, y, t_u, u) record")
+    recs = []
+    m = None
+    for k, rec in enumerate(records):
+        if len(rec) != 4:
+            raise ParameterError(f"records[{k}]: expected (t, y, t_u, u), got {len(rec)} items")
+        t_arr = _check_times("t", rec[0])
+        t_u_arr = _check_times("t_u", rec[2])
+        u_arr = _check_commands(t_u_arr, rec[3])
+        y_arr = as_array("y", rec[1])
+        if y_arr.ndim == 1:
+            y_arr = y_arr[:, None]
+        if y_arr.shape != (t_arr.size, u_arr.shape[1]):
+            raise ShapeError(
+                f"y of records[{k}]: expected (N={t_arr.size}, m={u_arr.shape[1]}) outputs, one per command, "
+                f"got {np.shape(rec[1])}"
+            )
+        if m is not None and u_arr.shape[1] != m:
+            raise ShapeError(f"records[{k}]: {u_arr.shape[1]} actuators, the first record has {m}")
+        m = u_arr.shape[1]
+        recs.append((t_arr, y_arr, t_u_arr, u_arr))
     g_grid = np.linspace(0.0, 0.5, 41) if gamma_grid is None else np.atleast_1d(np.asarray(gamma_grid, float))
     tau_grid = np.atleast_1d(np.asarray(dead_time_grid, dtype=np.float64))
     check_positive("gamma_grid", g_grid, strict=False, unit="s")
@@ -358,26 +386,63 @@ def fit_actuators(
     if not (0 <= g_lo < g_hi and 0 <= d_lo < d_hi):
         raise ParameterError("gamma_bounds/dead_time_bounds: expected 0 <= low < high [s]")
 
-    m = u_arr.shape[1]
     res: dict[str, list] = {k: [] for k in ("gain", "gamma", "tau", "off", "rmse", "fit", "land")}
-    for j in range(m):
-        if np.ptp(u_arr[:, j]) == 0.0:
+    for j in range(int(m)):
+        # the records with this actuator's output, each restricted to its measured samples
+        parts = []
+        for t_arr, y_arr, t_u_arr, u_arr in recs:
+            ok = np.isfinite(y_arr[:, j])
+            if ok.any():
+                parts.append((t_arr[ok], y_arr[ok, j], t_u_arr, u_arr[:, j]))
+        if not parts:
+            raise NotIdentifiableError(
+                f"actuator {j}: no record holds its output; record it ([actuator_output.{j}]) or leave "
+                "the actuators to the arm fit"
+            )
+        if all(np.ptp(p[3]) == 0.0 for p in parts):
             raise NotIdentifiableError(
                 f"actuator {j}: its command never changes, so gain, gamma and dead time are not "
                 "identifiable; record a step or a random-step command on it"
             )
-        yj = y_arr[:, j]
-        bank = filter_bank(t_arr, t_u_arr, u_arr[:, j], g_grid, tau_grid)  # (T, G, N)
-        coef, sse = _ls_gain(bank, yj, offset)
+        # sufficient statistics of y ~ a x (+ b) summed over the records, on the whole grid
+        # (with an offset, y is first shifted by its mean: the fit does not change, and the sum of
+        # squares is not a small difference of large numbers, e.g. pressures near 100 kPa)
+        shift = float(np.mean(np.concatenate([p[1] for p in parts]))) if offset else 0.0
+        n_tot, sxx, sxy, sx = 0, 0.0, 0.0, 0.0
+        sy, syy = 0.0, 0.0
+        for tj, yj, tuj, uj in parts:
+            bank = filter_bank(tj, tuj, uj, g_grid, tau_grid)  # (T, G, N_r)
+            yc = yj - shift
+            sxx = sxx + np.einsum("abi,abi->ab", bank, bank)
+            sxy = sxy + bank @ yc
+            sx = sx + bank.sum(-1)
+            n_tot += yj.size
+            sy += float(yc.sum())
+            syy += float(yc @ yc)
+        if offset:
+            det = n_tot * sxx - sx * sx
+            good = det > 1e-12 * max(n_tot * float(np.max(sxx)), 1e-300)
+            det_s = np.where(good, det, 1.0)
+            a_all = np.where(good, (n_tot * sxy - sx * sy) / det_s, 0.0)
+            b_all = np.where(good, (sxx * sy - sx * sxy) / det_s, sy / n_tot)
+            sse = syy - a_all * sxy - b_all * sy  # normal equations hold at the optimum
+        else:
+            safe = np.where(sxx > 0, sxx, 1.0)
+            a_all = np.where(sxx > 0, sxy / safe, 0.0)
+            b_all = np.zeros_like(a_all)
+            sse = syy - a_all * sxy
         ia, ib = np.unravel_index(int(np.argmin(sse)), sse.shape)
-        a0 = coef[ia, ib]
         gam, tau = float(g_grid[ib]), float(tau_grid[ia])
-        gain = float(a0[0])
-        off = float(a0[1]) if offset else 0.0
+        gain, off = float(a_all[ia, ib]), float(b_all[ia, ib]) + shift
+        y_all = np.concatenate([p[1] for p in parts])
+
+        def predict(gain: float, gam: float, tau: float, off: float, parts: list = parts) -> np.ndarray:
+            return np.concatenate([gain * filter_bank(tj, tuj, uj, [gam], [tau])[0, 0] + off
+                                   for tj, _, tuj, uj in parts])
+
         if refine:
-            def resid(p: np.ndarray, j: int = j, yj: np.ndarray = yj) -> np.ndarray:
-                xj = filter_bank(t_arr, t_u_arr, u_arr[:, j], [p[1]], [p[2]])[0, 0]
-                return p[0] * xj + (p[3] if offset else 0.0) - yj
+            def resid(p: np.ndarray, y_all: np.ndarray = y_all, predict: Any = predict) -> np.ndarray:
+                return predict(p[0], p[1], p[2], p[3] if offset else 0.0) - y_all
 
             span = max(abs(gain), 1e-300)
             p0 = [gain, min(max(gam, g_lo), g_hi), min(max(tau, d_lo), d_hi)] + ([off] if offset else [])
@@ -389,14 +454,13 @@ def fit_actuators(
             if sol.cost * 2 <= sse[ia, ib]:
                 gain, gam, tau = float(sol.x[0]), float(sol.x[1]), float(sol.x[2])
                 off = float(sol.x[3]) if offset else 0.0
-        xj = filter_bank(t_arr, t_u_arr, u_arr[:, j], [gam], [tau])[0, 0]
-        r = yj - (gain * xj + off)
+        r = y_all - predict(gain, gam, tau, off)
         res["gain"].append(gain)
         res["gamma"].append(gam)
         res["tau"].append(tau)
         res["off"].append(off)
         res["rmse"].append(float(np.sqrt(np.mean(r**2))))
-        denom = np.linalg.norm(yj - yj.mean())
+        denom = np.linalg.norm(y_all - y_all.mean())
         res["fit"].append(float(100.0 * (1.0 - np.linalg.norm(r) / denom)) if denom > 0 else float("nan"))
         res["land"].append(sse)
     return ActuatorFit(

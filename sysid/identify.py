@@ -820,13 +820,15 @@ class _Layout:
     share_dead_time: bool
     identify_masses: bool
     fit_dead_time: bool
-    fixed: dict[str, float] = field(default_factory=dict)
+    fixed: dict[str, float] = field(default_factory=dict)  # known values: zero-width intervals
+    held: dict[str, float] = field(default_factory=dict)  # not identified at all (no interval)
 
     def is_log(self, name: str) -> bool:
         return name.split("[")[0] in ("stiffness", "damping", "gain", "mass")
 
     def unpack(self, p: np.ndarray) -> ArmParams:
         vals = {nm: (math.exp(v) if self.is_log(nm) else v) for nm, v in zip(self.names, p)}
+        vals.update(self.held)
         vals.update(self.fixed)
         return self.to_params(vals)
 
@@ -871,6 +873,8 @@ def _make_layout(
     identify_masses: bool,
     fit_dead_time: bool,
     scale_reference: ScaleReference | None,
+    fixed_gamma: np.ndarray | None = None,
+    fixed_dead_time: float | None = None,
 ) -> _Layout:
     n, m = base.n_segments, base.n_actuators
     names: list[str] = []
@@ -879,10 +883,16 @@ def _make_layout(
     if identify_masses:
         names += [f"mass[{i}]" for i in range(n)]
     names += [f"gain[{j}]" for j in range(m)]
-    names += ["gamma"] if share_gamma else [f"gamma[{j}]" for j in range(m)]
+    fixed: dict[str, float] = {}
+    if fixed_gamma is None:
+        names += ["gamma"] if share_gamma else [f"gamma[{j}]" for j in range(m)]
+    else:  # held at known values (e.g. from the actuators' recorded outputs)
+        fixed.update({f"gamma[{j}]": float(fixed_gamma[j]) for j in range(m)})
     if fit_dead_time:
         names += ["dead_time"] if share_dead_time else [f"dead_time[{j}]" for j in range(m)]
-    fixed: dict[str, float] = {}
+    held: dict[str, float] = {}
+    if not fit_dead_time and fixed_dead_time is not None:  # the single value of the grid, not the guess's
+        held.update({f"dead_time[{j}]": float(fixed_dead_time) for j in range(m)})
     if scale_reference is not None:
         fam = scale_reference.parameter
         shared = (fam == "stiffness" and share_stiffness) or (fam == "damping" and share_damping)
@@ -894,7 +904,7 @@ def _make_layout(
         names.remove(key)
         fixed[key] = float(scale_reference.value)
     return _Layout(names, base, share_stiffness, share_damping, share_gamma, share_dead_time,
-                   identify_masses, fit_dead_time, fixed)
+                   identify_masses, fit_dead_time, fixed, held)
 
 
 #: Integration tolerances of the output-error simulations: tight enough that central differences
@@ -1174,6 +1184,11 @@ class ArmIdentifier:
     identify_masses
         Also identify the segment masses (needs a static experiment with a known load or a scale
         reference: otherwise every term, gravity included, scales with the unknowns).
+    fix_gamma
+        Hold the actuator time constants at the grid's values (one per actuator: ``gamma_grid`` of
+        shape ``(m, 1)`` or a single value) instead of refining them: for time constants known
+        from elsewhere, e.g. fitted to the actuators' recorded outputs
+        (:func:`sysid.actuator.fit_actuator_records`).  Their intervals then have zero width.
     refine
         Refine by output error (simulation).  Without it the equation-error optimum is returned and
         its intervals are the (optimistic) linear least-squares ones.
@@ -1241,6 +1256,7 @@ class ArmIdentifier:
         share_gamma: bool = False,
         share_dead_time: bool = True,
         identify_masses: bool = False,
+        fix_gamma: bool = False,
         refine: bool = True,
         n_refine: int = 5,
         scale_reference: ScaleReference | None = None,
@@ -1266,6 +1282,7 @@ class ArmIdentifier:
         self.share_gamma = share_gamma
         self.share_dead_time = share_dead_time
         self.identify_masses = identify_masses
+        self.fix_gamma = fix_gamma
         self.refine = refine
         self.n_refine = n_refine
         self.scale_reference = scale_reference
@@ -1287,7 +1304,7 @@ class ArmIdentifier:
     def get_params(self) -> dict[str, Any]:
         """Hyperparameters (scikit-learn convention)."""
         keys = ("gamma_grid", "dead_time_grid", "share_stiffness", "share_damping", "share_gamma",
-                "share_dead_time", "identify_masses", "refine", "n_refine", "scale_reference", "initial_state", "smoother", "equation_filter",
+                "share_dead_time", "identify_masses", "fix_gamma", "refine", "n_refine", "scale_reference", "initial_state", "smoother", "equation_filter",
                 "gamma_bounds", "dead_time_bounds", "max_nfev", "n_workers", "n_bootstrap", "level", "random_state",
                 "keep_landscape", "progress", "progress_every_s")
         return {"params_guess": self.params_guess} | {k: getattr(self, k) for k in keys}
@@ -1350,6 +1367,9 @@ class ArmIdentifier:
             raise ParameterError("gamma_grid: share_gamma=True needs one grid for all actuators; pass (G,)")
         if not np.all(np.isfinite(g)) or np.any(g < 0):
             raise ParameterError("gamma_grid: expected finite values >= 0 [s]")
+        if self.fix_gamma and g.shape[1] != 1:
+            raise ParameterError(f"gamma_grid: fix_gamma=True holds one known value per actuator; pass ({m}, 1) "
+                                 f"values [s] (or one value), got {g.shape[1]} per actuator")
         taus = np.atleast_1d(np.asarray(self.dead_time_grid, dtype=np.float64))
         if taus.ndim != 1 or taus.size < 1 or not np.all(np.isfinite(taus)) or np.any(taus < 0):
             raise ParameterError("dead_time_grid: expected a non-empty 1-D array of values >= 0 [s]")
@@ -1440,6 +1460,8 @@ class ArmIdentifier:
             base, share_stiffness=self.share_stiffness, share_damping=self.share_damping,
             share_gamma=self.share_gamma, share_dead_time=self.share_dead_time,
             identify_masses=self.identify_masses, fit_dead_time=taus.size > 1, scale_reference=ref,
+            fixed_gamma=gammas[:, 0] if self.fix_gamma else None,
+            fixed_dead_time=float(taus[0]) if taus.size == 1 else None,
         )
         g_hi_default = 1.5 * float(np.max(gammas)) + 1e-3
         g_lo, g_hi = self.gamma_bounds if self.gamma_bounds is not None else (0.0, g_hi_default)

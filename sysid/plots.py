@@ -18,7 +18,7 @@ from sysid.experiment import Experiment
 from sysid.fileio import atomic_write_bytes, check_writable
 from sysid.results import FitResult, Interval, LandscapeSummary
 
-__all__ = ["plot_cost_landscape", "plot_intervals", "plot_measured_vs_predicted", "save_figure"]
+__all__ = ["plot_actuator_fit", "plot_cost_landscape", "plot_intervals", "plot_measured_vs_predicted", "save_figure"]
 
 
 def _figure(width: float, height: float) -> Any:
@@ -27,6 +27,61 @@ def _figure(width: float, height: float) -> Any:
 
     fig = Figure(figsize=(width, height), layout="constrained")
     FigureCanvasAgg(fig)
+    return fig
+
+
+def plot_actuator_fit(
+    fit: Any,
+    records: Sequence[tuple[Any, Any, Any, Any]],
+    *,
+    labels: Sequence[str] | None = None,
+    title: str = "",
+) -> Any:
+    """One panel per actuator: recorded output (points) and ``alpha x + b`` of the fit (lines).
+
+    Parameters
+    ----------
+    fit
+        :class:`sysid.actuator.ActuatorFit`.
+    records
+        The ``(t (N,) [s], y (N, m), t_u (N_u,) [s], u (N_u, m))`` records it was fitted on.
+    labels
+        Legend entries per record.
+    title
+        Figure title.
+
+    Returns
+    -------
+    matplotlib.figure.Figure
+    """
+    from sysid.actuator import filter_commands
+
+    recs = list(records)
+    if not recs:
+        raise ParameterError("records: expected at least one (t, y, t_u, u) record")
+    m = int(np.size(fit.gain))
+    fig = _figure(7.5, 1.8 * m + 0.6)
+    axes = fig.subplots(m, 1, sharex=True, squeeze=False)[:, 0]
+    for k, (t, y, t_u, u) in enumerate(recs):
+        t = np.asarray(t, dtype=np.float64)
+        y = np.asarray(y, dtype=np.float64).reshape(t.size, -1)
+        x = filter_commands(t, t_u, u, fit.gamma, fit.dead_time)
+        label = labels[k] if labels is not None else f"record {k + 1}"
+        for j, ax in enumerate(axes):
+            ok = np.isfinite(y[:, j])
+            if not ok.any():
+                continue
+            line = ax.plot(t[ok], fit.gain[j] * x[ok, j] + fit.offset[j], lw=1.2, label=label)[0]
+            ax.plot(t[ok][::max(1, ok.sum() // 400)], y[ok, j][::max(1, ok.sum() // 400)], ".", ms=2,
+                    color=line.get_color(), alpha=0.5)
+    for j, ax in enumerate(axes):
+        ax.set_ylabel(f"actuator {j + 1}")
+        ax.set_title(f"gamma {fit.gamma[j]:.4g} s, dead time {fit.dead_time[j]:.3g} s, fit {fit.fit_percent[j]:.1f} %",
+                     fontsize=8, loc="right")
+    axes[0].legend(fontsize=7, loc="best")
+    axes[-1].set_xlabel("t [s]")
+    if title:
+        fig.suptitle(title, fontsize=10)
     return fig
 
 

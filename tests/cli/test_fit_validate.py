@@ -108,6 +108,9 @@ def test_bad_settings_fail_before_any_work(tmp_path, capsys):
     assert main(["fit", str(missing), "--gamma-grid", "0.1:0.2", "--mass-kg", "0.034",
                  "--out", str(tmp_path / "o")]) == 2
     assert "start:stop:count" in capsys.readouterr().err
+    assert main(["fit", str(missing), "--actuator-outputs", "yes", "--mass-kg", "0.034",
+                 "--out", str(tmp_path / "o")]) == 2
+    assert "actuator_outputs: expected 'auto' or 'off'" in capsys.readouterr().err
     assert main(["fit", str(missing), "--mass-kg", "0.034", "--out", str(tmp_path / "o")]) == 2
     assert "no such file" in capsys.readouterr().err
     assert not (tmp_path / "o").exists()

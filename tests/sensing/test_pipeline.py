@@ -306,6 +306,8 @@ def test_fit_outputs_are_complete_atomic_and_not_clobbered(tmp_path, quick_fit, 
     assert len(doc["experiments"]) == 2
     for name in ("summary.md", "report.html", "measured_vs_predicted.png", "cost_landscape.png", "intervals.png"):
         assert (made.report / name).stat().st_size > 0
+    assert [st["name"] for st in doc["step_metrics"]] == ["s0", "s1"]
+    assert "## Step responses, measured / model" in (made.report / "summary.md").read_text(encoding="utf-8")
     assert (made.report / "measured_vs_predicted.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     before = (out / "params.toml").read_bytes()
     with pytest.raises(OutputExistsError, match="--force"):
@@ -322,6 +324,32 @@ def test_fit_outputs_are_complete_atomic_and_not_clobbered(tmp_path, quick_fit, 
         write_fit_outputs(out, fit, data, force=True)
     assert (out / "params.toml").read_bytes() == before
     assert sorted(x.name for x in tmp_path.iterdir()) == ["fit", "s0.mcap", "s1.mcap"]
+
+
+def test_step_metrics_of_the_fit_records_match_the_truth(quick_fit, steps):
+    """002's step metrics in the fit report against the same metrics of the noise-free simulation."""
+    from sensing.pipeline import step_response_metrics
+    from sysid.actuator import step_metrics_table
+
+    data, _, fit = quick_fit
+    got = step_response_metrics(fit.params, data, fit.fit_report.predictions)
+    assert [g["name"] for g in got] == [e.name for e in data.experiments] and len(got) == 2
+    t_u, u = step_commands(1.0, t_step=0.5, duration=3.0, rate_hz=66.7, m=2)
+    t_step = float(t_u[np.argmax(u[:, 0] != 0)])  # the first 66.7 Hz command sample after 0.5 s
+    for g, (_, sim), amp in zip(got, steps, (400.0, 900.0)):
+        assert g["t_step_s"] == pytest.approx(t_step, abs=1e-6)  # the recording's clock: ns stamps
+        truth = step_metrics_table(sim.t, sim.q, t_step, np.zeros(2), rest_state(TRUTH, np.full(2, amp)))
+        for seg, tr in zip(g["segments"], truth):
+            # the fitted model's step: its rise and settling times within 2 frames (20 ms) and 5
+            # frames of the truth's (0.56-0.97 s and 1.0-1.7 s here; measured: within 6 and 20 ms)
+            assert seg["model"]["rise_time_s"] == pytest.approx(tr.rise_time, abs=0.02)
+            assert seg["model"]["settling_time_s"] == pytest.approx(tr.settling_time, abs=0.05)
+            # from the smoothed measured q the rise time carries the noise of the final value (its
+            # last 5 %, ~2 mrad): a 90 % crossing on the slow tail moves by up to ~60 ms (measured)
+            assert seg["measured"]["rise_time_s"] == pytest.approx(tr.rise_time, abs=0.1)
+            # the measured steady state against the fitted model's equilibrium: the fit's scale
+            # error plus the noise of the final 5 % (measured 0.7-1.7 %)
+            assert seg["measured"]["steady_state_error_percent"] < 3.0
 
 
 def test_fit_is_the_identifier_on_the_measured_q(quick_fit):

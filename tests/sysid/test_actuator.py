@@ -14,6 +14,7 @@ from sysid.actuator import (
     double_pole_step,
     filter_bank,
     filter_commands,
+    fit_actuator_records,
     fit_actuators,
     step_metrics,
     step_metrics_table,
@@ -148,6 +149,35 @@ def test_fit_actuators_recovers_gain_gamma_dead_time(offset):
         assert fit.offset[0] == pytest.approx(0.4, abs=0.02 * np.std(y))
     assert fit.fit_percent[0] > 95.0  # 1 % noise: the perfect model scores about 99 %
     assert fit.cost_landscape.shape == (1, 6, 16)
+
+
+def test_fit_actuator_records_pools_records_and_skips_missing_outputs():
+    """Three step records (one actuator's output lost in one, a dropout in another): pooled fit."""
+    rng = np.random.default_rng(8)
+    truth = [(2.1e-3, 0.13, 0.0, 101.3), (1.4e-3, 0.07, 0.0, 101.3)]  # kPa/tick, s, s, kPa (ambient)
+    records = []
+    for k, amp in enumerate((300.0, 600.0, 900.0)):
+        t_u = np.arange(0.0, 2.0, 1 / 66.7)
+        u = np.where(t_u[:, None] >= 0.3, [amp, -0.5 * amp], 0.0)
+        t = np.arange(0.0, 2.0, 0.01)
+        y = np.column_stack([_ode_response(t, t_u, u[:, j], *truth[j]) for j in range(2)])
+        y = y + rng.normal(scale=0.005, size=y.shape)  # [kPa]
+        if k == 0:
+            y[:, 1] = np.nan  # this record lacks actuator 1's pressure
+        if k == 1:
+            y[50:60, 0] = np.nan  # a dropout
+        records.append((t, y, t_u, u))
+    fit = fit_actuator_records(records, gamma_grid=np.linspace(0.0, 0.3, 31), offset=True)
+    # 5 Pa of noise against steps of 0.3-1.9 kPa over 400-600 samples: gains and gammas to ~0.1 %
+    # (bounds ~5x that), the shared ambient offset to a few Pa
+    np.testing.assert_allclose(fit.gain, [2.1e-3, 1.4e-3], rtol=5e-3)
+    np.testing.assert_allclose(fit.gamma, [0.13, 0.07], rtol=1e-2)
+    np.testing.assert_allclose(fit.offset, [101.3, 101.3], atol=0.01)
+    # pooling is not averaging: one record alone gives a looser but consistent answer
+    alone = fit_actuator_records(records[2:], gamma_grid=np.linspace(0.0, 0.3, 31), offset=True)
+    np.testing.assert_allclose(alone.gamma, fit.gamma, rtol=2e-2)
+    with pytest.raises(NotIdentifiableError, match="actuator 1: no record holds its output"):
+        fit_actuator_records(records[:1])
 
 
 def test_fit_actuators_refuses_constant_command():

@@ -352,6 +352,83 @@ def test_random_truth_intervals_cover(random_fits):
     assert pooled >= 0.90, {k: float(np.mean(v)) for k, v in hits.items()}
 
 
+# ============================================================================ recorded actuator outputs
+PRESSURE_KPA_PER_TICK = 0.055  # [kPa/tick] chamber pressure per command tick (900 ticks: ~50 kPa)
+PRESSURE_NOISE_KPA = 0.1  # [kPa] pressure transducer noise (0.2 % of the range)
+
+
+def with_pressures(truth, rec, t_u, u, seed):
+    """The recording plus each chamber's pressure at 100 Hz: ambient + k_p x_j(gamma_j), with noise."""
+    from sensing.recording import Channel
+    from sysid.actuator import filter_commands
+
+    t = np.arange(int(round(float(t_u[-1]) * 100.0)) + 1) / 100.0
+    x = filter_commands(t, t_u, u, truth.actuation.gamma, truth.actuation.dead_time)
+    y = 101.3 + PRESSURE_KPA_PER_TICK * x + np.random.default_rng(seed).normal(scale=PRESSURE_NOISE_KPA, size=x.shape)
+    ch = Channel(np.round(t * 1e9).astype(np.int64), y, unit="kPa", source="/pressure",
+                 fields=tuple(f"p{j}" for j in range(u.shape[1])))
+    return rec.with_channels({"/pressure": ch})
+
+
+@pytest.mark.slow
+def test_recorded_pressures_give_gamma_and_sharp_per_segment_ratios(tmp_path):
+    """Per-segment random arm, the three steps only, with each chamber's pressure recorded.
+
+    Fitting each actuator from command to pressure first fixes gamma_j, so the steps no longer
+    have to tell d/k from gamma: k_i/d comes out within the issue's 3 % with no known load at all
+    (measured: within 0.85 %, 95 % half-widths 1.2-3.3 %); the absolute scale still rests on the
+    inertia (k_i +1-2.3 %, half-width 5 %).
+    """
+    from dataclasses import replace
+
+    from sensing.manifest import ActuatorOutputRole
+    from sensing.pipeline import write_fit_outputs
+
+    truth = random_truth(24)  # the trial whose tip segment was hardest with the known loads (2.05 %)
+    recs = {}
+    for k, amp in enumerate(STEPS):
+        t_u, u = step_commands(amp, t_step=0.5, duration=4.0, rate_hz=66.7, m=5)
+        recs[f"step_{amp:.0f}"] = with_pressures(truth, record(truth, t_u, u, 4.0, 240 + k), t_u, u, 250 + k)
+    man = manifest_for(5, 5, "tick", 0.063)
+    man = replace(man, actuator_outputs=tuple(ActuatorOutputRole(index=j, channel="/pressure", field=f"p{j}",
+                                                                 unit="kPa") for j in range(5)))
+    data = load_experiments(write_set(tmp_path / "steps", recs, man))
+    assert data.actuators_with_outputs == [0, 1, 2, 3, 4]
+    lines: list[str] = []
+    fit = fit_arm(data, arm_guess(data, masses_kg=MASS_001), replace(PER_SEGMENT, swap_check=False),
+                  progress=lines.append)
+    act = fit.actuators
+    # 0.1 kPa of noise on ~17-50 kPa steps, 3 x 400 samples: gamma to ~0.1 % (bound 2 %), the
+    # pressure gain to ~0.1 % (bound 1 %), the ambient offset to ~0.01 kPa
+    np.testing.assert_allclose(act.gamma, truth.actuation.gamma, rtol=0.02)
+    np.testing.assert_allclose(act.gain, PRESSURE_KPA_PER_TICK, rtol=0.01)
+    np.testing.assert_allclose(act.offset, 101.3, atol=0.05)
+    np.testing.assert_array_equal(fit.params.actuation.gamma, act.gamma)  # held in the arm fit
+    assert any("actuators from their recorded outputs" in ln for ln in lines)
+    kd, ak = ratios(fit.params)
+    kd_t, ak_t = ratios(truth)
+    # the issue's tolerances, now from the steps alone
+    np.testing.assert_allclose(kd, kd_t, rtol=0.03)
+    np.testing.assert_allclose(ak, ak_t, rtol=0.03)
+    # no load: the absolute scale rests on the inertia alone, and the intervals say it is wider
+    # than the ratios (measured: +-5.1 % against k_i/d's +-1.2-3.3 %, median 1.5 %)
+    res = fit.result
+    kd_iv = res.ratio_intervals["stiffness_over_damping_per_s"]
+    assert res.diagnostics["scale_ci_relative_half_width"] > 2.5 * np.median(kd_iv.high / kd_iv.estimate - 1)
+    # the report says where gamma came from
+    out = write_fit_outputs(tmp_path / "fit", fit, data)
+    assert "actuators.png" in out.files
+    assert "from their recorded outputs" in (out.report / "summary.md").read_text()
+    from sysid.results import read_params_toml
+
+    _, extra = read_params_toml(out.params)
+    np.testing.assert_allclose(extra["settings"]["actuator_fit"]["gamma_s"], act.gamma, rtol=1e-12)
+    # --actuator-outputs off: back to the joint fit (gamma refined with the arm)
+    off = fit_arm(data, arm_guess(data, masses_kg=MASS_001), replace(PER_SEGMENT, actuator_outputs="off",
+                                                                      swap_check=False, n_refine=1))
+    assert off.actuators is None
+
+
 def test_interval_check_skips_undetermined_parameters():
     """An interval spanning more than a factor 100 is flagged without simulating its far ends."""
     from sysid import identifiability as ident
