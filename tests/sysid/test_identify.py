@@ -349,6 +349,19 @@ def test_dead_time_and_bootstrap():
     assert f"{counts[-1]} simulations in all" in next(ln for ln in lines if "after" in ln)
 
 
+def test_a_single_dead_time_is_the_one_simulated():
+    """A one-value dead-time grid is a known delay: the refinement simulates it, not the guess's 0."""
+    truth = arm_001().replace(actuation_dead_time=0.03)
+    exps, cmds = steps_001(truth, seed=52, amps=(300.0, 900.0), duration=2.5)
+    guess = truth.replace(actuation_dead_time=0.0)
+    est = ArmIdentifier(guess, gamma_grid=np.linspace(0.02, 0.4, 12), dead_time_grid=[0.03], n_refine=1,
+                        max_nfev=20).fit(exps, commands=cmds)
+    np.testing.assert_array_equal(est.params_.actuation.dead_time, 0.03)
+    assert "dead_time_s" not in est.result_.intervals  # given, not identified
+    # with the right delay the output error is the noise (5 mrad), not a 30 ms lag on the steps
+    assert est.result_.metrics["output_rms_rad"] < 1.1 * NOISE
+
+
 def test_rank_deficient_fit_names_the_parameters():
     """A segment that never bends (clamped) leaves its own stiffness and damping undetermined."""
     truth = arm_001()
