@@ -371,6 +371,9 @@ def _match_events(events: list[Any], true_events: list[dict[str, Any]]) -> list[
     return out
 
 
+_RANGE_001 = (-1000.0, 1000.0)  # [tick] 001 §IV-B: piston placements range from -1000 to 1000 ticks
+
+
 def _stage_control(root: Path, out: Path, report: Any, quick: bool, say: _Progress, ctx: dict[str, Any]) -> None:
     from sensing.report import plot_surface, plot_tracking
     from sysid.closed_loop import curvature_tracking, surface_following
@@ -382,6 +385,7 @@ def _stage_control(root: Path, out: Path, report: Any, quick: bool, say: _Progre
     say("controller check: eq. (12) tracking eq. (15) at T = 15 ms on the truth arm and on a mismatched arm")
     runs_truth = curvature_tracking(truth, fitted, duration_s=dur)
     runs_aged = curvature_tracking(aged, fitted, duration_s=dur)
+    runs_limited = curvature_tracking(aged, fitted, duration_s=dur, command_limits=_RANGE_001)
     say("controller check: eq. (14) + Algorithm 1 against a wall")
     surf = surface_following(truth, fitted, duration_s=8.0 if quick else 12.0, damping=2.0)
     surf_001 = surface_following(truth, fitted, duration_s=8.0 if quick else 12.0, damping=6.0)
@@ -392,12 +396,14 @@ def _stage_control(root: Path, out: Path, report: Any, quick: bool, say: _Progre
                          "controller reads q and q' of the plant at every period; its commands are held for T; "
                          "the actuator filters' states carry over from period to period.")
     rows = []
-    for rt, ra in zip(runs_truth, runs_aged):
+    for rt, ra, rl in zip(runs_truth, runs_aged, runs_limited):
         rows.append([_fmt(rt.integral_gain, 3), _fmt(rt.l2_error_rad, 4), _fmt(ra.l2_error_rad, 4),
                      _fmt(ra.l2_error_after_first_period_rad, 4),
+                     f"{_fmt(rl.l2_error_rad, 4)} ({100 * rl.saturated_fraction:.0f} %)",
                      "-" if rt.published_l2_rad is None else _fmt(rt.published_l2_rad, 4)])
     sec.table(["I_q [N m/(rad s)]", "L2 truth arm [rad]", "L2 mismatched arm [rad]",
-               "L2 mismatched, after 3 s [rad]", "001 (physical arm) [rad]"], rows,
+               "L2 mismatched, after 3 s [rad]", "L2 mismatched, commands within +-1000 tick (periods clipped)",
+               "001 (physical arm) [rad]"], rows,
               caption=f"L2 = sqrt(mean over the run of ||qr(t) - q(t)||_2^2), the RMS over time of the 5-vector "
                       f"error norm, over {dur:g} s from rest at qr(0).  001 reports the 'L2-norm of the error' on "
                       "its physical arm without defining it; its numbers are a different plant and are shown for "
@@ -423,7 +429,10 @@ def _stage_control(root: Path, out: Path, report: Any, quick: bool, say: _Progre
                       "delta = 0.05 m in the base frame; the wall is compliant (300 N/m, friction 0.1), the contact "
                       "signal a 0.02 N force threshold at the tip.  With 001's D_c = 6 N s/m the damping feedback, "
                       "delayed by the sampling and the 5T input filter, excites the fast modes of this simulated "
-                      "arm: it does not settle (second row), so the figure uses D_c = 2 N s/m.")
+                      "arm: it does not settle (second row), so the figure uses D_c = 2 N s/m.  Neither run is "
+                      "limited to 001's command range (+-1000 tick): holding the tip at 001's target takes up to "
+                      "the last column's commands on this simulated arm, beyond that range, so with the limit the "
+                      "tip does not reach the wall.")
     fig = plot_surface(surf, title="eq. (14) + Algorithm 1: approach, contact, slide to the target")
     sec.figure(_save_fig(fig, out / "figures", "surface_following"),
                "Left: the tip's path, the wall, x0 (approach reference), x_t - delta n (slide reference) and x_t. "
@@ -431,10 +440,15 @@ def _stage_control(root: Path, out: Path, report: Any, quick: bool, say: _Progre
     summary = {
         "tracking_truth_l2_rad": {str(r.integral_gain): r.l2_error_rad for r in runs_truth},
         "tracking_mismatched_l2_rad": {str(r.integral_gain): r.l2_error_rad for r in runs_aged},
+        "tracking_mismatched_limited_l2_rad": {str(r.integral_gain): r.l2_error_rad for r in runs_limited},
+        "tracking_mismatched_limited_saturated_fraction": {str(r.integral_gain): r.saturated_fraction
+                                                           for r in runs_limited},
+        "command_range_tick": list(_RANGE_001),
         "published_001_l2_rad": {str(r.integral_gain): r.published_l2_rad for r in runs_truth},
         "surface": {"damping_Ns_per_m": 2.0, "contact_time_s": surf.contact_time_s, "done_time_s": surf.done_time_s,
                     "final_along_error_m": surf.final_along_error_m,
-                    "final_penetration_m": surf.final_penetration_m},
+                    "final_penetration_m": surf.final_penetration_m,
+                    "max_abs_command_last_1s_tick": float(np.max(np.abs(surf.result.u[-int(round(1.0 / surf.result.T)):])))},
         "surface_001_damping": {"damping_Ns_per_m": 6.0, "contact_time_s": surf_001.contact_time_s,
                                 "final_along_error_m": surf_001.final_along_error_m,
                                 "max_abs_command_tick": float(np.max(np.abs(surf_001.result.u)))},

@@ -311,6 +311,8 @@ class TrackingRun:
     rms_per_segment_rad : (n,)
     published_l2_rad : float or None
         001's figure for the same ``I_q`` (physical arm), where it reports one.
+    saturated_fraction : float
+        Share of the control periods in which a command was clipped to ``command_limits``.
     """
 
     integral_gain: float
@@ -320,6 +322,7 @@ class TrackingRun:
     l2_error_after_first_period_rad: float
     rms_per_segment_rad: np.ndarray
     published_l2_rad: float | None
+    saturated_fraction: float = 0.0
 
 
 def curvature_tracking(
@@ -332,6 +335,7 @@ def curvature_tracking(
     q_noise_rad: float = 0.0,
     qd_noise_rad_s: float = 0.0,
     seed: int | None = None,
+    command_limits: tuple[float, float] | None = None,
 ) -> list[TrackingRun]:
     """001 §IV-C: track eq. (15) with eq. (12) + eq. (16) for each ``I_q``.
 
@@ -349,6 +353,8 @@ def curvature_tracking(
         Control period (001: 0.015 s).
     q_noise_rad, qd_noise_rad_s, seed
         Noise on the sampled state (see :func:`simulate_closed_loop`); every run uses the same seed.
+    command_limits
+        ``(low, high)`` [native unit]: the actuators' range (001: ``(-1000, 1000)`` ticks).
 
     Returns
     -------
@@ -359,7 +365,7 @@ def curvature_tracking(
     q0 = reference_001(0.0, n)[0]
     runs = []
     for gain in integral_gains:
-        ctrl = CurvatureController(model, integral_gain=gain, T=T)
+        ctrl = CurvatureController(model, integral_gain=gain, T=T, command_limits=command_limits)
         res = simulate_closed_loop(plant, ctrl, duration_s, q0=q0, q_noise_rad=q_noise_rad,
                                    qd_noise_rad_s=qd_noise_rad_s, seed=seed)
         ref = reference_001(res.t, n)[0]
@@ -371,6 +377,7 @@ def curvature_tracking(
             l2_error_after_first_period_rad=tracking_l2(res.t, res.q, ref, t_from=min(3.0, float(res.t[-1]))),
             rms_per_segment_rad=np.sqrt(np.mean(e * e, axis=0)),
             published_l2_rad=published,
+            saturated_fraction=ctrl.n_saturated / max(len(res.t) - 1, 1),
         ))
     return runs
 
@@ -398,6 +405,8 @@ class SurfaceRun:
         Depth of the tip behind the surface at the end (> 0: pressed into it).
     final_contact_force_N : float
         ``|f|`` at the end.
+    saturated_fraction : float
+        Share of the control periods in which a command was clipped to ``command_limits``.
     """
 
     result: ClosedLoopResult
@@ -410,6 +419,7 @@ class SurfaceRun:
     final_along_error_m: float
     final_penetration_m: float
     final_contact_force_N: float
+    saturated_fraction: float = 0.0
 
 
 class _Recorder:
@@ -449,6 +459,7 @@ def surface_following(
     q_noise_rad: float = 0.0,
     qd_noise_rad_s: float = 0.0,
     seed: int | None = None,
+    command_limits: tuple[float, float] | None = None,
 ) -> SurfaceRun:
     """001 §IV-D: approach a wall, then slide along it to the target (eq. 14 + Algorithm 1).
 
@@ -472,6 +483,8 @@ def surface_following(
         Initial configuration at rest (default straight).
     q_noise_rad, qd_noise_rad_s, seed
         Noise on the sampled state.
+    command_limits
+        ``(low, high)`` [native unit]: the actuators' range (001: ``(-1000, 1000)`` ticks).
 
     Returns
     -------
@@ -484,7 +497,8 @@ def surface_following(
                 friction=wall_friction)
     sensor = ForceContactSensor(contact_threshold_N)
     ctrl = CartesianImpedanceController(model, task, stiffness=stiffness, damping=damping,
-                                        integral_gain=integral_gain, T=T, in_contact=sensor)
+                                        integral_gain=integral_gain, T=T, in_contact=sensor,
+                                        command_limits=command_limits)
     rec = _Recorder(ctrl)
     res = simulate_closed_loop(plant, rec, duration_s, q0=q0, external=(wall,), q_noise_rad=q_noise_rad,
                                qd_noise_rad_s=qd_noise_rad_s, seed=seed, contact_sensor=sensor)
@@ -495,4 +509,5 @@ def surface_following(
         final_along_error_m=float(task.along_surface_error(tip)),
         final_penetration_m=float(task.penetration(tip)),
         final_contact_force_N=float(np.hypot(*res.contact_force[-1])),
+        saturated_fraction=ctrl.n_saturated / max(len(rec.phases), 1),
     )

@@ -70,6 +70,22 @@ def _require_torque(params: ArmParams) -> None:
         )
 
 
+def _limits(limits: tuple[float, float] | None, m: int) -> tuple[np.ndarray, np.ndarray] | None:
+    """``(low (m,), high (m,))`` command limits [native unit], or None (no saturation)."""
+    if limits is None:
+        return None
+    try:
+        lo, hi = limits
+        lo_a = np.broadcast_to(np.asarray(lo, dtype=np.float64), (m,)).copy()
+        hi_a = np.broadcast_to(np.asarray(hi, dtype=np.float64), (m,)).copy()
+    except (TypeError, ValueError) as err:
+        raise ParameterError(f"command_limits: expected (low, high), each a number or {m} numbers, got {limits!r}"
+                             ) from err
+    if not (np.all(np.isfinite(lo_a)) and np.all(np.isfinite(hi_a)) and np.all(lo_a < hi_a)):
+        raise ParameterError(f"command_limits: expected finite low < high, got {limits!r} (001: (-1000, 1000) ticks)")
+    return lo_a, hi_a
+
+
 def _period(T: float) -> float:
     try:
         value = float(T)
@@ -209,12 +225,16 @@ def reference_001(t: np.ndarray | float, n: int = 5) -> tuple[np.ndarray, np.nda
 
 
 class _Controller:
-    """Shared plumbing: measured-state checks, the input filter and its start."""
+    """Shared plumbing: measured-state checks, the input filter and its start, command limits."""
 
     params: ArmParams
     filter: InputFilter
     T: float
     last_torque: np.ndarray | None
+    command_limits: tuple[np.ndarray, np.ndarray] | None
+    n_saturated: int
+    _integral: np.ndarray | float
+    _started: bool
 
     def _state(self, q: np.ndarray, qd: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         n = self.params.n_segments
@@ -231,14 +251,26 @@ class _Controller:
         """Commands ``(m,)`` [native unit] for the next period: the torque through eq. (16).
 
         The first call after :meth:`reset` starts the filter at the steady state of its torque, so
-        the first command is ``tau / alpha`` (the plant's actuators at rest there).
+        the first command is ``tau / alpha`` (the plant's actuators at rest there).  With
+        ``command_limits`` the commands are clipped to them; while any command is clipped the
+        integral is not advanced (conditional integration, against wind-up), and
+        :attr:`n_saturated` counts such periods.
         """
+        before = np.copy(self._integral)
         tau = self.torque(t, q, qd)
         if not self._started:
             self.filter.reset(tau)
             self._started = True
         self.last_torque = tau
-        return self.filter(tau)
+        u = self.filter(tau)
+        if self.command_limits is not None:
+            lo, hi = self.command_limits
+            clipped = np.clip(u, lo, hi)
+            if np.any(clipped != u):
+                self.n_saturated += 1
+                self._integral = before if np.ndim(before) else float(before)
+            u = clipped
+        return u
 
 
 class CurvatureController(_Controller):
@@ -254,6 +286,9 @@ class CurvatureController(_Controller):
         Control period [s].
     reference
         ``f(t) -> (qr, qr', qr'')`` each ``(n,)``; default 001 eq. (15) (:func:`reference_001`).
+    command_limits
+        ``(low, high)`` [native unit] (numbers or ``(m,)``): the actuators' range, e.g. 001's
+        ``(-1000, 1000)`` ticks; None: unlimited.
     """
 
     def __init__(
@@ -262,6 +297,7 @@ class CurvatureController(_Controller):
         integral_gain: float = 0.0,
         T: float = 0.015,
         reference: Reference | None = None,
+        command_limits: tuple[float, float] | None = None,
     ) -> None:
         from sysid.model import PlanarPCC
 
@@ -273,6 +309,7 @@ class CurvatureController(_Controller):
         n = params.n_segments
         self.reference: Reference = reference if reference is not None else (lambda t: reference_001(t, n))
         self.filter = InputFilter(params, self.T)
+        self.command_limits = _limits(command_limits, params.n_actuators)
         self.reset()
 
     def reset(self) -> None:
@@ -281,6 +318,7 @@ class CurvatureController(_Controller):
         self.filter.reset()
         self._started = False
         self.last_torque = None
+        self.n_saturated = 0
 
     @property
     def integral(self) -> np.ndarray:
@@ -371,6 +409,9 @@ class CartesianImpedanceController(_Controller):
     in_contact
         ``f(t, q, qd) -> bool``: the contact signal (a force sensor, mocap or an observer);
         default: never in contact.
+    command_limits
+        ``(low, high)`` [native unit]: the actuators' range (001: ``(-1000, 1000)`` ticks); None:
+        unlimited.
 
     Attributes
     ----------
@@ -391,6 +432,7 @@ class CartesianImpedanceController(_Controller):
         integral_gain: float = 1.9,
         T: float = 0.015,
         in_contact: Callable[[float, np.ndarray, np.ndarray], bool] | None = None,
+        command_limits: tuple[float, float] | None = None,
     ) -> None:
         from sysid.model import PlanarPCC
 
@@ -406,6 +448,7 @@ class CartesianImpedanceController(_Controller):
         self.T = _period(T)
         self.in_contact = in_contact if in_contact is not None else (lambda t, q, qd: False)
         self.filter = InputFilter(params, self.T)
+        self.command_limits = _limits(command_limits, params.n_actuators)
         self.reset()
 
     def reset(self) -> None:
@@ -417,6 +460,7 @@ class CartesianImpedanceController(_Controller):
         self.filter.reset()
         self._started = False
         self.last_torque = None
+        self.n_saturated = 0
 
     def reference(self) -> tuple[np.ndarray, np.ndarray]:
         """The current ``(x_d (2,) [m], n_par (2,))`` of Algorithm 1 (``n_par = 0`` while approaching)."""

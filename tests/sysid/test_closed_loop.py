@@ -140,3 +140,19 @@ def test_force_contact_sensor():
     assert s(0.0, None, None)
     with pytest.raises(ParameterError, match="threshold"):
         ForceContactSensor(0.0)
+
+
+def test_tracking_within_the_command_range():
+    """001's +-1000 tick range: every held command in range, the clipped share reported."""
+    truth = arm_001()
+    aged = truth.replace(stiffness=truth.stiffness * 1.25, damping=truth.damping * 1.25,
+                         actuation_gain=truth.actuation.gain * 0.85)
+    (run,) = curvature_tracking(aged, truth, (0.3,), duration_s=3.0, command_limits=(-1000.0, 1000.0))
+    u = np.asarray(run.result.u)
+    assert np.all(np.abs(u) <= 1000.0)
+    # the weaker plant needs more than 1000 ticks near the crest of eq. (15): some periods clip,
+    # and the share is the count of periods with a command at a limit
+    at_limit = np.mean(np.any(np.abs(u) == 1000.0, axis=1))
+    assert 0.0 < run.saturated_fraction == pytest.approx(at_limit, abs=1.0 / len(u))
+    (free,) = curvature_tracking(aged, truth, (0.3,), duration_s=3.0)
+    assert free.saturated_fraction == 0.0 and np.max(np.abs(free.result.u)) > 1000.0

@@ -189,6 +189,30 @@ def test_curvature_controller_commands_go_through_the_filter(arm_g):
     assert ctrl.last_torque is None and np.all(ctrl.integral == 0)
 
 
+def test_command_limits_clip_and_stop_the_integral(arm_g):
+    """An unreachable reference: the commands stay in range and the integral does not wind up."""
+    far = np.full(5, 2.0)  # [rad] per segment: beyond what +-1000 ticks can hold (~0.3-0.4 rad)
+    lim = CurvatureController(arm_g, integral_gain=0.3, T=T, reference=lambda t: (far, np.zeros(5), np.zeros(5)),
+                              command_limits=(-1000.0, 1000.0))
+    free = CurvatureController(arm_g, integral_gain=0.3, T=T, reference=lambda t: (far, np.zeros(5), np.zeros(5)))
+    q, qd = np.zeros(5), np.zeros(5)
+    for k in range(50):
+        u = lim(k * T, q, qd)
+        free(k * T, q, qd)
+        assert np.all(np.abs(u) <= 1000.0)
+    assert lim.n_saturated == 50 and free.n_saturated == 0
+    # saturated from the first period: the integral never moved; unlimited it grew as T sum (qr - q)
+    np.testing.assert_array_equal(lim.integral, 0.0)
+    np.testing.assert_allclose(free.integral, 50 * T * far, rtol=1e-12)
+    # in range, the limits change nothing (this arm hangs under gravity: ~1460 ticks at the base)
+    near = CurvatureController(arm_g, integral_gain=0.3, T=T, command_limits=(-5000.0, 5000.0))
+    ref = CurvatureController(arm_g, integral_gain=0.3, T=T)
+    q0, _, _ = reference_001(0.0, 5)
+    np.testing.assert_array_equal(near(0.0, q0, qd), ref(0.0, q0, qd))
+    with pytest.raises(ParameterError, match="command_limits: expected finite low < high"):
+        CurvatureController(arm_g, command_limits=(1000.0, -1000.0))
+
+
 # ------------------------------------------------------------------ eq. (14), Algorithm 1
 def test_cartesian_torque_is_eq14_in_both_phases(arm_g):
     rng = np.random.default_rng(5)
