@@ -103,7 +103,7 @@ def fit(
         "--swap-check/--no-swap-check", help="Also refine from d/k and gamma exchanged (default: on).")] = None,
     actuator_outputs: Annotated[str | None, typer.Option(
         "--actuator-outputs", help="auto (default: fit gamma from the recorded actuator outputs, "
-                                   "[actuator_output.j] roles, when every actuator has one) or off.")] = None,
+                                   "\\[actuator_output.j] roles, when every actuator has one) or off.")] = None,
     smoother: Annotated[str, typer.Option("--smoother", help="rts (default), kalman or savgol.")] = "rts",
     figures: Annotated[bool, typer.Option("--figures/--no-figures", help="Draw the report figures.")] = True,
     force: Annotated[bool, typer.Option("--force", help="Replace an existing output folder.")] = False,

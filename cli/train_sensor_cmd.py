@@ -54,27 +54,16 @@ def read_recordings(paths: list[Path], manifest: Path | None) -> dict[str, Any]:
     return out
 
 
-def _lengths(segment_length: list[float] | None, manifest: Path | None) -> list[float] | None:
-    if segment_length:
-        return [float(x) for x in segment_length]
+def _option_or_manifest(given: list[float] | None, manifest: Path | None, key: str) -> list[float] | None:
+    """The option's values, else the manifest's ``[arm] <key>`` (``lengths_m``, ``sensor_radius_m``)."""
+    if given:
+        return [float(x) for x in given]
     if manifest is not None:
         from sensing.manifest import Manifest
 
-        m = Manifest.load(manifest)
-        if m.arm.lengths_m:
-            return list(m.arm.lengths_m)
-    return None
-
-
-def _radii(sensor_radius: list[float] | None, manifest: Path | None) -> list[float] | None:
-    if sensor_radius:
-        return [float(x) for x in sensor_radius]
-    if manifest is not None:
-        from sensing.manifest import Manifest
-
-        m = Manifest.load(manifest)
-        if m.arm.sensor_radius_m:
-            return list(m.arm.sensor_radius_m)
+        values = getattr(Manifest.load(manifest).arm, key)
+        if values:
+            return list(values)
     return None
 
 
@@ -141,8 +130,8 @@ def train_sensor(
         params["seed"] = int(seed)
     options: dict[str, Any] = {
         "targets": list(target) if target else ["configuration"],
-        "length_m": _one_or_many(_lengths(segment_length, manifest)),
-        "radius_m": _one_or_many(_radii(sensor_radius, manifest)),
+        "length_m": _one_or_many(_option_or_manifest(segment_length, manifest, "lengths_m")),
+        "radius_m": _one_or_many(_option_or_manifest(sensor_radius, manifest, "sensor_radius_m")),
         "block_s": block_s, "seed": seed,
     }
     if sensor_topic:
