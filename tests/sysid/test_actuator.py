@@ -241,3 +241,39 @@ def test_step_metrics_table_and_errors():
     assert ms[0].rise_time < ms[1].rise_time  # the slower pole rises more slowly, also for a negative step
     with pytest.raises(DataError, match="does not move"):
         step_metrics(t, np.zeros_like(t), 0.1, 0.0, 1.0)
+
+
+# --------------------------------------------------------------------------- real servos
+def test_real_servos_goal_to_position(realdata):
+    """Four Dynamixel servos of a real HSA robot, goal -> measured position, from the recorded staircase.
+
+    The run twists the rods in 21-tick stairs every 2.4 s (logged at ~9.3 Hz); the servos follow
+    with an error that grows with the twist (the rods load them: 4 ticks at the start, ~35 at
+    2,000 ticks).  The part before the final 2,000-tick return (where the servo's speed limit
+    takes over, outside the linear model) is fitted.
+    """
+    from sensing.io.hsa import read_hsa
+
+    rec = read_hsa(realdata / "hsa-kinematic-model-tudelft" / "experiments" / "20221011_174514")
+    g, p = rec["servo/goal_position"], rec["servo/present_position"]
+    t = (g.t_ns - g.t_ns[0]) * 1e-9
+    keep = t < 250.0
+    t, u, y = t[keep], g.values[keep], p.values[keep]
+    fit = fit_actuator_records([(t, y, t, u)], gamma_grid=np.linspace(0.0, 0.3, 31),
+                               dead_time_grid=np.arange(0.0, 0.8, 0.02), offset=True)
+    # the linear model explains the staircase (measured 98.4-98.6 %; the rest is 1-tick quantisation
+    # and the stair-to-stair friction scatter)
+    assert np.all(fit.fit_percent > 97.5)
+    # four identical servos on identical rods: the same response (measured spread: gamma 9 ms,
+    # dead time 32 ms, gain 0.2 %), within one log step for the delays
+    assert np.ptp(fit.dead_time) < 0.108 and np.ptp(fit.gamma) < 0.05
+    assert np.ptp(fit.gain) < 0.01
+    # independent of the dynamics: the settled end of every stair against its goal is a line whose
+    # slope is the static gain (the load-dependent error); the fit's gain agrees to 0.5 %
+    # (measured 0.985-0.987 against 0.982-0.984)
+    change = np.flatnonzero(np.any(np.diff(u, axis=0) != 0, axis=1))
+    ends = change[change > 0]  # the last sample of each stair
+    ok = np.all(np.isfinite(y[ends]), axis=1)
+    for j in range(4):
+        slope = np.polyfit(u[ends[ok], j], y[ends[ok], j], 1)[0]
+        assert fit.gain[j] == pytest.approx(slope, rel=5e-3)
