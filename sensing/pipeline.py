@@ -31,7 +31,15 @@ scale of stiffness, damping and gains only through the arm's small inertia
 (:mod:`sysid.identifiability`).  A recording with a known load (a ``[load.<name>]`` role in its
 manifest: the force acts on ``segment`` at ``arc_length_m``) or a known stiffness
 (``FitSettings.known_stiffness``) fixes it; with per-segment stiffness only a known load fixes
-every segment's scale.
+every segment's scale.  The load is simulated at its own channel's stamps
+(``Experiment.f_ext_record``), so a load released between two frames is released when it was.
+
+Actuator outputs
+----------------
+Where the manifest names every actuator's output (``[actuator_output.<j>]``: chamber pressure,
+tendon force, servo position), :func:`fit_arm` fits each actuator's ``alpha/(gamma s + 1)^2`` from
+command to output first and holds those ``gamma`` in the arm fit (``FitSettings.actuator_outputs``):
+each segment's ``d/k`` then no longer trades off against its actuator's time constant.
 """
 
 from __future__ import annotations

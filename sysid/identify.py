@@ -38,6 +38,10 @@ exhaustively and fast, then refines:
    (``initial_state="rest"``), or from the smoothed measured state (``"measured"``).
 5. **Intervals** from the output-error Jacobian with ``sigma^2`` from the residuals, optionally a
    seeded bootstrap over experiments (:mod:`sysid.identifiability`).
+
+Time constants known from elsewhere (fitted to the actuators' recorded outputs,
+:func:`sysid.actuator.fit_actuator_records`) are held with ``fix_gamma=True``; ``progress`` receives
+a line per stage and, during each refinement, the simulation count and output RMS.
 """
 
 from __future__ import annotations
