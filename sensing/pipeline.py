@@ -78,6 +78,7 @@ __all__ = [
     "grid_from_spec",
     "load_experiments",
     "measured_fit_percent",
+    "piecewise_constant",
     "step_response_metrics",
     "validate_arm",
     "write_fit_outputs",
@@ -573,6 +574,62 @@ def _base_rotation(rec: Recording, t_ns: np.ndarray) -> np.ndarray | None:
     return Rotation.from_quat(quat).mean().as_matrix()
 
 
+def piecewise_constant(t: np.ndarray, f: np.ndarray, *, rel_tol: float = 0.01,
+                       noise_factor: float = 4.0) -> tuple[np.ndarray, np.ndarray]:
+    """A load cell's samples as a few held values: its noise merged, its steps kept.
+
+    A new piece starts where two consecutive samples both differ from the running mean of the
+    current piece by more than the tolerance in some component; each piece holds the mean of its
+    samples.  The tolerance is the larger of ``noise_factor`` times the sample noise (estimated
+    from the first differences, robustly: the median absolute deviation) and ``rel_tol`` times
+    the largest force.  A held weight and its release become two pieces however noisy the cell;
+    a ramp becomes a staircase with steps of about the tolerance.  (Each piece is one
+    discontinuity for the simulations of the output-error fit: a noisy 1 kHz cell taken sample by
+    sample would make every sample one.)
+
+    Parameters
+    ----------
+    t : (K,) [s]
+        Sample times, increasing.
+    f : (K, c) [N]
+        Force samples.
+    rel_tol, noise_factor
+        See above.
+
+    Returns
+    -------
+    t_pieces : (P,) [s]
+        Start of each piece (the first is ``t[0]``).
+    f_pieces : (P, c) [N]
+        The value held from each start to the next.
+    """
+    t = np.asarray(t, dtype=np.float64)
+    f = np.asarray(f, dtype=np.float64)
+    if f.shape[0] < 3:
+        return t.copy(), f.copy()
+    d = np.diff(f, axis=0)
+    sigma = 1.4826 * np.median(np.abs(d - np.median(d, axis=0)), axis=0) / math.sqrt(2.0)
+    tol = np.maximum(noise_factor * sigma, rel_tol * float(np.max(np.abs(f))))
+    tol = np.where(tol > 0, tol, np.inf)
+    starts = [0]
+    total = f[0].copy()
+    count = 1
+    k = 1
+    while k < f.shape[0]:
+        mean = total / count
+        if np.any(np.abs(f[k] - mean) > tol) and (k + 1 >= f.shape[0] or np.any(np.abs(f[k + 1] - mean) > tol)):
+            starts.append(k)
+            total, count = f[k].copy(), 1
+        else:
+            total += f[k]
+            count += 1
+        k += 1
+    idx = np.array(starts)
+    ends = np.append(idx[1:], f.shape[0])
+    means = np.array([f[a:b].mean(axis=0) for a, b in zip(idx, ends)])
+    return t[idx].copy(), means
+
+
 def _known_load(rec: Recording, man: Any, e: Experiment, notes: list[str]) -> Experiment:
     names = [n for n in rec.channels if n.startswith("load/")]
     if not names:
@@ -608,7 +665,7 @@ def _known_load(rec: Recording, man: Any, e: Experiment, notes: list[str]) -> Ex
     keep = keep[np.all(np.isfinite(f_own[keep]), axis=1)]
     record = None
     if keep.size:
-        t_rec, f_rec = t_f[keep].copy(), f_own[keep, :2]
+        t_rec, f_rec = piecewise_constant(t_f[keep], f_own[keep, :2])
         t_rec[0] = min(t_rec[0], e.t[0])
         record = (t_rec, f_rec)
     out_of_plane = float(np.max(np.abs(f[:, 2]))) if f.shape[1] > 2 else 0.0

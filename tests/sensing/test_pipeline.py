@@ -237,29 +237,49 @@ def test_known_load_in_a_y_up_world():
 
 
 def test_known_load_keeps_its_own_clock():
-    """A load cell at 1 kHz released between two frames: the experiment keeps its stamps and force."""
+    """A load cell at 1 kHz released between two frames: the experiment keeps its own release time."""
     f = np.array([0.0, 0.2])
     duration, t_release = 2.0, 1.0037  # [s] between the frames at 1.00 and 1.01 s
     t_u = np.arange(int(duration * 66.7) + 1) / 66.7
     u = np.zeros((t_u.size, 2))
     q0 = rest_state(TRUTH, u[0], f, (1, 0.063))
     t_l = np.arange(int(duration * 1000) + 1) / 1000.0
-    fl = np.tile([f[0], f[1], 0.0], (t_l.size, 1))
-    fl[t_l >= t_release] = 0.0
-    load = Channel(np.round(t_l * 1e9).astype(np.int64), fl, unit="N", source="/load/tip", fields=("fx", "fy", "fz"))
     pulse = PointForcePulse(segment=1, s=0.063, t_start=0.0, t_end=t_release, force=tuple(f))
-    rec = simulated(t_u, u, duration, 4, q0=q0, external=(pulse,), extra={"/load/tip": load})[0]
-    e = load_experiments([rotated(rec, math.radians(-20.0))], MAN_LOAD).experiments[0]
-    t_f, f_own = e.f_ext_record
-    # every load-cell stamp inside the experiment, on the experiment's clock (frames start at 0)
-    assert t_f.size >= 0.99 * t_l.size and t_f[0] <= e.t[0]
-    inside = t_l[(t_l > t_f[0] + 1e-9) & (t_l <= e.t[-1] + 1e-9)]
-    np.testing.assert_allclose(t_f[1:1 + inside.size], inside, atol=1e-9)
-    # the first zero is the sample at 1.004 s (the load cell's), not the next frame at 1.01 s
-    first_zero = t_f[np.flatnonzero(np.abs(f_own[:, 1]) < 1e-2)[0]]
-    assert first_zero == pytest.approx(1.004, abs=1e-9)
-    # and the force is turned back into the base frame (base orientation noise: ~1e-3 N)
-    np.testing.assert_allclose(f_own[t_f < 1.0], np.tile(f, ((t_f < 1.0).sum(), 1)), atol=1e-3)
+    rng = np.random.default_rng(9)
+    for noise in (0.0, 0.005):  # [N] an ideal cell, and one with 5 mN of white noise
+        fl = np.tile([f[0], f[1], 0.0], (t_l.size, 1))
+        fl[t_l >= t_release] = 0.0
+        fl = fl + rng.normal(scale=noise, size=fl.shape)
+        load = Channel(np.round(t_l * 1e9).astype(np.int64), fl, unit="N", source="/load/tip", fields=("fx", "fy", "fz"))
+        rec = simulated(t_u, u, duration, 4, q0=q0, external=(pulse,), extra={"/load/tip": load})[0]
+        e = load_experiments([rotated(rec, math.radians(-20.0))], MAN_LOAD).experiments[0]
+        t_f, f_own = e.f_ext_record
+        # held, then released: two pieces however noisy the cell, the release at the cell's first
+        # sample after it (1.004 s), not at the next frame (1.01 s)
+        assert t_f.size == 2 and t_f[0] <= e.t[0]
+        assert t_f[1] == pytest.approx(1.004, abs=1e-9)
+        # each piece the mean of ~1000 samples, turned back into the base frame: the noise / sqrt(1000)
+        # and the base orientation's noise (~1e-3 N)
+        np.testing.assert_allclose(f_own, [f, [0.0, 0.0]], atol=1.5e-3)
+
+
+def test_piecewise_constant_merges_noise_and_keeps_steps():
+    from sensing.pipeline import piecewise_constant
+
+    rng = np.random.default_rng(2)
+    t = np.arange(3000) / 1000.0
+    clean = np.where(t[:, None] < 1.0, [0.0, 0.5], np.where(t[:, None] < 2.0, [0.1, -0.3], [0.0, 0.0]))
+    noisy = clean + rng.normal(scale=0.01, size=clean.shape)  # [N] 2 % of the force
+    t_p, f_p = piecewise_constant(t, noisy)
+    np.testing.assert_allclose(t_p, [0.0, 1.0, 2.0])
+    np.testing.assert_allclose(f_p, [[0.0, 0.5], [0.1, -0.3], [0.0, 0.0]], atol=3 * 0.01 / np.sqrt(1000) + 1e-4)
+    # one outlier does not start a piece; a ramp becomes a staircase of about the tolerance
+    spiky = clean.copy()
+    spiky[500] += 1.0
+    assert piecewise_constant(t, spiky)[0].size == 3
+    ramp = np.column_stack([np.zeros(3000), np.linspace(0.0, 1.0, 3000)])
+    t_r, f_r = piecewise_constant(t, ramp)
+    assert 40 <= t_r.size <= 60 and np.max(np.abs(np.diff(f_r[:, 1]))) < 0.03  # tol: 1 % of 1 N
 
 
 def test_manifest_beside_the_file_and_its_absence(tmp_path, steps):
