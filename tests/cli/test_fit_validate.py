@@ -33,6 +33,10 @@ def test_fit_then_validate(made, tmp_path, capsys):
     cap = capsys.readouterr()
     summary = json.loads(cap.out)
     assert "fit:" in cap.err and "read step_300" in cap.err  # progress on stderr, JSON on stdout
+    # the stages inside the fit: the grid, the refinement (and its end), the interval check
+    for stage in ("fit: grid: 16,807 points", "fit: refine 1/1: output error", "fit: refine 1/1: output RMS",
+                  "fit: intervals: checking"):
+        assert stage in cap.err, stage
     params, rest = read_params_toml(out / "params.toml")
     assert ArmParams.load(out / "params.toml") == params  # an ordinary params file
     assert rest["provenance"]["input_sha256"] == [hashlib.sha256(p.read_bytes()).hexdigest() for p in steps]
