@@ -314,7 +314,7 @@ class FitSettings:
         return None
 
     def identifier(self, guess: ArmParams, progress: Progress | None = None,
-                   fixed_gamma: np.ndarray | None = None) -> ArmIdentifier:
+                   fixed_gamma: np.ndarray | None = None, gamma_std: np.ndarray | None = None) -> ArmIdentifier:
         """The configured (unfitted) :class:`~sysid.identify.ArmIdentifier` (``progress``: its stage
         lines; ``fixed_gamma`` (m,) [s]: actuator time constants held at known values)."""
         from sysid.identify import ArmIdentifier
@@ -324,7 +324,7 @@ class FitSettings:
         fixed = fixed_gamma is not None
         return ArmIdentifier(
             guess, gamma_grid=np.asarray(fixed_gamma, dtype=np.float64)[:, None] if fixed else np.asarray(self.gamma_grid),
-            dead_time_grid=np.asarray(self.dead_time_grid), fix_gamma=fixed,
+            dead_time_grid=np.asarray(self.dead_time_grid), fix_gamma=fixed, gamma_std=gamma_std if fixed else None,
             share_stiffness=self.share_stiffness, share_damping=self.share_damping,
             share_gamma=self.share_gamma and not fixed,
             share_dead_time=self.share_dead_time, n_refine=self.n_refine, scale_reference=self.scale_reference(),
@@ -1049,7 +1049,8 @@ def fit_arm(
     t0 = time.perf_counter()
     act = _actuator_fit(dset, settings, progress) if dset is not None else None
     est = settings.identifier(guess, progress=None if progress is None else (lambda msg: progress(f"fit: {msg}")),
-                              fixed_gamma=None if act is None else act.gamma)
+                              fixed_gamma=None if act is None else act.gamma,
+                              gamma_std=None if act is None else act.gamma_std)
     dur = sum(e.duration for e in exps)
     if act is None:
         _say(progress, f"fit: {len(exps)} experiment(s), {dur:.1f} s; grid of {settings.grid_points(m):,} actuator "

@@ -24,6 +24,7 @@ steady-state error.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -238,6 +239,10 @@ class ActuatorFit:
         Sum of squared residuals over the (dead time, gamma) grid, gain (and offset) optimal.
     gamma_grid : (G,) [s]
     dead_time_grid : (T,) [s]
+    gain_std, gamma_std, dead_time_std : (m,) or None
+        Standard errors (linearised least squares, ``sigma^2`` from the residuals, white noise
+        assumed); NaN for a value at a bound of the refinement (not free there).  95 % interval:
+        ``value +- 1.96 std``.
     """
 
     gain: np.ndarray
@@ -249,10 +254,13 @@ class ActuatorFit:
     cost_landscape: np.ndarray
     gamma_grid: np.ndarray
     dead_time_grid: np.ndarray
+    gain_std: np.ndarray | None = None
+    gamma_std: np.ndarray | None = None
+    dead_time_std: np.ndarray | None = None
 
     def to_dict(self) -> dict[str, Any]:
-        """Plain lists, for TOML/JSON."""
-        return {
+        """Plain lists, for TOML/JSON (NaN standard errors as None)."""
+        out = {
             "gain": self.gain.tolist(),
             "gamma_s": self.gamma.tolist(),
             "dead_time_s": self.dead_time.tolist(),
@@ -260,6 +268,11 @@ class ActuatorFit:
             "rmse": self.rmse.tolist(),
             "fit_percent": self.fit_percent.tolist(),
         }
+        for key, v in (("gain_std", self.gain_std), ("gamma_std_s", self.gamma_std),
+                       ("dead_time_std_s", self.dead_time_std)):
+            if v is not None:
+                out[key] = [float(x) if np.isfinite(x) else None for x in v]
+        return out
 
 
 def fit_actuators(
@@ -386,7 +399,7 @@ def fit_actuator_records(
     if not (0 <= g_lo < g_hi and 0 <= d_lo < d_hi):
         raise ParameterError("gamma_bounds/dead_time_bounds: expected 0 <= low < high [s]")
 
-    res: dict[str, list] = {k: [] for k in ("gain", "gamma", "tau", "off", "rmse", "fit", "land")}
+    res: dict[str, list] = {k: [] for k in ("gain", "gamma", "tau", "off", "rmse", "fit", "land", "std")}
     for j in range(int(m)):
         # the records with this actuator's output, each restricted to its measured samples
         parts = []
@@ -455,6 +468,8 @@ def fit_actuator_records(
                 gain, gam, tau = float(sol.x[0]), float(sol.x[1]), float(sol.x[2])
                 off = float(sol.x[3]) if offset else 0.0
         r = y_all - predict(gain, gam, tau, off)
+        res["std"].append(_standard_errors(predict, y_all, r, gain, gam, tau, off, offset,
+                                           (g_lo, g_hi), (d_lo, d_hi)))
         res["gain"].append(gain)
         res["gamma"].append(gam)
         res["tau"].append(tau)
@@ -473,7 +488,45 @@ def fit_actuator_records(
         cost_landscape=np.stack(res["land"]),
         gamma_grid=g_grid,
         dead_time_grid=tau_grid,
+        gain_std=np.array([sd[0] for sd in res["std"]]),
+        gamma_std=np.array([sd[1] for sd in res["std"]]),
+        dead_time_std=np.array([sd[2] for sd in res["std"]]),
     )
+
+
+def _standard_errors(predict: Any, y: np.ndarray, r: np.ndarray, gain: float, gam: float, tau: float, off: float,
+                     offset: bool, g_bounds: tuple[float, float], d_bounds: tuple[float, float]) -> np.ndarray:
+    """``(gain, gamma, dead time)`` standard errors from central differences of the prediction."""
+    x0 = np.array([gain, gam, tau, off])
+    free = [0]
+    for i, (lo, hi) in ((1, g_bounds), (2, d_bounds)):
+        h = 1e-5 * max(hi - lo, 1e-3)
+        if lo + h < x0[i] < hi - h:  # a value at its bound is not a free parameter there
+            free.append(i)
+    if offset:
+        free.append(3)
+    steps = {0: 1e-6 * max(abs(gain), 1e-12), 1: 1e-5 * max(g_bounds[1], 1e-3), 2: 1e-5 * max(d_bounds[1], 1e-3),
+             3: 1e-6 * max(abs(off), float(np.std(y)), 1e-12)}
+    cols = []
+    for i in free:
+        xp, xm = x0.copy(), x0.copy()
+        xp[i] += steps[i]
+        xm[i] -= steps[i]
+        cols.append((predict(*xp) - predict(*xm)) / (2 * steps[i]))
+    jac = np.column_stack(cols)
+    dof = y.size - jac.shape[1]
+    out = np.full(3, np.nan)
+    if dof <= 0:
+        return out
+    s2 = float(r @ r) / dof
+    try:
+        cov = s2 * np.linalg.inv(jac.T @ jac)
+    except np.linalg.LinAlgError:
+        return out
+    for k, i in enumerate(free):
+        if i < 3:
+            out[i] = math.sqrt(max(float(cov[k, k]), 0.0))
+    return out
 
 
 # --------------------------------------------------------------------------- step metrics

@@ -1192,7 +1192,12 @@ class ArmIdentifier:
         Hold the actuator time constants at the grid's values (one per actuator: ``gamma_grid`` of
         shape ``(m, 1)`` or a single value) instead of refining them: for time constants known
         from elsewhere, e.g. fitted to the actuators' recorded outputs
-        (:func:`sysid.actuator.fit_actuator_records`).  Their intervals then have zero width.
+        (:func:`sysid.actuator.fit_actuator_records`).  Their intervals then have zero width, or
+        come from ``gamma_std``.
+    gamma_std : (m,) [s], optional
+        Standard errors of the held time constants (``ActuatorFit.gamma_std``): their intervals
+        (``method = "held (given std)"``).  The other intervals stay conditional on the held
+        values (for clean actuator outputs their uncertainty is small against the arm's).
     refine
         Refine by output error (simulation).  Without it the equation-error optimum is returned and
         its intervals are the (optimistic) linear least-squares ones.
@@ -1261,6 +1266,7 @@ class ArmIdentifier:
         share_dead_time: bool = True,
         identify_masses: bool = False,
         fix_gamma: bool = False,
+        gamma_std: Any = None,
         refine: bool = True,
         n_refine: int = 5,
         scale_reference: ScaleReference | None = None,
@@ -1287,6 +1293,7 @@ class ArmIdentifier:
         self.share_dead_time = share_dead_time
         self.identify_masses = identify_masses
         self.fix_gamma = fix_gamma
+        self.gamma_std = gamma_std
         self.refine = refine
         self.n_refine = n_refine
         self.scale_reference = scale_reference
@@ -1308,7 +1315,7 @@ class ArmIdentifier:
     def get_params(self) -> dict[str, Any]:
         """Hyperparameters (scikit-learn convention)."""
         keys = ("gamma_grid", "dead_time_grid", "share_stiffness", "share_damping", "share_gamma",
-                "share_dead_time", "identify_masses", "fix_gamma", "refine", "n_refine", "scale_reference", "initial_state", "smoother", "equation_filter",
+                "share_dead_time", "identify_masses", "fix_gamma", "gamma_std", "refine", "n_refine", "scale_reference", "initial_state", "smoother", "equation_filter",
                 "gamma_bounds", "dead_time_bounds", "max_nfev", "n_workers", "n_bootstrap", "level", "random_state",
                 "keep_landscape", "progress", "progress_every_s")
         return {"params_guess": self.params_guess} | {k: getattr(self, k) for k in keys}
@@ -1332,7 +1339,11 @@ class ArmIdentifier:
         return tick
 
     def _settings(self, gammas: np.ndarray, taus: np.ndarray) -> dict[str, Any]:
-        s = {k: v for k, v in self.get_params().items() if k not in ("params_guess", "smoother", "equation_filter", "scale_reference")}
+        s = {k: v for k, v in self.get_params().items()
+             if k not in ("params_guess", "smoother", "equation_filter", "scale_reference", "progress",
+                          "progress_every_s", "gamma_std")}
+        if self.gamma_std is not None:
+            s["gamma_std"] = np.asarray(self.gamma_std, dtype=np.float64).tolist()
         s["gamma_grid"] = gammas.tolist() if gammas.ndim == 1 or not np.allclose(gammas, gammas[0]) \
             else gammas[0].tolist()
         s["dead_time_grid"] = taus.tolist()
@@ -1636,6 +1647,12 @@ class ArmIdentifier:
             an = ident.linear_analysis(theta, phi, phi @ theta - y, names, level=self.level,
                                        scale_fixed=self.scale_reference is not None)
         intervals = ident.family_intervals(an, final, layout_fixed=layout.fixed, level=self.level)
+        if self.fix_gamma and self.gamma_std is not None:  # the held values' own uncertainty
+            sd = np.asarray(self.gamma_std, dtype=np.float64)
+            half = ident._z(self.level) * np.where(np.isfinite(sd), sd, 0.0)
+            g = final.actuation.gamma
+            intervals["gamma_s"] = Interval(estimate=g, low=np.maximum(g - half, 0.0), high=g + half, std=sd,
+                                            unit="s", log_scale=False, level=self.level, method="held (given std)")
         ratios = ident.ratio_intervals(an, final, level=self.level, share_stiffness=self.share_stiffness,
                                        fixed=layout.fixed)
         diag: dict[str, Any] = {

@@ -41,6 +41,7 @@ def test_fit_then_validate(made, tmp_path, capsys):
     assert ArmParams.load(out / "params.toml") == params  # an ordinary params file
     assert rest["provenance"]["input_sha256"] == [hashlib.sha256(p.read_bytes()).hexdigest() for p in steps]
     assert rest["settings"]["command"] == "softarm fit"
+    assert "progress" not in (out / "params.toml").read_text(encoding="utf-8")  # no function reprs in the file
     truth = arm_001()
     # the tolerances on the scale-free ratios (the scale itself is weak without a load)
     assert params.stiffness[0] / params.damping[0] == pytest.approx(0.56 / 0.1066, rel=0.03)

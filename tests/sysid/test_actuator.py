@@ -180,6 +180,29 @@ def test_fit_actuator_records_pools_records_and_skips_missing_outputs():
         fit_actuator_records(records[:1])
 
 
+def test_actuator_standard_errors_cover_the_truth():
+    """Over seeded noisy records the 95 % intervals (+-1.96 std) hold the true gain, gamma, delay."""
+    hits = {"gain": [], "gamma": [], "dead_time": []}
+    t_u = np.arange(0.0, 3.0, 1 / 66.7)
+    t = np.arange(0.0, 3.0, 0.01)
+    truth = {"gain": 2.1e-3, "gamma": 0.13, "dead_time": 0.021}
+    for seed in range(40):
+        rng = np.random.default_rng(100 + seed)
+        levels = rng.uniform(-800, 800, 7)
+        u = levels[np.minimum((t_u / 0.45).astype(int), 6)]
+        x = filter_commands(t, t_u, u[:, None], [truth["gamma"]], [truth["dead_time"]])[:, 0]
+        y = truth["gain"] * x + rng.normal(scale=0.02, size=t.size)  # ~3 % of the output's spread
+        fit = fit_actuators(t, y[:, None], t_u, u[:, None], gamma_grid=np.linspace(0.0, 0.3, 16),
+                            dead_time_grid=np.linspace(0.0, 0.05, 6))
+        for key in hits:
+            est, sd = getattr(fit, key)[0], getattr(fit, f"{key}_std")[0]
+            hits[key].append(abs(est - truth[key]) <= 1.96 * sd)
+    # 40 trials at a true 95 %: below 85 % with probability ~1 % (binomial)
+    for key, h in hits.items():
+        assert np.mean(h) >= 0.85, (key, np.mean(h))
+    assert fit.to_dict()["gamma_std_s"][0] == pytest.approx(fit.gamma_std[0])
+
+
 def test_fit_actuators_refuses_constant_command():
     t = np.linspace(0, 1, 50)
     with pytest.raises(NotIdentifiableError, match="actuator 0: its command never changes"):

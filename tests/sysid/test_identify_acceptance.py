@@ -404,6 +404,9 @@ def test_recorded_pressures_give_gamma_and_sharp_per_segment_ratios(tmp_path):
     np.testing.assert_allclose(act.gain, PRESSURE_KPA_PER_TICK, rtol=0.01)
     np.testing.assert_allclose(act.offset, 101.3, atol=0.05)
     np.testing.assert_array_equal(fit.params.actuation.gamma, act.gamma)  # held in the arm fit
+    iv = fit.result.intervals["gamma_s"]  # with the actuator fit's own standard errors
+    assert iv.method == "held (given std)" and np.all(iv.high > iv.low)
+    assert np.all(iv.contains(truth.actuation.gamma))  # measured |error| / std: 0.2-1.2
     assert any("actuators from their recorded outputs" in ln for ln in lines)
     kd, ak = ratios(fit.params)
     kd_t, ak_t = ratios(truth)
