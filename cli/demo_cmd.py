@@ -416,11 +416,14 @@ def _stage_control(root: Path, out: Path, report: Any, quick: bool, say: _Progre
     sec.figure(_save_fig(fig, out / "figures", "tracking_truth"),
                "The same on the arm the fit was made from: the error left is mostly the lag of the input filter "
                "(double pole at 5T = 75 ms), which integral action cannot remove.")
+    def last_second_max(r: Any) -> float:
+        """Largest |command| [tick] over the run's last second (what holding the end pose takes)."""
+        return float(np.max(np.abs(r.result.u[-int(round(1.0 / r.result.T)):])))
+
     def surf_rows(r: Any) -> list[str]:
-        last = r.result.u[-int(round(1.0 / r.result.T)):]
         return [_fmt(r.contact_time_s, 4), _fmt(r.done_time_s, 4), _fmt(1e3 * r.final_along_error_m, 3),
                 _fmt(1e3 * r.final_penetration_m, 3), _fmt(r.final_contact_force_N, 3),
-                _fmt(float(np.max(np.abs(r.result.u))), 4), _fmt(float(np.max(np.abs(last))), 4)]
+                _fmt(float(np.max(np.abs(r.result.u))), 4), _fmt(last_second_max(r), 4)]
 
     sec.table(["D_c [N s/m]", "contact at [s]", "end condition met at [s]", "final error along surface [mm]",
                "final depth behind surface [mm]", "final force [N]", "largest |u| [tick]", "largest |u|, last 1 s"],
@@ -448,7 +451,7 @@ def _stage_control(root: Path, out: Path, report: Any, quick: bool, say: _Progre
         "surface": {"damping_Ns_per_m": 2.0, "contact_time_s": surf.contact_time_s, "done_time_s": surf.done_time_s,
                     "final_along_error_m": surf.final_along_error_m,
                     "final_penetration_m": surf.final_penetration_m,
-                    "max_abs_command_last_1s_tick": float(np.max(np.abs(surf.result.u[-int(round(1.0 / surf.result.T)):])))},
+                    "max_abs_command_last_1s_tick": last_second_max(surf)},
         "surface_001_damping": {"damping_Ns_per_m": 6.0, "contact_time_s": surf_001.contact_time_s,
                                 "final_along_error_m": surf_001.final_along_error_m,
                                 "max_abs_command_tick": float(np.max(np.abs(surf_001.result.u)))},

@@ -611,23 +611,20 @@ def piecewise_constant(t: np.ndarray, f: np.ndarray, *, rel_tol: float = 0.01,
     sigma = 1.4826 * np.median(np.abs(d - np.median(d, axis=0)), axis=0) / math.sqrt(2.0)
     tol = np.maximum(noise_factor * sigma, rel_tol * float(np.max(np.abs(f))))
     tol = np.where(tol > 0, tol, np.inf)
-    starts = [0]
-    total = f[0].copy()
-    count = 1
-    k = 1
-    while k < f.shape[0]:
+    starts, means = [0], []
+    total, count = f[0].copy(), 1
+    last = f.shape[0] - 1
+    for k in range(1, f.shape[0]):
         mean = total / count
-        if np.any(np.abs(f[k] - mean) > tol) and (k + 1 >= f.shape[0] or np.any(np.abs(f[k + 1] - mean) > tol)):
+        if np.any(np.abs(f[k] - mean) > tol) and (k == last or np.any(np.abs(f[k + 1] - mean) > tol)):
             starts.append(k)
+            means.append(mean)
             total, count = f[k].copy(), 1
         else:
             total += f[k]
             count += 1
-        k += 1
-    idx = np.array(starts)
-    ends = np.append(idx[1:], f.shape[0])
-    means = np.array([f[a:b].mean(axis=0) for a, b in zip(idx, ends)])
-    return t[idx].copy(), means
+    means.append(total / count)
+    return t[np.array(starts)].copy(), np.array(means)
 
 
 def _known_load(rec: Recording, man: Any, e: Experiment, notes: list[str]) -> Experiment:
@@ -657,7 +654,7 @@ def _known_load(rec: Recording, man: Any, e: Experiment, notes: list[str]) -> Ex
     # between two frames is simulated as released then, not at the next frame
     ch = rec[name]
     t_f = e.t[0] + (ch.t_ns - t_ns[0]) * 1e-9
-    f_own = ch.values[:, :3] if ch.values.shape[1] >= 3 else np.pad(ch.values, ((0, 0), (0, 3 - ch.values.shape[1])))
+    f_own = ch.values  # (fx, fy, fz): apply_manifest's load channels
     if rot is not None:
         f_own = f_own @ rot
     k0 = max(int(np.searchsorted(t_f, e.t[0], side="right")) - 1, 0)  # the value held at the first frame
@@ -692,22 +689,23 @@ def _actuator_outputs_on_clock(rec: Recording, m: int, e: Experiment) -> tuple[n
     if stamps.size < 2:
         return None
     y = np.full((stamps.size, m), np.nan)
-    for j, n in names.items():
-        ch = rec[n]
-        # each channel at its own stamps only (no interpolation across another channel's clock)
-        idx = np.clip(np.searchsorted(ch.t_ns, stamps), 0, ch.t_ns.size - 1)
-        hit = ch.t_ns[idx] == stamps
-        y[hit, j] = ch.values[idx[hit], 0]
+    for j, n in names.items():  # each channel at its own stamps only (no interpolation across clocks)
+        y[:, j] = _exact_samples(rec[n], stamps)[:, 0]
     return e.t[0] + (stamps - t0_ns) * 1e-9, y
+
+
+def _exact_samples(ch: Any, stamps_ns: np.ndarray) -> np.ndarray:
+    """``(K, width)`` the channel's values at ``stamps_ns`` where it has a sample exactly then, else NaN."""
+    out = np.full((stamps_ns.size, ch.values.shape[1]), np.nan)
+    idx = np.clip(np.searchsorted(ch.t_ns, stamps_ns), 0, ch.t_ns.size - 1)
+    hit = ch.t_ns[idx] == stamps_ns
+    out[hit] = ch.values[idx[hit]]
+    return out
 
 
 def _measured_on_clock(q_ch: Any, e: Experiment) -> np.ndarray:
     grid_ns = int(e.source["t0_ns"]) + np.round((e.t - e.t[0]) * 1e9).astype(np.int64)
-    out = np.full(e.q.shape, np.nan)
-    idx = np.clip(np.searchsorted(q_ch.t_ns, grid_ns), 0, q_ch.t_ns.size - 1)
-    hit = q_ch.t_ns[idx] == grid_ns
-    out[hit] = q_ch.values[idx[hit]]
-    return out
+    return _exact_samples(q_ch, grid_ns)
 
 
 def load_experiments(
