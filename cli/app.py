@@ -2,10 +2,17 @@
 
 Commands live in their own modules (``cli/<name>_cmd.py``) and register on :data:`app`; they parse
 arguments, call one library function, show progress on stderr and write files.  Package errors
-become one line on stderr and exit code 2 (a traceback only with ``--debug``).
+become one line on stderr and exit code 2 (a traceback only with ``--debug``).  Every command that
+writes checks its output path first (:func:`check_output_path`), before it reads any input.
 """
 
 from __future__ import annotations
+
+import errno
+import os
+from collections.abc import Iterable
+from pathlib import Path
+from typing import Literal
 
 import typer
 from rich.console import Console
@@ -39,3 +46,96 @@ def _root(
 ) -> None:
     """softarm: identification, sensing and contact estimation for PCC soft arms."""
     STATE["debug"] = debug
+
+
+def _resolved(p: str | Path) -> Path:
+    """Absolute path with symbolic links followed as far as the path exists."""
+    return Path(os.path.realpath(os.path.abspath(os.fspath(p))))
+
+
+def beside_manifests(recordings: Iterable[str | Path | None], name: str = "manifest.toml") -> list[Path]:
+    """The manifests found beside the recordings (read when no ``--manifest`` is given)."""
+    out = []
+    for r in recordings:
+        if r is not None and (Path(r).parent / name).is_file():
+            out.append(Path(r).parent / name)
+    return out
+
+
+def check_output_path(
+    out: str | Path,
+    inputs: Iterable[str | Path | None] = (),
+    *,
+    force: bool = False,
+    kind: Literal["folder", "file"] = "folder",
+    option: str = "--out",
+) -> Path:
+    """Refuse an output path that cannot be written safely; call it before reading any input.
+
+    Refused, with one line naming the paths (even with ``force``): an output that is an input,
+    holds an input (``--force`` would delete it) or lies inside an input folder, paths compared
+    after resolving symbolic links; an existing file where a folder is expected and an existing
+    folder where a file is expected; a path with a file among its parent folders.  Then, without
+    ``force``, an existing output.
+
+    Parameters
+    ----------
+    out
+        The output folder or file.
+    inputs
+        Every file or folder the command reads (recordings, manifests, params, models, settings);
+        None entries are skipped.
+    force
+        Whether an existing output of the right kind may be replaced.
+    kind
+        ``"folder"`` or ``"file"``: what the command writes at ``out``.
+    option
+        The option's name, for the message.
+
+    Returns
+    -------
+    Path
+        ``out``.
+
+    Raises
+    ------
+    OutputError
+        The output clashes with an input or is of the wrong kind.
+    OutputExistsError
+        It exists and ``force`` is false.
+    ParameterError
+        ``SOURCE_DATE_EPOCH`` is set but not an integer.
+    """
+    from sysid.errors import OutputError
+    from sysid.fileio import check_writable, output_error, source_date_epoch
+
+    source_date_epoch()  # a malformed SOURCE_DATE_EPOCH fails now, not when the outputs are stamped
+    out = Path(out)
+    target = _resolved(out)
+    for p in inputs:
+        if p is None:
+            continue
+        src = _resolved(p)
+        if src == target:
+            raise OutputError(f"{option} {out} is the input {p}; choose another output path, outside the inputs",
+                              path=str(out))
+        if src.is_relative_to(target):
+            raise OutputError(f"{option} {out} holds the input {p} (replacing it would delete the input); "
+                              "choose an output outside the inputs", path=str(out))
+        if target.is_relative_to(src):
+            raise OutputError(f"{option} {out} lies inside the input {p}; choose an output outside the inputs",
+                              path=str(out))
+    if out.exists() or out.is_symlink():
+        if kind == "folder" and not out.is_dir():
+            raise OutputError(f"{option} {out} is a file, but a folder is expected (--force replaces only a "
+                              "folder); choose a new folder name", path=str(out), errno=errno.ENOTDIR)
+        if kind == "file" and out.is_dir():
+            raise OutputError(f"{option} {out} is a folder, but a file is expected (--force replaces only a "
+                              "file); choose a file name", path=str(out), errno=errno.EISDIR)
+    else:
+        parent = target.parent
+        while not parent.exists() and parent != parent.parent:
+            parent = parent.parent
+        if parent.exists() and not parent.is_dir():
+            raise output_error(out, OSError(errno.ENOTDIR, os.strerror(errno.ENOTDIR), str(parent)))
+    return check_writable(out, force)

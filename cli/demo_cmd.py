@@ -19,8 +19,11 @@ The output folder is built in a temporary sibling and moved into place when comp
 (:func:`sysid.fileio.atomic_dir`); an existing folder is replaced only with ``--force``.  It holds
 ``params.toml``, ``validation.json``, ``sensor_model/``, ``estimates/*.mcap`` (estimates on the
 clocks of the raw recordings, to open next to them), ``events.json``, ``closed_loop.json``,
-``figures/*.png``, ``summary.json`` and ``report.html`` (self-contained, figures embedded).
-Progress goes to stderr, the summary (JSON) to stdout.
+``figures/*.png``, ``summary.json``, ``report.html`` (self-contained, figures embedded) and
+``timings.json`` (wall times of the stages [s], the one file that differs from run to run; the
+report's time stamp follows ``SOURCE_DATE_EPOCH`` when set).  The output folder may not be, hold
+or lie inside the datasets folder, even with ``--force``.  Progress goes to stderr, the summary
+(JSON) to stdout.
 """
 
 from __future__ import annotations
@@ -36,7 +39,7 @@ from typing import Annotated, Any
 import numpy as np
 import typer
 
-from cli.app import app, err_console
+from cli.app import app, check_output_path, err_console
 
 __all__ = ["demo", "run_demo", "GUESS_MASS_KG"]
 
@@ -138,8 +141,9 @@ def _stage_fit(root: Path, out: Path, report: Any, quick: bool, say: _Progress, 
         f"grid point chosen by the equation error: gamma = {np.round(est.grid_point_['gamma_s'], 3).tolist()} s",
         f"absolute scale weakly identified: {bool(d.get('scale_weakly_identified', False))} (the known load fixes "
         "it; without it only the ratios k/d and alpha/k would be sharp)",
-        f"grid evaluation: {fit.result.landscape.n_points:,} points in {fit.result.landscape.seconds:.2f} s",
+        f"grid evaluation: {fit.result.landscape.n_points:,} points",
     ])
+    ctx["timings"]["fit_grid_s"] = float(fit.result.landscape.seconds)
     fit_rep = _quiet(validate, p, exps, commands=cmds)
     fig = plot_measured_vs_predicted(exps, fit_rep.predictions, title="fit records: measured q (dots), model (lines)")
     sec.figure(_save_fig(fig, out / "figures", "fit_measured_vs_predicted"),
@@ -276,7 +280,8 @@ def _stage_sensor(root: Path, out: Path, report: Any, quick: bool, say: _Progres
         sec.paragraph("RMSE against the simulator's truth (not the noisy mocap): "
                       + ", ".join(f"{nm} {1e3 * v:.2f} mm" for nm, v in zip(m.names, np.sqrt(np.mean(err ** 2, axis=0)))))
     ctx["summary"]["sensor"] = {"overall_nrmse": float(m.overall_nrmse), "ridge_overall_nrmse": float(b.overall_nrmse),
-                                "lag_s": float(m.lag_s), "training_s": float(result.training_s)}
+                                "lag_s": float(m.lag_s)}
+    ctx["timings"]["sensor_training_s"] = float(result.training_s)
 
 
 def _stage_observe(root: Path, out: Path, report: Any, quick: bool, say: _Progress, ctx: dict[str, Any]) -> None:
@@ -487,15 +492,19 @@ def _data_root(data: Path | None, tmp: Path, say: _Progress) -> tuple[Path, str]
 
 
 def run_demo(out: Path, *, force: bool = False, data: Path | None = None, quick: bool = False) -> dict[str, Any]:
-    """Run every stage into the folder ``out`` (atomically) and return the summary."""
+    """Run every stage into the folder ``out`` (atomically); return the summary and the wall time (``seconds``)."""
     import sysid
-    from sensing.report import Report
-    from sysid.fileio import atomic_dir, check_writable
+    from sensing.datasets import bundled_root
+    from sysid.fileio import atomic_dir
 
-    check_writable(out, force)
+    check_output_path(out, [data if data is not None else bundled_root()], force=force)  # before reading
+    from sensing.report import Report
+
     say = _Progress()
     summary: dict[str, Any] = {"stages": {}}
-    ctx: dict[str, Any] = {"summary": summary}
+    timings: dict[str, Any] = {"note": "wall-clock durations of this run [s]; they differ from run to run, "
+                                       "unlike the other files", "stages_s": {}}
+    ctx: dict[str, Any] = {"summary": summary, "timings": timings}
     with atomic_dir(out, force=force) as tmp:
         (tmp / "figures").mkdir()
         (tmp / "estimates").mkdir()
@@ -528,14 +537,15 @@ def run_demo(out: Path, *, force: bool = False, data: Path | None = None, quick:
                 summary["stages"][name] = f"not available: {err}"
                 continue
             done.add(name)
-            status.status(f"{name}: done in {time.perf_counter() - t0:.1f} s", "ok")
+            timings["stages_s"][name] = time.perf_counter() - t0
+            status.status(f"{name}: done", "ok")
             summary["stages"][name] = "done"
-        summary["seconds"] = say.elapsed
-        report.provenance["run time [s]"] = f"{say.elapsed:.1f}"
+        timings["total_s"] = say.elapsed
         report.write(tmp / "report.html")
         (tmp / "summary.json").write_text(json.dumps(summary, indent=2, default=float) + "\n", encoding="utf-8")
+        (tmp / "timings.json").write_text(json.dumps(timings, indent=2) + "\n", encoding="utf-8")
     say(f"wrote {out} (open {out / 'report.html'})")
-    return summary
+    return {**summary, "seconds": timings["total_s"]}
 
 
 @app.command("demo")

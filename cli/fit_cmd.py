@@ -13,7 +13,10 @@ constants (``--actuator-outputs off`` to ignore them).  Data that cannot identif
 never commanded, ...) are refused with one line and exit code 2.
 
 ``DIR`` is built in a temporary sibling and moved into place when complete; an existing ``DIR``
-is replaced only with ``--force``.  Progress goes to stderr, a JSON summary to stdout.
+is replaced only with ``--force``, and never when it is, holds or lies inside an input (checked
+before anything is read).  The wall times go to ``report/timings.json`` only, so that with
+``SOURCE_DATE_EPOCH`` set two runs write the same bytes everywhere else.  Progress goes to stderr,
+a JSON summary to stdout.
 """
 
 from __future__ import annotations
@@ -25,7 +28,7 @@ from typing import Annotated, Any
 
 import typer
 
-from cli.app import app, err_console
+from cli.app import app, beside_manifests, check_output_path, err_console
 
 __all__ = ["fit", "Stage", "settings_from_options"]
 
@@ -111,9 +114,10 @@ def fit(
     """Identify stiffness, damping, actuator gains and time constants from RECORDINGS."""
     from sensing.pipeline import arm_guess, fit_arm, load_experiments, write_fit_outputs
     from sysid.errors import DataError
-    from sysid.fileio import check_writable
 
-    check_writable(out, force)  # refuse before the long work
+    # refuse before reading anything: an output over or inside an input, of the wrong kind, or existing
+    check_output_path(out, [*recordings, *(manifest or []), *(known_load or []), load_manifest, arm, settings_file,
+                            *beside_manifests([*recordings, *(known_load or [])])], force=force)
     say = Stage()
     settings = settings_from_options(settings_file, {
         "gamma_grid": gamma_grid, "dead_time_grid": dead_time_grid,

@@ -9,8 +9,8 @@ from typing import Annotated
 
 import typer
 
-from cli.app import app, err_console
-from sysid.fileio import atomic_write_text, check_writable
+from cli.app import app, check_output_path, err_console
+from sysid.fileio import atomic_write_text
 
 __all__ = ["inspect", "format_table"]
 
@@ -44,13 +44,12 @@ def inspect(
     from sensing.manifest import draft_manifest
 
     if manifest_out is not None:
-        check_writable(manifest_out, force)  # fail before the (possibly long) read
+        # fail before the (possibly long) read; never over the recording itself
+        check_output_path(manifest_out, [log], force=force, kind="file", option="--manifest-out")
     options = {k: v for k, v in (("time_column", time_column), ("time_unit", time_unit)) if v is not None}
     fmt = detect_format(log)
     err_console.print(f"reading {log} ({fmt})", markup=False, soft_wrap=True)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")  # the reader's warnings are in metadata, printed below once
-        rec = read_recording(log, **options)
+    rec = read_recording(log, **options)  # its warnings go to the command line's "warning: ..." lines
     infos = describe_recording(rec)
     if fmt in ("mcap", "rosbag2"):
         try:
@@ -79,7 +78,8 @@ def inspect(
     typer.echo(format_table(rows, ["channel", "kind", "type", "unit", "fields", "count", "rate_hz", "duration_s",
                                    "gaps", "missing", "largest_gap_s"]))
     for w in rec.metadata.get("warnings", []) or []:
-        err_console.print(f"warning: {w}", markup=False, soft_wrap=True)
+        # not every reader emits what it records; the command line shows each distinct text once
+        warnings.warn(str(w), UserWarning, stacklevel=1)
     if manifest_out is not None:
         atomic_write_text(manifest_out, draft_manifest(rec), force=force)
         err_console.print(f"wrote draft manifest {manifest_out}; edit the roles before using it", markup=False, soft_wrap=True)

@@ -12,9 +12,9 @@ from typing import Annotated, Any
 
 import typer
 
-from cli.app import app, err_console
+from cli.app import app, check_output_path, err_console
 from sysid.errors import FileFormatError, ParameterError
-from sysid.fileio import atomic_dir, check_writable, sha256_file
+from sysid.fileio import atomic_dir, sha256_file
 
 __all__ = ["observe", "parse_window"]
 
@@ -88,7 +88,7 @@ def observe(
     from sensing.observer import load_params
 
     out_dir = out if out is not None else Path(f"{recording.stem}.observe")
-    check_writable(out_dir, force)  # fail before the (possibly long) work
+    check_output_path(out_dir, [params, recording, manifest, calibration, thresholds], force=force)  # before reading
     given = [x for x in (free, calibration, thresholds) if x is not None]
     if len(given) > 1:
         raise ParameterError("give only one of --free, --calibration and --thresholds")

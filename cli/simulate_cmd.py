@@ -8,7 +8,7 @@ from typing import Annotated
 
 import typer
 
-from cli.app import app, err_console
+from cli.app import app, check_output_path, err_console
 from cli.inspect_cmd import format_table
 
 __all__ = ["simulate_dataset"]
@@ -24,7 +24,6 @@ def simulate_dataset(
     """Make a bundled dataset (simulated recordings, manifest, truth and card) in a new folder."""
     from sensing.datasets import DATASETS, generate_dataset
     from sysid.errors import ParameterError
-    from sysid.fileio import check_writable
 
     if list_ or name is None:
         rows = [[d.name, d.title] for d in DATASETS.values()]
@@ -36,7 +35,7 @@ def simulate_dataset(
         raise ParameterError(f"--out: give the folder to create, e.g. --out datasets/{name}")
     if name not in DATASETS:
         raise ParameterError(f"unknown dataset {name!r}; the datasets are {', '.join(DATASETS)} (softarm simulate --list)")
-    check_writable(out, force)  # fail before simulating
+    check_output_path(out, force=force)  # fail before simulating
     err_console.print(f"simulating {name}: {DATASETS[name].title}", markup=False)
     t0 = time.perf_counter()
     made = generate_dataset(name, out, force=force)

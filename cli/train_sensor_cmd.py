@@ -28,9 +28,8 @@ from typing import Annotated, Any
 
 import typer
 
-from cli.app import app, err_console
+from cli.app import app, check_output_path, err_console
 from sysid.errors import ParameterError
-from sysid.fileio import check_writable
 
 __all__ = ["train_sensor", "read_recordings"]
 
@@ -113,7 +112,7 @@ def train_sensor(
         raise ParameterError(f"--threads: expected >= 1, got {threads}")
     torch.set_num_threads(int(threads))
 
-    check_writable(out, force)  # fail before reading and training
+    check_output_path(out, [*recordings, *(holdout or []), manifest], force=force)  # before reading anything
     if model not in ("temporal", "mlp", "ridge"):
         raise ParameterError(f"--model: expected temporal, mlp or ridge, got {model!r}")
     if groups != "auto" and not groups.isdigit():

@@ -17,7 +17,7 @@ from typing import Annotated
 
 import typer
 
-from cli.app import app
+from cli.app import app, beside_manifests, check_output_path
 from cli.fit_cmd import Stage
 
 __all__ = ["validate"]
@@ -46,11 +46,10 @@ def validate(
         write_validation_outputs,
     )
     from sysid.errors import ParameterError
-    from sysid.fileio import check_writable
     from sysid.results import read_params_toml
 
     folder = out if out is not None else params.parent / "validation"
-    check_writable(folder, force)
+    check_output_path(folder, [params, *recordings, *(manifest or []), *beside_manifests(recordings)], force=force)
     if initial_state not in ("rest", "measured"):
         raise ParameterError(f"--initial-state: expected rest or measured, got {initial_state!r}")
     say = Stage()

@@ -1271,8 +1271,11 @@ def write_fit_outputs(
     ``out_dir/params.toml`` (:func:`sysid.results.write_params_toml`: the arm, provenance with the
     SHA-256 of every input, settings, metrics, intervals, diagnostics) and ``out_dir/report/``:
     ``metrics.json`` (everything in machine-readable form), ``summary.md`` (tables),
-    ``report.html`` (self-contained, figures embedded) and the figures ``measured_vs_predicted.png``,
-    ``residuals.png``, ``cost_landscape.png``, ``intervals.png``.
+    ``report.html`` (self-contained, figures embedded), the figures ``measured_vs_predicted.png``,
+    ``residuals.png``, ``cost_landscape.png``, ``intervals.png`` and ``timings.json`` (the wall
+    times of the fit and of its grid [s]).  ``timings.json`` is the only file that differs between
+    two runs with the same inputs and settings: the others hold no durations, and their time
+    stamps follow ``SOURCE_DATE_EPOCH`` when it is set (:func:`sysid.fileio.output_time`).
 
     Parameters
     ----------
@@ -1330,7 +1333,6 @@ def write_fit_outputs(
             "step_metrics": steps,
             "warnings": list(fit.warnings),
             "actuator_fit": fit.actuators.to_dict() if fit.actuators is not None else None,
-            "seconds": fit.seconds,
             "settings": settings,
             "inputs": [{"file": str(p), "sha256": sha256_file(p)} for p in inputs],
             "experiments": [dict(zip(["name", "file", "duration_s", "samples", "bridged", "known_load"], r))
@@ -1339,12 +1341,18 @@ def write_fit_outputs(
         }
         _write_json(rep_dir / "metrics.json", metrics)
         files["metrics.json"] = out / "report" / "metrics.json"
+        _write_json(rep_dir / "timings.json", {
+            "note": "wall-clock durations of this run [s]; they differ from run to run, unlike the other files",
+            "fit_s": fit.seconds,
+            "grid_s": res.landscape.seconds if res.landscape is not None else None,
+        })
+        files["timings.json"] = out / "report" / "timings.json"
         param_rows = _parameter_rows(fit)
         fr = fit.fit_report
         seg_rows = [[str(i + 1), _fmt(1e3 * fr.rmse[i], 3), _fmt(fr.fit_percent[i], 4)] for i in range(fr.rmse.size)]
         lines = [f"# softarm fit ({sysid.__version__})", "",
-                 f"{len(fit.estimator.refinements_)} output-error refinement(s) from the best grid point(s); "
-                 f"fit took {fit.seconds:.1f} s.", "", "## Identified parameters (95 % intervals)", "",
+                 f"{len(fit.estimator.refinements_)} output-error refinement(s) from the best grid point(s) "
+                 "(wall times in timings.json).", "", "## Identified parameters (95 % intervals)", "",
                  _md_table(["parameter", "value", "interval"], param_rows), "",
                  "## Fit records: simulated versus measured q", "",
                  _md_table(["segment", "RMSE [mrad]", "fit [%]"], seg_rows), ""]

@@ -18,7 +18,6 @@ contact events.
 from __future__ import annotations
 
 import base64
-import datetime as _dt
 import html
 import io
 from collections.abc import Mapping, Sequence
@@ -29,7 +28,7 @@ from typing import Any
 import numpy as np
 
 from sysid.errors import ParameterError
-from sysid.fileio import atomic_write_text
+from sysid.fileio import atomic_write_text, utc_timestamp
 
 __all__ = [
     "Report",
@@ -193,7 +192,8 @@ class Report:
             parts.extend(s.blocks)
             parts.append("</section>")
         prov = dict(self.provenance)
-        prov.setdefault("report written (UTC)", _dt.datetime.now(_dt.UTC).strftime("%Y-%m-%d %H:%M:%S"))
+        # SOURCE_DATE_EPOCH when set: the same report gives the same bytes
+        prov.setdefault("report written (UTC)", utc_timestamp("%Y-%m-%d %H:%M:%S"))
         rows = "".join(f"<tr><th>{_esc(k)}</th><td><code>{_esc(v)}</code></td></tr>" for k, v in prov.items())
         parts.append(f'<section id="provenance"><h2>Provenance</h2><table>{rows}</table></section>')
         parts.append("</body></html>")

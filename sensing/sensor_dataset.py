@@ -39,6 +39,7 @@ __all__ = [
     "estimate_clock_offset",
     "sensor_matrix",
     "check_sensor_columns",
+    "input_statistics",
     "find_frames",
     "find_sensors",
     "sensor_inputs",
@@ -176,6 +177,13 @@ class SensorDataset:
         """``(xs, ys)``: per-block sensor and target arrays of one split."""
         blocks = self.blocks_of(split)
         return [b.x for b in blocks], [b.y for b in blocks]
+
+    def input_statistics(self, split: str = "train") -> dict[str, Any]:
+        """Per-column statistics of the raw sensor inputs of one split (see :func:`input_statistics`)."""
+        xs, _ = self.xy(split)
+        if not xs:
+            raise DataError(f"no {split} blocks to take input statistics from")
+        return input_statistics(xs, self.sensor_fields)
 
     def n_targets_of(self, split: str) -> int:
         """Number of samples of a split that are targets (history excluded, finite targets)."""
@@ -320,6 +328,59 @@ def check_sensor_columns(x: np.ndarray, fields: Sequence[str], *, name: str, cha
             raise DataError(f"{name}: sensor column {j} ({label!r}) of {channel!r} is constant "
                             f"({col[0]:.6g} throughout): a dead or disconnected sensor; repair it or "
                             "record again")
+
+
+STATISTICS = ("min", "p01", "median", "p99", "max", "mean", "std", "noise_std")
+"""Keys of the per-column lists returned by :func:`input_statistics`."""
+
+_MAD_DIFF_TO_STD = 1.0 / (0.6744897501960817 * np.sqrt(2.0))
+"""White noise of std s has sample-to-sample differences of std s*sqrt(2), whose median absolute
+value is 0.6745 s*sqrt(2) (the normal distribution's quartile)."""
+
+
+def input_statistics(x: np.ndarray | Sequence[np.ndarray], fields: Sequence[str] = ()) -> dict[str, Any]:
+    """Per-column statistics of raw sensor samples (what a model card records of its training inputs).
+
+    Parameters
+    ----------
+    x : (N, C) or a sequence of (N_i, C)
+        Raw sensor values [sensor unit], oldest first; several arrays (blocks) are pooled, but
+        sample-to-sample differences are taken within each; NaN where missing (ignored).
+    fields
+        ``C`` column names (recorded as they are).
+
+    Returns
+    -------
+    dict
+        JSON-ready: ``fields``, ``n_samples`` (finite samples per column) and one list of ``C``
+        floats per key of :data:`STATISTICS` [sensor unit]: ``p01``/``p99`` are the 1st and 99th
+        percentiles (robust to a few spikes), ``noise_std`` the white-noise level, estimated from
+        the median absolute difference of consecutive samples (robust to the motion, which is
+        slow at the sensor rate); NaN for a column without a finite sample.
+    """
+    blocks = [np.asarray(x, dtype=np.float64)] if isinstance(x, np.ndarray) else \
+        [np.asarray(b, dtype=np.float64) for b in x]
+    if not blocks or any(b.ndim != 2 or b.shape[1] != blocks[0].shape[1] for b in blocks):
+        raise ShapeError(f"input_statistics: need (N, C) samples, got {[b.shape for b in blocks]}")
+    pooled = np.concatenate(blocks)
+    diffs = np.concatenate([np.abs(np.diff(b, axis=0)) for b in blocks])
+    out: dict[str, Any] = {"fields": list(fields), "n_samples": []}
+    out.update({k: [] for k in STATISTICS})
+    for j in range(pooled.shape[1]):
+        col = pooled[:, j][np.isfinite(pooled[:, j])]
+        dif = diffs[:, j][np.isfinite(diffs[:, j])]
+        out["n_samples"].append(int(col.size))
+        if col.size == 0:  # no warning machinery for an empty column: NaN says it
+            for k in STATISTICS:
+                out[k].append(float("nan"))
+            continue
+        p01, med, p99 = np.percentile(col, [1.0, 50.0, 99.0])
+        vals = {"min": col.min(), "p01": p01, "median": med, "p99": p99, "max": col.max(),
+                "mean": col.mean(), "std": col.std(),
+                "noise_std": np.median(dif) * _MAD_DIFF_TO_STD if dif.size else np.nan}
+        for k in STATISTICS:
+            out[k].append(float(vals[k]))
+    return out
 
 
 # ============================================================================ targets

@@ -8,8 +8,9 @@ A model folder holds:
   (normalisation inside; the prediction is for the last sample of each window);
 * ``model.onnx``: the same module for onnxruntime (batch dimension dynamic);
 * ``card.json``: the model card (:func:`model_card`): input channels and columns, window,
-  rate, normalisation, target names and units, metrics, export parity, the checksums of the
-  training recordings and of every file in the folder;
+  rate, normalisation, per-column statistics of the training inputs, target names and units,
+  metrics, export parity, the checksums of the training recordings and of every file in the
+  folder;
 * ``report/``: ``report.md``, ``metrics.json`` and figures (prediction against truth over time,
   scatter, training curves), written by :func:`save_trained`.
 
@@ -18,13 +19,18 @@ metrics (the ``softarm train-sensor`` command is a thin wrapper around it and
 :func:`save_trained`).
 
 :func:`estimate_recording` runs a model over a recording's raw sensors and returns ``q̂(t)`` as
-a :class:`~sensing.Recording` (channel ``/estimate/<target>``, on the sensor clock).
+a :class:`~sensing.Recording` (channel ``/estimate/<target>``, on the sensor clock).  It first
+compares the inputs with the training inputs recorded in the card (:func:`check_inputs`): sensors
+in another unit, in another order or recalibrated give numbers that look fine and are wrong, so
+inputs far outside the training data are named in a :class:`SensorInputWarning` (or refused with
+``strict=True``).
 """
 
 from __future__ import annotations
 
 import contextlib
-import datetime as _dt
+import hashlib
+import io
 import json
 import logging
 import warnings
@@ -38,7 +44,7 @@ import numpy as np
 from sensing.recording import Channel, Recording
 from sensing.regressors import REGRESSORS
 from sysid.errors import DataError, FileFormatError, ShapeError
-from sysid.fileio import atomic_dir, sha256_file
+from sysid.fileio import atomic_dir, sha256_file, utc_timestamp
 
 __all__ = [
     "CARD_FORMAT",
@@ -54,6 +60,10 @@ __all__ = [
     "sliding_windows",
     "estimate_recording",
     "ESTIMATE_CHANNEL",
+    "InputCheck",
+    "SensorInputWarning",
+    "check_inputs",
+    "SPAN_FACTOR",
     "TrainResult",
     "train_sensor_model",
     "save_trained",
@@ -66,6 +76,28 @@ ESTIMATE_CHANNEL = "/estimate/q"
 """Name of the estimate channel written by :func:`estimate_recording` (configuration targets)."""
 
 _WEIGHTS, _TS, _ONNX, _CARD = "weights.npz", "model.pt", "model.onnx", "card.json"
+
+SPAN_FACTOR = 5.0
+"""Limit of :func:`check_inputs` on a sensor column's spread, noise and level.
+
+A column is implausible when its spread (1st to 99th percentile) is more than ``SPAN_FACTOR``
+times the training inputs' spread, when its noise (:func:`~sensing.sensor_dataset.input_statistics`)
+is less than ``1 / SPAN_FACTOR`` of the training's, or when its median lies more than
+``SPAN_FACTOR`` training spreads from the training median.
+
+Why these: a unit slip multiplies spread, noise and level by 1000 (V read as mV) or 1/1000 (mV
+read as V), a recalibrated sensor by its gain ratio; motion does not.  In the bundled sessions a
+session's spread is 0.26x to 1.2x the training's per column, and a still arm spreads each sensor
+over its noise only (1/250 of the training spread), so a small spread is no evidence: it is the
+noise floor that says the unit is too large (every 1.5 s window of the test session has 0.54x to
+5.5x the training noise; moving windows are the noisy ones, so noise is not used the other way).
+A factor 5 leaves room for a session that moves more than the training did and flags unit slips
+by a wide margin.
+"""
+
+
+class SensorInputWarning(UserWarning):
+    """The sensor inputs given to a trained model do not look like the data it was trained on."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -152,6 +184,56 @@ def _export_torchscript(module: Any, example: Any, path: Path) -> None:
     with _quiet_export(), torch.no_grad():
         traced = torch.jit.trace(module, example)
         torch.jit.save(traced, str(path))
+    _stable_serialization_id(path)
+
+
+def _stable_serialization_id(path: Path) -> None:
+    """Replace the random id a TorchScript archive carries by one derived from its content.
+
+    ``torch.jit.save`` writes ``<archive>/.data/serialization_id``, a random 40-digit number, so
+    two saves of the same model differ in those bytes (and in the entry's CRC-32).  The id only
+    tells archives apart; derived from the SHA-256 of every other entry, it still does, and the
+    same model gives the same bytes.  The entry is stored uncompressed, so the new digits (the same
+    count) are written in place and its CRC-32 updated in the local header, the data descriptor
+    and the central directory; the zip layout (and the alignment torch relies on) is unchanged.
+    An archive without such an entry is left as it is.
+    """
+    import struct
+    import zipfile
+    import zlib
+
+    data = bytearray(path.read_bytes())
+    with zipfile.ZipFile(io.BytesIO(bytes(data))) as z:
+        infos = z.infolist()
+        target = next((i for i in infos if i.filename.endswith(".data/serialization_id")), None)
+        if target is None or target.compress_type != zipfile.ZIP_STORED:
+            return
+        digest = hashlib.sha256()
+        for info in infos:
+            if info is not target:
+                digest.update(info.filename.encode("utf-8") + b"\0" + z.read(info))
+    off = target.header_offset
+    n_name, n_extra = struct.unpack_from("<HH", data, off + 26)
+    start = off + 30 + n_name + n_extra
+    end = start + target.file_size
+    width = target.file_size
+    new = f"{int(digest.hexdigest(), 16) % 10 ** width:0{width}d}".encode("ascii")
+    data[start:end] = new
+    crc = struct.pack("<I", zlib.crc32(new))
+    if struct.unpack_from("<I", data, off + 14)[0]:
+        data[off + 14:off + 18] = crc
+    if target.flag_bits & 0x08:  # a data descriptor follows the data, with or without its signature
+        at = end + 4 if data[end:end + 4] == b"PK\x07\x08" else end
+        data[at:at + 4] = crc
+    name = target.filename.encode("utf-8")
+    pos = data.find(b"PK\x01\x02", end)
+    while pos >= 0:
+        (n,) = struct.unpack_from("<H", data, pos + 28)
+        if data[pos + 46:pos + 46 + n] == name:
+            data[pos + 16:pos + 20] = crc
+            break
+        pos = data.find(b"PK\x01\x02", pos + 4)
+    path.write_bytes(bytes(data))
 
 
 def _export_onnx(module: Any, example: Any, path: Path) -> None:
@@ -257,7 +339,8 @@ def model_card(estimator: Any, dataset: Any, *, metrics: Mapping[str, Any] | Non
     geometry
         Segment rest lengths and sensor radius used for the configuration targets [m].
     training_s
-        Wall time of the fit [s].
+        Wall time of the fit [s]: not recorded in the card, which stays byte-identical between
+        runs; :func:`save_trained` writes it to ``report/timings.json``.
     extra
         Anything else to record (settings of the command, ...).
 
@@ -270,7 +353,7 @@ def model_card(estimator: Any, dataset: Any, *, metrics: Mapping[str, Any] | Non
 
     summary = dataset.summary()
     params = estimator.get_params()
-    training: dict[str, Any] = {"seconds": training_s}
+    training: dict[str, Any] = {}
     for k in ("n_epochs_", "best_epoch_", "best_val_loss_"):
         if hasattr(estimator, k):
             training[k.rstrip("_")] = getattr(estimator, k)
@@ -280,7 +363,7 @@ def model_card(estimator: Any, dataset: Any, *, metrics: Mapping[str, Any] | Non
         "format": CARD_FORMAT,
         "format_version": CARD_VERSION,
         "softarm_version": sysid.__version__,
-        "created_utc": _dt.datetime.now(_dt.UTC).strftime("%Y-%m-%dT%H:%M:%SZ"),
+        "created_utc": utc_timestamp(),  # SOURCE_DATE_EPOCH when set
         "model": {"kind": estimator.kind, "class": type(estimator).__name__, "params": params,
                   "n_parameters": _n_parameters(estimator), "training": training},
         "inputs": {
@@ -296,6 +379,7 @@ def model_card(estimator: Any, dataset: Any, *, metrics: Mapping[str, Any] | Non
                           "y_mean": estimator.y_mean_.tolist(), "y_scale": estimator.y_scale_.tolist(),
                           "computed_on": "training blocks only"},
         "training_data": {
+            "input_statistics": dataset.input_statistics("train"),
             "recordings": summary["sources"], "clock_offsets": summary["clock_offsets"],
             "splits": summary["splits"], "dataset_window": summary["window"], "settings": summary["settings"],
         },
@@ -426,9 +510,116 @@ def _sensor_inputs(recording: Recording, channels: Sequence[str], card: Mapping[
     return t0, x
 
 
+@dataclass(frozen=True, eq=False)
+class InputCheck:
+    """Sensor inputs compared column by column with a model's training inputs (:func:`check_inputs`).
+
+    Attributes
+    ----------
+    fields
+        ``C`` column names (the model's).
+    span_ratio : (C,)
+        Spread (1st to 99th percentile) of the inputs over the training inputs' spread [1].
+    noise_ratio : (C,)
+        Noise level of the inputs over the training inputs' [1] (NaN where either is zero:
+        no verdict).
+    shift : (C,)
+        Median of the inputs minus the training median, in training spreads [1].
+    flagged : (C,) bool
+        Implausible columns: ``span_ratio > SPAN_FACTOR``, ``noise_ratio < 1 / SPAN_FACTOR`` or
+        ``|shift| > SPAN_FACTOR`` (see :data:`SPAN_FACTOR`).
+    unit
+        Unit of the training inputs.
+    """
+
+    fields: tuple[str, ...]
+    span_ratio: np.ndarray
+    noise_ratio: np.ndarray
+    shift: np.ndarray
+    flagged: np.ndarray
+    unit: str = ""
+
+    @property
+    def ok(self) -> bool:
+        """No column is implausible."""
+        return not bool(np.any(self.flagged))
+
+    def message(self, name: str = "recording") -> str:
+        """One line naming the implausible columns, their spread, noise and level, and what to check."""
+        idx = np.flatnonzero(self.flagged)
+        labels = [self.fields[j] if j < len(self.fields) else f"c{j}" for j in idx]
+
+        def span(v: np.ndarray, fmt: str) -> str:
+            v = v[np.isfinite(v)]
+            if v.size == 0:
+                return "-"
+            lo, hi = f"{v.min():{fmt}}", f"{v.max():{fmt}}"
+            return lo if lo == hi else f"{lo} to {hi}"
+
+        unit = f" [{self.unit}]" if self.unit else ""
+        return (f"{name}: sensor columns {', '.join(labels)} ({idx.size} of {self.flagged.size}) are far from the "
+                f"model's training inputs{unit}: spread {span(self.span_ratio[idx], '.3g')}x the training's, "
+                f"noise {span(self.noise_ratio[idx], '.3g')}x, median {span(self.shift[idx], '+.3g')} training "
+                f"spreads off (plausible: spread up to {SPAN_FACTOR:g}x, noise over 1/{SPAN_FACTOR:g}x, median "
+                f"within {SPAN_FACTOR:g} spreads); the estimate would extrapolate: check the unit (V or mV), the "
+                "channel order and whether the sensors were recalibrated, or retrain on such data")
+
+
+def check_inputs(model: LoadedModel | Mapping[str, Any], x: np.ndarray) -> InputCheck | None:
+    """Compare sensor inputs with the training inputs recorded in the model card.
+
+    Parameters
+    ----------
+    model
+        A :class:`LoadedModel` or its card.
+    x : (N, C)
+        Raw sensor values in the model's column order, oldest first [sensor unit]; NaN where
+        missing.
+
+    Returns
+    -------
+    InputCheck or None
+        ``None`` when the card has no training input statistics (a model saved by an older
+        softarm); the rule is in :attr:`InputCheck.flagged` and :data:`SPAN_FACTOR`.
+
+    Raises
+    ------
+    ShapeError
+        ``x`` has another number of columns than the recorded statistics.
+    """
+    from sensing.sensor_dataset import input_statistics
+
+    card = model.card if isinstance(model, LoadedModel) else model
+    ref = card.get("training_data", {}).get("input_statistics")
+    if not ref:
+        return None
+    lo_t, hi_t, mn_t, mx_t, med_t, noise_t = (np.asarray(ref[k], dtype=np.float64)
+                                             for k in ("p01", "p99", "min", "max", "median", "noise_std"))
+    x = np.asarray(x, dtype=np.float64)
+    if x.ndim != 2 or x.shape[1] != lo_t.size:
+        raise ShapeError(f"check_inputs: need (N, {lo_t.size}) samples, got {x.shape}")
+    new = input_statistics(x)
+    lo, hi, med, noise = (np.asarray(new[k], dtype=np.float64) for k in ("p01", "p99", "median", "noise_std"))
+    span_t = hi_t - lo_t
+    # a column held at one value for 98 % of the training still has a minimum-to-maximum range
+    span_t = np.where(span_t > 0, span_t, mx_t - mn_t)
+    usable = np.isfinite(span_t) & (span_t > 0)  # a column without a range gives no verdict
+    safe = np.where(usable, span_t, 1.0)
+    ratio = np.where(usable, (hi - lo) / safe, np.nan)
+    shift = np.where(usable, (med - med_t) / safe, np.nan)
+    # quantised sensors can have zero noise (steps below one count): no verdict from noise then
+    has_noise = np.isfinite(noise_t) & (noise_t > 0) & np.isfinite(noise) & (noise > 0)
+    noise_ratio = np.where(has_noise, noise / np.where(has_noise, noise_t, 1.0), np.nan)
+    with np.errstate(invalid="ignore"):  # NaN compares False: no verdict
+        flagged = (ratio > SPAN_FACTOR) | (noise_ratio < 1.0 / SPAN_FACTOR) | (np.abs(shift) > SPAN_FACTOR)
+    fields = tuple(card.get("inputs", {}).get("fields", ref.get("fields", ())))
+    return InputCheck(fields=fields, span_ratio=ratio, noise_ratio=noise_ratio, shift=shift, flagged=flagged,
+                      unit=str(card.get("inputs", {}).get("unit", "") or ""))
+
+
 def estimate_recording(model: LoadedModel | str | Path, recording: Recording, *,
                        sensor_channels: Sequence[str] | None = None, name: str = "recording",
-                       channel_name: str | None = None) -> Recording:
+                       channel_name: str | None = None, strict: bool = False) -> Recording:
     """Run a trained model over a recording's raw sensors.
 
     Parameters
@@ -444,6 +635,9 @@ def estimate_recording(model: LoadedModel | str | Path, recording: Recording, *,
     channel_name
         Name of the output channel (default :data:`ESTIMATE_CHANNEL` for configuration targets,
         ``/estimate/targets`` otherwise).
+    strict
+        Refuse sensor inputs far outside the training inputs (:func:`check_inputs`) instead of
+        warning about them.
 
     Returns
     -------
@@ -455,14 +649,30 @@ def estimate_recording(model: LoadedModel | str | Path, recording: Recording, *,
     Raises
     ------
     DataError
-        The sensor channel is missing, has a constant (dead) column or another sample rate.
+        The sensor channel is missing, has a constant (dead) column or another sample rate; or,
+        with ``strict``, the inputs are far outside the training inputs.
     ShapeError
         The number of sensor columns differs from the model's.
+
+    Warns
+    -----
+    SensorInputWarning
+        The inputs are far outside the training inputs (without ``strict``), or the card has no
+        training input statistics to compare with (the check was skipped).
     """
     loaded = model if isinstance(model, LoadedModel) else load_model(model)
     card = loaded.card
     channels = list(sensor_channels) if sensor_channels else list(card["inputs"]["channels"])
     t_ns, x = _sensor_inputs(recording, channels, card, name)
+    check = check_inputs(loaded, x)
+    if check is None:
+        warnings.warn(f"{loaded.folder}: the model card records no statistics of the training inputs (saved by an "
+                      "older softarm); the check of the sensor inputs against them was skipped; train the model "
+                      "again to enable it", SensorInputWarning, stacklevel=2)
+    elif not check.ok:
+        if strict:
+            raise DataError(check.message(name))
+        warnings.warn(check.message(name), SensorInputWarning, stacklevel=2)
     est = loaded.estimator
     out = np.full((x.shape[0], len(loaded.target_names)), np.nan)
     ok = np.all(np.isfinite(x), axis=1)
@@ -651,8 +861,8 @@ def _report_md(result: TrainResult, card: Mapping[str, Any]) -> str:
         lines += ["", "Export parity (max |export - eager| / target scale): "
                   + ", ".join(f"{k} {v:.2g}" for k, v in par.items() if k.endswith("max_abs"))]
     tr = card["model"]["training"]
-    lines += ["", f"Training: {_fmt(tr.get('seconds'), 1.0, 3)} s"
-              + (f", {tr['n_epochs']} epochs (best {tr['best_epoch']})" if "n_epochs" in tr else ""), "",
+    lines += ["", "Training: " + (f"{tr['n_epochs']} epochs (best {tr['best_epoch']})" if "n_epochs" in tr
+                                  else "closed form") + "; wall time in timings.json", "",
               "Figures: timeseries.png, scatter.png" + (", training.png" if "n_epochs" in tr else "")]
     return "\n".join(lines) + "\n"
 
@@ -682,6 +892,9 @@ def _write_report(result: TrainResult, card: Mapping[str, Any], folder: Path) ->
     (folder / "metrics.json").write_text(json.dumps(card["metrics"], indent=2, default=_json_default) + "\n",
                                          encoding="utf-8")
     (folder / "report.md").write_text(_report_md(result, card), encoding="utf-8")
+    # wall times vary from run to run: kept out of the card and the report so that those are reproducible
+    (folder / "timings.json").write_text(json.dumps({"training_s": result.training_s}, indent=2) + "\n",
+                                         encoding="utf-8")
 
 
 def save_trained(result: TrainResult, folder: str | Path, *, force: bool = False, onnx: bool = True,

@@ -8,6 +8,8 @@ line and say what was wrong and how to fix it; the command line prints that line
 
 from __future__ import annotations
 
+import os
+
 __all__ = [
     "SoftarmError",
     "ParameterError",
@@ -16,6 +18,7 @@ __all__ = [
     "FileFormatError",
     "NotIdentifiableError",
     "OutputExistsError",
+    "OutputError",
 ]
 
 
@@ -45,3 +48,24 @@ class NotIdentifiableError(SoftarmError, ValueError):
 
 class OutputExistsError(SoftarmError, FileExistsError):
     """An output already exists and ``force`` was not given."""
+
+
+class OutputError(SoftarmError, OSError):
+    """An output cannot be written where it was asked for.
+
+    Raised for an operating-system failure while writing (read-only file system, permission, no
+    space left, file-size limit, a path component that is a file) and for an output path that
+    would overwrite or lie inside an input.  The message is one line naming the path, the cause
+    and the fix; ``path`` and ``errno`` (None when no system call failed) say the same for code.
+    """
+
+    def __init__(self, message: str, *, path: str | None = None, errno: int | None = None) -> None:
+        super().__init__(message)
+        self.path = path
+        self.filename = path
+        self.errno = errno
+        if errno is not None:
+            self.strerror = os.strerror(errno)
+
+    def __str__(self) -> str:
+        return str(self.args[0]) if self.args else ""

@@ -1,7 +1,9 @@
 """Figures of an identification: measured vs predicted, the grid's cost landscape, the intervals.
 
 Every function returns a :class:`matplotlib.figure.Figure` drawn on an Agg canvas (no pyplot, no
-global state, no display); :func:`save_figure` writes one atomically (format from the suffix).
+global state, no display); :func:`save_figure` writes one atomically (format from the suffix), with
+the date in PDF and SVG metadata fixed by :func:`sysid.fileio.output_time` (``SOURCE_DATE_EPOCH``)
+so that the same figure gives the same bytes.
 """
 
 from __future__ import annotations
@@ -15,10 +17,11 @@ import numpy as np
 
 from sysid.errors import ParameterError, ShapeError
 from sysid.experiment import Experiment
-from sysid.fileio import atomic_write_bytes, check_writable
+from sysid.fileio import atomic_write_bytes, check_writable, output_time
 from sysid.results import FitResult, Interval, LandscapeSummary
 
-__all__ = ["plot_actuator_fit", "plot_cost_landscape", "plot_intervals", "plot_measured_vs_predicted", "save_figure"]
+__all__ = ["figure_metadata", "plot_actuator_fit", "plot_cost_landscape", "plot_intervals",
+           "plot_measured_vs_predicted", "save_figure"]
 
 
 def _figure(width: float, height: float) -> Any:
@@ -261,14 +264,32 @@ def plot_intervals(
     return fig
 
 
+def figure_metadata(fmt: str) -> dict[str, Any] | None:
+    """``savefig(metadata=...)`` for format ``fmt`` that makes the file depend only on the figure.
+
+    PNG carries no date (matplotlib writes only its version); PDF and SVG get the creation date of
+    :func:`sysid.fileio.output_time` (``SOURCE_DATE_EPOCH`` when set) instead of the clock.  Other
+    formats: None (matplotlib's defaults).  :func:`save_figure` also fixes the salt of SVG ids.
+    """
+    if fmt == "pdf":
+        return {"CreationDate": output_time()}
+    if fmt == "svg":
+        return {"Date": output_time().strftime("%Y-%m-%dT%H:%M:%S")}
+    return None
+
+
 def save_figure(fig: Any, path: str | Path, *, force: bool = False, dpi: int = 150) -> Path:
     """Write ``fig`` to ``path`` atomically (format from the suffix: .png, .pdf, .svg); never clobbers
-    an existing file unless ``force``."""
+    an existing file unless ``force``; the PDF/SVG date is :func:`figure_metadata`'s."""
+    import matplotlib
+
     path = check_writable(path, force)
     fmt = path.suffix.lstrip(".").lower() or "png"
     buf = io.BytesIO()
     try:
-        fig.savefig(buf, format=fmt, dpi=dpi)
+        # SVG element ids are hashed with a random salt unless one is given
+        with matplotlib.rc_context({"svg.hashsalt": "softarm"}):
+            fig.savefig(buf, format=fmt, dpi=dpi, metadata=figure_metadata(fmt))
     except ValueError as err:
         raise ParameterError(f"{path}: cannot save a figure as {fmt!r} ({err}); use .png, .pdf or .svg") from err
     return atomic_write_bytes(path, buf.getvalue(), force=force)

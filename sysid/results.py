@@ -5,8 +5,9 @@ A ``params.toml`` written here is an ordinary ``ArmParams`` file (tables ``forma
 tables that say where the numbers came from and how good they are:
 
 ``[provenance]``
-    ``softarm_version``, ``created_utc`` (ISO 8601), ``method``, ``input_files`` and
-    ``input_sha256`` (parallel lists: the files the fit read and their SHA-256).
+    ``softarm_version``, ``created_utc`` (ISO 8601; ``SOURCE_DATE_EPOCH`` when set, see
+    :func:`sysid.fileio.output_time`), ``method``, ``input_files`` and ``input_sha256`` (parallel
+    lists: the files the fit read and their SHA-256).
 ``[settings]``
     The identifier's hyperparameters as given (grids, sharing, smoother, scale reference).
 ``[metrics]``
@@ -20,11 +21,13 @@ tables that say where the numbers came from and how good they are:
 ``[diagnostics]``
     Conditioning and identifiability figures (see :mod:`sysid.identifiability`), including
     ``scale_weakly_identified`` and ``scale_relative_singular_value``.
+
+No wall-clock durations are written (they differ from run to run): with the same inputs,
+settings and ``SOURCE_DATE_EPOCH`` the file is the same, byte for byte.
 """
 
 from __future__ import annotations
 
-import datetime as _dt
 import tomllib
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
@@ -34,7 +37,7 @@ from typing import Any
 import numpy as np
 
 from sysid.errors import FileFormatError, ParameterError
-from sysid.fileio import atomic_write_text, check_writable, sha256_file
+from sysid.fileio import atomic_write_text, check_writable, sha256_file, utc_timestamp
 from sysid.params import ArmParams
 
 __all__ = [
@@ -138,7 +141,7 @@ class LandscapeSummary:
     n_points : int
         Number of grid points evaluated.
     seconds : float
-        Wall time of the grid evaluation [s].
+        Wall time of the grid evaluation [s] (not in :meth:`to_dict`: it differs from run to run).
     """
 
     gamma_grid: np.ndarray
@@ -151,7 +154,7 @@ class LandscapeSummary:
     seconds: float = float("nan")
 
     def to_dict(self) -> dict[str, Any]:
-        """Plain lists, for TOML/JSON."""
+        """Plain lists, for TOML/JSON (without the wall time, so that reruns write the same bytes)."""
         return {
             "gamma_grid_s": np.asarray(self.gamma_grid).tolist(),
             "dead_time_grid_s": np.asarray(self.dead_time_grid).tolist(),
@@ -159,7 +162,6 @@ class LandscapeSummary:
             "best_dead_time_s": np.asarray(self.best_dead_time).tolist(),
             "best_cost": float(self.best_cost),
             "n_points": int(self.n_points),
-            "seconds": float(self.seconds),
         }
 
 
@@ -291,6 +293,8 @@ def write_params_toml(
     ------
     OutputExistsError
         ``path`` exists and ``force`` is false.
+    OutputError
+        The operating system refused the write (nothing is left behind, an old file stays).
     FileFormatError
         An input file cannot be read for its checksum.
     """
@@ -311,7 +315,7 @@ def write_params_toml(
     extra: dict[str, Any] = {
         "provenance": {
             "softarm_version": sysid.__version__,
-            "created_utc": _dt.datetime.now(_dt.UTC).strftime("%Y-%m-%dT%H:%M:%SZ"),
+            "created_utc": utc_timestamp(),
             "method": method,
             "input_files": files,
             "input_sha256": sums,

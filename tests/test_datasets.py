@@ -1,7 +1,8 @@
-"""The bundled datasets: byte-for-byte regeneration, their cards, and their content against the truth."""
+"""The bundled datasets: portable regeneration, their cards, and their content against the truth."""
 
 from __future__ import annotations
 
+import json
 import re
 from pathlib import Path
 
@@ -14,6 +15,7 @@ from sensing.datasets import (
     arm_experiments,
     bundled_root,
     card_checksums,
+    compare_regenerated,
     dataset_folder,
     generate_dataset,
     quantise_recording,
@@ -44,13 +46,55 @@ def test_every_dataset_is_bundled_with_a_matching_card():
 
 @pytest.mark.slow
 @pytest.mark.parametrize("name", list(DATASETS))
-def test_regeneration_reproduces_the_bundled_bytes(name, tmp_path):
-    made = generate_dataset(name, tmp_path / name)
-    listed = card_checksums(ROOT / name / CARD_NAME)
-    assert made.files == listed, (
-        f"regenerated {name} differs from the bundled card; if a generator changed on purpose, regenerate "
-        f"with 'softarm simulate {name} --out datasets/{name} --force'")
-    assert (tmp_path / name / CARD_NAME).read_bytes() == (ROOT / name / CARD_NAME).read_bytes()
+def test_regeneration_reproduces_the_bundled_data_on_any_cpu(name, tmp_path):
+    # Portable by construction: text files byte for byte, recorded values within one rounding step
+    # (a CPU whose simulator differs in the last bits may round a boundary value the other way).
+    generate_dataset(name, tmp_path / name)
+    problems = compare_regenerated(tmp_path / name, ROOT / name)
+    assert problems == [], (
+        f"regenerated {name} differs from the bundled data: {problems[:5]}; if a generator changed on purpose, "
+        f"regenerate with 'softarm simulate {name} --out datasets/{name} --force'")
+
+
+def _tiny_recording(shift_steps: float = 0.0) -> Recording:
+    t = np.arange(5, dtype=np.int64) * 10_000_000
+    q = np.linspace(0.1, 0.2, 10).reshape(5, 2)
+    q[2, 1] += shift_steps * 1e-7  # the rad channel's rounding step is 1e-7
+    pose = np.tile([0.1, 0.2, 0.3, 0.0, 0.0, 0.0, 1.0], (5, 1))
+    return Recording({"/q": Channel(t, q, unit="rad", fields=("q1", "q2")),
+                      "/tf/a": Channel(t, pose, unit="m", kind="pose", fields=("x", "y", "z", "qx", "qy", "qz", "qw"))})
+
+
+def _tiny_folder(folder: Path, shift_steps: float = 0.0, manifest: str = "[reader]\n") -> Path:
+    from sensing.io.mcap_io import write_mcap
+
+    folder.mkdir()
+    write_mcap(quantise_recording(_tiny_recording(shift_steps)), folder / "r.mcap", compression="none")
+    (folder / "manifest.toml").write_text(manifest, encoding="utf-8")
+    (folder / "truth.json").write_text(json.dumps({"k": 0.5 + shift_steps * 1e-7, "n": 3}), encoding="utf-8")
+    return folder
+
+
+def test_regeneration_check_allows_one_rounding_step_and_nothing_more(tmp_path):
+    ref = _tiny_folder(tmp_path / "ref")
+    assert compare_regenerated(_tiny_folder(tmp_path / "same"), ref) == []
+    # one step: what two CPUs may produce for a value on a rounding boundary
+    assert compare_regenerated(_tiny_folder(tmp_path / "one", 1.0), ref) == []
+    # three steps is a real change of the generator, in the recording and in the JSON truth
+    far = compare_regenerated(_tiny_folder(tmp_path / "far", 3.0), ref)
+    assert any(p.startswith("r.mcap: /q: q2 differs") for p in far), far
+    assert any(p.startswith("truth.json: /k") for p in far), far
+    # a text file with no computed number must be identical
+    edited = compare_regenerated(_tiny_folder(tmp_path / "text", manifest="[reader]\n# edited\n"), ref)
+    assert edited == ["manifest.toml: bytes differ (a text file with no computed value must be identical)"]
+
+
+def test_regeneration_gives_the_same_bytes_on_one_machine(tmp_path):
+    # Bit-exactness holds on one machine (same CPU, same libraries): two generations in one process.
+    a = generate_dataset("arm001-known-load", tmp_path / "a")
+    b = generate_dataset("arm001-known-load", tmp_path / "b")
+    assert a.files == b.files
+    assert (tmp_path / "a" / CARD_NAME).read_bytes() == (tmp_path / "b" / CARD_NAME).read_bytes()
 
 
 def test_generation_never_clobbers(tmp_path):

@@ -30,9 +30,14 @@ log time; ``stamps="log"`` uses log times throughout.  String fields are listed 
 decoded, failed) and ``metadata["skipped_topics"]`` (topics that cannot be decoded, with why).
 
 Damaged files: every message of every complete chunk is recovered (also chunks after a damaged
-one, through the summary index or by scanning for chunk records); what was lost is said in a
-:class:`RecordingReadWarning` and in ``metadata["warnings"]``.  Only a file from which nothing can
-be recovered raises :class:`~sysid.errors.FileFormatError`.  NaN and inf values become NaN and
+one, through the summary index or by scanning for chunk records), and from a cut or damaged chunk
+every record before the damage: an uncompressed chunk record by record, a cut compressed one as
+far as its decoder yields, checked against the chunk's message index where the file has it.  A
+damaged compressed chunk, or a CRC mismatch that cannot be located, drops the whole chunk rather
+than keep a wrong value.  What was lost (topics, message count and log time span, as far as the
+file's index and statistics know them) or that nothing was lost (only the index or summary cut)
+is said in a :class:`RecordingReadWarning` and in ``metadata["warnings"]``.  Only a file from which
+nothing can be recovered raises :class:`~sysid.errors.FileFormatError`.  NaN and inf values become NaN and
 are listed as :class:`~sensing.recording.Gap` (reason ``"nan"``); out-of-order stamps are sorted
 and duplicated stamps reported (reason ``"duplicate stamp"``).
 
@@ -44,7 +49,8 @@ Pose channels named ``{topic}/{child}`` whose source is a ``/tf``-like topic bec
 channel: ``"TFMessage"``, ``"PoseStamped"``, ``"Float64MultiArray"``, ``"Float32MultiArray"``,
 ``"JointState"``, ``"WrenchStamped"``, ``"json"``.  Units, kinds, field names, sources, frames and
 non-NaN gaps travel in an MCAP metadata record (``softarm.recording``), so a file written here
-reads back to the same recording.
+reads back to the same recording.  Chunks are closed at 1 s of log time or 1 MiB, whichever comes
+first (``chunk_duration_s``, ``chunk_size``), so a file cut short loses about 1 s at most.
 """
 
 from __future__ import annotations
@@ -106,8 +112,10 @@ _TEMPLATE_LIMIT = 8  # distinct layouts matched vectorised per batch before goin
 _BATCH = 8192  # unchunked messages per batch
 
 _OP_HEADER, _OP_FOOTER, _OP_SCHEMA, _OP_CHANNEL, _OP_MESSAGE, _OP_CHUNK = 1, 2, 3, 4, 5, 6
+_OP_MESSAGE_INDEX, _OP_CHUNK_INDEX = 0x07, 0x08
 _OP_STATISTICS, _OP_METADATA, _OP_DATA_END = 0x0B, 0x0C, 0x0F
 _FOOTER_LEN = 1 + 8 + 20
+_INFLATE_STEP = 1 << 14  # compressed bytes per decoder call when a damaged chunk is decoded as a stream
 
 
 class RecordingReadWarning(UserWarning):
@@ -1024,8 +1032,22 @@ class _DecodeSink:
         self.asm.problem(msg)
 
 
+def _secs(t_ns: int) -> str:
+    """A log time [ns] as seconds, for messages."""
+    return f"{t_ns * 1e-9:.3f} s"
+
+
 class _McapPass:
-    """One linear pass over an MCAP file's bytes, with recovery after damage."""
+    """One linear pass over an MCAP file's bytes, with recovery after damage.
+
+    A chunk whose bytes are all present and whose CRC matches is read whole.  From a damaged or
+    cut chunk, the records wholly before the damage are kept: the damage is where the file ends,
+    where the decompressor stops (zstd and lz4 stream decoders give the bytes decodable so far),
+    or where the record framing breaks, whichever comes first; kept messages are checked
+    against the chunk's message index where the file still has it.  A chunk whose records all
+    parse but whose CRC does not match has a damaged byte that cannot be located: none of its
+    messages is kept.
+    """
 
     def __init__(self, path: Path, buf: Any, sink: _Sink) -> None:
         self.path, self.b, self.n, self.sink = path, buf, len(buf), sink
@@ -1037,12 +1059,19 @@ class _McapPass:
         self.lost_unknown_channel = 0
         self.bad_chunks: list[str] = []
         self.statistics_count: int | None = None
+        self.stat_counts: dict[int, int] = {}  # channel id -> messages, from the statistics record
+        self.per_channel: dict[int, int] = {}  # channel id -> messages delivered
+        self.chunk_spans: dict[int, tuple[int, int]] = {}  # chunk offset -> log time span, from the summary
         self.metadata: dict[str, dict[str, str]] = {}
         self.profile = self.library = ""
         self.compressions: set[str] = set()
         self.done_chunks: set[int] = set()
         self.footer = False
         self.data_end = False
+        self.cut_op: int | None = None  # opcode of the top-level record the data stop inside
+        self.cut_note: str | None = None  # what became of a chunk the data stop inside
+        self.cut_short = False  # the file ends inside that chunk's records
+        self.last_chunk: int | None = None  # offset of the last complete top-level chunk
         self._derr = _decompress_errors()
 
     # ------------------------------------------------------------ records
@@ -1088,6 +1117,9 @@ class _McapPass:
         elif op == _OP_STATISTICS:
             r = _Rd(b, p, e)
             self.statistics_count = r.u64()
+            with contextlib.suppress(_Corrupt):
+                r.take(2 + 4 * 4 + 16)  # schema, channel, attachment, metadata, chunk counts; time span
+                self.stat_counts = r.u16_u64_map()
         elif op == _OP_METADATA:
             r = _Rd(b, p, e)
             name = r.string()
@@ -1110,104 +1142,318 @@ class _McapPass:
         if arr is None:
             arr = np.frombuffer(b, np.uint8)
         for cid in uniq.tolist():
+            k = int(np.count_nonzero(c == cid)) if uniq.size > 1 else c.size
             if cid not in self.channels:
-                k = int(np.count_nonzero(c == cid))
                 self.lost_unknown_channel += k
                 self.messages -= k
                 continue
+            self.per_channel[cid] = self.per_channel.get(cid, 0) + k
             m = c == cid if uniq.size > 1 else slice(None)
             self.sink.batch(cid, b, arr, s[m], ln[m], lg[m])
 
-    def _walk(self, b: Any, start: int, end: int, offset: int, top: bool) -> None:
-        """Records of ``b[start:end]``; messages delivered per channel in batches."""
+    def _walk(self, b: Any, start: int, end: int) -> None:
+        """Top-level records of ``b[start:end]``; unchunked messages delivered per channel in batches."""
         cids, starts, lens, logs = array("H"), array("q"), array("q"), array("Q")
         unpack_head = struct.Struct("<BQ").unpack_from
         unpack_msg = struct.Struct("<HIQ").unpack_from
         pos = start
         try:
             while pos < end:
-                if top:
-                    self.pos = pos
+                self.pos = pos
                 if end - pos < 9:
+                    self.cut_op = b[pos]
                     raise _Corrupt(f"{end - pos} stray bytes where a record should start")
                 op, ln = unpack_head(b, pos)
                 body = pos + 9
                 if ln > end - body:
-                    raise _Corrupt(f"record (opcode 0x{op:02x}) at byte {offset + pos} claims {ln} bytes "
+                    self.cut_op = op
+                    if op == _OP_CHUNK:
+                        self._deliver(b, None, cids, starts, lens, logs)
+                        cids, starts, lens, logs = array("H"), array("q"), array("q"), array("Q")
+                        self.cut_note = self._chunk(b, body, end, pos, cut=True)
+                        raise _Corrupt(f"the chunk at byte {pos} claims {ln} bytes but only {end - body} "
+                                       "remain")
+                    raise _Corrupt(f"record (opcode 0x{op:02x}) at byte {pos} claims {ln} bytes "
                                    f"but only {end - body} remain")
                 rend = body + ln
                 if op == _OP_MESSAGE:
                     if ln < 22:
-                        raise _Corrupt(f"message record at byte {offset + pos} is only {ln} bytes long")
+                        raise _Corrupt(f"message record at byte {pos} is only {ln} bytes long")
                     cid, _seq, log = unpack_msg(b, body)
                     cids.append(cid)
                     starts.append(body + 22)
                     lens.append(ln - 22)
                     logs.append(log)
-                    if top and len(cids) >= _BATCH:
+                    if len(cids) >= _BATCH:
                         self._deliver(b, None, cids, starts, lens, logs)
                         cids, starts, lens, logs = array("H"), array("q"), array("q"), array("Q")
                 else:
                     if op == 0:
-                        raise _Corrupt(f"invalid opcode 0x00 at byte {offset + pos}")
-                    if top and len(cids):
+                        raise _Corrupt(f"invalid opcode 0x00 at byte {pos}")
+                    if len(cids):
                         self._deliver(b, None, cids, starts, lens, logs)
                         cids, starts, lens, logs = array("H"), array("q"), array("q"), array("Q")
                     try:
-                        self._record(op, b, body, rend, offset + pos)
+                        self._record(op, b, body, rend, pos)
                     except (_Corrupt, struct.error) as err:  # framing intact: skip this record only
-                        self.bad_chunks.append(f"record (opcode 0x{op:02x}) at byte {offset + pos} is "
+                        self.bad_chunks.append(f"record (opcode 0x{op:02x}) at byte {pos} is "
                                                f"unreadable ({err}) and was skipped")
-                    if op == _OP_FOOTER and top:
+                    if op == _OP_CHUNK:
+                        self.last_chunk = pos
+                    elif op == _OP_FOOTER:
                         self.pos = rend
                         return
                 pos = rend
-            if top:
-                self.pos = pos
+            self.pos = pos
         finally:
             self._deliver(b, None, cids, starts, lens, logs)
 
-    def _chunk(self, b: Any, p: int, e: int, offset: int) -> None:
+    def _collect(self, b: Any, end: int, offset: int) -> tuple[array, array, array, array,
+                                                               list[tuple[int, int, int, int]], str | None]:
+        """The records of a chunk's decompressed bytes ``b[:end]``, not yet delivered.
+
+        Returns the messages (channel ids, data starts, data lengths, log times), the schema and
+        channel records as ``(opcode, body start, body end, record start)``, and why the records
+        stop before ``end`` (None if they do not).
+        """
+        cids, starts, lens, logs = array("H"), array("q"), array("q"), array("Q")
+        recs: list[tuple[int, int, int, int]] = []
+        unpack_head = struct.Struct("<BQ").unpack_from
+        unpack_msg = struct.Struct("<HIQ").unpack_from
+        pos = 0
+        try:
+            while pos < end:
+                if end - pos < 9:
+                    raise _Corrupt(f"{end - pos} stray bytes where a record should start")
+                op, ln = unpack_head(b, pos)
+                body = pos + 9
+                if ln > end - body:
+                    raise _Corrupt(f"record (opcode 0x{op:02x}) at byte {pos} of its records claims {ln} "
+                                   f"bytes but only {end - body} remain")
+                if op == _OP_MESSAGE:
+                    if ln < 22:
+                        raise _Corrupt(f"message record at byte {pos} of its records is only {ln} bytes long")
+                    cid, _seq, log = unpack_msg(b, body)
+                    cids.append(cid)
+                    starts.append(body + 22)
+                    lens.append(ln - 22)
+                    logs.append(log)
+                elif op in (_OP_SCHEMA, _OP_CHANNEL):
+                    recs.append((op, body, body + ln, pos))
+                elif op == 0:
+                    raise _Corrupt(f"invalid opcode 0x00 at byte {pos} of its records")
+                pos = body + ln
+        except (_Corrupt, struct.error) as err:
+            return cids, starts, lens, logs, recs, str(err)
+        return cids, starts, lens, logs, recs, None
+
+    def _apply(self, b: Any, recs: list[tuple[int, int, int, int]], limit: int, offset: int) -> None:
+        """Register the schema and channel records of a chunk that start before byte ``limit``."""
+        for op, p, e, at in recs:
+            if at >= limit:
+                break
+            try:
+                self._record(op, b, p, e, at)
+            except (_Corrupt, struct.error) as err:  # framing intact: skip this record only
+                self.bad_chunks.append(f"record (opcode 0x{op:02x}) at byte {at} of the chunk at byte "
+                                       f"{offset} is unreadable ({err}) and was skipped")
+
+    def _inflate(self, comp: str, data: memoryview, usize: int, whole: bool) -> tuple[Any, str | None]:
+        """A chunk's decompressed records and why they stop short (None if they do not).
+
+        A damaged or cut zstd / lz4 stream yields what its decoder produced before the damage.
+        """
+        if comp == "":
+            return data, None
+        if whole:
+            try:
+                if comp == "zstd":
+                    return self._zstd(data, usize), None
+                import lz4.frame
+
+                return lz4.frame.decompress(data), None
+            except (*self._derr, _Corrupt):
+                pass  # decode it again as a stream, as far as it goes
+        if comp == "zstd":
+            import zstandard
+
+            dec: Any = zstandard.ZstdDecompressor().decompressobj()
+        else:
+            import lz4.frame
+
+            dec = lz4.frame.LZ4FrameDecompressor()
+        out: list[bytes] = []
+        got = 0
+        for i in range(0, len(data), _INFLATE_STEP):
+            try:
+                piece = dec.decompress(bytes(data[i:i + _INFLATE_STEP]))
+            except (*self._derr, EOFError) as err:
+                why = f"its {comp} data do not decompress past byte {i} of {len(data)} ({type(err).__name__})"
+                return b"".join(out), why
+            out.append(piece)
+            got += len(piece)
+            if got > usize or getattr(dec, "eof", False):
+                break
+        return b"".join(out), None
+
+    def _index_after(self, pos: int) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+        """(record offsets, channel ids, log times) listed by the message index records at byte
+        ``pos`` (those a writer puts after each chunk), sorted by offset; None if there are none."""
+        b, n = self.b, self.n
+        offs: list[np.ndarray] = []
+        ids: list[np.ndarray] = []
+        times: list[np.ndarray] = []
+        while pos + 15 <= n and b[pos] == _OP_MESSAGE_INDEX:
+            (ln,) = struct.unpack_from("<Q", b, pos + 1)
+            cid, size = struct.unpack_from("<HI", b, pos + 9)
+            if ln > n - pos - 9 or size != ln - 6 or size % 16:
+                break
+            pairs = np.frombuffer(b, "<u8", count=size // 8, offset=pos + 15).astype(np.int64).reshape(-1, 2)
+            times.append(pairs[:, 0])
+            offs.append(pairs[:, 1])
+            ids.append(np.full(pairs.shape[0], cid, np.int64))
+            pos += 9 + ln
+        off = np.concatenate(offs) if offs else np.zeros(0, np.int64)
+        if off.size == 0:
+            return None
+        order = np.argsort(off, kind="stable")
+        return off[order], np.concatenate(ids)[order], np.concatenate(times)[order]
+
+    def _lost(self, cids: np.ndarray, logs: np.ndarray) -> str:
+        """'N messages (topic: k, ...) logged t0 to t1' for messages that are lost."""
+        ids, counts = np.unique(cids, return_counts=True)
+        parts = []
+        for cid, k in zip(ids.tolist(), counts.tolist()):
+            chan = self.channels.get(cid)
+            parts.append(f"{chan.topic if chan else f'channel {cid}'}: {k}")
+        return (f"{cids.size} messages ({', '.join(parts)}) logged {_secs(int(logs.min()))} to "
+                f"{_secs(int(logs.max()))}")
+
+    def _chunk(self, b: Any, p: int, e: int, offset: int, *, cut: bool = False,
+               salvage: bool = True) -> str | None:
+        """Read the chunk record ``b[p:e]`` (at file byte ``offset``) and deliver its messages.
+
+        Parameters
+        ----------
+        cut
+            The file ends inside the record: ``b[p:e]`` is only its beginning.
+        salvage
+            Keep the messages before damage; False (chunks found by scanning): a damaged chunk
+            yields nothing.
+
+        Returns
+        -------
+        str or None
+            None for an intact chunk; else what was recovered and what was lost (also listed in
+            ``bad_chunks`` unless ``cut`` or not ``salvage``).
+        """
+        where = f"the chunk at byte {offset}"
+
+        def bad(note: str) -> str:
+            if salvage and not cut:
+                self.bad_chunks.append(note)
+            return note
+
         try:
             r = _Rd(b, p, e)
-            r.u64()
-            r.u64()
-            usize = r.u64()
-            crc = r.u32()
+            t0, t1, usize, crc = r.u64(), r.u64(), r.u64(), r.u32()
             comp = r.string()
-            q, m = r.blob64()
-            if usize > 1 << 32:
-                raise _Corrupt(f"implausible uncompressed size {usize}")
-            data = memoryview(b)[q:q + m]
-            try:
-                if comp == "":
-                    raw: Any = data
-                elif comp == "zstd":
-                    raw = self._zstd(data, usize)
-                elif comp == "lz4":
-                    import lz4.frame
-
-                    raw = lz4.frame.decompress(data)
-                else:
-                    raise _Corrupt(f"unsupported compression {comp!r}")
-            except self._derr as err:
-                raise _Corrupt(f"{comp} data do not decompress ({type(err).__name__})") from err
-            if len(raw) != usize:
-                raise _Corrupt(f"decompresses to {len(raw)} bytes, not the {usize} its header states")
-            if crc and zlib.crc32(raw) != crc:
-                raise _Corrupt("CRC mismatch")
-        except _Corrupt as err:
-            self.bad_chunks.append(f"chunk at byte {offset}: {err}")
-            return
+            m = r.u64()
+        except _Corrupt:
+            what = "the file ends inside its header" if cut else "its header is unreadable"
+            span = self.chunk_spans.get(offset)
+            lost = f"its messages (log times {_secs(span[0])} to {_secs(span[1])}) are lost" if span \
+                else "its messages are lost"
+            return bad(f"{where}: {what}; {lost}")
+        span_txt = f"log times {_secs(t0)} to {_secs(t1)}"
+        if usize > 1 << 32 or comp not in ("", "zstd", "lz4"):
+            what = f"implausible uncompressed size {usize}" if usize > 1 << 32 else \
+                f"unsupported compression {comp!r}"
+            return bad(f"{where} ({span_txt}): {what}; its messages are lost")
+        q = r.p
+        have = min(m, e - q)
+        raw, derr = self._inflate(comp, memoryview(b)[q:q + have], usize, have == m)
+        whole = have == m and derr is None and len(raw) == usize
+        crc_ok = whole and not (crc and zlib.crc32(raw) != crc)
+        found = None
+        if crc_ok:
+            found = self._collect(raw, len(raw), offset)
+            if found[5] is None:  # intact: every record read
+                self.compressions.add(comp)
+                self.done_chunks.add(offset)
+                self._apply(raw, found[4], len(raw), offset)
+                self._deliver(raw, None, *found[:4])
+                self.chunks += 1
+                return None
+        if not salvage:
+            return f"{where} is damaged"
         self.compressions.add(comp)
         self.done_chunks.add(offset)
-        before = self.messages
-        try:
-            self._walk(raw, 0, len(raw), 0, top=False)
-        except (_Corrupt, struct.error) as err:
-            self.bad_chunks.append(f"chunk at byte {offset}: records damaged after "
-                                   f"{self.messages - before} messages ({err})")
-        self.chunks += 1
+        if found is None:
+            found = self._collect(raw, min(len(raw), usize), offset)
+        cids, starts, lens, logs, recs, ferr = found
+        if cut and have < m:
+            why = "the file ends inside it"
+        elif have < m:
+            why = f"its records field claims {m} bytes but the record holds {have}"
+        elif derr is not None:
+            why = derr
+        elif len(raw) != usize:
+            why = f"it decompresses to {len(raw)} bytes, not the {usize} its header states"
+        elif not crc_ok:
+            why = "its CRC does not match"
+        else:
+            why = f"its records are damaged ({ferr})"
+        # The damage is located where the file's bytes end (a cut compressed chunk: what the
+        # decoder yields from them), or where the framing breaks in bytes that are the file's
+        # own (uncompressed, or CRC intact).  A damaged compressed stream does not show where
+        # its damage begins: decoders (lz4 above all) can yield wrong bytes well before they
+        # fail, or never fail; and all records parsing with a CRC mismatch means a damaged byte
+        # somewhere inside them.  Either way nothing in the chunk can be trusted.
+        located = have < m or (ferr is not None and (comp == "" or crc_ok))
+        n_rec = len(cids)
+        index = None if cut else self._index_after(e)
+        rec_off = np.frombuffer(starts, np.int64) - 31  # record starts: 9-byte header, 22-byte message head
+        keep = n_rec if located else 0
+        if index is not None and n_rec and (located or comp == ""):
+            # every message must be listed at its place, on its channel, at its log time; in an
+            # uncompressed chunk the first one that is not locates a damaged header
+            ioff, icid, ilog = index
+            k = np.minimum(np.searchsorted(ioff, rec_off), ioff.size - 1)
+            ok = ((ioff[k] == rec_off) & (icid[k] == np.frombuffer(cids, np.uint16))
+                  & (ilog[k] == np.frombuffer(logs, np.uint64).astype(np.int64)))
+            wrong = np.flatnonzero(~ok)
+            if wrong.size and (not located or wrong[0] < keep):
+                keep = int(wrong[0])
+                located = True
+                why += f"; the message at byte {int(rec_off[keep])} of its records disagrees with its index"
+        limit = int(rec_off[keep]) if keep < n_rec else (1 << 62 if located else 0)
+        self._apply(raw, recs, limit, offset)
+        self._deliver(raw, None, cids[:keep], starts[:keep], lens[:keep], logs[:keep])
+        if keep:
+            self.chunks += 1
+        kept_logs = np.frombuffer(logs, np.uint64)[:keep].astype(np.int64)
+        got = f"recovered {keep} of its messages"
+        if keep:
+            got += f" (up to log time {_secs(int(kept_logs.max()))})"
+        elif not located:
+            got = ("the damage in its compressed data cannot be located" if comp else
+                   "the damaged byte cannot be located") + ", so none of its messages is trusted"
+        if index is not None:
+            ioff, icid, ilog = index
+            gone = ~np.isin(ioff, rec_off[:keep])
+            lost = f"lost {self._lost(icid[gone], ilog[gone])}" if gone.any() else "no message is lost"
+        elif not located:
+            lost = f"lost {self._lost(np.frombuffer(cids, np.uint16), np.frombuffer(logs, np.uint64).astype(np.int64))}" \
+                if n_rec else "lost all its messages"
+        else:
+            after = _secs(int(kept_logs.max())) if keep else _secs(t0)
+            lost = f"lost the rest of it: messages logged from {after} to {_secs(t1)} (the file does not " \
+                   "say how many)"
+        if cut and have < m:  # said as the place where the data stop
+            self.cut_short = True
+            return f"{where} ({span_txt}); {got}; {lost}"
+        return bad(f"{where} ({span_txt}): {why}; {got}; {lost}")
 
     @staticmethod
     def _zstd(data: memoryview, usize: int) -> bytes:
@@ -1222,45 +1468,75 @@ class _McapPass:
         raise _Corrupt(f"zstd frame says {fcs} bytes, chunk header says {usize}")
 
     # ------------------------------------------------------------ driver
+    def _lost_by_statistics(self) -> str:
+        """'N (topic: k, ...)' messages the statistics record lists but the pass did not deliver."""
+        if self.stat_counts:
+            lost = {cid: k - self.per_channel.get(cid, 0) for cid, k in sorted(self.stat_counts.items())
+                    if k > self.per_channel.get(cid, 0)}
+            if not lost:
+                return ""
+            parts = [f"{self.channels[c].topic if c in self.channels else f'channel {c}'}: {k}"
+                     for c, k in lost.items()]
+            return f"{sum(lost.values())} ({', '.join(parts)})"
+        if self.statistics_count is not None and self.statistics_count > self.messages:
+            return str(self.statistics_count - self.messages)
+        return ""
+
     def run(self) -> None:
         """Read everything that can be read; problems go to the sink."""
         if self.n < 8 or bytes(self.b[:8]) != MAGIC:
             raise _not_mcap(self.path, bytes(self.b[:64]))
         stop: str | None = None
         try:
-            self._walk(self.b, 8, self.n, 0, top=True)
+            self._walk(self.b, 8, self.n)
         except (_Corrupt, struct.error) as err:
             stop = str(err)
         if stop is None and not self.footer:
             stop = "the file ends without a footer (the recording was not closed cleanly)"
-        recovered = ""
-        if stop is not None and self.data_end:
+        elif stop is None and bytes(self.b[self.pos:self.n]) != MAGIC:
+            stop = f"{self.n - self.pos} bytes follow the footer where the 8 closing magic bytes should be"
+        if stop is not None and (self.data_end or self.cut_op == _OP_DATA_END):
             # only the summary after the data section is cut or damaged: no message is lost
             self.sink.problem(f"{self.path}: the summary section is damaged at byte {self.pos} ({stop}); "
-                              f"the data section was read completely ({self.messages} messages)")
+                              f"the data section was read completely ({self.messages} messages): only the "
+                              "index and summary are damaged, no data are lost")
         elif stop is not None:
             read_before = self.messages
             recovered = self._recover(self.pos)
             extra = self.messages - read_before
-            msg = (f"{self.path}: the data stop at byte {self.pos} of {self.n}: {stop}; read "
-                   f"{read_before} messages before that point")
-            if recovered:
-                msg += f", and {extra} more {recovered}"
-            if self.statistics_count is not None and self.statistics_count > self.messages:
-                msg += f"; the file's statistics list {self.statistics_count} messages, so " \
-                       f"{self.statistics_count - self.messages} are lost"
-            elif not recovered:
-                msg += "; whatever was recorded after that point is lost"
+            if self.cut_op == _OP_MESSAGE_INDEX and not extra and self.last_chunk is not None:
+                msg = (f"{self.path}: the file ends inside the message index after the chunk at byte "
+                       f"{self.last_chunk} ({stop}): every message before that point was read "
+                       f"({read_before}) and only index records are cut; as the summary is missing too, "
+                       "the file cannot tell whether anything was recorded after that chunk")
+            else:
+                msg = f"{self.path}: the data stop at byte {self.pos} of {self.n}: "
+                if self.cut_short:
+                    msg += f"the file ends inside {self.cut_note}; read {read_before} messages in all"
+                else:
+                    msg += stop
+                    if self.cut_op == _OP_CHUNK:
+                        msg += f"; {self.cut_note}" if self.cut_note else "; its records are intact and were all read"
+                    msg += f"; read {read_before} messages before that point"
+                if recovered:
+                    msg += f", and {extra} more {recovered}"
+                lost = self._lost_by_statistics()
+                if lost:
+                    msg += f"; the file's statistics list {self.statistics_count} messages, so {lost} are lost"
+                elif not recovered:
+                    msg += "; whatever was recorded after that " + ("chunk is lost too" if self.cut_short else
+                                                                   "point is lost")
             self.sink.problem(msg)
         for bad in self.bad_chunks:
-            self.sink.problem(f"{self.path}: {bad}" + ("; its messages are lost" if bad.startswith("chunk") else ""))
+            self.sink.problem(f"{self.path}: {bad}")
         if self.lost_unknown_channel:
             self.sink.problem(f"{self.path}: {self.lost_unknown_channel} messages belong to channels whose "
                               "declaration was lost; they cannot be decoded")
-        if stop is None and self.statistics_count is not None and self.statistics_count > self.messages \
-                and not self.bad_chunks:
-            self.sink.problem(f"{self.path}: the file's statistics list {self.statistics_count} messages but "
-                              f"only {self.messages} were found")
+        if stop is None and not self.bad_chunks:
+            lost = self._lost_by_statistics()
+            if lost:
+                self.sink.problem(f"{self.path}: the file's statistics list {self.statistics_count} messages but "
+                                  f"only {self.messages} were found: {lost} are missing")
         if (stop is not None or self.bad_chunks) and self.messages == 0:
             raise FileFormatError(
                 f"{self.path}: no message could be recovered ({stop or self.bad_chunks[0]}); the file is "
@@ -1302,27 +1578,26 @@ class _McapPass:
                 ln = struct.unpack_from("<Q", b, q + 1)[0]
                 if ln > n - q - 9:
                     continue
-                before = len(self.bad_chunks)
-                self._chunk(b, q + 9, q + 9 + ln, q)
-                if len(self.bad_chunks) == before:
+                if self._chunk(b, q + 9, q + 9 + ln, q, salvage=False) is None:
                     found = True
                     at = q + 9 + ln
-                else:
-                    self.bad_chunks.pop()
         return "by scanning for chunk records" if found else ""
 
     def _chunk_at(self, off: int) -> None:
+        span = self.chunk_spans.get(off)
+        lost = f"its messages (log times {_secs(span[0])} to {_secs(span[1])}) are lost" if span \
+            else "its messages are lost"
         if off + 9 > self.n or self.b[off] != _OP_CHUNK:
-            self.bad_chunks.append(f"chunk index points at byte {off}, where there is no chunk")
+            self.bad_chunks.append(f"chunk index points at byte {off}, where there is no chunk; {lost}")
             return
         ln = struct.unpack_from("<Q", self.b, off + 1)[0]
         if ln > self.n - off - 9:
-            self.bad_chunks.append(f"chunk at byte {off} runs past the end of the file")
+            self.bad_chunks.append(f"chunk at byte {off} runs past the end of the file; {lost}")
             return
         self._chunk(self.b, off + 9, off + 9 + ln, off)
 
     def _summary(self, start: int, end: int) -> list[int]:
-        """Schemas, channels and chunk offsets from the summary section."""
+        """Schemas, channels, statistics and chunk offsets (with their log time spans) from the summary."""
         b = self.b
         pos = start
         offsets: list[int] = []
@@ -1331,11 +1606,11 @@ class _McapPass:
             body, rend = pos + 9, pos + 9 + ln
             if rend > end:
                 raise _Corrupt("summary record runs past the footer")
-            if op == 0x08:  # chunk index
+            if op == _OP_CHUNK_INDEX:
                 r = _Rd(b, body, rend)
-                r.u64()
-                r.u64()
-                offsets.append(r.u64())
+                t0, t1, off = r.u64(), r.u64(), r.u64()
+                offsets.append(off)
+                self.chunk_spans[off] = (t0, t1)
             elif op in (_OP_SCHEMA, _OP_CHANNEL, _OP_STATISTICS, _OP_METADATA):
                 self._record(op, b, body, rend, pos)
             pos = rend
@@ -1689,7 +1964,14 @@ class McapRecordingWriter:
         Parent frame of transforms and header frame of stamped messages unless a channel's own is
         known (``tf_parents`` / ``frame_ids``).
     chunk_size
-        Target uncompressed chunk size [bytes].
+        Largest uncompressed chunk [bytes]: a chunk holding this many bytes of messages is closed.
+    chunk_duration_s
+        Longest chunk in message log time [s]: a message logged more than this after (or
+        before) the chunk's first message starts a new chunk; ``None``: size only.  A file cut
+        short (a crash, an interrupted copy) loses at most the chunk being written; readers
+        recover the complete records of a cut uncompressed chunk one by one, but of a cut
+        compressed chunk only what the decompressor yields (zstd and lz4 in blocks of 128 and
+        64 KiB), so small chunks bound the loss.
 
     Examples
     --------
@@ -1699,11 +1981,19 @@ class McapRecordingWriter:
     """
 
     def __init__(self, path: str | Path, *, force: bool = False, compression: str = "zstd",
-                 frame_id: str = "world", chunk_size: int = 1 << 20) -> None:
+                 frame_id: str = "world", chunk_size: int = 1 << 20,
+                 chunk_duration_s: float | None = 1.0) -> None:
         if compression not in ("zstd", "lz4", "none"):
             raise ParameterError(f"compression must be 'zstd', 'lz4' or 'none', got {compression!r}")
+        if not (isinstance(chunk_size, int) and chunk_size > 0):
+            raise ParameterError(f"chunk_size must be a positive number of bytes, got {chunk_size!r}")
+        if chunk_duration_s is not None and not (chunk_duration_s > 0):
+            raise ParameterError(f"chunk_duration_s must be positive seconds or None, got {chunk_duration_s!r}")
         self.path = check_writable(path, force)
         self.force, self.compression, self.frame_id, self.chunk_size = force, compression, frame_id, chunk_size
+        self.chunk_duration_s = chunk_duration_s
+        # the chunk being written: first/last log time [ns] and message bytes (0: empty)
+        self._chunk_lo = self._chunk_hi = self._chunk_bytes = 0
         self.tf_parents: dict[str, str] = {}
         self.frame_ids: dict[str, str] = {}
         self._specs: dict[str, dict[str, Any]] = {}
@@ -1720,7 +2010,8 @@ class McapRecordingWriter:
         self._stack = contextlib.ExitStack()
         fh = self._stack.enter_context(atomic_write(self.path, "wb", force=self.force))
         comp = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}
-        self._w = Writer(fh, chunk_size=self.chunk_size, compression=comp[self.compression])
+        # chunks are closed here (size or time span), never by the mcap writer itself
+        self._w = Writer(fh, chunk_size=1 << 62, compression=comp[self.compression])
         self._w.start(profile="ros2", library=f"softarm {_version()}")
         return self
 
@@ -1918,13 +2209,27 @@ class McapRecordingWriter:
         order = np.argsort(t_all, kind="stable")
         add = w.add_message
         seq = self._seq
+        span = math.inf if self.chunk_duration_s is None else self.chunk_duration_s * 1e9
+        size = self.chunk_size
+        lo, hi, used = self._chunk_lo, self._chunk_hi, self._chunk_bytes
         for t, s, i in zip(t_all[order].tolist(), src[order].tolist(), idx[order].tolist()):
             cid = ids[s]
             k = seq.get(cid, 0)
             seq[cid] = k + 1
             rows = encoded[s].rows
             data = rows[i].tobytes() if isinstance(rows, np.ndarray) else rows[i]
+            if used and (used >= size or t - lo > span or hi - t > span):
+                w.flush()  # closes the chunk and writes it out
+                used = 0
+            if not used:
+                lo = hi = t
+            elif t < lo:
+                lo = t
+            elif t > hi:
+                hi = t
+            used += len(data) + 31  # message record: 9-byte header, 22-byte message head
             add(channel_id=cid, log_time=t, data=data, publish_time=t, sequence=k)
+        self._chunk_lo, self._chunk_hi, self._chunk_bytes = lo, hi, used
 
     # ------------------------------------------------------------ public
     def write_channel(self, name: str, channel: Channel, *, layout: str | None = None) -> None:
@@ -2102,6 +2407,8 @@ def write_mcap(
     layout: Mapping[str, str] | None = None,
     compression: str = "zstd",
     frame_id: str = "world",
+    chunk_size: int = 1 << 20,
+    chunk_duration_s: float | None = 1.0,
 ) -> Path:
     """Write a recording as a ROS 2 MCAP file (atomic; never replaces a file without ``force``).
 
@@ -2121,6 +2428,13 @@ def write_mcap(
         ``"zstd"``, ``"lz4"`` or ``"none"``.
     frame_id
         Parent/header frame where ``recording.metadata`` names none.
+    chunk_size
+        Largest uncompressed chunk [bytes].
+    chunk_duration_s
+        Longest chunk in message log time [s] (``None``: size only).  Messages are written in
+        chunks closed at whichever limit comes first, so a file cut short (a crash, an
+        interrupted copy) loses at most about this much of the recording: the reader keeps
+        every complete record before the cut.
 
     Returns
     -------
@@ -2134,7 +2448,8 @@ def write_mcap(
     DataError
         A channel does not fit its layout (width, name), or stamps are negative.
     """
-    with McapRecordingWriter(path, force=force, compression=compression, frame_id=frame_id) as w:
+    with McapRecordingWriter(path, force=force, compression=compression, frame_id=frame_id,
+                             chunk_size=chunk_size, chunk_duration_s=chunk_duration_s) as w:
         w.write_recording(recording, layout=layout)
     return Path(path)
 

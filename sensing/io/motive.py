@@ -34,12 +34,14 @@ skip are listed as gaps with reason ``"dropped"``.  Sample times are ``Frame / E
 from __future__ import annotations
 
 import csv
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
 
 from sensing.io.tables import (
     POSE_FIELDS,
+    TextLines,
     check_file,
     file_metadata,
     gaps_from_mask,
@@ -47,6 +49,7 @@ from sensing.io.tables import (
     seconds_to_ns,
     si_scale,
     split_rows,
+    too_big_error,
     warn,
 )
 from sensing.recording import Channel, Gap, Recording
@@ -72,6 +75,25 @@ def _cells(line: str) -> list[str]:
     return next(csv.reader([line])) if line else []
 
 
+def _rows_to_floats(rows: list[list[str]]) -> tuple[np.ndarray, np.ndarray]:
+    """``(N, ncol)`` floats of text rows (empty cells NaN) and ``(N,)`` True where a cell is not a number."""
+    arr = np.array(rows, dtype=str)
+    stripped = np.char.strip(arr)
+    empty = stripped == ""
+    try:
+        vals = np.where(empty, "nan", stripped).astype(np.float64)
+        bad = np.zeros(len(rows), dtype=bool)
+    except ValueError:
+        vals = np.full(arr.shape, np.nan)
+        bad = np.zeros(len(rows), dtype=bool)
+        for i, r in enumerate(np.where(empty, "nan", stripped)):
+            try:
+                vals[i] = r.astype(np.float64)
+            except ValueError:
+                bad[i] = True
+    return vals, bad
+
+
 def read_motive_csv(path: str | Path, *, zeros_as_missing: bool = True) -> Recording:
     """Read an OptiTrack Motive CSV export (conventions in the module docstring).
 
@@ -92,20 +114,32 @@ def read_motive_csv(path: str | Path, *, zeros_as_missing: bool = True) -> Recor
     Raises
     ------
     FileFormatError
-        If the header rows are missing or the rotation type is not a quaternion.
+        If the header rows are missing, the rotation type is not a quaternion, or the file is not text.
+    DataError
+        If no row holds data, or the data do not fit in memory.
     """
     path = check_file(path)
-    raw = path.read_bytes()
-    if b"\x00" in raw[:65536]:
-        raise FileFormatError(f"{path}: contains NUL bytes, not a Motive CSV export; check the file")
-    text = raw.decode("utf-8-sig", errors="replace")
-    lines = text.splitlines()
-    truncated_tail = bool(text) and not text.endswith(("\n", "\r"))
+    try:
+        return _read_motive(path, zeros_as_missing)
+    except MemoryError:
+        raise too_big_error(path, "export") from None
+
+
+def _read_motive(path: Path, zeros_as_missing: bool) -> Recording:
+    source = TextLines(path, "a Motive CSV export")
+    blocks = iter(source)
+    lines: list[str] = []  # the first 40 lines or more: the header rows
+    lines_last = True
+    for block, last in blocks:
+        lines += block
+        lines_last = last
+        if len(lines) >= 40:
+            break
     if not lines or not is_motive_csv(lines[0]):
         raise FileFormatError(f"{path}: first line does not start with 'Format Version,': not a Motive export")
     head = _cells(lines[0])
     info = {head[i].strip().lower(): head[i + 1].strip() for i in range(0, len(head) - 1, 2)}
-    meta = file_metadata(path, "motive-csv")
+    meta = file_metadata(path, "motive-csv", checksum=False)  # hashed while it is read
     meta.update(
         format_version=info.get("format version", ""), take_name=info.get("take name", ""),
         export_frame_rate=info.get("export frame rate", ""), length_units=info.get("length units", "Meters"),
@@ -147,24 +181,30 @@ def read_motive_csv(path: str | Path, *, zeros_as_missing: bool = True) -> Recor
     def cell(row: list[str], j: int) -> str:
         return row[j].strip() if j < len(row) else ""
 
-    # data rows
-    rows, malformed, truncated = split_rows(lines[axis_row + 1:], ncol, ",", truncated_tail, skip_blank=True)
-    if not rows:
+    # data rows, block by block
+    first_rows = lines[axis_row + 1:]
+    del lines
+    malformed = truncated = 0
+    parts: list[tuple[np.ndarray, np.ndarray]] = []
+
+    def chunks() -> Iterator[tuple[list[str], bool]]:
+        yield first_rows, lines_last
+        yield from blocks
+
+    for chunk, last in chunks():
+        rows, n_bad, n_cut = split_rows(chunk, ncol, ",", last and source.truncated_tail, skip_blank=True)
+        malformed += n_bad
+        truncated += n_cut
+        if rows:
+            parts.append(_rows_to_floats(rows))
+    first_rows = []
+    meta["sha256"] = source.sha256
+    if not parts:
         raise DataError(f"{path}: no data rows below the header; the export is empty")
-    arr = np.array(rows, dtype=str)
-    stripped = np.char.strip(arr)
-    empty = stripped == ""
-    try:
-        vals = np.where(empty, "nan", stripped).astype(np.float64)
-        bad = np.zeros(len(rows), dtype=bool)
-    except ValueError:
-        vals = np.full(arr.shape, np.nan)
-        bad = np.zeros(len(rows), dtype=bool)
-        for i, r in enumerate(np.where(empty, "nan", stripped)):
-            try:
-                vals[i] = r.astype(np.float64)
-            except ValueError:
-                bad[i] = True
+    vals = np.concatenate([v for v, _ in parts]) if len(parts) > 1 else parts[0][0]
+    bad = np.concatenate([b for _, b in parts]) if len(parts) > 1 else parts[0][1]
+    del parts
+    truncated_tail = source.truncated_tail
     if truncated_tail and bad.size and bad[-1]:
         truncated += 1
         bad[-1] = False

@@ -43,6 +43,14 @@ Stamps that go backwards are sorted (``on_unsorted="sort"``, reported) or refuse
 exactly 0, 0, 0 are taken as lost by the exporter (reason ``"zeros-as-missing"``, option
 ``zeros_as_missing``, on by default).
 
+Memory
+------
+Files are streamed: CSV text in blocks of :data:`BLOCK_BYTES` (each parsed and kept as float
+columns, the text dropped), Parquet in batches of rows, so peak memory is about three times the
+parsed numbers, never the file size.  A block with a NUL byte, a first block of binary data or a
+line longer than :data:`MAX_LINE_CHARS` ends the read with :class:`~sysid.errors.FileFormatError`;
+data that do not fit in memory end it with a one-line :class:`~sysid.errors.DataError`.
+
 Files written by :func:`write_csv` / :func:`write_parquet` carry the channels' kinds, units,
 sources and gaps (comment lines ``# channel {...}`` / Parquet schema metadata) and read back
 exactly; in them an empty cell (CSV) or null (Parquet) means "this channel has no sample at this
@@ -51,13 +59,15 @@ stamp" (multi-rate recordings share one time column), while ``nan`` is a recorde
 
 from __future__ import annotations
 
+import codecs
 import csv
+import hashlib
 import io
 import json
 import math
 import re
 import warnings
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
@@ -65,7 +75,7 @@ from typing import Any, Literal
 import numpy as np
 
 from sensing.recording import Channel, Gap, Recording
-from sysid.errors import DataError, FileFormatError, ParameterError
+from sysid.errors import DataError, FileFormatError, ParameterError, SoftarmError
 from sysid.fileio import atomic_write, sha256_file
 
 __all__ = [
@@ -80,6 +90,8 @@ __all__ = [
     "gaps_from_mask",
     "zeros_as_missing_mask",
     "ReaderWarning",
+    "TextLines",
+    "too_big_error",
     "TIME_NAMES",
     "NAN_TOKENS",
     "POSE_FIELDS",
@@ -195,17 +207,20 @@ def zeros_as_missing_mask(values: np.ndarray, position_columns: Sequence[int] = 
 
 
 def mark_missing(
-    name: str, t_ns: np.ndarray, values: np.ndarray, *, zeros: bool, position_columns: Sequence[int] = (0, 1, 2)
+    name: str, t_ns: np.ndarray, values: np.ndarray, *, zeros: bool, position_columns: Sequence[int] = (0, 1, 2),
+    copy: bool = True,
 ) -> tuple[np.ndarray, list[Gap]]:
     """NaN rows -> gaps ``"nan"``; with ``zeros``, all-zero positions -> NaN + ``"zeros-as-missing"``.
+
+    ``copy=False`` lets a float64 ``values`` that the caller owns be changed in place.
 
     Returns
     -------
     values : numpy.ndarray
-        ``(N, k)`` copy with zero rows set to NaN.
+        ``(N, k)`` copy (or ``values`` itself) with zero rows set to NaN.
     gaps : list of Gap
     """
-    values = np.array(values, dtype=np.float64, copy=True)
+    values = np.array(values, dtype=np.float64, copy=copy)
     nan_rows = ~np.all(np.isfinite(values), axis=1)
     gaps = gaps_from_mask(name, t_ns, nan_rows, "nan")
     if zeros and values.shape[1] >= 3:
@@ -221,9 +236,14 @@ def seconds_to_ns(t_s: np.ndarray) -> np.ndarray:
     return np.round(np.asarray(t_s, dtype=np.float64) * 1e9).astype(np.int64)
 
 
-def file_metadata(path: Path, reader: str) -> dict[str, Any]:
-    """Provenance every reader records: path, SHA-256 and reader name."""
-    return {"path": str(path), "sha256": sha256_file(path), "reader": reader, "warnings": []}
+def file_metadata(path: Path, reader: str, *, checksum: bool = True) -> dict[str, Any]:
+    """Provenance every reader records: path, SHA-256 and reader name.
+
+    With ``checksum=False`` the ``"sha256"`` entry is left empty for a reader that hashes the bytes
+    as it streams them (:attr:`TextLines.sha256`), so that a file is read once, and a file it
+    refuses is not read to the end.
+    """
+    return {"path": str(path), "sha256": sha256_file(path) if checksum else "", "reader": reader, "warnings": []}
 
 
 def warn(meta: dict[str, Any], message: str) -> None:
@@ -238,6 +258,156 @@ def check_file(path: str | Path, suffixes: Iterable[str] = ()) -> Path:
     if not path.is_file():
         raise FileFormatError(f"{path}: no such file; check the path")
     return path
+
+
+BLOCK_BYTES = 1 << 20
+"""Bytes the text readers read at a time; the first block is also checked for binary content."""
+
+MAX_LINE_CHARS = 16 << 20
+"""A line longer than this (characters) is not a line of a text table."""
+
+_OTHER_BREAKS = ("\r", "\v", "\f", "\x1c", "\x1d", "\x1e", "\x85", "\u2028", "\u2029")
+"""Where :meth:`str.splitlines` breaks lines besides ``"\\n"``."""
+
+_BINARY_CHARS = tuple(chr(c) for c in range(32) if chr(c) not in "\t\n\r\v\f") + ("\ufffd",)
+"""Control characters and the replacement of undecodable bytes: rare in text, common in binary."""
+
+_BINARY_FRACTION = 0.3
+"""A first block with more than this fraction of :data:`_BINARY_CHARS` is binary (text has ~0)."""
+
+
+def _last_break(s: str, end: int) -> int:
+    """Index of the last line-break character in ``s[:end]``, -1 if none."""
+    nl = s.rfind("\n", 0, end)
+    best = nl
+    for c in _OTHER_BREAKS:
+        j = s.rfind(c, nl + 1, end)
+        best = max(best, j)
+    return best
+
+
+class TextLines:
+    """The lines of a text file, read block by block so that memory stays bounded.
+
+    Iterating yields ``(lines, last)``: the complete lines of the next block of about
+    :data:`BLOCK_BYTES` bytes, and whether they are the file's last lines.  The lines are those of
+    ``path.read_bytes().decode("utf-8-sig", errors="replace").splitlines()`` (a BOM dropped,
+    undecodable bytes replaced, every :meth:`str.splitlines` line break honoured), only never the
+    whole file at once.
+
+    Parameters
+    ----------
+    path
+        The file.
+    what
+        What the file should be, for the errors (``"a text table (CSV)"``).
+    block_bytes
+        Bytes read at a time (default :data:`BLOCK_BYTES`).
+
+    Attributes
+    ----------
+    truncated_tail : bool
+        The text ends without ``"\\n"`` or ``"\\r"`` (a cut-off last line); set before the last
+        lines are yielded.
+    n_bytes : int
+        Bytes read so far.
+    sha256 : str
+        Hex SHA-256 of the file's bytes, once every line was yielded (else ``""``).
+
+    Raises
+    ------
+    FileFormatError
+        From the block that shows that the file is not text: a NUL byte, a first block that is
+        mostly control characters or undecodable bytes, or a line longer than
+        :data:`MAX_LINE_CHARS`.  A multi-gigabyte binary file is thus refused after its first block.
+    """
+
+    def __init__(self, path: Path, what: str, block_bytes: int | None = None) -> None:
+        self.path = Path(path)
+        self.what = what
+        self.block_bytes = int(block_bytes or BLOCK_BYTES)
+        self.truncated_tail = False
+        self.n_bytes = 0
+        self.sha256 = ""
+        self._hash = hashlib.sha256()
+
+    def __iter__(self) -> Iterator[tuple[list[str], bool]]:
+        pending: list[str] | None = None
+        for lines in self._blocks():
+            if pending is not None:
+                yield pending, False
+            pending = lines
+        if pending is not None:
+            yield pending, True
+
+    def _refuse(self, why: str) -> FileFormatError:
+        return FileFormatError(f"{self.path}: {why}, so it is not {self.what}; check the file")
+
+    def _check_bytes(self, raw: bytes) -> None:
+        nul = raw.find(b"\x00")
+        if nul >= 0:
+            utf16 = self.n_bytes == 0 and raw[:2] in (b"\xff\xfe", b"\xfe\xff")
+            raise self._refuse(
+                f"contains NUL bytes (the first at byte {self.n_bytes + nul})"
+                + (" as UTF-16 text does (save it as UTF-8)" if utf16 else "")
+            )
+
+    def _check_first_text(self, text: str) -> None:
+        n_bad = sum(text.count(c) for c in _BINARY_CHARS)
+        if text and n_bad > _BINARY_FRACTION * len(text):
+            raise self._refuse(
+                f"{100 * n_bad / len(text):.0f}% of its first {len(text)} characters are control "
+                "characters or bytes that are not UTF-8 (binary data)"
+            )
+
+    def _blocks(self) -> Iterator[list[str]]:
+        decoder = codecs.getincrementaldecoder("utf-8-sig")(errors="replace")
+        carry = ""
+        last_char = ""
+        with open(self.path, "rb") as fh:
+            while True:
+                raw = fh.read(self.block_bytes)
+                final = not raw
+                if raw:
+                    self._check_bytes(raw)
+                    self._hash.update(raw)
+                first = self.n_bytes == 0
+                self.n_bytes += len(raw)
+                text = decoder.decode(raw, final=final)
+                if first:
+                    self._check_first_text(text)
+                if text:
+                    last_char = text[-1]
+                s = carry + text if carry else text
+                if final:
+                    self.truncated_tail = last_char not in ("", "\n", "\r")
+                    self.sha256 = self._hash.hexdigest()
+                    lines = s.splitlines()
+                    if lines:
+                        yield lines
+                    return
+                cut = _last_break(s, len(s))
+                if cut >= 0 and cut == len(s) - 1 and s[cut] == "\r":
+                    cut = _last_break(s, cut)  # may be the first half of "\r\n": wait for the next block
+                carry = s[cut + 1:]
+                if len(carry) > MAX_LINE_CHARS:
+                    raise self._refuse(
+                        f"a line near byte {self.n_bytes} is longer than {MAX_LINE_CHARS >> 20} Mi characters"
+                    )
+                if cut >= 0:
+                    yield s[:cut + 1].splitlines()
+
+
+def too_big_error(path: Path, what: str = "table") -> DataError:
+    """The one-line error for a file whose data do not fit in memory (from a :class:`MemoryError`)."""
+    try:
+        size = f"{Path(path).stat().st_size / 2**20:,.0f} MiB file"
+    except OSError:
+        size = "file"
+    return DataError(
+        f"{path}: the {what} ({size}) does not fit in the memory available; split it into shorter "
+        "recordings (e.g. by time) or read it where more memory is free"
+    )
 
 
 def guess_kind(fields: Sequence[str]) -> str:
@@ -317,33 +487,70 @@ def decimal_to_ns(text: Sequence[str] | np.ndarray, unit: str) -> np.ndarray | N
     to floats.
     """
     unit = normalise_time_unit(unit)
-    digits = {"s": 9, "ms": 6, "us": 3, "ns": 0}[unit]
-    arr = np.asarray(text, dtype=str)
-    if arr.size == 0:
-        return None
-    st = np.strings
-    arr = st.strip(arr)
-    body = st.lstrip(arr, "+-")
-    whole, _, frac = st.partition(body, ".")
-    ok = st.isdigit(whole) & (st.isdigit(frac) | (st.str_len(frac) == 0))
-    if not ok.all() or np.any(st.str_len(arr) - st.str_len(body) > 1):
-        return None
-    frac = st.ljust(frac, digits + 1, "0")
-    try:
-        if int(np.max(st.str_len(whole))) > 19 or np.max(whole.astype(np.float64)) * 10.0**digits > 9.2e18:
+    parts = _Decimals.parse(text)
+    return None if parts is None else parts.to_ns(unit)
+
+
+_FRAC_DIGITS = 10
+"""Fraction digits :class:`_Decimals` keeps: 9 for nanoseconds of seconds, 1 to round."""
+
+
+@dataclass
+class _Decimals:
+    """Plain decimal numbers split exactly, so that blocks of a column can be parsed one by one
+    and converted to nanoseconds once the column's unit is known."""
+
+    negative: np.ndarray  # (N,) bool
+    whole: np.ndarray  # (N,) int64, the digits before the point
+    frac: np.ndarray  # (N,) int64, the first _FRAC_DIGITS digits after the point, zero-padded
+    whole_max: float  # largest integer part, to refuse what overflows int64 ns
+
+    @classmethod
+    def parse(cls, text: Sequence[str] | np.ndarray) -> _Decimals | None:
+        """Split ``(N,)`` strings, or ``None`` if one is not a plain decimal (or ``N == 0``)."""
+        arr = np.asarray(text, dtype=str)
+        if arr.size == 0:
+            return None
+        st = np.strings
+        arr = st.strip(arr)
+        body = st.lstrip(arr, "+-")
+        whole, _, frac = st.partition(body, ".")
+        ok = st.isdigit(whole) & (st.isdigit(frac) | (st.str_len(frac) == 0))
+        if not ok.all() or np.any(st.str_len(arr) - st.str_len(body) > 1):
+            return None
+        frac = st.ljust(frac, _FRAC_DIGITS, "0")
+        try:
+            if int(np.max(st.str_len(whole))) > 19:
+                return None  # beyond int64 nanoseconds; the float path reports it
+            whole_max = float(np.max(whole.astype(np.float64)))
+            if whole_max > 9.2e18:
+                return None
+            if hasattr(st, "slice"):  # numpy >= 2.3
+                head = st.slice(frac, 0, _FRAC_DIGITS)
+            else:
+                head = np.array([f[:_FRAC_DIGITS] for f in frac.tolist()], dtype=str)
+            parts = cls(st.startswith(arr, "-"), whole.astype(np.int64), head.astype(np.int64), whole_max)
+        except (ValueError, OverflowError):  # digits that int() refuses (e.g. superscripts)
+            return None
+        return parts
+
+    @classmethod
+    def concat(cls, parts: Sequence[_Decimals]) -> _Decimals:
+        """One column from its blocks, in order."""
+        return cls(
+            np.concatenate([p.negative for p in parts]), np.concatenate([p.whole for p in parts]),
+            np.concatenate([p.frac for p in parts]), max(p.whole_max for p in parts),
+        )
+
+    def to_ns(self, unit: str) -> np.ndarray | None:
+        """``(N,)`` int64 [ns] reading the numbers in ``unit``, or ``None`` if they overflow int64."""
+        digits = {"s": 9, "ms": 6, "us": 3, "ns": 0}[normalise_time_unit(unit)]
+        if self.whole_max * 10.0**digits > 9.2e18:
             return None  # beyond int64 nanoseconds; the float path reports it
-        if hasattr(st, "slice"):  # numpy >= 2.3
-            head, nxt = st.slice(frac, 0, digits), st.slice(frac, digits, digits + 1)
-        else:
-            head = np.array([f[:digits] for f in frac.tolist()], dtype=str)
-            nxt = np.array([f[digits] for f in frac.tolist()], dtype=str)
-        out = whole.astype(np.int64) * np.int64(10**digits)
-        if digits:
-            out = out + head.astype(np.int64)
-        out = out + (nxt.astype(np.int64) >= 5)
-    except (ValueError, OverflowError):  # digits that int() refuses (e.g. superscripts)
-        return None
-    return np.where(st.startswith(arr, "-"), -out, out).astype(np.int64)
+        head = self.frac // np.int64(10 ** (_FRAC_DIGITS - digits))
+        nxt = (self.frac // np.int64(10 ** (_FRAC_DIGITS - 1 - digits))) % 10
+        out = self.whole * np.int64(10**digits) + head + (nxt >= 5)
+        return np.where(self.negative, -out, out).astype(np.int64)
 
 
 def to_ns(stamps: np.ndarray, unit: str) -> np.ndarray:
@@ -379,7 +586,7 @@ class _Table:
     softarm: dict[str, Any] | None  # channel/gap directives of files written by softarm
     headerless: bool
     ns_columns: frozenset[int] = frozenset()  # columns that are typed timestamps [ns]
-    column_text: Any = None  # CSV only: column index -> (N,) cell strings, for exact stamps
+    decimal_time: tuple[int, _Decimals] | None = None  # CSV only: (column, its cells split exactly)
 
 
 _UNIT_RE = re.compile(r"^(?P<base>.*?)\s*[\[(](?P<unit>[^\[\]()]*)[\])]\s*$")
@@ -476,8 +683,9 @@ def _table_to_recording(
         meta["time_column"] = tname
         no_time = ~np.isfinite(tvals)
         exact = None
-        if raw is None and table.column_text is not None and not no_time.any():
-            exact = decimal_to_ns(table.column_text(tcol), unit)
+        if raw is None and table.decimal_time is not None and table.decimal_time[0] == tcol and not no_time.any():
+            exact = table.decimal_time[1].to_ns(unit)
+        table.decimal_time = None  # consumed
         t_ns = exact if exact is not None else to_ns(raw if raw is not None else tvals, unit)
         if no_time.any():
             warn(meta, f"{what}: skipped {int(no_time.sum())} rows without a time stamp in {tname!r}")
@@ -545,6 +753,10 @@ def _table_to_recording(
             groups.setdefault(cname, []).append((i, fld))
 
     directives = (table.softarm or {}).get("channels", {})
+    # a column is released once its last channel is built, so that the table and the channels are
+    # not both held whole (the table is this function's to consume)
+    last_use = {i: cname for cname, cols in groups.items() for i, _ in cols}
+    all_kept = bool(keep2.all())
     chans: dict[str, Channel] = {}
     gaps: list[Gap] = []
     types: dict[str, str] = {}
@@ -552,7 +764,11 @@ def _table_to_recording(
         fields = tuple(f for _, f in cols)
         if len(set(fields)) != len(fields):
             fields = tuple(f"{f}{k}" if fields.count(f) > 1 else f for k, f in enumerate(fields))
-        vals = np.column_stack([table.values[i][order] * scales.get(i, 1.0) for i, _ in cols])
+        vals = np.empty((order.size, len(cols)))
+        for c, (i, _) in enumerate(cols):
+            np.take(table.values[i], order, out=vals[:, c])
+            if scales.get(i, 1.0) != 1.0:
+                vals[:, c] *= scales[i]
         d = directives.get(cname)
         if table.softarm and d is not None:
             absent = np.column_stack([table.absent[i][order] for i, _ in cols])
@@ -564,13 +780,17 @@ def _table_to_recording(
             chans[cname] = ch
             types[cname] = d.get("type", "table")
             continue
-        vals = vals[keep2]
-        tt = t_ns[keep2]
+        for i, _ in cols:
+            if last_use[i] == cname and i != tcol:
+                table.values[i] = table.absent[i] = np.zeros(0)
+        if not all_kept:
+            vals = vals[keep2]
+        tt = t_ns if all_kept else t_ns[keep2]
         kind = guess_kind(fields)
         if kind == "pose" and len(fields) == 7:
             fields = POSE_FIELDS
         marker_like = kind == "pose" or cname.startswith("markers/")
-        vals, g = mark_missing(cname, tt, vals, zeros=zeros_as_missing and marker_like)
+        vals, g = mark_missing(cname, tt, vals, zeros=zeros_as_missing and marker_like, copy=False)
         gaps += g
         if t_dup.size:
             gaps += gaps_from_mask(cname, t_dup, np.ones(t_dup.size, bool), "duplicate stamp")
@@ -642,46 +862,120 @@ def _sniff_delimiter(line: str) -> str:
     return best if counts[best] else ","
 
 
-def _read_csv_table(path: Path, header: bool | None, delimiter: str | None, meta: dict[str, Any]) -> _Table:
-    raw = path.read_bytes()
-    if b"\x00" in raw[:65536]:
-        raise FileFormatError(f"{path}: contains NUL bytes, so it is not a CSV text file; check the file")
-    text = raw.decode("utf-8-sig", errors="replace")
-    lines = text.splitlines()
-    truncated_tail = bool(text) and not text.endswith(("\n", "\r"))
-    softarm: dict[str, Any] | None = None
-    body_start = 0
+class _NotClean(Exception):
+    """A block of a CSV file needs the tolerant parser, so the whole file does."""
+
+
+def _softarm_directives(path: Path, comments: list[str]) -> dict[str, Any] | None:
+    """The channel / gap / metadata directives of a file written by :func:`write_csv`, else ``None``."""
+    if not comments or comments[0] != _SOFTARM_TAG:
+        return None
+    softarm: dict[str, Any] = {"channels": {}, "gaps": [], "metadata": {}}
+    for c in comments[1:]:
+        key, _, payload = c.partition(" ")
+        try:
+            obj = json.loads(payload)
+        except json.JSONDecodeError as err:
+            raise FileFormatError(f"{path}: comment line '# {c[:40]}' is not valid JSON; remove it") from err
+        if key == "channel" and isinstance(obj, dict) and "name" in obj:
+            softarm["channels"][str(obj["name"])] = obj
+        elif key == "gap" and isinstance(obj, dict):
+            softarm["gaps"].append(obj)
+        elif key == "metadata" and isinstance(obj, dict):
+            softarm["metadata"].update(obj)
+    return softarm
+
+
+def _time_candidate(names: list[str], headerless: bool, time_column: str | int | None) -> int | None:
+    """The column that will be the time column if any (decided from the names alone), else ``None``."""
+    if headerless and time_column is None:
+        return 0  # taken if it never decreases, which only the whole column tells
+    try:
+        return _find_time_column(_Table(names, [], [], {}, None, headerless=headerless), time_column)
+    except SoftarmError:
+        return None  # reported by _table_to_recording
+
+
+class _Columns:
+    """Parsed blocks of a table, kept per column and joined at the end (peak: the data + one column)."""
+
+    def __init__(self, k: int, time_col: int | None) -> None:
+        self.values: list[list[np.ndarray]] = [[] for _ in range(k)]
+        self.absent: list[list[np.ndarray]] = [[] for _ in range(k)]
+        self.time_col = time_col
+        self.decimals: list[_Decimals] | None = [] if time_col is not None else None
+        self.n_rows = 0
+
+    def add(self, vals: np.ndarray, absent: np.ndarray, column_text: Any) -> None:
+        if vals.shape[0] == 0:
+            return
+        for j in range(vals.shape[1]):
+            self.values[j].append(np.ascontiguousarray(vals[:, j]))
+            self.absent[j].append(np.ascontiguousarray(absent[:, j]))
+        self.n_rows += vals.shape[0]
+        if self.decimals is not None:
+            parts = _Decimals.parse(column_text(self.time_col))
+            if parts is None:
+                self.decimals = None  # one cell is not a plain decimal: the float path, as for the whole
+            else:
+                self.decimals.append(parts)
+
+    def join(self) -> tuple[list[np.ndarray], list[np.ndarray], tuple[int, _Decimals] | None]:
+        values, absent = [], []
+        for j in range(len(self.values)):
+            values.append(np.concatenate(self.values[j]) if self.values[j] else np.zeros(0))
+            absent.append(np.concatenate(self.absent[j]) if self.absent[j] else np.zeros(0, dtype=bool))
+            self.values[j], self.absent[j] = [], []
+        dec = None
+        if self.decimals and self.time_col is not None:
+            dec = (self.time_col, _Decimals.concat(self.decimals))
+        self.decimals = None
+        return values, absent, dec
+
+
+def _read_csv_table(
+    path: Path, header: bool | None, delimiter: str | None, meta: dict[str, Any],
+    time_column: str | int | None = None,
+) -> _Table:
+    """Parse a CSV file block by block: through the pandas C parser if every row is clean, else
+    (the file is read again) row by row, skipping and counting the rows that do not parse."""
+    try:
+        return _scan_csv(path, header, delimiter, meta, time_column, fast=True)
+    except _NotClean:
+        return _scan_csv(path, header, delimiter, meta, time_column, fast=False)
+
+
+def _scan_csv(
+    path: Path, header: bool | None, delimiter: str | None, meta: dict[str, Any],
+    time_column: str | int | None, *, fast: bool,
+) -> _Table:
+    source = TextLines(path, "a text table (CSV)")
+    blocks = iter(source)
     comments: list[str] = []
-    while body_start < len(lines) and (
-        lines[body_start].startswith("#") or not lines[body_start].strip()
-    ):
-        if lines[body_start].startswith("#"):
-            comments.append(lines[body_start][1:].strip())
-        body_start += 1
-    if comments and comments[0] == _SOFTARM_TAG:
-        softarm = {"channels": {}, "gaps": [], "metadata": {}}
-        for c in comments[1:]:
-            key, _, payload = c.partition(" ")
-            try:
-                obj = json.loads(payload)
-            except json.JSONDecodeError as err:
-                raise FileFormatError(f"{path}: comment line '# {c[:40]}' is not valid JSON; remove it") from err
-            if key == "channel" and isinstance(obj, dict) and "name" in obj:
-                softarm["channels"][str(obj["name"])] = obj
-            elif key == "gap" and isinstance(obj, dict):
-                softarm["gaps"].append(obj)
-            elif key == "metadata" and isinstance(obj, dict):
-                softarm["metadata"].update(obj)
-    body = [ln for ln in lines[body_start:]]
-    if not body:
+    body_start = 0
+    first: str | None = None
+    rest: list[str] = []
+    rest_last = True
+    for lines, last in blocks:
+        i = 0
+        while i < len(lines) and (lines[i].startswith("#") or not lines[i].strip()):
+            if lines[i].startswith("#"):
+                comments.append(lines[i][1:].strip())
+            i += 1
+        body_start += i
+        if i < len(lines):
+            first, rest, rest_last = lines[i], lines[i + 1:], last
+            break
+    if first is None:
         raise DataError(f"{path}: the file holds no rows; check that it is the right file")
-    delim = delimiter or _sniff_delimiter(body[0])
-    first = next(csv.reader([body[0]], delimiter=delim))
+    softarm = _softarm_directives(path, comments)
+    delim = delimiter or _sniff_delimiter(first)
+    first_row = next(csv.reader([first], delimiter=delim))
     if header is None:
-        header = not all(_is_number(tok) for tok in first)
+        header = not all(_is_number(tok) for tok in first_row)
     if header:
-        names = [n.strip() or f"col{i}" for i, n in enumerate(first)]
-        while len(names) > 1 and names[-1].startswith("col") and not first[len(names) - 1].strip():
+        names = [n.strip() or f"col{i}" for i, n in enumerate(first_row)]
+        while len(names) > 1 and names[-1].startswith("col") and not first_row[len(names) - 1].strip():
             names.pop()  # trailing delimiters in the header
         seen: dict[str, int] = {}
         for i, n in enumerate(names):
@@ -690,30 +984,57 @@ def _read_csv_table(path: Path, header: bool | None, delimiter: str | None, meta
                 names[i] = f"{n}_{seen[n]}"
             else:
                 seen[n] = 0
-        data_lines = body[1:]
+        data_first = rest
         first_line_no = body_start + 2
     else:
-        names = [f"col{i}" for i in range(len(first))]
-        data_lines = body
+        names = [f"col{i}" for i in range(len(first_row))]
+        data_first = [first, *rest]
         first_line_no = body_start + 1
+    del rest
     k = len(names)
-    data_lines = [ln for ln in data_lines if ln.strip()]
-    fast = _fast_parse(data_lines, k, delim)
-    if fast is not None:
-        vals, absent, column_text = fast
-        malformed = truncated = 0
-    else:
-        vals, absent, column_text, malformed, truncated = _tolerant_parse(data_lines, k, delim, truncated_tail)
+    columns = _Columns(k, _time_candidate(names, not header, time_column))
+    malformed = truncated = 0
+
+    def parse(lines: list[str], tail: bool) -> None:
+        nonlocal malformed, truncated
+        if fast:
+            res = _fast_parse(lines, k, delim)
+            if res is None:
+                raise _NotClean
+            columns.add(*res)
+        else:
+            vals, absent, column_text, n_bad, n_cut = _tolerant_parse(lines, k, delim, tail)
+            malformed += n_bad
+            truncated += n_cut
+            columns.add(vals, absent, column_text)
+
+    def chunks() -> Iterator[tuple[list[str], bool]]:
+        yield data_first, rest_last
+        yield from blocks
+
+    # the last non-blank line may be cut off: hold each block back until the next one has rows
+    pending: list[str] | None = None
+    for lines, _ in chunks():
+        lines = [ln for ln in lines if ln.strip()]
+        if not lines:
+            continue
+        if pending is not None:
+            parse(pending, False)
+        pending = lines
+    data_first = []
+    if pending is not None:
+        parse(pending, source.truncated_tail)
     if malformed:
         warn(meta, f"{path.name}: skipped {malformed} malformed rows (wrong number of fields or not a "
                    f"number; data start at line {first_line_no})")
     if truncated:
         warn(meta, f"{path.name}: skipped a truncated last line (the file ends mid-row)")
     meta["rows_skipped"] = malformed + truncated
-    if vals.shape[0] == 0:
+    if columns.n_rows == 0:
         raise DataError(f"{path}: no readable data rows ({malformed + truncated} malformed); check the delimiter")
-    return _Table(names, [vals[:, j] for j in range(k)], [absent[:, j] for j in range(k)], {}, softarm,
-                  headerless=not header, column_text=column_text)
+    meta["sha256"] = source.sha256
+    values, absent, decimal_time = columns.join()
+    return _Table(names, values, absent, {}, softarm, headerless=not header, decimal_time=decimal_time)
 
 
 _FAST_NA = sorted({v for t in NAN_TOKENS for v in (t, t.upper(), t.title(), t.capitalize())} | {"NaN", "-NaN"})
@@ -856,20 +1177,25 @@ def read_csv(
     Raises
     ------
     DataError
-        No time column (the message says how to declare one), or no readable rows.
+        No time column (the message says how to declare one), no readable rows, or more data
+        than the memory available holds.
     FileFormatError
-        Not a text file.
+        Not a text file (NUL bytes, binary data or an endless line; found in the first block
+        that shows it, so a multi-gigabyte binary file is refused at once).
     """
     path = check_file(path)
     if on_unsorted not in ("sort", "error"):
         raise ParameterError(f"on_unsorted must be 'sort' or 'error', got {on_unsorted!r}")
-    meta = file_metadata(path, "csv")
-    table = _read_csv_table(path, header, delimiter, meta)
-    return _table_to_recording(
-        table, meta, time_column=time_column, time_unit=time_unit, rate_hz=rate_hz, channels=channels,
-        units=units, zeros_as_missing=zeros_as_missing and not table.softarm, on_unsorted=on_unsorted,
-        what=path.name,
-    )
+    meta = file_metadata(path, "csv", checksum=False)  # hashed while it is parsed
+    try:
+        table = _read_csv_table(path, header, delimiter, meta, time_column)
+        return _table_to_recording(
+            table, meta, time_column=time_column, time_unit=time_unit, rate_hz=rate_hz, channels=channels,
+            units=units, zeros_as_missing=zeros_as_missing and not table.softarm, on_unsorted=on_unsorted,
+            what=path.name,
+        )
+    except MemoryError:
+        raise too_big_error(path) from None
 
 
 # ------------------------------------------------------------------------------------------------
@@ -1046,59 +1372,105 @@ def read_parquet(
     path = check_file(path)
     if on_unsorted not in ("sort", "error"):
         raise ParameterError(f"on_unsorted must be 'sort' or 'error', got {on_unsorted!r}")
-    meta = file_metadata(path, "parquet")
     try:
-        tab = pq.read_table(path)
+        pf = pq.ParquetFile(path, pre_buffer=False)  # pre-buffering holds whole row groups twice
+        schema = pf.schema_arrow
+        num_rows = pf.metadata.num_rows
     except (pa.ArrowException, OSError, ValueError, IndexError, KeyError) as err:
         raise FileFormatError(f"{path}: not a readable Parquet file ({err}); check the file or re-export it") from err
+    meta = file_metadata(path, "parquet")  # after the footer check: a file that is no Parquet is not hashed
     softarm = None
-    md = tab.schema.metadata or {}
+    md = schema.metadata or {}
     if b"softarm" in md:
         try:
             sm = json.loads(md[b"softarm"].decode())
             softarm = {"channels": {c["name"]: c for c in sm.get("channels", [])}, "gaps": sm.get("gaps", [])}
         except (ValueError, KeyError, TypeError, AttributeError) as err:
             raise FileFormatError(f"{path}: softarm schema metadata is malformed; rewrite the file") from err
-    names, values, absent, exact = [], [], [], {}
-    ns_cols: set[int] = set()
+    try:
+        table = _read_parquet_columns(path, pf, schema, num_rows, meta, softarm)
+        return _table_to_recording(
+            table, meta, time_column=time_column, time_unit=time_unit, rate_hz=rate_hz, channels=channels,
+            units=units, zeros_as_missing=zeros_as_missing and not softarm, on_unsorted=on_unsorted,
+            what=path.name,
+        )
+    except MemoryError:
+        raise too_big_error(path) from None
+
+
+_PARQUET_BATCH_ROWS = 1 << 16
+"""Rows converted at a time by :func:`read_parquet` (bounds the Arrow copy held next to the arrays)."""
+
+
+def _read_parquet_columns(
+    path: Path, pf: Any, schema: Any, num_rows: int, meta: dict[str, Any], softarm: dict[str, Any] | None
+) -> _Table:
+    """The numeric columns of a Parquet file, converted batch by batch (peak: the arrays + one batch)."""
+    import pyarrow as pa
+
+    kinds: dict[int, str] = {}  # column index -> "time" (timestamp / duration) or "number"
     skipped = []
-    for i, name in enumerate(tab.column_names):
-        col = tab.column(i)
-        typ = col.type
+    for i, fld in enumerate(schema):
+        typ = fld.type
+        if pa.types.is_timestamp(typ) or pa.types.is_duration(typ):
+            kinds[i] = "time"
+        elif pa.types.is_integer(typ) or pa.types.is_floating(typ) or pa.types.is_boolean(typ):
+            kinds[i] = "number"
+        else:
+            skipped.append(f"{fld.name} ({typ})")
+    values: dict[int, list[np.ndarray]] = {i: [] for i in kinds}
+    absent: dict[int, list[np.ndarray]] = {i: [] for i in kinds}
+    ints: dict[int, list[np.ndarray] | None] = {
+        i: [] for i, kd in kinds.items() if kd == "time" or pa.types.is_integer(schema.field(i).type)
+    }
+    batches = pf.iter_batches(batch_size=_PARQUET_BATCH_ROWS) if kinds else iter(())
+    while True:
         try:
-            if pa.types.is_timestamp(typ) or pa.types.is_duration(typ):
-                unit = typ.unit
-                ints = col.cast(pa.int64()).to_numpy(zero_copy_only=False)
+            batch = next(batches, None)
+        except (pa.ArrowException, OSError, ValueError, IndexError, KeyError) as err:
+            raise FileFormatError(f"{path}: not a readable Parquet file ({err}); check the file or re-export it") from err
+        if batch is None:
+            break
+        for i, kind in kinds.items():
+            col = batch.column(i)
+            typ = col.type
+            try:
                 nulls = col.is_null().to_numpy(zero_copy_only=False)
-                ints = np.where(nulls, 0, ints).astype(np.int64) * TIME_UNITS[unit]
-                names.append(name)
-                values.append(np.where(nulls, np.nan, ints.astype(np.float64)))
-                absent.append(nulls)
-                if not nulls.any():
-                    exact[len(names) - 1] = ints
-                ns_cols.add(len(names) - 1)
-                continue
-            if pa.types.is_integer(typ) or pa.types.is_floating(typ) or pa.types.is_boolean(typ):
-                nulls = col.is_null().to_numpy(zero_copy_only=False)
-                if pa.types.is_integer(typ) and not nulls.any():
-                    ints = col.to_numpy(zero_copy_only=False).astype(np.int64)
-                    exact[len(names)] = ints
-                arr = col.cast(pa.float64()).to_numpy(zero_copy_only=False)
-                arr = np.where(nulls, np.nan, arr).astype(np.float64)
-                names.append(name)
-                values.append(arr)
-                absent.append(nulls)
-                continue
-        except (pa.ArrowException, ValueError, TypeError) as err:
-            raise FileFormatError(f"{path}: column {name!r} cannot be read ({err}); re-export it") from err
-        skipped.append(f"{name} ({typ})")
+                if kind == "time":
+                    raw = col.cast(pa.int64()).to_numpy(zero_copy_only=False)
+                    exact = np.where(nulls, 0, raw).astype(np.int64) * TIME_UNITS[typ.unit]
+                    arr = np.where(nulls, np.nan, exact.astype(np.float64))
+                else:
+                    exact = None
+                    if pa.types.is_integer(typ) and not nulls.any():
+                        exact = col.to_numpy(zero_copy_only=False).astype(np.int64)
+                    # integers beyond 2**53 (Unix ns) round; the exact int64 copy above keeps them
+                    arr = col.cast(pa.float64(), safe=False).to_numpy(zero_copy_only=False)
+                    arr = np.where(nulls, np.nan, arr).astype(np.float64)
+            except (pa.ArrowException, ValueError, TypeError) as err:
+                raise FileFormatError(f"{path}: column {schema.field(i).name!r} cannot be read ({err}); re-export it") from err
+            values[i].append(arr)
+            absent[i].append(nulls)
+            pieces = ints.get(i)
+            if pieces is not None:
+                if nulls.any() or exact is None:
+                    ints[i] = None  # exact integers only where no cell is missing
+                else:
+                    pieces.append(exact)
     if skipped:
         warn(meta, f"{path.name}: skipped non-numeric columns: {', '.join(skipped)}")
-    if not names or tab.num_rows == 0:
+    if not kinds or num_rows == 0:
         raise DataError(f"{path}: no numeric rows; check that it is the right file")
-    table = _Table(names, values, absent, exact, softarm, headerless=False, ns_columns=frozenset(ns_cols))
-    return _table_to_recording(
-        table, meta, time_column=time_column, time_unit=time_unit, rate_hz=rate_hz, channels=channels,
-        units=units, zeros_as_missing=zeros_as_missing and not softarm, on_unsorted=on_unsorted,
-        what=path.name,
-    )
+    names, cols, nulls_of, exact_of = [], [], [], {}
+    ns_cols: set[int] = set()
+    for i, kind in kinds.items():
+        k = len(names)
+        names.append(schema.field(i).name)
+        cols.append(np.concatenate(values.pop(i)))
+        nulls_of.append(np.concatenate(absent.pop(i)))
+        pieces = ints.pop(i, None)
+        if pieces:
+            exact_of[k] = np.concatenate(pieces)
+        if kind == "time":
+            ns_cols.add(k)
+    return _Table(names, cols, nulls_of, exact_of, softarm, headerless=False, ns_columns=frozenset(ns_cols))

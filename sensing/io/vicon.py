@@ -27,11 +27,22 @@ Frame 1 is t = 0.
 from __future__ import annotations
 
 import csv
+import itertools
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
 
-from sensing.io.tables import check_file, file_metadata, gaps_from_mask, mark_missing, si_scale, warn
+from sensing.io.tables import (
+    TextLines,
+    check_file,
+    file_metadata,
+    gaps_from_mask,
+    mark_missing,
+    si_scale,
+    too_big_error,
+    warn,
+)
 from sensing.recording import Channel, Gap, Recording
 from sysid.errors import DataError, FileFormatError
 
@@ -77,85 +88,131 @@ def read_vicon_csv(path: str | Path, *, zeros_as_missing: bool = True) -> Record
     Raises
     ------
     FileFormatError
-        If a section's rate, name, column or unit rows are missing.
+        If a section's rate, name, column or unit rows are missing, or the file is not text.
+    DataError
+        If no section holds data rows, or the data do not fit in memory.
     """
     path = check_file(path)
-    raw = path.read_bytes()
-    if b"\x00" in raw[:65536]:
-        raise FileFormatError(f"{path}: contains NUL bytes, not a Vicon CSV export; check the file")
-    text = raw.decode("utf-8-sig", errors="replace")
-    lines = text.splitlines()
-    truncated_tail = bool(text) and not text.endswith(("\n", "\r"))
-    if not lines or not is_vicon_csv(lines[0]):
+    try:
+        return _read_vicon(path, zeros_as_missing)
+    except MemoryError:
+        raise too_big_error(path, "export") from None
+
+
+_BATCH_ROWS = 1 << 16
+"""Rows of a section converted to floats at a time (bounds the text held in memory)."""
+
+
+def _rows_to_floats(rows: list[list[str]]) -> tuple[np.ndarray, int]:
+    """``(N', ncol)`` floats of text rows (empty cells NaN), without the rows that hold a non-number,
+    and how many those were."""
+    arr = np.char.strip(np.array(rows, dtype=str))
+    try:
+        return np.where(arr == "", "nan", arr).astype(np.float64), 0
+    except ValueError:
+        vals = np.full(arr.shape, np.nan)
+        ok = np.ones(len(rows), dtype=bool)
+        for r, row in enumerate(np.where(arr == "", "nan", arr)):
+            try:
+                vals[r] = row.astype(np.float64)
+            except ValueError:
+                ok[r] = False
+        return vals[ok], int((~ok).sum())
+
+
+def _numbered(source: TextLines) -> Iterator[tuple[str, bool]]:
+    """Each line of the file and whether it is the last one."""
+    for lines, last in source:
+        n = len(lines)
+        for k, ln in enumerate(lines):
+            yield ln, last and k == n - 1
+
+
+def _read_vicon(path: Path, zeros_as_missing: bool) -> Recording:
+    source = TextLines(path, "a Vicon CSV export")
+    lines = _numbered(source)
+    first = next(lines, None)
+    if first is None or not is_vicon_csv(first[0]):
         raise FileFormatError(
             f"{path}: first line is not a Nexus section name ({', '.join(VICON_SECTIONS)}): not a Vicon export"
         )
-    meta = file_metadata(path, "vicon-csv")
-    sections: list[tuple[str, float, list[str], list[str], list[str], list[list[str]], int]] = []
-    i = 0
+    meta = file_metadata(path, "vicon-csv", checksum=False)  # hashed while it is read
+    sections: list[tuple[str, float, list[str], list[str], list[str], list[np.ndarray], int, int]] = []
     malformed = 0
     truncated = 0
-    while i < len(lines):
-        c = _cells(lines[i])
+    n_line = 0  # 1-based number of the line in hand
+    item: tuple[str, bool] | None = first
+    while item is not None:
+        n_line += 1
+        c = _cells(item[0])
         if not any(c):
-            i += 1
+            item = next(lines, None)
             continue
         name = c[0]
         if name not in VICON_SECTIONS:
-            raise FileFormatError(f"{path}: line {i + 1}: expected a section name, found {name[:30]!r}")
-        if i + 4 >= len(lines):
-            raise FileFormatError(f"{path}: section {name!r} at line {i + 1} lacks its rate, name, column and unit rows")
+            raise FileFormatError(f"{path}: line {n_line}: expected a section name, found {name[:30]!r}")
+        head = [ln for ln, _ in itertools.islice(lines, 4)]
+        if len(head) < 4:
+            raise FileFormatError(f"{path}: section {name!r} at line {n_line} lacks its rate, name, column and unit rows")
         try:
-            rate = float(_cells(lines[i + 1])[0])
+            rate = float(_cells(head[0])[0])
         except (ValueError, IndexError) as err:
-            raise FileFormatError(f"{path}: section {name!r}: line {i + 2} should hold the rate in Hz") from err
+            raise FileFormatError(f"{path}: section {name!r}: line {n_line + 1} should hold the rate in Hz") from err
         if not np.isfinite(rate) or rate <= 0:
             raise FileFormatError(f"{path}: section {name!r}: rate {rate} Hz is not positive")
-        groups, cols, units = _cells(lines[i + 2]), _cells(lines[i + 3]), _cells(lines[i + 4])
+        groups, cols, units = _cells(head[1]), _cells(head[2]), _cells(head[3])
         if len(cols) < 2 or cols[0].lower() != "frame":
-            raise FileFormatError(f"{path}: section {name!r}: line {i + 4} should start with 'Frame,Sub Frame'")
+            raise FileFormatError(f"{path}: section {name!r}: line {n_line + 3} should start with 'Frame,Sub Frame'")
         while cols and not cols[-1]:
             cols.pop()
         ncol = len(cols)
+        line_no = n_line
+        n_line += 4
+        blocks: list[np.ndarray] = []
         rows: list[list[str]] = []
-        j = i + 5
-        while j < len(lines) and any(_cells(lines[j])):
-            toks = lines[j].split(",")
+        n_rows = 0
+        item = next(lines, None)
+        while item is not None:
+            ln, is_last = item
+            if not any(_cells(ln)):
+                break  # the blank line that ends the section: counted and skipped above
+            n_line += 1
+            toks = ln.split(",")
             if len(toks) > ncol and not any(t.strip() for t in toks[ncol:]):
                 toks = toks[:ncol]
             if len(toks) != ncol:
-                if j == len(lines) - 1 and truncated_tail:
+                if is_last and source.truncated_tail:
                     truncated += 1
                 else:
                     malformed += 1
             else:
                 rows.append(toks)
-            j += 1
-        sections.append((name, rate, groups, cols, units, rows, i + 1))
-        i = j
+                if len(rows) == _BATCH_ROWS:
+                    vals, n_bad = _rows_to_floats(rows)
+                    blocks.append(vals)
+                    malformed += n_bad
+                    n_rows += len(rows)
+                    rows = []
+            item = next(lines, None)
+        if rows:
+            vals, n_bad = _rows_to_floats(rows)
+            blocks.append(vals)
+            malformed += n_bad
+            n_rows += len(rows)
+        sections.append((name, rate, groups, cols, units, blocks, n_rows, line_no))
+    meta["sha256"] = source.sha256
     traj_rate = next((r for n, r, *_ in sections if n == "Trajectories"), None)
     chans: dict[str, Channel] = {}
     gaps: list[Gap] = []
     ctypes: dict[str, str] = {}
     meta["rates_hz"] = {}
-    for name, rate, groups, cols, units, rows, line_no in sections:
+    for name, rate, groups, cols, units, blocks, n_rows, line_no in sections:
         meta["rates_hz"][name] = rate
-        if not rows:
+        if not n_rows:
             warn(meta, f"{path.name}: section {name!r} (line {line_no}) has no data rows")
             continue
-        arr = np.char.strip(np.array(rows, dtype=str))
-        try:
-            vals = np.where(arr == "", "nan", arr).astype(np.float64)
-        except ValueError:
-            vals = np.full(arr.shape, np.nan)
-            ok = np.ones(len(rows), dtype=bool)
-            for r, row in enumerate(np.where(arr == "", "nan", arr)):
-                try:
-                    vals[r] = row.astype(np.float64)
-                except ValueError:
-                    ok[r] = False
-            malformed += int((~ok).sum())
-            vals = vals[ok]
+        vals = np.concatenate(blocks) if len(blocks) > 1 else blocks[0]
+        blocks.clear()
         good = np.isfinite(vals[:, 0]) & np.isfinite(vals[:, 1])
         malformed += int((~good).sum())
         vals = vals[good]

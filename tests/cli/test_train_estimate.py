@@ -3,7 +3,14 @@
 from __future__ import annotations
 
 import json
+import os
+import re
+import shutil
+import subprocess
+import sys
+import zipfile
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -120,3 +127,125 @@ def test_bad_input_is_one_line_with_exit_code_2(ridge_model, logs, tmp_path, cap
     assert "not a sensor model folder" in err_of(["estimate", str(tmp_path), str(logs[2])])
     for p in tmp_path.iterdir():  # failed runs leave no model folder or temporary behind
         assert p.name in {"eight.mcap"}
+
+
+BUNDLED = Path(__file__).resolve().parents[2] / "datasets" / "sensorarm"
+
+
+@pytest.fixture(scope="module")
+def bundled_model(tmp_path_factory):
+    """Ridge on the two bundled training sessions (100 Hz sensors, in V)."""
+    out = tmp_path_factory.mktemp("bundled") / "ridge"
+    code = main(["train-sensor", str(BUNDLED / "train_a.mcap"), str(BUNDLED / "train_b.mcap"), "--out", str(out),
+                 "--model", "ridge", "--block-s", "5", "--no-onnx", *GEOMETRY])
+    assert code == 0
+    return out
+
+
+def _bundled_test(tmp_path, factor=1.0):
+    """The bundled test session with its sensor values multiplied by ``factor`` (1000: V written as mV)."""
+    rec = read_recording(BUNDLED / "test.mcap")
+    s = rec["/sensors/raw"]
+    p = tmp_path / f"test_x{factor:g}.mcap"
+    write_mcap(rec.with_channels({"/sensors/raw": replace(s, values=s.values * factor)}), p)
+    return p
+
+
+def test_estimate_warns_once_about_sensors_in_millivolts(bundled_model, tmp_path, capsys):
+    fields = json.loads((bundled_model / "card.json").read_text())["inputs"]["fields"]
+    capsys.readouterr()
+    assert main(["estimate", str(bundled_model), str(_bundled_test(tmp_path))]) == 0
+    assert "warning" not in capsys.readouterr().err  # the unscaled session looks like the training
+    mv = _bundled_test(tmp_path, 1000.0)
+    assert main(["estimate", str(bundled_model), str(mv)]) == 0
+    warn = [ln for ln in capsys.readouterr().err.splitlines() if ln.startswith("warning:")]
+    assert len(warn) == 1, warn
+    assert f"sensor columns {', '.join(fields)} (12 of 12)" in warn[0]
+    assert "unit (V or mV)" in warn[0] and "channel order" in warn[0] and "recalibrated" in warn[0]
+    # the spreads of the test and training sessions differ by up to 4x per column: x1000 stays above 200x
+    ratios = [float(v) for v in re.search(r"spread ([\d.e+]+) to ([\d.e+]+)x", warn[0]).groups()]
+    assert 200 < ratios[0] <= ratios[1] < 5000
+
+
+def test_estimate_strict_refuses_sensors_in_millivolts(bundled_model, tmp_path, capsys):
+    mv = _bundled_test(tmp_path, 1000.0)
+    capsys.readouterr()
+    assert main(["estimate", str(bundled_model), str(mv), "--strict"]) == 2
+    err = [ln for ln in capsys.readouterr().err.splitlines() if not ln.startswith("reading ")]
+    assert len(err) == 1 and err[0].startswith(f"error: {mv.name}: sensor columns "), err
+    assert not list(tmp_path.glob("*.qhat.*"))  # refused before anything was written
+    assert main(["estimate", str(bundled_model), str(_bundled_test(tmp_path)), "--strict"]) == 0
+
+
+def test_estimate_with_an_older_model_says_the_check_was_skipped(bundled_model, tmp_path, capsys):
+    old = tmp_path / "old"
+    shutil.copytree(bundled_model, old)
+    card = json.loads((old / "card.json").read_text())
+    del card["training_data"]["input_statistics"]  # as written before the statistics were recorded
+    (old / "card.json").write_text(json.dumps(card))
+    capsys.readouterr()
+    assert main(["estimate", str(old), str(_bundled_test(tmp_path, 1000.0)), "--strict"]) == 0
+    warn = [ln for ln in capsys.readouterr().err.splitlines() if ln.startswith("warning:")]
+    assert len(warn) == 1 and "was skipped" in warn[0], warn
+
+
+def test_estimate_shows_a_read_warning_once(bundled_model, tmp_path, capsys):
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes((BUNDLED / "test.mcap").read_bytes()[:-50])  # data intact, summary damaged
+    capsys.readouterr()
+    assert main(["estimate", str(bundled_model), str(cut)]) == 0
+    warn = [ln for ln in capsys.readouterr().err.splitlines() if ln.startswith("warning:")]
+    assert len(warn) == 1 and "summary section is damaged" in warn[0], warn
+
+
+def _tree_bytes(folder: Path) -> dict[str, bytes]:
+    return {str(p.relative_to(folder)): p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
+def test_train_sensor_and_estimate_are_byte_reproducible(logs, tmp_path):
+    # Same inputs, settings and SOURCE_DATE_EPOCH, two separate processes (as two runs of the command):
+    # the same bytes in every file but the wall-time record.
+    env = {**os.environ, "SOURCE_DATE_EPOCH": "1700000000", "OMP_NUM_THREADS": "1"}
+    trees, estimates = [], []
+    for k in range(2):
+        out, est = tmp_path / f"model{k}", tmp_path / f"est{k}.mcap"
+        script = ("import sys, torch; torch.set_num_threads(1); from cli.main import main; "
+                  f"sys.exit(main({['train-sensor', str(logs[0]), str(logs[1]), '--holdout', str(logs[2]), '--out', str(out), '--model', 'ridge', '--block-s', '5', *GEOMETRY]!r}) "
+                  f"or main({['estimate', str(out), str(logs[2]), '--out', str(est)]!r}))")
+        run = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True, text=True, timeout=600,
+                             cwd=Path(__file__).resolve().parents[2])
+        assert run.returncode == 0, run.stderr[-2000:]
+        trees.append(_tree_bytes(out))
+        estimates.append((est.read_bytes(), est.with_suffix(".csv").read_bytes()))
+    assert {"report/timings.json", "model.pt", "model.onnx"} <= set(trees[0])
+    timings = [t.pop("report/timings.json") for t in trees]
+    assert set(trees[0]) == set(trees[1])
+    assert [n for n in trees[0] if trees[0][n] != trees[1][n]] == []
+    assert json.loads(timings[0])["training_s"] > 0
+    assert estimates[0] == estimates[1]
+    card = json.loads(trees[0]["card.json"])
+    assert card["created_utc"] == "2023-11-14T22:13:20Z"  # 1700000000 s after 1970-01-01T00:00:00Z
+
+
+def test_torchscript_archive_id_is_derived_from_its_content(tmp_path):
+    from sensing.sensor_export import _stable_serialization_id
+
+    class Twice(torch.nn.Module):
+        def forward(self, x):
+            return 2 * x
+
+    paths = []
+    for k in range(2):
+        p = tmp_path / f"run{k}" / "m.pt"  # the archive's root folder is named after the file
+        p.parent.mkdir()
+        torch.jit.save(torch.jit.script(Twice()), str(p))
+        paths.append(p)
+    raw = [p.read_bytes() for p in paths]
+    for p in paths:
+        _stable_serialization_id(p)
+    with zipfile.ZipFile(paths[0]) as z:
+        assert z.testzip() is None  # every CRC-32 (local header, descriptor, directory) matches the new bytes
+    assert paths[0].read_bytes() == paths[1].read_bytes()
+    assert len(paths[0].read_bytes()) == len(raw[0])  # rewritten in place: the layout is unchanged
+    x = torch.arange(3.0)
+    assert torch.equal(torch.jit.load(str(paths[0]))(x), 2 * x)
