@@ -10,12 +10,12 @@ Measured, all in this process:
 * building the regressor (smoothing, filtered equation terms, the filter bank of every actuator
   and gamma) and preparing the grid (projection and Gram tables);
 * evaluating the exact least-squares residual at all 3.2 M points
-  (:meth:`sysid.identify.GridProblem.costs`), best of ``--repeat`` runs;
+  (:meth:`sysid.identify.arm.GridProblem.costs`), best of ``--repeat`` runs;
 * the baseline: a straightforward loop that assembles the regressor at a grid point and calls
   :func:`numpy.linalg.lstsq`, timed on ``--sample`` random grid points and extrapolated to the
   whole grid; the ratio baseline / softarm (grid evaluation alone, and including preparation);
 * agreement of the two at the sampled points (largest relative difference);
-* with ``--full``: the complete :class:`sysid.identify.ArmIdentifier` fit (grid, selection,
+* with ``--full``: the complete :class:`sysid.identify.arm.ArmIdentifier` fit (grid, selection,
   output-error refinement from 1 and from 5 starts, intervals) with 1 and 2 worker threads, and the
   errors of its ratios against the truth.
 
@@ -32,10 +32,10 @@ import time
 
 import numpy as np
 
-from sysid.experiment import Experiment
-from sysid.identify import ArmIdentifier, GridProblem, SavitzkyGolay, _prepare, build_regressor
-from sysid.params import arm_001
-from sysid.simulate import simulate, step_commands
+from sysid.identify.experiment import Experiment
+from sysid.identify.arm import ArmIdentifier, GridProblem, SavitzkyGolay, _prepare, build_regressor
+from sysid.model.params import arm_001
+from sysid.simulate.integrator import simulate, step_commands
 
 N_GAMMA = 20
 

@@ -12,7 +12,7 @@ Both sides read the same file in the same process:
 
 * baseline: ``make_reader(f, decoder_factories=[DecoderFactory()])`` iterating
   ``iter_decoded_messages`` (messages decoded, nothing kept);
-* softarm: ``read_mcap(path)`` (decoding and the complete :class:`~sensing.recording.Recording`).
+* softarm: ``read_mcap(path)`` (decoding and the complete :class:`~sensing.io.recording.Recording`).
 
 Printed: messages/s and MB/s (uncompressed message payload) of each, the time ratio softarm /
 baseline (target <= 1.5), and the tracemalloc peak of ``read_mcap`` against the uncompressed
@@ -33,7 +33,7 @@ from pathlib import Path
 import numpy as np
 
 from sensing.io.mcap_io import POSE_FIELDS, McapRecordingWriter, read_mcap
-from sensing.recording import Channel
+from sensing.io.recording import Channel
 
 T0_NS = 1_700_000_000_000_000_000
 

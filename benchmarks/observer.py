@@ -1,16 +1,16 @@
 """Contact observer speed: one online update, and a whole recording offline, against numpy.
 
 The arm is 001's five-segment arm; the input a simulated 1 kHz run with random step commands at
-66.7 Hz (:func:`sysid.simulate.random_steps`).
+66.7 Hz (:func:`sysid.simulate.integrator.random_steps`).
 
-* online: :meth:`sensing.observer.MomentumObserver.step` per sample (commands pushed as they
+* online: :meth:`sensing.contact.observer.MomentumObserver.step` per sample (commands pushed as they
   come: the actuator filter, the model terms and the residual update), in microseconds per
   update (target <= 50 us); baseline in the same process: the per-sample numpy evaluation of the
-  same terms with :class:`sysid.model.PlanarPCC` (``inertia``, ``coriolis``, ``gravity``,
+  same terms with :class:`sysid.model.planar.PlanarPCC` (``inertia``, ``coriolis``, ``gravity``,
   ``actuation``, one call each per sample), i.e. what a numpy online step would cost before
   any filtering or bookkeeping;
-* offline: :meth:`~sensing.observer.MomentumObserver.run` over the whole run (efforts through
-  :func:`sysid.actuator.filter_commands`), in samples per second; baseline: the batch numpy
+* offline: :meth:`~sensing.contact.observer.MomentumObserver.run` over the whole run (efforts through
+  :func:`sysid.identify.actuator.filter_commands`), in samples per second; baseline: the batch numpy
   evaluation of the same terms over the whole run (vectorised ``PlanarPCC`` calls).
 
 Prints figures and ratios; asserts nothing.  Run: ``python benchmarks/observer.py [--seconds 60]``.
@@ -24,10 +24,10 @@ import time
 
 import numpy as np
 
-from sensing.observer import MomentumObserver
-from sysid.model import PlanarPCC
-from sysid.params import arm_001
-from sysid.simulate import random_steps, simulate
+from sensing.contact.observer import MomentumObserver
+from sysid.model.planar import PlanarPCC
+from sysid.model.params import arm_001
+from sysid.simulate.integrator import random_steps, simulate
 
 
 def numpy_terms(model: PlanarPCC, q: np.ndarray, qd: np.ndarray, e: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -1,6 +1,6 @@
 """Learned sensor regressors: training time, acceptance metrics and inference speed.
 
-Data: the synthetic sensorised arm (:mod:`sensing.sensorarm`, 3 segments, 12 sensors at 200 Hz,
+Data: the synthetic sensorised arm (:mod:`sensing.sensors.sensorarm`, 3 segments, 12 sensors at 200 Hz,
 mocap at 120 Hz): 8 training sessions of 60 s (seeds 0..7; 80 % / 20 % train / validation time
 blocks) and 2 held-out sessions of 60 s (seeds 100, 101).
 
@@ -54,11 +54,11 @@ def main() -> None:
 
     import torch
 
-    from sensing.regressors import MLPRegressor, RidgeRegressor, TemporalRegressor
-    from sensing.sensor_dataset import build_dataset
-    from sensing.sensor_export import onnx_session, save_model, sliding_windows
-    from sensing.sensor_metrics import evaluate
-    from sensing.sensorarm import simulate_sensor_arm
+    from sensing.sensors.regressors import MLPRegressor, RidgeRegressor, TemporalRegressor
+    from sensing.sensors.dataset import build_dataset
+    from sensing.sensors.export import onnx_session, save_model, sliding_windows
+    from sensing.sensors.metrics import evaluate
+    from sensing.sensors.sensorarm import simulate_sensor_arm
 
     torch.set_num_threads(args.threads)
     n_train, dur, n_hold = (4, 40.0, 1) if args.quick else (8, 60.0, 2)
@@ -118,10 +118,10 @@ def main() -> None:
     eager = tcn.export_module()
     with tempfile.TemporaryDirectory() as d:
         folder = Path(d) / "model"
-        from sensing.sensor_export import model_card
+        from sensing.sensors.export import model_card
 
         save_model(tcn, folder, model_card(tcn, ds))
-        from sensing.sensor_export import load_torchscript
+        from sensing.sensors.export import load_torchscript
 
         ts = load_torchscript(folder)
         sess = onnx_session(folder, threads=1)

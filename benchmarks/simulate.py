@@ -13,7 +13,7 @@ Measured, all in this process unless said otherwise:
   by an independent uniform factor in [0.7, 1.3], seed 0) with 1 and 2 worker threads: wall time
   and aggregate simulated seconds per wall second;
 * the baseline: :func:`scipy.integrate.solve_ivp` (``method="Radau"``, same rtol/atol) on a
-  straightforward per-call numpy right-hand side (:class:`sysid.model.PlanarPCC` forward dynamics
+  straightforward per-call numpy right-hand side (:class:`sysid.model.planar.PlanarPCC` forward dynamics
   plus the filter states), restarted at the command change; the time ratio baseline / softarm;
 * accuracy of both against a tight reference (the same scipy Radau baseline at rtol 1e-10,
   atol 1e-12);
@@ -42,9 +42,9 @@ from pathlib import Path
 import numpy as np
 from scipy.integrate import solve_ivp
 
-from sysid.model import PlanarPCC
-from sysid.params import ArmParams, arm_001
-from sysid.simulate import random_steps, simulate, simulate_batch, step_commands
+from sysid.model.planar import PlanarPCC
+from sysid.model.params import ArmParams, arm_001
+from sysid.simulate.integrator import random_steps, simulate, simulate_batch, step_commands
 
 REPO = Path(__file__).resolve().parents[1]
 DURATION = 10.0
@@ -53,8 +53,8 @@ RTOL, ATOL = 1e-6, 1e-8
 _FIRST_CALL = """
 import time
 t0 = time.perf_counter()
-from sysid.params import arm_001
-from sysid.simulate import simulate, step_commands
+from sysid.model.params import arm_001
+from sysid.simulate.integrator import simulate, step_commands
 t1 = time.perf_counter()
 t_u, u = step_commands(600.0, t_step=0.5, duration=1.0)
 simulate(arm_001(), t_u, u)
@@ -126,7 +126,7 @@ def main(argv: list[str] | None = None) -> int:
           f"rtol={RTOL:g}, atol={ATOL:g}; {os.cpu_count()} CPU(s), load average {os.getloadavg()[0]:.2f}")
     t_import, t_cold, t_warm = first_call_times()
     print(f"numba: first call with an empty cache {t_cold:.2f} s (compile), with the on-disk cache "
-          f"{t_warm:.2f} s (import of sysid.simulate {t_import:.2f} s)")
+          f"{t_warm:.2f} s (import of sysid.simulate.integrator {t_import:.2f} s)")
 
     params = arm_001()
     t_u, u = step_commands(600.0, t_step=0.5, duration=DURATION)

@@ -3,17 +3,17 @@
 Stages, each a call of the same library functions the single commands use:
 
 1. **fit** — the step records and the known-load record (``arm001-steps``, ``arm001-known-load``)
-   -> :func:`sensing.pipeline.load_experiments` -> :func:`sensing.pipeline.fit_arm` (what
-   ``softarm fit`` runs) -> ``params.toml`` (:func:`sysid.results.write_params_toml`);
-2. **validate** — the held-out random-step record -> :func:`sysid.validate.validate`;
-3. **train-sensor** — the sensorised-arm sessions -> :func:`sensing.sensor_export.train_sensor_model`
-   -> ``sensor_model/`` (:func:`sensing.sensor_export.save_trained`);
-4. **estimate** — the held-out sensor session -> :func:`sensing.sensor_export.estimate_recording`;
-5. **observe** — the contact record -> :func:`sensing.contact_detect.observe_recording` (momentum
+   -> :func:`sensing.pipeline.workflow.load_experiments` -> :func:`sensing.pipeline.workflow.fit_arm` (what
+   ``softarm fit`` runs) -> ``params.toml`` (:func:`sysid.identify.results.write_params_toml`);
+2. **validate** — the held-out random-step record -> :func:`sysid.identify.validation.validate`;
+3. **train-sensor** — the sensorised-arm sessions -> :func:`sensing.sensors.export.train_sensor_model`
+   -> ``sensor_model/`` (:func:`sensing.sensors.export.save_trained`);
+4. **estimate** — the held-out sensor session -> :func:`sensing.sensors.export.estimate_recording`;
+5. **observe** — the contact record -> :func:`sensing.contact.detect.observe_recording` (momentum
    observer with the fitted parameters, thresholds from the record's contact-free lead-in, events)
    compared with the truth;
 6. **controller check** — 001's controllers with the fitted parameters on the simulator's truth
-   arm (:mod:`sysid.closed_loop`).
+   arm (:mod:`sysid.control.closed_loop`).
 
 The output folder is built in a temporary sibling and moved into place when complete
 (:func:`sysid.fileio.atomic_dir`); an existing folder is replaced only with ``--force``.  It holds
@@ -73,7 +73,7 @@ def _quiet(fn: Callable[..., Any], *args: Any, **kwargs: Any) -> Any:
 
 def _save_fig(fig: Any, folder: Path, name: str) -> bytes:
     """Render ``fig`` once: write ``folder/name.png`` and return the PNG bytes (embedded in the report)."""
-    from sensing.report import figure_png
+    from sensing.pipeline.report import figure_png
     from sysid.fileio import atomic_write_bytes
 
     data = figure_png(fig, dpi=100)
@@ -87,12 +87,12 @@ def _fmt(x: float, digits: int = 4) -> str:
 
 # ============================================================================ stages
 def _stage_fit(root: Path, out: Path, report: Any, quick: bool, say: _Progress, ctx: dict[str, Any]) -> None:
-    from sensing.datasets import dataset_folder
-    from sensing.pipeline import FitSettings, arm_guess, fit_arm, load_experiments
-    from sysid.params import arm_001
-    from sysid.plots import plot_cost_landscape, plot_intervals, plot_measured_vs_predicted
-    from sysid.results import write_params_toml
-    from sysid.validate import validate
+    from sensing.pipeline.datasets import dataset_folder
+    from sensing.pipeline.workflow import FitSettings, arm_guess, fit_arm, load_experiments
+    from sysid.model.params import arm_001
+    from sysid.identify.plots import plot_cost_landscape, plot_intervals, plot_measured_vs_predicted
+    from sysid.identify.results import write_params_toml
+    from sysid.identify.validation import validate
 
     steps, load = dataset_folder("arm001-steps", root), dataset_folder("arm001-known-load", root)
     say(f"fit: reading {steps.name} and {load.name} (mocap -> q, RTS smoother)")
@@ -165,12 +165,12 @@ def _stage_fit(root: Path, out: Path, report: Any, quick: bool, say: _Progress, 
 
 
 def _stage_validate(root: Path, out: Path, report: Any, quick: bool, say: _Progress, ctx: dict[str, Any]) -> None:
-    from sensing.datasets import arm_experiments, dataset_folder
+    from sensing.pipeline.datasets import arm_experiments, dataset_folder
     from sensing.io.mcap_io import write_mcap
-    from sensing.recording import Channel, Recording
-    from sensing.report import plot_residuals
-    from sysid.plots import plot_measured_vs_predicted
-    from sysid.validate import validate
+    from sensing.io.recording import Channel, Recording
+    from sensing.pipeline.report import plot_residuals
+    from sysid.identify.plots import plot_measured_vs_predicted
+    from sysid.identify.validation import validate
 
     folder = dataset_folder("arm001-validation", root)
     say("validate: simulating the fitted arm on the held-out random-step record")
@@ -212,10 +212,10 @@ def _stage_validate(root: Path, out: Path, report: Any, quick: bool, say: _Progr
 def _stage_sensor(root: Path, out: Path, report: Any, quick: bool, say: _Progress, ctx: dict[str, Any]) -> None:
     import torch
 
-    from sensing.datasets import dataset_folder, read_dataset_recording
+    from sensing.pipeline.datasets import dataset_folder, read_dataset_recording
     from sensing.io.mcap_io import write_mcap
-    from sensing.sensor_export import estimate_recording, load_model, save_trained, train_sensor_model
-    from sensing.sensor_metrics import plot_prediction
+    from sensing.sensors.export import estimate_recording, load_model, save_trained, train_sensor_model
+    from sensing.sensors.metrics import plot_prediction
 
     torch.set_num_threads(1)
     folder = dataset_folder("sensorarm", root)
@@ -287,10 +287,10 @@ def _stage_sensor(root: Path, out: Path, report: Any, quick: bool, say: _Progres
 def _stage_observe(root: Path, out: Path, report: Any, quick: bool, say: _Progress, ctx: dict[str, Any]) -> None:
     import tomllib
 
-    from sensing.contact_detect import events_json, observe_recording
-    from sensing.datasets import dataset_folder, read_dataset_recording
+    from sensing.contact.detect import events_json, observe_recording
+    from sensing.pipeline.datasets import dataset_folder, read_dataset_recording
     from sensing.io.mcap_io import write_mcap
-    from sensing.report import plot_observer
+    from sensing.pipeline.report import plot_observer
 
     params = ctx["params"]
     folder = dataset_folder("arm001-contact", root)
@@ -317,7 +317,7 @@ def _stage_observe(root: Path, out: Path, report: Any, quick: bool, say: _Progre
                          "estimates the external torque from q, q' and the commands; thresholds come from the "
                          f"record's contact-free first {free_s:g} s (1.5 x the largest residual per segment); an "
                          "event is a stretch above them, isolated to the deepest segment whose residual crossed "
-                         "its threshold (sensing.contact_detect.observe_recording, as softarm observe).")
+                         "its threshold (sensing.contact.detect.observe_recording, as softarm observe).")
     rows = []
     for tev, dev, note in matched:
         rows.append([tev["kind"], str(tev["segment"]), _fmt(tev["start_s"], 4), _fmt(tev["end_s"], 4),
@@ -380,8 +380,8 @@ _RANGE_001 = (-1000.0, 1000.0)  # [tick] 001 §IV-B: piston placements range fro
 
 
 def _stage_control(root: Path, out: Path, report: Any, quick: bool, say: _Progress, ctx: dict[str, Any]) -> None:
-    from sensing.report import plot_surface, plot_tracking
-    from sysid.closed_loop import curvature_tracking, surface_following
+    from sensing.pipeline.report import plot_surface, plot_tracking
+    from sysid.control.closed_loop import curvature_tracking, surface_following
 
     fitted, truth = ctx["params"], ctx["truth"]
     aged = truth.replace(stiffness=truth.stiffness * _AGED["stiffness"], damping=truth.damping * _AGED["damping"],
@@ -477,7 +477,7 @@ _STAGES: tuple[tuple[str, Callable[..., None], tuple[str, ...]], ...] = (
 
 
 def _data_root(data: Path | None, tmp: Path, say: _Progress) -> tuple[Path, str]:
-    from sensing.datasets import bundled_root, dataset_names, generate_dataset
+    from sensing.pipeline.datasets import bundled_root, dataset_names, generate_dataset
 
     if data is not None:
         return data, f"given: {data}"
@@ -494,11 +494,11 @@ def _data_root(data: Path | None, tmp: Path, say: _Progress) -> tuple[Path, str]
 def run_demo(out: Path, *, force: bool = False, data: Path | None = None, quick: bool = False) -> dict[str, Any]:
     """Run every stage into the folder ``out`` (atomically); return the summary and the wall time (``seconds``)."""
     import sysid
-    from sensing.datasets import bundled_root
+    from sensing.pipeline.datasets import bundled_root
     from sysid.fileio import atomic_dir
 
     check_output_path(out, [data if data is not None else bundled_root()], force=force)  # before reading
-    from sensing.report import Report
+    from sensing.pipeline.report import Report
 
     say = _Progress()
     summary: dict[str, Any] = {"stages": {}}

@@ -8,7 +8,7 @@ puts them elsewhere: the CSV beside it with the suffix ``.csv``).  Existing outp
 only with ``--force``, never an input; the two paths are printed on stdout.
 
 Sensor inputs far from the model's training inputs (another unit, another channel order, a
-recalibrated sensor; see :func:`sensing.sensor_export.check_inputs`) give one warning naming the
+recalibrated sensor; see :func:`sensing.sensors.export.check_inputs`) give one warning naming the
 columns; ``--strict`` refuses them instead (exit 2).
 """
 
@@ -50,7 +50,7 @@ def estimate(
     from sensing.io import read_recording
     from sensing.io.mcap_io import write_mcap
     from sensing.io.tables import write_csv
-    from sensing.sensor_export import estimate_recording, load_model
+    from sensing.sensors.export import estimate_recording, load_model
 
     mcap_out, csv_out = output_paths(recording, out)
     if out is not None and out.suffix.lower() != ".mcap":
@@ -65,7 +65,7 @@ def estimate(
     rec = read_recording(recording, manifest=manifest) if manifest is not None else read_recording(recording)
     channels = list(sensor_topic) if sensor_topic else None
     if channels is None and manifest is not None:
-        from sensing.sensor_dataset import find_sensors
+        from sensing.sensors.dataset import find_sensors
 
         channels = find_sensors(rec)
     result = estimate_recording(loaded, rec, sensor_channels=channels, name=recording.name, strict=strict)

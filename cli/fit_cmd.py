@@ -2,8 +2,8 @@
 
 The recordings (any format ``softarm inspect`` reads) go through the manifest (``--manifest``, or
 ``manifest.toml`` beside each file), mocap -> q, the RTS smoother and into the identification of
-:func:`sensing.pipeline.fit_arm`.  Settings come from, in order: the defaults, ``--settings
-FILE.toml`` (its ``[fit]`` table; keys as :class:`sensing.pipeline.FitSettings`), then the options
+:func:`sensing.pipeline.workflow.fit_arm`.  Settings come from, in order: the defaults, ``--settings
+FILE.toml`` (its ``[fit]`` table; keys as :class:`sensing.pipeline.workflow.FitSettings`), then the options
 given.  The absolute scale of stiffness, damping and gains needs a reference on a level plane:
 ``--known-load REC`` (a recording with a known load role in its manifest) or
 ``--known-stiffness K``.  Where the manifest names every actuator's output
@@ -44,8 +44,8 @@ class Stage:
 
 
 def settings_from_options(settings_file: Path | None, options: dict[str, Any]) -> Any:
-    """:class:`~sensing.pipeline.FitSettings`: defaults, then the file, then the options that were given."""
-    from sensing.pipeline import FitSettings
+    """:class:`~sensing.pipeline.workflow.FitSettings`: defaults, then the file, then the options that were given."""
+    from sensing.pipeline.workflow import FitSettings
 
     base = FitSettings.load(settings_file) if settings_file is not None else FitSettings()
     return FitSettings.from_dict({k: v for k, v in options.items() if v is not None}, base=base)
@@ -112,7 +112,7 @@ def fit(
     force: Annotated[bool, typer.Option("--force", help="Replace an existing output folder.")] = False,
 ) -> None:
     """Identify stiffness, damping, actuator gains and time constants from RECORDINGS."""
-    from sensing.pipeline import arm_guess, fit_arm, load_experiments, write_fit_outputs
+    from sensing.pipeline.workflow import arm_guess, fit_arm, load_experiments, write_fit_outputs
     from sysid.errors import DataError
 
     # refuse before reading anything: an output over or inside an input, of the wrong kind, or existing

@@ -41,7 +41,7 @@ def inspect(
 ) -> None:
     """List every channel of LOG (type, count, rate, duration, gaps) and optionally draft a manifest."""
     from sensing.io import describe_recording, detect_format, read_recording
-    from sensing.manifest import draft_manifest
+    from sensing.io.manifest import draft_manifest
 
     if manifest_out is not None:
         # fail before the (possibly long) read; never over the recording itself

@@ -34,7 +34,7 @@ def parse_window(text: str) -> tuple[float, float]:
 
 
 def _events_csv(events: Any) -> str:
-    from sensing.contact_detect import EVENT_COLUMNS, events_table
+    from sensing.contact.detect import EVENT_COLUMNS, events_table
 
     buf = io.StringIO()
     w = csv.DictWriter(buf, fieldnames=list(EVENT_COLUMNS), lineterminator="\n")
@@ -81,11 +81,11 @@ def observe(
     input checksums) and thresholds.json, all at once (nothing is left half-written) and never over
     an existing folder without --force.
     """
-    from sensing.contact_detect import Thresholds, events_json, observe_recording
+    from sensing.contact.detect import Thresholds, events_json, observe_recording
     from sensing.io import read_recording
     from sensing.io.mcap_io import write_mcap
     from sensing.io.tables import write_csv
-    from sensing.observer import load_params
+    from sensing.contact.observer import load_params
 
     out_dir = out if out is not None else Path(f"{recording.stem}.observe")
     check_output_path(out_dir, [params, recording, manifest, calibration, thresholds], force=force)  # before reading

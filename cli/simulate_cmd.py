@@ -22,7 +22,7 @@ def simulate_dataset(
     list_: Annotated[bool, typer.Option("--list", help="List the datasets and exit.")] = False,
 ) -> None:
     """Make a bundled dataset (simulated recordings, manifest, truth and card) in a new folder."""
-    from sensing.datasets import DATASETS, generate_dataset
+    from sensing.pipeline.datasets import DATASETS, generate_dataset
     from sysid.errors import ParameterError
 
     if list_ or name is None:

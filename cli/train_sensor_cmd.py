@@ -6,7 +6,7 @@ Which channels play which role comes from, in order:
 1. explicit options: ``--sensor-topic`` (repeatable: columns concatenated in order), ``--frames``
    (segment ends, base to tip, repeatable), ``--base-frame``, ``--target`` (repeatable:
    ``configuration`` or a channel name such as a tip position or a load cell);
-2. a manifest (``--manifest arm.toml``, see :mod:`sensing.manifest`): its ``sensors`` become
+2. a manifest (``--manifest arm.toml``, see :mod:`sensing.io.manifest`): its ``sensors`` become
    ``sensor/<k>``, its frames ``frame/<j>`` (0 = base), its loads ``load/<name>``, and its
    ``[arm] lengths_m`` give the segment rest lengths;
 3. the conventions ``/sensors/raw`` and ``/tf/seg<i>``.
@@ -58,7 +58,7 @@ def _option_or_manifest(given: list[float] | None, manifest: Path | None, key: s
     if given:
         return [float(x) for x in given]
     if manifest is not None:
-        from sensing.manifest import Manifest
+        from sensing.io.manifest import Manifest
 
         values = getattr(Manifest.load(manifest).arm, key)
         if values:
@@ -106,7 +106,7 @@ def train_sensor(
     """Train a regressor from raw sensors to the configuration (or other targets) and save it."""
     import torch
 
-    from sensing.sensor_export import save_trained, train_sensor_model
+    from sensing.sensors.export import save_trained, train_sensor_model
 
     if threads < 1:
         raise ParameterError(f"--threads: expected >= 1, got {threads}")

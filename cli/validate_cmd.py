@@ -39,14 +39,14 @@ def validate(
     force: Annotated[bool, typer.Option("--force", help="Replace an existing output folder.")] = False,
 ) -> None:
     """Simulate the arm of PARAMS on RECORDINGS and compare with the measured motion."""
-    from sensing.pipeline import (
+    from sensing.pipeline.workflow import (
         load_experiments,
         measured_fit_percent,
         validate_arm,
         write_validation_outputs,
     )
     from sysid.errors import ParameterError
-    from sysid.results import read_params_toml
+    from sysid.identify.results import read_params_toml
 
     folder = out if out is not None else params.parent / "validation"
     check_output_path(folder, [params, *recordings, *(manifest or []), *beside_manifests(recordings)], force=force)

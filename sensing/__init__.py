@@ -1,6 +1,6 @@
 """sensing: recordings, readers and writers, mocap to curvature, state estimation, learned sensor
 regressors and the contact-force observer.  Builds on :mod:`sysid`, never the reverse."""
 
-from sensing.recording import Channel, Gap, Recording
+from sensing.io.recording import Channel, Gap, Recording
 
 __all__ = ["Channel", "Gap", "Recording"]

@@ -4,7 +4,7 @@ This is the base layer: it imports nothing from :mod:`sensing` or :mod:`cli` and
 numpy arrays.
 """
 
-from sysid.contact import PointForcePulse, Wall
+from sysid.simulate.contact import PointForcePulse, Wall
 from sysid.errors import (
     DataError,
     FileFormatError,
@@ -14,9 +14,9 @@ from sysid.errors import (
     ShapeError,
     SoftarmError,
 )
-from sysid.experiment import Experiment
-from sysid.model import PlanarPCC
-from sysid.params import Actuation, ArmParams, arm_001, arm_002
+from sysid.identify.experiment import Experiment
+from sysid.model.planar import PlanarPCC
+from sysid.model.params import Actuation, ArmParams, arm_001, arm_002
 
 __version__ = "0.1.0"
 
@@ -44,7 +44,7 @@ __all__ = [
 ]
 
 # The simulator compiles with numba: load it on first use so that ``import sysid`` stays light.
-# (``simulate`` itself is not exported here: it would shadow the module ``sysid.simulate``.)
+# (``simulate`` itself is not exported here: it would shadow the module ``sysid.simulate.integrator``.)
 _SIMULATE_NAMES = ("SimResult", "random_steps", "simulate_batch", "step_commands")
 
 
@@ -52,5 +52,5 @@ def __getattr__(name: str) -> object:
     if name in _SIMULATE_NAMES:
         import importlib
 
-        return getattr(importlib.import_module("sysid.simulate"), name)
+        return getattr(importlib.import_module("sysid.simulate.integrator"), name)
     raise AttributeError(f"module 'sysid' has no attribute {name!r}")

@@ -1,4 +1,4 @@
-"""Readers and writers of recording files; every reader returns a :class:`~sensing.recording.Recording`.
+"""Readers and writers of recording files; every reader returns a :class:`~sensing.io.recording.Recording`.
 
 One entry point chooses the backend from the file:
 
@@ -32,11 +32,11 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from sensing.recording import Recording
+from sensing.io.recording import Recording
 from sysid.errors import FileFormatError, ParameterError
 
 if TYPE_CHECKING:  # pragma: no cover
-    from sensing.manifest import Manifest
+    from sensing.io.manifest import Manifest
 
 __all__ = [
     "read_recording",
@@ -152,8 +152,8 @@ def read_recording(
     path
         File or folder.
     manifest
-        A :class:`~sensing.manifest.Manifest` (or the path of its TOML file): its ``[reader]``
-        options are used (explicit ``options`` win) and :func:`~sensing.manifest.apply_manifest`
+        A :class:`~sensing.io.manifest.Manifest` (or the path of its TOML file): its ``[reader]``
+        options are used (explicit ``options`` win) and :func:`~sensing.io.manifest.apply_manifest`
         turns the channels into the canonical roles (``command/0``, ``frame/1``, ...).
     **options
         Passed to the backend (e.g. ``time_column=``, ``time_unit=`` for CSV, ``topics=`` for
@@ -173,7 +173,7 @@ def read_recording(
     fn = _backend(fmt)
     man = None
     if manifest is not None:
-        from sensing.manifest import Manifest
+        from sensing.io.manifest import Manifest
 
         man = manifest if isinstance(manifest, Manifest) else Manifest.load(manifest)
         accepted = {n for n, p in inspect.signature(fn).parameters.items()
@@ -181,7 +181,7 @@ def read_recording(
         options = {k: v for k, v in man.reader_options().items() if k in accepted} | options
     rec = fn(Path(path), **_check_options(fn, options, fmt))
     if man is not None:
-        from sensing.manifest import apply_manifest
+        from sensing.io.manifest import apply_manifest
 
         rec = apply_manifest(rec, man)
     return rec

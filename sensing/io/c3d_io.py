@@ -1,4 +1,4 @@
-"""C3D motion-capture files -> :class:`~sensing.recording.Recording`.
+"""C3D motion-capture files -> :class:`~sensing.io.recording.Recording`.
 
 Markers become channels ``markers/<label>`` (fields ``x, y, z``, kind ``continuous``, unit
 ``"m"``; each point's unit from ``POINT:UNITS`` is converted, ``mm`` -> m), occluded samples are
@@ -30,7 +30,7 @@ from typing import Literal
 import numpy as np
 
 from sensing.io.tables import check_file, file_metadata, mark_missing, si_scale, warn
-from sensing.recording import Channel, Gap, Recording
+from sensing.io.recording import Channel, Gap, Recording
 from sysid.errors import FileFormatError
 
 __all__ = ["read_c3d", "inspect_c3d", "C3DLayout"]

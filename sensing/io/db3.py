@@ -8,7 +8,7 @@ parse, and otherwise reported in ``metadata["skipped_topics"]`` with their messa
 
 A bag folder is read file by file (``.db3`` through SQLite, ``.mcap`` through
 :mod:`sensing.io.mcap_io`) in the order ``metadata.yaml`` lists them, and the splits are merged
-into one :class:`~sensing.recording.Recording` with the same channel naming as
+into one :class:`~sensing.io.recording.Recording` with the same channel naming as
 :func:`~sensing.io.mcap_io.read_mcap`.  rosbag2 file compression (``*.zstd`` files) and message
 compression (``compression_mode: MESSAGE``) are undone on the fly.  Message counts stated in
 ``metadata.yaml`` are checked against what the files hold.
@@ -26,7 +26,7 @@ import numpy as np
 
 from sensing.io import mcap_io, ros2_schemas
 from sensing.io.mcap_io import TopicInfo
-from sensing.recording import Recording
+from sensing.io.recording import Recording
 from sysid.errors import FileFormatError
 from sysid.fileio import sha256_file
 

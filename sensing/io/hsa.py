@@ -49,7 +49,7 @@ from sensing.io.tables import (
     seconds_to_ns,
     warn,
 )
-from sensing.recording import Channel, Gap, Recording
+from sensing.io.recording import Channel, Gap, Recording
 from sysid.errors import DataError, FileFormatError
 from sysid.fileio import sha256_file
 

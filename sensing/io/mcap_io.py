@@ -1,4 +1,4 @@
-"""ROS 2 and JSON MCAP recordings: read into a :class:`~sensing.recording.Recording`, write from one.
+"""ROS 2 and JSON MCAP recordings: read into a :class:`~sensing.io.recording.Recording`, write from one.
 
 Reading (:func:`read_mcap`)
 ---------------------------
@@ -38,7 +38,7 @@ than keep a wrong value.  What was lost (topics, message count and log time span
 file's index and statistics know them) or that nothing was lost (only the index or summary cut)
 is said in a :class:`RecordingReadWarning` and in ``metadata["warnings"]``.  Only a file from which
 nothing can be recovered raises :class:`~sysid.errors.FileFormatError`.  NaN and inf values become NaN and
-are listed as :class:`~sensing.recording.Gap` (reason ``"nan"``); out-of-order stamps are sorted
+are listed as :class:`~sensing.io.recording.Gap` (reason ``"nan"``); out-of-order stamps are sorted
 and duplicated stamps reported (reason ``"duplicate stamp"``).
 
 Writing (:func:`write_mcap`, :class:`McapRecordingWriter`)
@@ -74,7 +74,7 @@ import numpy as np
 from mcap.decoder import DecoderFactory as McapDecoderFactory
 
 from sensing.io import ros2_schemas
-from sensing.recording import Channel, Gap, Recording
+from sensing.io.recording import Channel, Gap, Recording
 from sysid.errors import DataError, FileFormatError, ParameterError
 from sysid.fileio import atomic_write, check_writable, sha256_file
 
@@ -1665,7 +1665,7 @@ def read_mcap(
     topics: Iterable[str] | None = None,
     on_error: Literal["warn", "raise", "ignore"] = "warn",
 ) -> Recording:
-    """Read a ROS 2 (CDR) / JSON MCAP file into a :class:`~sensing.recording.Recording`.
+    """Read a ROS 2 (CDR) / JSON MCAP file into a :class:`~sensing.io.recording.Recording`.
 
     Parameters
     ----------

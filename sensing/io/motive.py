@@ -1,4 +1,4 @@
-"""OptiTrack Motive CSV exports -> :class:`~sensing.recording.Recording`.
+"""OptiTrack Motive CSV exports -> :class:`~sensing.io.recording.Recording`.
 
 Layout (format versions 1.2x; checked on a real 1.21 export)::
 
@@ -52,7 +52,7 @@ from sensing.io.tables import (
     too_big_error,
     warn,
 )
-from sensing.recording import Channel, Gap, Recording
+from sensing.io.recording import Channel, Gap, Recording
 from sysid.errors import DataError, FileFormatError
 
 __all__ = ["read_motive_csv", "is_motive_csv"]

@@ -1,4 +1,4 @@
-"""CSV and Parquet tables <-> :class:`~sensing.recording.Recording`, and the functions every
+"""CSV and Parquet tables <-> :class:`~sensing.io.recording.Recording`, and the functions every
 table-like reader in :mod:`sensing.io` shares (units, gaps, time stamps).
 
 Layout of a table
@@ -34,7 +34,7 @@ The detected unit and its reason are recorded in ``metadata["warnings"]``.
 Missing and bad data
 --------------------
 Empty cells and ``nan``, ``-nan``, ``NaN``, ``NA``, ``null`` (:data:`NAN_TOKENS`) become NaN and are
-listed as :class:`~sensing.recording.Gap` (reason ``"nan"``).  Rows with the wrong number of
+listed as :class:`~sensing.io.recording.Gap` (reason ``"nan"``).  Rows with the wrong number of
 fields or a cell that is not a number are skipped, and a truncated last line (no newline and too
 few fields) too; a :class:`ReaderWarning` counts them.  Rows without a time stamp are skipped.
 Stamps that go backwards are sorted (``on_unsorted="sort"``, reported) or refused
@@ -74,7 +74,7 @@ from typing import Any, Literal
 
 import numpy as np
 
-from sensing.recording import Channel, Gap, Recording
+from sensing.io.recording import Channel, Gap, Recording
 from sysid.errors import DataError, FileFormatError, ParameterError, SoftarmError
 from sysid.fileio import atomic_write, sha256_file
 

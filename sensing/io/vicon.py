@@ -1,4 +1,4 @@
-"""Vicon Nexus CSV exports -> :class:`~sensing.recording.Recording`.
+"""Vicon Nexus CSV exports -> :class:`~sensing.io.recording.Recording`.
 
 A Nexus export is a sequence of sections, each::
 
@@ -43,7 +43,7 @@ from sensing.io.tables import (
     too_big_error,
     warn,
 )
-from sensing.recording import Channel, Gap, Recording
+from sensing.io.recording import Channel, Gap, Recording
 from sysid.errors import DataError, FileFormatError
 
 __all__ = ["read_vicon_csv", "is_vicon_csv", "VICON_SECTIONS"]

@@ -15,7 +15,7 @@ import pytest
 
 from cli.main import main
 from sensing.io.mcap_io import read_mcap
-from sysid.results import read_params_toml
+from sysid.identify.results import read_params_toml
 
 BUNDLED = Path(__file__).resolve().parents[2] / "datasets"
 

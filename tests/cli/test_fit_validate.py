@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 
 from cli.main import main
-from sysid.params import ArmParams, arm_001
-from sysid.results import read_params_toml
+from sysid.model.params import ArmParams, arm_001
+from sysid.identify.results import read_params_toml
 
 
 @pytest.fixture(scope="module")
@@ -74,8 +74,8 @@ def test_fit_then_validate(made, tmp_path, capsys):
 
 def test_unexcited_recording_is_refused_in_one_line(tmp_path, capsys):
     from sensing.io.mcap_io import write_mcap
-    from sensing.synthetic import mocap_recording
-    from sysid.simulate import simulate
+    from sensing.mocap.synthetic import mocap_recording
+    from sysid.simulate.integrator import simulate
 
     truth = arm_001()
     t_u = np.arange(int(2.0 * 66.7) + 1) / 66.7
@@ -95,7 +95,7 @@ def test_unexcited_recording_is_refused_in_one_line(tmp_path, capsys):
 
 
 def _manifest_text() -> str:
-    from sensing.manifest import ArmGeometry, CommandRole, FrameRole, Manifest
+    from sensing.io.manifest import ArmGeometry, CommandRole, FrameRole, Manifest
 
     return Manifest(
         commands=tuple(CommandRole(index=j, channel="/commands", field=j, unit="tick") for j in range(5)),

@@ -9,7 +9,7 @@ import pandas as pd
 import pytest
 
 from cli.main import main
-from sensing.manifest import Manifest
+from sensing.io.manifest import Manifest
 
 
 def _csv(path):

@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 
 from cli.main import main
-from sensing.contact_scenario import simulate_scenario, wall_and_pulses, write_scenario
+from sensing.contact.scenario import simulate_scenario, wall_and_pulses, write_scenario
 from sensing.io import read_recording
-from sysid.params import Actuation, ArmParams, arm_001
+from sysid.model.params import Actuation, ArmParams, arm_001
 
 
 @pytest.fixture(scope="module")

@@ -69,17 +69,17 @@ def params(tmp_path: Path) -> Path:
 def no_reading(monkeypatch: pytest.MonkeyPatch) -> None:
     """Every input reader raises: a command that reads before checking its output fails the test."""
     import sensing.io
-    import sensing.observer
-    import sensing.pipeline
-    import sensing.sensor_export
-    import sysid.results
+    import sensing.contact.observer
+    import sensing.pipeline.workflow
+    import sensing.sensors.export
+    import sysid.identify.results
 
     def boom(*args: object, **kwargs: object) -> None:
         raise AssertionError(f"an input was read before the output was checked: {args}")
 
     for mod, name in ((sensing.io, "read_recording"), (sensing.io, "detect_format"),
-                      (sensing.pipeline, "load_experiments"), (sysid.results, "read_params_toml"),
-                      (sensing.observer, "load_params"), (sensing.sensor_export, "load_model")):
+                      (sensing.pipeline.workflow, "load_experiments"), (sysid.identify.results, "read_params_toml"),
+                      (sensing.contact.observer, "load_params"), (sensing.sensors.export, "load_model")):
         monkeypatch.setattr(mod, name, boom)
 
 
@@ -203,7 +203,7 @@ _LIMITED = """
 import resource, signal, sys
 signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # a write past the limit then fails with EFBIG
 from cli.main import main
-import sensing.pipeline, sensing.report, sysid.plots, sysid.validate  # imported before the limit
+import sensing.pipeline.workflow, sensing.pipeline.report, sysid.identify.plots, sysid.identify.validation  # imported before the limit
 limit = int(sys.argv[1])
 resource.setrlimit(resource.RLIMIT_FSIZE, (limit, resource.getrlimit(resource.RLIMIT_FSIZE)[1]))
 sys.exit(main(sys.argv[2:]))

@@ -7,7 +7,7 @@ from pathlib import Path
 import pytest
 
 from cli.main import main
-from sensing.datasets import CARD_NAME, DATASETS, card_checksums
+from sensing.pipeline.datasets import CARD_NAME, DATASETS, card_checksums
 from sysid.fileio import sha256_file
 
 BUNDLED = Path(__file__).resolve().parents[2] / "datasets"

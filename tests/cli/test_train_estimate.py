@@ -19,8 +19,8 @@ import torch
 from cli.main import main
 from sensing.io import read_recording
 from sensing.io.mcap_io import write_mcap
-from sensing.sensor_export import ESTIMATE_CHANNEL, estimate_recording
-from sensing.sensorarm import simulate_sensor_arm
+from sensing.sensors.export import ESTIMATE_CHANNEL, estimate_recording
+from sensing.sensors.sensorarm import simulate_sensor_arm
 
 torch.set_num_threads(1)
 
@@ -228,7 +228,7 @@ def test_train_sensor_and_estimate_are_byte_reproducible(logs, tmp_path):
 
 
 def test_torchscript_archive_id_is_derived_from_its_content(tmp_path):
-    from sensing.sensor_export import _stable_serialization_id
+    from sensing.sensors.export import _stable_serialization_id
 
     class Twice(torch.nn.Module):
         def forward(self, x):

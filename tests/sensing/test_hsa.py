@@ -11,7 +11,7 @@ from scipy.spatial.transform import Rotation
 
 from sensing.io import read_recording
 from sensing.io.hsa import Y_UP_TO_Z_UP, _z_up, read_hsa
-from sensing.recording import Gap
+from sensing.io.recording import Gap
 from sysid.errors import FileFormatError
 
 RUNS = ["20221011_174514", "20221011_182754", "20221011_184131", "20221012_101903", "20221012_103309",

@@ -10,10 +10,10 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-import sensing.manifest as manifest_mod
+import sensing.io.manifest as manifest_mod
 from sensing.io import read_recording
-from sensing.manifest import Manifest, apply_manifest, draft_manifest, up_axis_rotation
-from sensing.recording import Channel, Gap, Recording
+from sensing.io.manifest import Manifest, apply_manifest, draft_manifest, up_axis_rotation
+from sensing.io.recording import Channel, Gap, Recording
 from sysid.errors import DataError, FileFormatError, ParameterError
 
 POSE = ("x", "y", "z", "qx", "qy", "qz", "qw")

@@ -11,7 +11,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from sensing.io.mcap_io import POSE_FIELDS, mcap_summary, read_mcap, write_mcap
-from sensing.recording import Channel, Recording
+from sensing.io.recording import Channel, Recording
 from sysid.errors import SoftarmError
 
 T0 = 1_700_000_000_000_000_000

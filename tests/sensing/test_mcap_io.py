@@ -30,7 +30,7 @@ from sensing.io.mcap_io import (
     read_mcap,
     write_mcap,
 )
-from sensing.recording import Channel, Gap, Recording
+from sensing.io.recording import Channel, Gap, Recording
 from sysid.errors import DataError, FileFormatError, OutputExistsError, ParameterError
 
 T0 = 1_700_000_000_000_000_000  # a 2023 epoch [ns]

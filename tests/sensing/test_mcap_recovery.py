@@ -24,7 +24,7 @@ from mcap.writer import CompressionType, Writer
 
 from sensing.io import ros2_schemas
 from sensing.io.mcap_io import McapRecordingWriter, RecordingReadWarning, read_mcap, write_mcap
-from sensing.recording import Channel, Recording
+from sensing.io.recording import Channel, Recording
 from sysid.errors import FileFormatError, ParameterError
 
 T0 = 1_700_000_000_000_000_000

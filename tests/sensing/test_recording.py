@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation, Slerp
 
-from sensing.recording import Channel, Gap, Recording, slerp_quaternions
+from sensing.io.recording import Channel, Gap, Recording, slerp_quaternions
 from sysid.errors import DataError, ShapeError
 
 

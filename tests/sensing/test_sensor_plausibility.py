@@ -13,8 +13,8 @@ import pytest
 import torch
 
 from sensing.io import read_recording
-from sensing.sensor_dataset import input_statistics
-from sensing.sensor_export import (
+from sensing.sensors.dataset import input_statistics
+from sensing.sensors.export import (
     SPAN_FACTOR,
     SensorInputWarning,
     check_inputs,
@@ -23,7 +23,7 @@ from sensing.sensor_export import (
     save_trained,
     train_sensor_model,
 )
-from sensing.sensorarm import simulate_sensor_arm
+from sensing.sensors.sensorarm import simulate_sensor_arm
 from sysid.errors import DataError
 
 torch.set_num_threads(1)
@@ -136,7 +136,7 @@ def test_estimate_warns_or_refuses_on_sensors_in_another_unit(model, tmp_path):
 
 def test_the_bundled_sessions_pass_the_check():
     """The bundled test session against statistics of the two training sessions (no model needed)."""
-    from sensing.sensor_dataset import sensor_inputs
+    from sensing.sensors.dataset import sensor_inputs
 
     def x_of(name):
         with warnings.catch_warnings():

@@ -21,7 +21,7 @@ from sensing.io.tables import (
     write_csv,
     write_parquet,
 )
-from sensing.recording import Channel, Gap, Recording
+from sensing.io.recording import Channel, Gap, Recording
 from sysid.errors import DataError, FileFormatError, OutputExistsError, ParameterError
 
 

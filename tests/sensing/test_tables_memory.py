@@ -24,7 +24,7 @@ import sensing.io.tables as tables
 from sensing.io.motive import read_motive_csv
 from sensing.io.tables import ReaderWarning, read_csv, read_parquet, write_csv, write_parquet
 from sensing.io.vicon import read_vicon_csv
-from sensing.recording import Channel, Gap, Recording
+from sensing.io.recording import Channel, Gap, Recording
 from sysid.errors import DataError, FileFormatError
 
 ROOT = Path(__file__).resolve().parents[2]

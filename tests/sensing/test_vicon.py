@@ -7,7 +7,7 @@ import pytest
 
 from sensing.io import read_recording
 from sensing.io.vicon import read_vicon_csv
-from sensing.recording import Gap
+from sensing.io.recording import Gap
 from sysid.errors import FileFormatError
 
 PAD = ",,,,"  # Nexus pads every row with trailing commas

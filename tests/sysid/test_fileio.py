@@ -244,7 +244,7 @@ def test_source_date_epoch(monkeypatch):
 @pytest.mark.parametrize("suffix", [".svg", ".pdf", ".png"])
 def test_saved_figures_depend_only_on_the_figure(tmp_path, monkeypatch, suffix):
     """Same figure, same bytes (SVG ids are salted at random unless the salt is fixed)."""
-    from sysid.plots import _figure, save_figure
+    from sysid.identify.plots import _figure, save_figure
 
     monkeypatch.setenv("SOURCE_DATE_EPOCH", "1700000000")
     blobs = []

@@ -1,0 +1,761 @@
+"""Learned maps from raw sensor samples to the configuration (or any recorded target).
+
+Three estimators with scikit-learn conventions (hyperparameters stored untouched in
+``__init__``, validated in :meth:`fit`, learned values in attributes ending in ``_``, ``fit``
+returns ``self``):
+
+* :class:`RidgeRegressor`: closed-form ridge regression on the current sample (the baseline);
+* :class:`MLPRegressor`: a static multilayer perceptron on the current sample;
+* :class:`TemporalRegressor`: a causal temporal convolutional network (TCN: dilated 1-D
+  convolutions with residual connections) over a window of past samples, which can undo the
+  sensors' viscoelastic lag and hysteresis.
+
+Data are time series: ``X`` is ``(N, C)`` raw sensor samples on a uniform clock and ``y`` is
+``(N, T)`` targets (NaN = missing, masked out of the loss), or lists of such arrays (one per
+contiguous block; no window ever crosses from one block into another).  A model with window
+``W`` predicts from samples ``k - W + 1 .. k``; :meth:`predict` returns NaN for the first
+``W - 1`` rows of each block, which lack history.  Inputs and targets are normalised with
+statistics of the training data; the statistics are kept with the model and applied inside
+:meth:`export_module`, so that deployments feed raw sensor values.
+
+The torch models train deterministically on the CPU for a given ``seed`` (the global torch RNG
+is left untouched), stop early on the validation blocks and report progress through ``tqdm``
+(quiet when not on a terminal) or a ``callback(epoch, train_loss, val_loss)``.  Set
+``torch.set_num_threads`` yourself (1 in tests: small models get much slower when the
+threads fight over busy cores).
+"""
+
+from __future__ import annotations
+
+import copy
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import numpy as np
+
+from sysid.errors import DataError, NotIdentifiableError, ParameterError, ShapeError
+
+__all__ = ["RidgeRegressor", "MLPRegressor", "TemporalRegressor", "make_regressor", "REGRESSORS"]
+
+Callback = Callable[[int, float, float], None]
+
+
+# =============================================================================== data helpers
+def _blocks(X: Any, y: Any = None, *, name: str = "X") -> tuple[list[np.ndarray], list[np.ndarray] | None, bool]:
+    """Normalise the ``X``/``y`` arguments to lists of 2-D float arrays; also say if X was a list."""
+    is_list = isinstance(X, (list, tuple))
+    xs = [np.asarray(a, dtype=np.float64) for a in (X if is_list else [X])]
+    for i, a in enumerate(xs):
+        if a.ndim != 2:
+            raise ShapeError(f"{name}[{i}]: expected (n_samples, n_sensors), got shape {a.shape}")
+        if not np.all(np.isfinite(a)):
+            raise DataError(f"{name}[{i}]: sensor values must be finite; split the data at missing samples "
+                            "(sensing.sensors.dataset.build_dataset does this)")
+    if not xs:
+        raise DataError(f"{name}: no data")
+    widths = {a.shape[1] for a in xs}
+    if len(widths) != 1:
+        raise ShapeError(f"{name}: blocks have different numbers of sensor columns {sorted(widths)}")
+    if y is None:
+        return xs, None, is_list
+    ys_in = y if isinstance(y, (list, tuple)) else [y]
+    ys = []
+    for a in ys_in:
+        a = np.asarray(a, dtype=np.float64)
+        a = a[:, None] if a.ndim == 1 else a
+        ys.append(a)
+    if len(ys) != len(xs) or any(a.shape[0] != b.shape[0] for a, b in zip(xs, ys)):
+        raise ShapeError(f"y: expected one (n_samples, n_targets) array per block of {name} with the same lengths, "
+                         f"got {[a.shape for a in ys]} for {[a.shape for a in xs]}")
+    if len({a.shape[1] for a in ys}) != 1:
+        raise ShapeError("y: blocks have different numbers of targets")
+    return xs, ys, is_list
+
+
+def _stats(xs: list[np.ndarray], ys: list[np.ndarray]) -> tuple[np.ndarray, ...]:
+    X = np.concatenate(xs)
+    Y = np.concatenate(ys)
+    xm, xsd = X.mean(axis=0), X.std(axis=0)
+    if np.any(xsd <= 0):
+        j = int(np.flatnonzero(xsd <= 0)[0])
+        raise DataError(f"sensor column {j} is constant in the training data: a dead or disconnected sensor; "
+                        "repair it or drop the column")
+    finite = np.isfinite(Y)
+    if not np.all(finite.any(axis=0)):
+        j = int(np.flatnonzero(~finite.any(axis=0))[0])
+        raise DataError(f"target column {j} has no valid sample in the training data")
+    ym, ysd = np.nanmean(Y, axis=0), np.nanstd(Y, axis=0)
+    return xm, xsd, ym, np.where(ysd > 0, ysd, 1.0)
+
+
+def _check_positive_int(name: str, value: Any, minimum: int = 1) -> int:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < minimum:
+        raise ParameterError(f"{name}: expected an integer >= {minimum}, got {value!r}")
+    return int(value)
+
+
+def _check_positive_float(name: str, value: Any, *, allow_zero: bool = False) -> float:
+    try:
+        v = float(value)
+    except (TypeError, ValueError) as err:
+        raise ParameterError(f"{name}: expected a number, got {value!r}") from err
+    if not np.isfinite(v) or v < 0 or (v == 0 and not allow_zero):
+        raise ParameterError(f"{name}: expected {'>= 0' if allow_zero else '> 0'}, got {value!r}")
+    return v
+
+
+def _check_groups(groups: Any, n_in: int, n_out: int) -> int:
+    g = _check_positive_int("groups", groups)
+    if n_in % g or n_out % g:
+        raise ParameterError(
+            f"groups={g}: {n_in} sensor columns and {n_out} targets must both split into {g} equal groups "
+            "(e.g. 4 sensors and 3 coordinates per segment); use groups=1"
+        )
+    return g
+
+
+class _Base:
+    """What every regressor shares: input checks, prediction over blocks, persistence."""
+
+    kind: str = ""
+    _learned = ("x_mean_", "x_scale_", "y_mean_", "y_scale_")
+
+    # ------------------------------------------------------------------ sklearn plumbing
+    def get_params(self) -> dict[str, Any]:
+        """Hyperparameters, as given to ``__init__``."""
+        return {k: getattr(self, k) for k in self._param_names}
+
+    def __repr__(self) -> str:
+        args = ", ".join(f"{k}={v!r}" for k, v in self.get_params().items())
+        return f"{type(self).__name__}({args})"
+
+    def _check_fitted(self) -> None:
+        if not hasattr(self, "x_mean_"):
+            raise NotIdentifiableError(f"{type(self).__name__} is not fitted; call fit(X, y) first")
+
+    def _check_X(self, xs: list[np.ndarray]) -> None:
+        if xs[0].shape[1] != self.n_features_in_:
+            raise ShapeError(
+                f"X has {xs[0].shape[1]} sensor columns but the model was trained on {self.n_features_in_}; "
+                "use the sensor channel (and column order) the model was trained with"
+            )
+
+    # ------------------------------------------------------------------ prediction
+    def predict(self, X: np.ndarray | Sequence[np.ndarray]) -> np.ndarray | list[np.ndarray]:
+        """Predict the targets.
+
+        Parameters
+        ----------
+        X : (N, C) or list of (N_b, C)
+            Raw sensor samples [sensor unit] on a uniform clock (one array per contiguous block).
+
+        Returns
+        -------
+        numpy.ndarray or list
+            ``(N, T)`` predictions [target units] (a list for a list input); the first
+            ``window_ - 1`` rows of each block are NaN (not enough history).
+        """
+        self._check_fitted()
+        xs, _, is_list = _blocks(X)
+        self._check_X(xs)
+        out = [self._predict_block(x) for x in xs]
+        return out if is_list else out[0]
+
+    def _predict_block(self, x: np.ndarray) -> np.ndarray:  # overridden
+        raise TypeError(f"{type(self).__name__} cannot predict")
+
+    # ------------------------------------------------------------------ persistence
+    def state_arrays(self) -> dict[str, np.ndarray]:
+        """Learned arrays by name (normalisation and weights), for saving with :func:`numpy.savez`."""
+        self._check_fitted()
+        out = {k: np.asarray(getattr(self, k)) for k in self._learned}
+        out.update(self._weights())
+        return out
+
+    def _weights(self) -> dict[str, np.ndarray]:
+        return {}
+
+    @classmethod
+    def from_state(cls, params: dict[str, Any], arrays: dict[str, np.ndarray]) -> _Base:
+        """Rebuild a fitted model from :meth:`get_params` and :meth:`state_arrays`."""
+        est = cls(**params)
+        for k in cls._learned:
+            if k not in arrays:
+                raise DataError(f"saved {cls.__name__} lacks {k!r}; the model folder is incomplete, train it again")
+            setattr(est, k, np.asarray(arrays[k], dtype=np.float64))
+        est.n_features_in_ = int(est.x_mean_.size)
+        est.n_outputs_ = int(est.y_mean_.size)
+        est._load_weights(arrays)
+        return est
+
+    def _load_weights(self, arrays: dict[str, np.ndarray]) -> None:
+        pass
+
+    def export_module(self) -> Any:
+        """A float32 ``torch.nn.Module``: raw windows ``(B, window_, C)`` -> targets ``(B, T)``.
+
+        Normalisation is inside, so the module is fed raw sensor values [sensor unit] and
+        returns targets [target units]; the prediction is for the last sample of each window.
+        """
+        raise TypeError(f"{type(self).__name__} cannot be exported")
+
+
+# =============================================================================== ridge
+class RidgeRegressor(_Base):
+    """Ridge regression from the current sensor sample to the targets (closed form).
+
+    Parameters
+    ----------
+    alpha
+        Ridge penalty [1] on the standardised inputs, relative to the number of samples:
+        ``(XᵀX + alpha N I) w = Xᵀ y``.
+
+    Attributes
+    ----------
+    coef_ : (C, T)
+        Weights on the standardised inputs, in standardised target units.
+    intercept_ : (T,)
+    x_mean_, x_scale_, y_mean_, y_scale_
+        Normalisation statistics of the training data.
+    window_
+        1 (the current sample only).
+    """
+
+    kind = "ridge"
+    _param_names = ("alpha",)
+    _learned = _Base._learned + ("coef_", "intercept_")
+
+    def __init__(self, alpha: float = 1e-4) -> None:
+        self.alpha = alpha
+
+    @property
+    def window_(self) -> int:
+        return 1
+
+    def fit(self, X: Any, y: Any, *, validation: tuple[Any, Any] | None = None,
+            callback: Callback | None = None) -> RidgeRegressor:
+        """Fit by solving the normal equations (``validation``/``callback`` accepted, unused)."""
+        alpha = _check_positive_float("alpha", self.alpha, allow_zero=True)
+        xs, ys, _ = _blocks(X, y)
+        self.x_mean_, self.x_scale_, self.y_mean_, self.y_scale_ = _stats(xs, ys)
+        Z = (np.concatenate(xs) - self.x_mean_) / self.x_scale_
+        Y = (np.concatenate(ys) - self.y_mean_) / self.y_scale_
+        C, T = Z.shape[1], Y.shape[1]
+        coef = np.empty((C, T))
+        icpt = np.empty(T)
+        for j in range(T):  # each target on its own finite rows
+            ok = np.isfinite(Y[:, j])
+            A = np.c_[Z[ok], np.ones(int(ok.sum()))]
+            G = A.T @ A
+            reg = alpha * ok.sum() * np.eye(C + 1)
+            reg[-1, -1] = 0.0  # the intercept is not penalised
+            sol = np.linalg.solve(G + reg, A.T @ Y[ok, j])
+            coef[:, j], icpt[j] = sol[:-1], sol[-1]
+        self.coef_, self.intercept_ = coef, icpt
+        self.n_features_in_, self.n_outputs_ = C, T
+        return self
+
+    def _predict_block(self, x: np.ndarray) -> np.ndarray:
+        z = (x - self.x_mean_) / self.x_scale_
+        return (z @ self.coef_ + self.intercept_) * self.y_scale_ + self.y_mean_
+
+    def export_module(self) -> Any:
+        import torch
+
+        lin = torch.nn.Linear(self.n_features_in_, self.n_outputs_)
+        with torch.no_grad():
+            lin.weight.copy_(torch.as_tensor(self.coef_.T, dtype=torch.float32))
+            lin.bias.copy_(torch.as_tensor(self.intercept_, dtype=torch.float32))
+        return _WindowModule(_LastSample(lin), self, 1)
+
+
+# =============================================================================== torch pieces
+def _torch_modules() -> Any:
+    """Module classes, defined on first use so that importing this file does not import torch."""
+    global _TORCH_CACHE
+    if _TORCH_CACHE is not None:
+        return _TORCH_CACHE
+    import torch
+    from torch import nn
+
+    class GroupLinear(nn.Module):
+        """``(B, G, I) -> (B, G, O)``: an independent affine map per group."""
+
+        def __init__(self, groups: int, n_in: int, n_out: int) -> None:
+            super().__init__()
+            bound = 1.0 / np.sqrt(n_in)  # the default initialisation of nn.Linear
+            self.weight = nn.Parameter(torch.empty(groups, n_in, n_out).uniform_(-bound, bound))
+            self.bias = nn.Parameter(torch.empty(groups, n_out).uniform_(-bound, bound))
+
+        def forward(self, z: torch.Tensor) -> torch.Tensor:
+            return torch.einsum("bgi,gio->bgo", z, self.weight) + self.bias
+
+    class MLP(nn.Module):
+        """``(B, C) -> (B, T)`` on standardised values; ``groups`` independent sub-networks.
+
+        Group ``g`` maps input columns ``g C/G .. (g+1) C/G - 1`` to output columns
+        ``g T/G .. (g+1) T/G - 1`` only.
+        """
+
+        def __init__(self, n_in: int, n_out: int, hidden: Sequence[int], groups: int = 1) -> None:
+            super().__init__()
+            self.groups = groups
+            layers: list[nn.Module] = []
+            width = n_in // groups
+            for h in hidden:
+                layers += [GroupLinear(groups, width, h), nn.GELU()]
+                width = h
+            self.body = nn.Sequential(*layers)
+            self.head = GroupLinear(groups, width, n_out // groups)
+            self.skip = GroupLinear(groups, n_in // groups, n_out // groups)
+
+        def forward(self, z: torch.Tensor) -> torch.Tensor:
+            zg = z.reshape(z.shape[0], self.groups, -1)
+            out = self.head(self.body(zg)) + self.skip(zg)
+            return out.reshape(z.shape[0], -1)
+
+    class TCN(nn.Module):
+        """Causal dilated convolutions plus a linear FIR path: ``(B, C, L) -> (B, T, L - window + 1)``."""
+
+        def __init__(self, n_in: int, n_out: int, channels: int, kernel_size: int, levels: int,
+                     groups: int = 1) -> None:
+            super().__init__()
+            w = channels * groups
+            self.inp = nn.Conv1d(n_in, w, 1, groups=groups)
+            self.convs = nn.ModuleList(
+                nn.Conv1d(w, w, kernel_size, dilation=2 ** i, groups=groups) for i in range(levels)
+            )
+            self.mix = nn.ModuleList(nn.Conv1d(w, w, 1, groups=groups) for _ in range(levels))
+            self.act = nn.GELU()
+            self.head = nn.Conv1d(w, n_out, 1, groups=groups)
+            self.crops = [(kernel_size - 1) * 2 ** i for i in range(levels)]
+            self.window = 1 + sum(self.crops)
+            # a linear causal filter over the whole window (delays, linear relaxation inverse)
+            self.skip = nn.Conv1d(n_in, n_out, self.window, groups=groups)
+
+        def forward(self, z: torch.Tensor) -> torch.Tensor:
+            h = self.act(self.inp(z))
+            for conv, mix, crop in zip(self.convs, self.mix, self.crops):
+                h = h[:, :, crop:] + mix(self.act(conv(h)))
+            return self.head(h) + self.skip(z)
+
+    class LastSample(nn.Module):
+        """Apply a per-sample map to the last sample of a ``(B, C, W)`` window."""
+
+        def __init__(self, inner: nn.Module) -> None:
+            super().__init__()
+            self.inner = inner
+
+        def forward(self, z: torch.Tensor) -> torch.Tensor:
+            return self.inner(z[:, :, -1]).unsqueeze(-1)
+
+    class WindowModule(nn.Module):
+        """Raw ``(B, W, C)`` windows -> ``(B, T)`` targets, normalisation included."""
+
+        def __init__(self, net: nn.Module, x_mean: np.ndarray, x_scale: np.ndarray, y_mean: np.ndarray,
+                     y_scale: np.ndarray, window: int) -> None:
+            super().__init__()
+            self.net = net
+            self.register_buffer("x_mean", torch.as_tensor(x_mean, dtype=torch.float32))
+            self.register_buffer("x_inv_scale", torch.as_tensor(1.0 / x_scale, dtype=torch.float32))
+            self.register_buffer("y_mean", torch.as_tensor(y_mean, dtype=torch.float32))
+            self.register_buffer("y_scale", torch.as_tensor(y_scale, dtype=torch.float32))
+            self.window = window
+
+        def forward(self, x: torch.Tensor) -> torch.Tensor:
+            z = ((x - self.x_mean) * self.x_inv_scale).transpose(1, 2)
+            out = self.net(z)[:, :, -1]
+            return out * self.y_scale + self.y_mean
+
+    _TORCH_CACHE = {"MLP": MLP, "TCN": TCN, "LastSample": LastSample, "WindowModule": WindowModule}
+    return _TORCH_CACHE
+
+
+_TORCH_CACHE: dict[str, Any] | None = None
+
+
+def _LastSample(inner: Any) -> Any:
+    return _torch_modules()["LastSample"](inner)
+
+
+def _WindowModule(net: Any, est: _Base, window: int) -> Any:
+    mod = _torch_modules()["WindowModule"](net, est.x_mean_, est.x_scale_, est.y_mean_, est.y_scale_, window)
+    mod.eval()
+    return mod
+
+
+def _masked_mse(pred: Any, target: Any, mask: Any) -> Any:
+    n = mask.sum().clamp_min(1)
+    return (((pred - target) ** 2) * mask).sum() / n
+
+
+class _TorchBase(_Base):
+    """Training loop shared by the MLP and the TCN."""
+
+    _learned = _Base._learned
+
+    def _common_checks(self) -> None:
+        _check_positive_float("learning_rate", self.learning_rate)
+        _check_positive_float("weight_decay", self.weight_decay, allow_zero=True)
+        _check_positive_int("batch_size", self.batch_size)
+        _check_positive_int("max_epochs", self.max_epochs)
+        _check_positive_int("patience", self.patience)
+        if isinstance(self.seed, bool) or not isinstance(self.seed, (int, np.integer)):
+            raise ParameterError(f"seed: expected an integer, got {self.seed!r}")
+
+    def _train(self, module: Any, step_batches: Callable[[np.random.Generator], Any],
+               val_loss: Callable[[], float] | None, callback: Callback | None) -> None:
+        import torch
+        from tqdm.auto import tqdm
+
+        opt = torch.optim.Adam(module.parameters(), lr=float(self.learning_rate),
+                               weight_decay=float(self.weight_decay))
+        sched = torch.optim.lr_scheduler.ReduceLROnPlateau(opt, factor=0.5, patience=max(1, self.patience // 3))
+        rng = np.random.default_rng(self.seed)
+        best = (np.inf, 0, copy.deepcopy(module.state_dict()))
+        history: list[tuple[int, float, float]] = []
+        bar = tqdm(range(1, int(self.max_epochs) + 1), desc=f"train {self.kind}", unit="epoch",
+                   disable=None if self.progress is None else not self.progress, leave=False)
+        for epoch in bar:
+            module.train()
+            total, count = 0.0, 0
+            for inputs, target, mask in step_batches(rng):
+                opt.zero_grad(set_to_none=True)
+                loss = _masked_mse(module(inputs), target, mask)
+                loss.backward()
+                opt.step()
+                total += float(loss.detach()) * int(mask.sum())
+                count += int(mask.sum())
+            train_loss = total / max(count, 1)
+            module.eval()
+            with torch.no_grad():
+                vl = val_loss() if val_loss is not None else train_loss
+            history.append((epoch, train_loss, vl))
+            sched.step(vl)
+            if callback is not None:
+                callback(epoch, train_loss, vl)
+            bar.set_postfix(train=f"{train_loss:.4f}", val=f"{vl:.4f}")
+            if vl < best[0] - 1e-7:
+                best = (vl, epoch, copy.deepcopy(module.state_dict()))
+            elif epoch - best[1] >= self.patience:
+                break
+        bar.close()
+        module.load_state_dict(best[2])
+        module.eval()
+        self.history_ = history
+        self.best_epoch_ = int(best[1])
+        self.best_val_loss_ = float(best[0])
+        self.n_epochs_ = len(history)
+
+    def _weights(self) -> dict[str, np.ndarray]:
+        return {f"net.{k}": v.detach().cpu().numpy() for k, v in self.module_.state_dict().items()}
+
+    def _load_weights(self, arrays: dict[str, np.ndarray]) -> None:
+        import torch
+
+        self.module_ = self._build(self.n_features_in_, self.n_outputs_)
+        state = {k[4:]: torch.as_tensor(v) for k, v in arrays.items() if k.startswith("net.")}
+        try:
+            self.module_.load_state_dict(state)
+        except RuntimeError as err:
+            raise DataError(f"saved weights do not fit a {type(self).__name__} with {self.get_params()}: "
+                            f"{str(err).splitlines()[0]}; the model folder is inconsistent, train it again") from err
+        self.module_.eval()
+
+    def _build(self, n_in: int, n_out: int) -> Any:  # overridden
+        raise TypeError(type(self).__name__)
+
+    def _fresh_module(self, n_in: int, n_out: int) -> Any:
+        import torch
+
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(int(self.seed))
+            return self._build(n_in, n_out)
+
+
+# =============================================================================== MLP
+class MLPRegressor(_TorchBase):
+    """Static multilayer perceptron from the current sensor sample to the targets.
+
+    Parameters
+    ----------
+    hidden_sizes
+        Widths of the hidden layers (GELU, per group), plus a linear skip path.
+    groups
+        Independent sub-networks: group ``g`` sees only input columns ``g C/G ..`` and predicts
+        only output columns ``g T/G ..`` (e.g. one group per segment: its four sensors and its
+        three coordinates).  1 = one network for everything.
+    learning_rate, weight_decay
+        Adam settings.
+    batch_size
+        Samples per step.
+    max_epochs, patience
+        At most this many passes; stop after ``patience`` passes without a better validation
+        loss (the best weights are kept).
+    seed
+        Seed of the initial weights and the shuffling.
+    progress
+        ``None``: a progress bar on a terminal only; ``True``/``False``: always / never.
+
+    Attributes
+    ----------
+    module_
+        The trained ``torch.nn.Module`` (standardised values in and out).
+    history_
+        ``(epoch, train_loss, val_loss)`` per epoch (losses: MSE of standardised targets).
+    best_epoch_, best_val_loss_, n_epochs_
+    x_mean_, x_scale_, y_mean_, y_scale_
+    window_
+        1.
+    """
+
+    kind = "mlp"
+    _param_names = ("hidden_sizes", "groups", "learning_rate", "weight_decay", "batch_size", "max_epochs",
+                    "patience", "seed", "progress")
+
+    def __init__(self, hidden_sizes: Sequence[int] = (64, 64), groups: int = 1, learning_rate: float = 3e-3,
+                 weight_decay: float = 0.0, batch_size: int = 512, max_epochs: int = 150, patience: int = 15,
+                 seed: int = 0, progress: bool | None = None) -> None:
+        self.hidden_sizes = hidden_sizes
+        self.groups = groups
+        self.learning_rate = learning_rate
+        self.weight_decay = weight_decay
+        self.batch_size = batch_size
+        self.max_epochs = max_epochs
+        self.patience = patience
+        self.seed = seed
+        self.progress = progress
+
+    @property
+    def window_(self) -> int:
+        return 1
+
+    def get_params(self) -> dict[str, Any]:
+        p = super().get_params()
+        p["hidden_sizes"] = [int(h) for h in p["hidden_sizes"]]
+        return p
+
+    def _build(self, n_in: int, n_out: int) -> Any:
+        return _torch_modules()["MLP"](n_in, n_out, [int(h) for h in self.hidden_sizes], int(self.groups))
+
+    def fit(self, X: Any, y: Any, *, validation: tuple[Any, Any] | None = None,
+            callback: Callback | None = None) -> MLPRegressor:
+        """Train on ``(X, y)``; stop early on ``validation = (X_val, y_val)`` when given."""
+        import torch
+
+        self._common_checks()
+        if not self.hidden_sizes or any(_check_positive_int("hidden_sizes[i]", h) < 1 for h in self.hidden_sizes):
+            raise ParameterError(f"hidden_sizes: expected positive layer widths, got {self.hidden_sizes!r}")
+        xs, ys, _ = _blocks(X, y)
+        _check_groups(self.groups, xs[0].shape[1], ys[0].shape[1])
+        self.x_mean_, self.x_scale_, self.y_mean_, self.y_scale_ = _stats(xs, ys)
+        self.n_features_in_, self.n_outputs_ = xs[0].shape[1], ys[0].shape[1]
+        Z = torch.as_tensor((np.concatenate(xs) - self.x_mean_) / self.x_scale_, dtype=torch.float32)
+        Yn = (np.concatenate(ys) - self.y_mean_) / self.y_scale_
+        keep = np.flatnonzero(np.any(np.isfinite(Yn), axis=1))
+        M = torch.as_tensor(np.isfinite(Yn), dtype=torch.float32)
+        Y = torch.as_tensor(np.nan_to_num(Yn), dtype=torch.float32)
+        bs = int(self.batch_size)
+
+        def batches(rng: np.random.Generator) -> Any:
+            order = keep[rng.permutation(keep.size)]
+            for i in range(0, order.size, bs):
+                idx = torch.as_tensor(order[i:i + bs])
+                yield Z[idx], Y[idx], M[idx]
+
+        val_fn = None
+        if validation is not None:
+            vx, vy, _ = _blocks(validation[0], validation[1], name="validation X")
+            self._check_X(vx)
+            Zv = torch.as_tensor((np.concatenate(vx) - self.x_mean_) / self.x_scale_, dtype=torch.float32)
+            Yv = (np.concatenate(vy) - self.y_mean_) / self.y_scale_
+            Mv = torch.as_tensor(np.isfinite(Yv), dtype=torch.float32)
+            Yv_t = torch.as_tensor(np.nan_to_num(Yv), dtype=torch.float32)
+
+            def val_fn() -> float:
+                return float(_masked_mse(self.module_(Zv), Yv_t, Mv))
+
+        self.module_ = self._fresh_module(self.n_features_in_, self.n_outputs_)
+        self._train(self.module_, batches, val_fn, callback)
+        return self
+
+    def _predict_block(self, x: np.ndarray) -> np.ndarray:
+        import torch
+
+        z = torch.as_tensor((x - self.x_mean_) / self.x_scale_, dtype=torch.float32)
+        with torch.no_grad():
+            out = self.module_(z).double().numpy()
+        return out * self.y_scale_ + self.y_mean_
+
+    def export_module(self) -> Any:
+        return _WindowModule(_LastSample(copy.deepcopy(self.module_)), self, 1)
+
+
+# =============================================================================== TCN
+class TemporalRegressor(_TorchBase):
+    """Causal temporal convolutional network over a window of past sensor samples.
+
+    ``levels`` residual layers of dilated convolutions (dilations 1, 2, 4, ...) see a window of
+    ``1 + (kernel_size - 1)(2^levels - 1)`` samples (63 for the defaults: 0.31 s at 200 Hz),
+    long enough to undo a relaxation of a few tenths of a second and to remember from which
+    side a hysteresis loop was entered.  In parallel, a linear causal filter over the same
+    window maps the raw history directly: it carries the linear part (a delay, the inverse of a
+    linear relaxation), which the small nonlinear network would otherwise learn only slowly
+    (without it, models trained on little data led the truth by ~10 ms).
+
+    Parameters
+    ----------
+    channels
+        Width of the hidden layers (per group).
+    kernel_size, levels
+        Convolution kernel length and number of dilated layers.
+    groups
+        Independent sub-networks, as for :class:`MLPRegressor`.
+    learning_rate, weight_decay
+        Adam settings.
+    batch_size
+        Random crops per step.
+    crop
+        Predicted samples per crop (each crop carries ``window_ - 1`` more samples of history).
+    max_epochs, patience
+        An epoch draws as many crops as cover the training samples once; stop after
+        ``patience`` epochs without a better validation loss (the best weights are kept).
+    seed
+        Seed of the initial weights and the crops.
+    progress
+        ``None``: a progress bar on a terminal only; ``True``/``False``: always / never.
+
+    Attributes
+    ----------
+    module_, history_, best_epoch_, best_val_loss_, n_epochs_
+        As for :class:`MLPRegressor`.
+    x_mean_, x_scale_, y_mean_, y_scale_
+        Normalisation statistics of the training data.
+    window_
+        Samples of history used per prediction.
+    """
+
+    kind = "temporal"
+    _param_names = ("channels", "kernel_size", "levels", "groups", "learning_rate", "weight_decay", "batch_size",
+                    "crop", "max_epochs", "patience", "seed", "progress")
+
+    def __init__(self, channels: int = 16, kernel_size: int = 3, levels: int = 5, groups: int = 1,
+                 learning_rate: float = 1e-2, weight_decay: float = 0.0, batch_size: int = 16, crop: int = 256,
+                 max_epochs: int = 150, patience: int = 15, seed: int = 0, progress: bool | None = None) -> None:
+        self.channels = channels
+        self.groups = groups
+        self.kernel_size = kernel_size
+        self.levels = levels
+        self.learning_rate = learning_rate
+        self.weight_decay = weight_decay
+        self.batch_size = batch_size
+        self.crop = crop
+        self.max_epochs = max_epochs
+        self.patience = patience
+        self.seed = seed
+        self.progress = progress
+
+    @property
+    def window_(self) -> int:
+        return 1 + (int(self.kernel_size) - 1) * (2 ** int(self.levels) - 1)
+
+    def _build(self, n_in: int, n_out: int) -> Any:
+        return _torch_modules()["TCN"](n_in, n_out, int(self.channels), int(self.kernel_size), int(self.levels),
+                                       int(self.groups))
+
+    def fit(self, X: Any, y: Any, *, validation: tuple[Any, Any] | None = None,
+            callback: Callback | None = None) -> TemporalRegressor:
+        """Train on blocks ``(X, y)``; stop early on ``validation = (X_val, y_val)`` when given."""
+        import torch
+
+        self._common_checks()
+        _check_positive_int("channels", self.channels)
+        _check_positive_int("kernel_size", self.kernel_size, 2)
+        _check_positive_int("levels", self.levels)
+        _check_positive_int("crop", self.crop)
+        W = self.window_
+        xs, ys, _ = _blocks(X, y)
+        _check_groups(self.groups, xs[0].shape[1], ys[0].shape[1])
+        self.x_mean_, self.x_scale_, self.y_mean_, self.y_scale_ = _stats(xs, ys)
+        self.n_features_in_, self.n_outputs_ = xs[0].shape[1], ys[0].shape[1]
+        usable = [i for i, x in enumerate(xs) if x.shape[0] >= W]
+        if not usable:
+            raise DataError(f"every training block is shorter than the model's window ({W} samples); use longer "
+                            "blocks (block_s) or fewer levels")
+        zs = [torch.as_tensor(((xs[i] - self.x_mean_) / self.x_scale_).T.copy(), dtype=torch.float32) for i in usable]
+        yn = [(ys[i] - self.y_mean_) / self.y_scale_ for i in usable]
+        ms = [torch.as_tensor(np.isfinite(a).T.copy(), dtype=torch.float32) for a in yn]
+        yt = [torch.as_tensor(np.nan_to_num(a).T.copy(), dtype=torch.float32) for a in yn]
+        S = min(int(self.crop), min(z.shape[1] for z in zs) - W + 1)
+        L = S + W - 1
+        # every (block, start) whose crop fits; targets are rows start+W-1 .. start+L-1
+        starts = np.concatenate([np.c_[np.full(z.shape[1] - L + 1, b), np.arange(z.shape[1] - L + 1)]
+                                 for b, z in enumerate(zs)])
+        n_out = sum(max(0, z.shape[1] - W + 1) for z in zs)
+        steps = max(1, int(np.ceil(n_out / (S * int(self.batch_size)))))
+        bs = int(self.batch_size)
+
+        def batches(rng: np.random.Generator) -> Any:
+            for _ in range(steps):
+                pick = starts[rng.integers(0, starts.shape[0], size=bs)]
+                xb = torch.stack([zs[b][:, s:s + L] for b, s in pick])
+                yb = torch.stack([yt[b][:, s + W - 1:s + L] for b, s in pick])
+                mb = torch.stack([ms[b][:, s + W - 1:s + L] for b, s in pick])
+                yield xb, yb, mb
+
+        val_fn = None
+        if validation is not None:
+            vx, vy, _ = _blocks(validation[0], validation[1], name="validation X")
+            self._check_X(vx)
+            keep = [i for i, x in enumerate(vx) if x.shape[0] >= W]
+            if not keep:
+                raise DataError(f"every validation block is shorter than the model's window ({W} samples)")
+            vz = [torch.as_tensor(((vx[i] - self.x_mean_) / self.x_scale_).T.copy(), dtype=torch.float32)[None]
+                  for i in keep]
+            vyn = [((vy[i] - self.y_mean_) / self.y_scale_)[W - 1:] for i in keep]
+            vm = [torch.as_tensor(np.isfinite(a).T.copy(), dtype=torch.float32)[None] for a in vyn]
+            vt = [torch.as_tensor(np.nan_to_num(a).T.copy(), dtype=torch.float32)[None] for a in vyn]
+
+            def val_fn() -> float:
+                num, den = 0.0, 0.0
+                for z, t, m in zip(vz, vt, vm):
+                    num += float((((self.module_(z) - t) ** 2) * m).sum())
+                    den += float(m.sum())
+                return num / max(den, 1.0)
+
+        self.module_ = self._fresh_module(self.n_features_in_, self.n_outputs_)
+        self._train(self.module_, batches, val_fn, callback)
+        return self
+
+    def _predict_block(self, x: np.ndarray, chunk: int = 1 << 15) -> np.ndarray:
+        import torch
+
+        W = self.window_
+        out = np.full((x.shape[0], self.n_outputs_), np.nan)
+        if x.shape[0] < W:
+            return out
+        z = torch.as_tensor(((x - self.x_mean_) / self.x_scale_).T.copy(), dtype=torch.float32)[None]
+        with torch.no_grad():
+            for a in range(0, x.shape[0] - W + 1, chunk):  # outputs a .. a+chunk-1 need inputs a .. a+chunk+W-2
+                seg = z[:, :, a:a + chunk + W - 1]
+                out[a + W - 1:a + W - 1 + seg.shape[2] - W + 1] = self.module_(seg)[0].T.double().numpy()
+        return out * self.y_scale_ + self.y_mean_
+
+    def export_module(self) -> Any:
+        return _WindowModule(copy.deepcopy(self.module_), self, self.window_)
+
+
+REGRESSORS: dict[str, type[_Base]] = {"ridge": RidgeRegressor, "mlp": MLPRegressor, "temporal": TemporalRegressor}
+"""Model kinds by name."""
+
+
+def make_regressor(kind: str, **params: Any) -> _Base:
+    """A regressor by kind (``"ridge"``, ``"mlp"``, ``"temporal"``) and hyperparameters."""
+    try:
+        cls = REGRESSORS[kind]
+    except KeyError as err:
+        raise ParameterError(f"model kind {kind!r} unknown; choose one of {', '.join(REGRESSORS)}") from err
+    try:
+        return cls(**params)
+    except TypeError as err:
+        raise ParameterError(f"{kind}: {err}; valid settings are {', '.join(cls._param_names)}") from err

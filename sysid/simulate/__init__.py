@@ -1,0 +1,40 @@
+"""The simulator: a compiled stiff integrator for PCC arms, with contacts and known loads.
+
+``integrator`` runs single and batch simulations (:func:`simulate`, :func:`simulate_batch`)
+and makes command signals; ``kernels`` holds the numba-compiled right-hand sides and the
+Rodas4 stepper; ``contact`` the wall and force-pulse models.  Names load on first use, so
+that importing the package does not compile anything.
+"""
+
+from __future__ import annotations
+
+import importlib
+from typing import Any
+
+_WHERE = {
+    "ExternalModel": "sysid.simulate.contact",
+    "ForceCallable": "sysid.simulate.contact",
+    "PackedExternal": "sysid.simulate.contact",
+    "PointForcePulse": "sysid.simulate.contact",
+    "Wall": "sysid.simulate.contact",
+    "pack_external": "sysid.simulate.contact",
+    "SimResult": "sysid.simulate.integrator",
+    "pack_model": "sysid.simulate.integrator",
+    "random_steps": "sysid.simulate.integrator",
+    "simulate": "sysid.simulate.integrator",
+    "simulate_batch": "sysid.simulate.integrator",
+    "step_commands": "sysid.simulate.integrator",
+}
+"""Public name -> the module that defines it (imported on first use)."""
+
+__all__ = sorted(_WHERE)
+
+
+def __getattr__(name: str) -> Any:
+    if name in _WHERE:
+        return getattr(importlib.import_module(_WHERE[name]), name)
+    raise AttributeError(f"module 'sysid.simulate' has no attribute {name!r}")
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(_WHERE))
