@@ -10,7 +10,7 @@ Measured, all in this process:
 * building the regressor (smoothing, filtered equation terms, the filter bank of every actuator
   and gamma) and preparing the grid (projection and Gram tables);
 * evaluating the exact least-squares residual at all 3.2 M points
-  (:meth:`sysid.identify.arm.GridProblem.costs`), best of ``--repeat`` runs;
+  (:meth:`sysid.identify.regression.GridProblem.costs`), best of ``--repeat`` runs;
 * the baseline: a straightforward loop that assembles the regressor at a grid point and calls
   :func:`numpy.linalg.lstsq`, timed on ``--sample`` random grid points and extrapolated to the
   whole grid; the ratio baseline / softarm (grid evaluation alone, and including preparation);
@@ -32,8 +32,9 @@ import time
 
 import numpy as np
 
+from sysid.identify.arm import ArmIdentifier
 from sysid.identify.experiment import Experiment
-from sysid.identify.arm import ArmIdentifier, GridProblem, SavitzkyGolay, _prepare, build_regressor
+from sysid.identify.regression import GridProblem, SavitzkyGolay, build_regressor, prepare
 from sysid.model.params import arm_001
 from sysid.simulate.integrator import simulate, step_commands
 
@@ -67,7 +68,7 @@ def main() -> None:
     taus = np.array([0.0])
 
     t0 = time.perf_counter()
-    prep = _prepare(exps, SavitzkyGolay(), cmds)
+    prep = prepare(exps, SavitzkyGolay(), cmds)
     reg = build_regressor(truth, prep, gammas, taus, share_stiffness=True, share_damping=True, identify_masses=False)
     t1 = time.perf_counter()
     problem = GridProblem(reg)

@@ -3,7 +3,7 @@
 Stages, each a call of the same library functions the single commands use:
 
 1. **fit** — the step records and the known-load record (``arm001-steps``, ``arm001-known-load``)
-   -> :func:`sensing.pipeline.workflow.load_experiments` -> :func:`sensing.pipeline.workflow.fit_arm` (what
+   -> :func:`sensing.pipeline.load.load_experiments` -> :func:`sensing.pipeline.fit.fit_arm` (what
    ``softarm fit`` runs) -> ``params.toml`` (:func:`sysid.identify.results.write_params_toml`);
 2. **validate** — the held-out random-step record -> :func:`sysid.identify.validation.validate`;
 3. **train-sensor** — the sensorised-arm sessions -> :func:`sensing.sensors.export.train_sensor_model`
@@ -87,12 +87,12 @@ def _fmt(x: float, digits: int = 4) -> str:
 
 # ============================================================================ stages
 def _stage_fit(root: Path, out: Path, report: Any, quick: bool, say: _Progress, ctx: dict[str, Any]) -> None:
+    from sensing.pipeline import FitSettings, arm_guess, fit_arm, load_experiments
     from sensing.pipeline.datasets import dataset_folder
-    from sensing.pipeline.workflow import FitSettings, arm_guess, fit_arm, load_experiments
-    from sysid.model.params import arm_001
     from sysid.identify.plots import plot_cost_landscape, plot_intervals, plot_measured_vs_predicted
     from sysid.identify.results import write_params_toml
     from sysid.identify.validation import validate
+    from sysid.model.params import arm_001
 
     steps, load = dataset_folder("arm001-steps", root), dataset_folder("arm001-known-load", root)
     say(f"fit: reading {steps.name} and {load.name} (mocap -> q, RTS smoother)")
@@ -165,9 +165,9 @@ def _stage_fit(root: Path, out: Path, report: Any, quick: bool, say: _Progress, 
 
 
 def _stage_validate(root: Path, out: Path, report: Any, quick: bool, say: _Progress, ctx: dict[str, Any]) -> None:
-    from sensing.pipeline.datasets import arm_experiments, dataset_folder
     from sensing.io.mcap_io import write_mcap
     from sensing.io.recording import Channel, Recording
+    from sensing.pipeline.datasets import arm_experiments, dataset_folder
     from sensing.pipeline.report import plot_residuals
     from sysid.identify.plots import plot_measured_vs_predicted
     from sysid.identify.validation import validate
@@ -212,8 +212,8 @@ def _stage_validate(root: Path, out: Path, report: Any, quick: bool, say: _Progr
 def _stage_sensor(root: Path, out: Path, report: Any, quick: bool, say: _Progress, ctx: dict[str, Any]) -> None:
     import torch
 
-    from sensing.pipeline.datasets import dataset_folder, read_dataset_recording
     from sensing.io.mcap_io import write_mcap
+    from sensing.pipeline.datasets import dataset_folder, read_dataset_recording
     from sensing.sensors.export import estimate_recording, load_model, save_trained, train_sensor_model
     from sensing.sensors.metrics import plot_prediction
 
@@ -288,8 +288,8 @@ def _stage_observe(root: Path, out: Path, report: Any, quick: bool, say: _Progre
     import tomllib
 
     from sensing.contact.detect import events_json, observe_recording
-    from sensing.pipeline.datasets import dataset_folder, read_dataset_recording
     from sensing.io.mcap_io import write_mcap
+    from sensing.pipeline.datasets import dataset_folder, read_dataset_recording
     from sensing.pipeline.report import plot_observer
 
     params = ctx["params"]
@@ -323,16 +323,16 @@ def _stage_observe(root: Path, out: Path, report: Any, quick: bool, say: _Progre
         rows.append([tev["kind"], str(tev["segment"]), _fmt(tev["start_s"], 4), _fmt(tev["end_s"], 4),
                      _fmt(tev["peak_force_norm_N"], 3), note,
                      "-" if dev is None else f"{dev.start_s:.2f} .. {dev.end_s:.2f}",
-                     "-" if dev is None else str(dev.segment), "-" if dev is None else _fmt(dev.peak_force_norm_N, 3)])
+                     "-" if dev is None else str(dev.segment + 1), "-" if dev is None else _fmt(dev.peak_force_norm_N, 3)])
     sec.table(["true contact", "segment", "start [s]", "end [s]", "|f| peak [N]", "detection", "detected [s]",
                "detected segment", "estimated |f| [N]"], rows,
               caption="Each true contact with the detected event that overlaps it most (one detection per contact; "
-                      "segments 0-based; seconds from the first sample).  The estimated force is the band-limited "
+                      "segments numbered from 1; seconds from the first sample).  The estimated force is the band-limited "
                       "one the observer sees, at the peak of the residual.")
     found = sum(1 for _, d, _ in matched if d is not None)
     n_false = sum(1 for x in events if not any(d is x for _, d, _ in matched)
                   and not any(_overlap(x.start_s, x.end_s, t["start_s"], t["end_s"]) > 0 for t in true_events))
-    on_segment = sum(1 for t, d, _ in matched if d is not None and d.segment == t["segment"])
+    on_segment = sum(1 for t, d, _ in matched if d is not None and d.segment + 1 == t["segment"])
     merged = sum(1 for _, _, note in matched if note.startswith("merged"))
     sec.paragraph(f"{len(events)} events detected for {len(true_events)} true contacts: {found} found ({on_segment} "
                   f"on the right segment), {merged} merged into a neighbour's event, {n_false} detections without "

@@ -2,11 +2,14 @@
 
 The recordings (any format ``softarm inspect`` reads) go through the manifest (``--manifest``, or
 ``manifest.toml`` beside each file), mocap -> q, the RTS smoother and into the identification of
-:func:`sensing.pipeline.workflow.fit_arm`.  Settings come from, in order: the defaults, ``--settings
-FILE.toml`` (its ``[fit]`` table; keys as :class:`sensing.pipeline.workflow.FitSettings`), then the options
+:func:`sensing.pipeline.fit.fit_arm`.  Settings come from, in order: the defaults, ``--settings
+FILE.toml`` (its ``[fit]`` table; keys as :class:`sensing.pipeline.settings.FitSettings`), then the options
 given.  The absolute scale of stiffness, damping and gains needs a reference on a level plane:
-``--known-load REC`` (a recording with a known load role in its manifest) or
-``--known-stiffness K``.  Where the manifest names every actuator's output
+``--known-load REC`` (a recording with a known load role in its manifest; ``--load-manifest``
+once for all of them or once per recording, in order) or ``--known-stiffness K``.  Occlusions up
+to ``--max-bridge-s`` (default 0.2 s) are bridged; longer ones split a record, and pieces under
+``--min-duration-s`` are dropped, each reported in a ``warning:`` line, the JSON summary and the
+report.  Where the manifest names every actuator's output
 (``[actuator_output.<j>]``: chamber pressure, tendon force, servo position), each actuator's
 ``alpha/(gamma s + 1)^2`` is first fitted from command to output and the arm fit holds those time
 constants (``--actuator-outputs off`` to ignore them).  Data that cannot identify what was asked (no excitation, an actuator
@@ -30,7 +33,7 @@ import typer
 
 from cli.app import app, beside_manifests, check_output_path, err_console
 
-__all__ = ["fit", "Stage", "settings_from_options"]
+__all__ = ["fit", "Stage", "settings_from_options", "parse_straight"]
 
 
 class Stage:
@@ -44,11 +47,26 @@ class Stage:
 
 
 def settings_from_options(settings_file: Path | None, options: dict[str, Any]) -> Any:
-    """:class:`~sensing.pipeline.workflow.FitSettings`: defaults, then the file, then the options that were given."""
-    from sensing.pipeline.workflow import FitSettings
+    """:class:`~sensing.pipeline.settings.FitSettings`: defaults, then the file, then the options that were given."""
+    from sensing.pipeline.settings import FitSettings
 
     base = FitSettings.load(settings_file) if settings_file is not None else FitSettings()
     return FitSettings.from_dict({k: v for k, v in options.items() if v is not None}, base=base)
+
+
+def parse_straight(text: str | None) -> tuple[float, float] | None:
+    """``"T0:T1"`` [s from the start of each recording] -> ``(t0, t1)``; ``None`` stays ``None``."""
+    from sysid.errors import ParameterError
+
+    if text is None:
+        return None
+    try:
+        t0, t1 = (float(p) for p in text.split(":"))
+    except ValueError:
+        raise ParameterError(f"--straight {text!r}: expected T0:T1 in seconds from the start, e.g. 0:0.5") from None
+    if not 0.0 <= t0 < t1:
+        raise ParameterError(f"--straight {text!r}: expected 0 <= T0 < T1 [s], e.g. 0:0.5")
+    return t0, t1
 
 
 def _manifest_arg(manifest: list[Path] | None) -> Any:
@@ -66,8 +84,9 @@ def fit(
                            "(default: manifest.toml beside each).")] = None,
     known_load: Annotated[list[Path] | None, typer.Option(
         "--known-load", help="Recording with a known load (its manifest has a \\[load.<name>] role); repeatable.")] = None,
-    load_manifest: Annotated[Path | None, typer.Option(
-        "--load-manifest", help="Manifest of the --known-load recordings (default: manifest.toml beside each).")] = None,
+    load_manifest: Annotated[list[Path] | None, typer.Option(
+        "--load-manifest", help="Manifest of the --known-load recordings: once for all or once per --known-load, "
+                                "in the same order (default: manifest.toml beside each).")] = None,
     mass_kg: Annotated[list[float] | None, typer.Option(
         "--mass-kg", help="Segment mass \\[kg]: once for all segments or once per segment.")] = None,
     gravity: Annotated[tuple[float, float] | None, typer.Option(
@@ -107,16 +126,30 @@ def fit(
     actuator_outputs: Annotated[str | None, typer.Option(
         "--actuator-outputs", help="auto (default: fit gamma from the recorded actuator outputs, "
                                    "\\[actuator_output.j] roles, when every actuator has one) or off.")] = None,
+    max_bridge_s: Annotated[float | None, typer.Option(
+        "--max-bridge-s", help="Longest mocap occlusion bridged \\[s] (default 0.2); longer ones split the record.")] = None,
+    min_duration_s: Annotated[float | None, typer.Option(
+        "--min-duration-s", help="Pieces shorter than this \\[s] are dropped, with a warning (default 1).")] = None,
+    measurement_var: Annotated[float | None, typer.Option(
+        "--measurement-var", metavar="RAD2", help="Noise variance of the measured q \\[rad^2] for the smoother "
+                                                  "(default: estimated per record from evenly spaced samples).")] = None,
     smoother: Annotated[str, typer.Option("--smoother", help="rts (default), kalman or savgol.")] = "rts",
+    straight: Annotated[str | None, typer.Option(
+        "--straight", help="T0:T1 \\[s from the start of each recording] where the arm is straight: calibrates "
+                           "the bodies' axes (overrides \\[arm] straight_s).")] = None,
+    q_checks: Annotated[bool, typer.Option(
+        "--q-checks/--no-q-checks", help="Refuse a q that fails the mocap self-checks (default); "
+                                         "--no-q-checks only warns.")] = True,
     figures: Annotated[bool, typer.Option("--figures/--no-figures", help="Draw the report figures.")] = True,
     force: Annotated[bool, typer.Option("--force", help="Replace an existing output folder.")] = False,
 ) -> None:
     """Identify stiffness, damping, actuator gains and time constants from RECORDINGS."""
-    from sensing.pipeline.workflow import arm_guess, fit_arm, load_experiments, write_fit_outputs
+    from sensing.pipeline import arm_guess, fit_arm, load_experiments, write_fit_outputs
     from sysid.errors import DataError
 
     # refuse before reading anything: an output over or inside an input, of the wrong kind, or existing
-    check_output_path(out, [*recordings, *(manifest or []), *(known_load or []), load_manifest, arm, settings_file,
+    check_output_path(out, [*recordings, *(manifest or []), *(known_load or []), *(load_manifest or []), arm,
+                            settings_file,
                             *beside_manifests([*recordings, *(known_load or [])])], force=force)
     say = Stage()
     settings = settings_from_options(settings_file, {
@@ -126,12 +159,18 @@ def fit(
         "share_gamma": share_gamma, "known_stiffness": known_stiffness, "known_damping": known_damping,
         "known_segment": known_segment, "q_source": q_source, "n_refine": n_refine, "max_nfev": max_nfev,
         "n_bootstrap": bootstrap, "seed": seed, "initial_state": initial_state, "swap_check": swap_check,
-        "actuator_outputs": actuator_outputs,
+        "actuator_outputs": actuator_outputs, "max_bridge_s": max_bridge_s, "min_duration_s": min_duration_s,
+        "measurement_var": measurement_var,
     })
     estimation = {"smoother": smoother}
-    data = load_experiments(recordings, _manifest_arg(manifest), smoother=smoother, progress=say)
+    gaps = {"max_bridge_s": settings.max_bridge_s, "min_duration_s": settings.min_duration_s,
+            "q_checks": None if q_checks else "warn", "measurement_var": settings.measurement_var}
+    data = load_experiments(recordings, _manifest_arg(manifest), smoother=smoother, progress=say,
+                            straight=parse_straight(straight), **gaps)
+    if load_manifest and not known_load:
+        raise DataError("--load-manifest without --known-load: give the known-load recordings it describes")
     if known_load:
-        loads = load_experiments(known_load, load_manifest, smoother=smoother, progress=say)
+        loads = load_experiments(known_load, _manifest_arg(load_manifest), smoother=smoother, progress=say, **gaps)
         if loads.n_known_load < len(loads):
             bad = [e.name for e in loads.experiments if e.f_ext is None]
             raise DataError(f"--known-load {', '.join(bad)}: no load role; its manifest needs a [load.<name>] table "
@@ -151,6 +190,8 @@ def fit(
         "stiffness_Nm_per_rad": p.stiffness.tolist(), "damping_Nms_per_rad": p.damping.tolist(),
         "gain_per_unit": p.actuation.gain.tolist(), "gamma_s": p.actuation.gamma.tolist(),
         "scale_weakly_identified": result.result.scale_weakly_identified,
+        "scale_fixed_by_reference": bool(result.result.diagnostics.get("scale_fixed_by_reference", False)),
+        "occlusions": data.occlusion_lines(),
         "fit_records_fit_percent": result.fit_report.fit_percent.tolist(),
         "gamma_from_actuator_outputs": result.actuators is not None,
         "warnings": list(result.warnings), "seconds": result.seconds,

@@ -70,9 +70,15 @@ def inspect(
                      if i.source == t or i.name.startswith(t)), "")})
                 for i in infos
             ]
+    from sensing.mocap.estimate import count_missing
+
+    # the reader lists the gaps it saw; NaN samples and absent frames on a regular clock are counted
+    # here too, per channel, so that a channel with dropped frames never reads "gaps 0, missing 0"
+    counted = {i.name: count_missing(rec.channels[i.name].t_ns, rec.channels[i.name].values) for i in infos}
     rows = [
         [i.name, i.kind, i.type or "-", i.unit or "-", str(len(i.fields)), str(i.count), _num(i.rate_hz),
-         _num(i.duration_s), str(i.n_gaps), str(i.n_missing), _num(i.largest_gap_s)]
+         _num(i.duration_s), str(max(i.n_gaps, counted[i.name][0])), str(max(i.n_missing, counted[i.name][1])),
+         _num(i.largest_gap_s)]
         for i in infos
     ]
     typer.echo(format_table(rows, ["channel", "kind", "type", "unit", "fields", "count", "rate_hz", "duration_s",

@@ -30,6 +30,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "cli.estimate_cmd",
     "cli.observe_cmd",
     "cli.fit_cmd",
+    "cli.fit_actuators_cmd",
     "cli.validate_cmd",
 )
 

@@ -82,10 +82,10 @@ def observe(
     an existing folder without --force.
     """
     from sensing.contact.detect import Thresholds, events_json, observe_recording
+    from sensing.contact.observer import load_params
     from sensing.io import read_recording
     from sensing.io.mcap_io import write_mcap
     from sensing.io.tables import write_csv
-    from sensing.contact.observer import load_params
 
     out_dir = out if out is not None else Path(f"{recording.stem}.observe")
     check_output_path(out_dir, [params, recording, manifest, calibration, thresholds], force=force)  # before reading
@@ -142,7 +142,7 @@ def observe(
     if report.events:
         from cli.inspect_cmd import format_table
 
-        rows = [[_fmt(e.start_s), _fmt(e.end_s), str(e.segment), _fmt(e.peak_force_N[0]), _fmt(e.peak_force_N[1]),
+        rows = [[_fmt(e.start_s), _fmt(e.end_s), str(e.segment + 1), _fmt(e.peak_force_N[0]), _fmt(e.peak_force_N[1]),
                  _fmt(e.peak_force_norm_N), _fmt(e.condition, 1)] for e in report.events]
         typer.echo(format_table(rows, ["start_s", "end_s", "segment", "peak_fx_N", "peak_fy_N", "peak_N", "cond"]))
     err_console.print(f"wrote {out_dir}/ ({', '.join(OUTPUT_FILES)})", markup=False)

@@ -3,10 +3,14 @@
 Every recording goes through its manifest, mocap -> q and the RTS smoother (as for ``softarm
 fit``); the arm of ``PARAMS`` (a params.toml) is simulated from rest with the recorded commands
 and compared with the smoothed q: per-segment RMSE, fit %, VAF, maximum error and residual
-whiteness, plus the fit against the q measured at each frame (whose noise bounds it).  The
-output folder (default: ``validation/`` beside PARAMS) holds ``validation.json``,
-``summary.md``, ``report.html`` and the figures; it is built atomically and an existing one is
-replaced only with ``--force``.  Progress goes to stderr, a JSON summary to stdout.
+whiteness, plus the fit against the q measured at each frame (whose noise bounds it).  A piece
+after a split (an occlusion longer than ``--max-bridge-s``) starts from its measured state; every
+split and dropped piece is a ``warning:`` line and listed in the outputs.  The output folder
+(default: ``validation/`` beside PARAMS) holds ``validation.json``, ``summary.md``,
+``report.html``, the figures and, per record, ``predicted/<record>.mcap`` and ``.csv``
+(``/predicted/q`` beside ``/measured/q`` and ``/smoothed/q`` on the recording's clock, to overlay
+in a viewer); it is built atomically and an existing one is replaced only with ``--force``.
+Progress goes to stderr, a JSON summary to stdout.
 """
 
 from __future__ import annotations
@@ -18,7 +22,7 @@ from typing import Annotated
 import typer
 
 from cli.app import app, beside_manifests, check_output_path
-from cli.fit_cmd import Stage
+from cli.fit_cmd import Stage, parse_straight
 
 __all__ = ["validate"]
 
@@ -35,11 +39,24 @@ def validate(
     initial_state: Annotated[str, typer.Option(
         "--initial-state", help="rest (records start at rest, default) or measured.")] = "rest",
     smoother: Annotated[str, typer.Option("--smoother", help="rts (default), kalman or savgol.")] = "rts",
+    max_bridge_s: Annotated[float, typer.Option(
+        "--max-bridge-s", help="Longest mocap occlusion bridged \\[s]; longer ones split the record.")] = 0.2,
+    min_duration_s: Annotated[float, typer.Option(
+        "--min-duration-s", help="Pieces shorter than this \\[s] are dropped, with a warning.")] = 1.0,
+    measurement_var: Annotated[float | None, typer.Option(
+        "--measurement-var", metavar="RAD2", help="Noise variance of the measured q \\[rad^2] for the smoother "
+                                                  "(default: estimated per record from evenly spaced samples).")] = None,
+    straight: Annotated[str | None, typer.Option(
+        "--straight", help="T0:T1 \\[s from the start of each recording] where the arm is straight: calibrates "
+                           "the bodies' axes (overrides \\[arm] straight_s).")] = None,
+    q_checks: Annotated[bool, typer.Option(
+        "--q-checks/--no-q-checks", help="Refuse a q that fails the mocap self-checks (default); "
+                                         "--no-q-checks only warns.")] = True,
     figures: Annotated[bool, typer.Option("--figures/--no-figures", help="Draw the report figures.")] = True,
     force: Annotated[bool, typer.Option("--force", help="Replace an existing output folder.")] = False,
 ) -> None:
     """Simulate the arm of PARAMS on RECORDINGS and compare with the measured motion."""
-    from sensing.pipeline.workflow import (
+    from sensing.pipeline import (
         load_experiments,
         measured_fit_percent,
         validate_arm,
@@ -55,12 +72,15 @@ def validate(
     say = Stage()
     arm, _ = read_params_toml(params)
     man = None if not manifest else (manifest[0] if len(manifest) == 1 else list(manifest))
-    data = load_experiments(recordings, man, smoother=smoother, progress=say)
+    data = load_experiments(recordings, man, smoother=smoother, max_bridge_s=max_bridge_s,
+                            min_duration_s=min_duration_s, progress=say, straight=parse_straight(straight),
+                            q_checks=None if q_checks else "warn", measurement_var=measurement_var)
     say(f"validate: simulating {arm.name or 'the arm'} on {len(data)} record(s)")
     report = validate_arm(arm, data, initial_state=initial_state)
     paths = write_validation_outputs(folder, report, data, params_path=params, force=force, figures=figures,
                                      extra={"command": "softarm validate", "initial_state": initial_state,
-                                            "smoother": smoother})
+                                            "smoother": smoother, "max_bridge_s": max_bridge_s,
+                                            "min_duration_s": min_duration_s})
     say(f"wrote {paths.folder}/")
     typer.echo(json.dumps({
         "folder": str(paths.folder),
@@ -68,4 +88,5 @@ def validate(
         "fit_percent_vs_measured_q": measured_fit_percent(report, data).tolist(),
         "rmse_rad": report.rmse.tolist(),
         "white": report.whiteness["white"],
+        "occlusions": data.occlusion_lines(),
     }, indent=2))

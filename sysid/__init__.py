@@ -4,7 +4,6 @@ This is the base layer: it imports nothing from :mod:`sensing` or :mod:`cli` and
 numpy arrays.
 """
 
-from sysid.simulate.contact import PointForcePulse, Wall
 from sysid.errors import (
     DataError,
     FileFormatError,
@@ -15,8 +14,10 @@ from sysid.errors import (
     SoftarmError,
 )
 from sysid.identify.experiment import Experiment
-from sysid.model.planar import PlanarPCC
+from sysid.lazy import lazy_attributes
 from sysid.model.params import Actuation, ArmParams, arm_001, arm_002
+from sysid.model.planar import PlanarPCC
+from sysid.simulate.contact import PointForcePulse, Wall
 
 __version__ = "0.1.0"
 
@@ -44,13 +45,5 @@ __all__ = [
 ]
 
 # The simulator compiles with numba: load it on first use so that ``import sysid`` stays light.
-# (``simulate`` itself is not exported here: it would shadow the module ``sysid.simulate.integrator``.)
-_SIMULATE_NAMES = ("SimResult", "random_steps", "simulate_batch", "step_commands")
-
-
-def __getattr__(name: str) -> object:
-    if name in _SIMULATE_NAMES:
-        import importlib
-
-        return getattr(importlib.import_module("sysid.simulate.integrator"), name)
-    raise AttributeError(f"module 'sysid' has no attribute {name!r}")
+__getattr__, __dir__ = lazy_attributes(__name__, {
+    name: "sysid.simulate.integrator" for name in ("SimResult", "random_steps", "simulate_batch", "step_commands")})

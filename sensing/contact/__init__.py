@@ -7,8 +7,7 @@ walls and force pulses with known truth.
 
 from __future__ import annotations
 
-import importlib
-from typing import Any
+from sysid.lazy import lazy_attributes
 
 _WHERE = {
     "Thresholds": "sensing.contact.detect",
@@ -45,12 +44,4 @@ _WHERE = {
 
 __all__ = sorted(_WHERE)
 
-
-def __getattr__(name: str) -> Any:
-    if name in _WHERE:
-        return getattr(importlib.import_module(_WHERE[name]), name)
-    raise AttributeError(f"module 'sensing.contact' has no attribute {name!r}")
-
-
-def __dir__() -> list[str]:
-    return sorted(set(globals()) | set(_WHERE))
+__getattr__, __dir__ = lazy_attributes(__name__, _WHERE)

@@ -74,7 +74,7 @@ from typing import Any
 import numpy as np
 from scipy.stats import norm
 
-from sysid._validation import as_array
+from sysid.checks import as_array
 from sysid.errors import DataError, FileFormatError, ParameterError, ShapeError
 from sysid.model.params import ArmParams
 
@@ -368,7 +368,9 @@ class ContactEvent:
     start_s, end_s : float [s]
         First active sample; first sample back below the release level on every segment.
     segment : int
-        Contact segment (0-based).
+        Contact segment, 0-based in code; every output a user reads (:meth:`to_dict`,
+        ``events.json``, ``events.csv``, the ``contact/segment`` channel, the CLI table) numbers
+        segments from 1 (1 = the segment at the base), like ``--known-segment`` and the manifest.
     arc_length_m : float [m]
         Contact point along that segment.
     peak_time_s : float [s]
@@ -411,8 +413,10 @@ class ContactEvent:
         return self.end_s - self.start_s
 
     def to_dict(self) -> dict[str, Any]:
-        """Plain-JSON form (infinite condition numbers become ``None``)."""
+        """Plain-JSON form (infinite condition numbers become ``None``; segments 1-based)."""
         d = asdict(self)
+        d["segment"] = self.segment + 1
+        d["segment_by_threshold"] = self.segment_by_threshold + 1
         d["condition"] = _json_float(self.condition)
         d["duration_s"] = self.duration_s
         return d
@@ -427,16 +431,16 @@ EVENT_COLUMNS: tuple[str, ...] = (
 
 
 def events_table(events: Sequence[ContactEvent]) -> list[dict[str, Any]]:
-    """Events as flat rows (keys :data:`EVENT_COLUMNS`) for CSV."""
+    """Events as flat rows (keys :data:`EVENT_COLUMNS`) for CSV; segments 1-based."""
     rows = []
     for e in events:
         rows.append({
-            "start_s": e.start_s, "end_s": e.end_s, "duration_s": e.duration_s, "segment": e.segment,
+            "start_s": e.start_s, "end_s": e.end_s, "duration_s": e.duration_s, "segment": e.segment + 1,
             "arc_length_m": e.arc_length_m, "peak_time_s": e.peak_time_s,
             "peak_fx_N": e.peak_force_N[0], "peak_fy_N": e.peak_force_N[1],
             "peak_force_norm_N": e.peak_force_norm_N, "mean_fx_N": e.mean_force_N[0],
             "mean_fy_N": e.mean_force_N[1], "point_x_m": e.point_m[0], "point_y_m": e.point_m[1],
-            "condition": e.condition, "peak_ratio": e.peak_ratio, "segment_by_threshold": e.segment_by_threshold,
+            "condition": e.condition, "peak_ratio": e.peak_ratio, "segment_by_threshold": e.segment_by_threshold + 1,
         })
     return rows
 
@@ -607,6 +611,7 @@ def detect_events(
 def events_json(events: Sequence[ContactEvent], thresholds: Thresholds, extra: dict[str, Any] | None = None) -> str:
     """The JSON document of ``events.json``: events, thresholds and ``extra`` (settings, provenance)."""
     doc: dict[str, Any] = {"format": "softarm.contact_events", "format_version": 1,
+                           "segment_numbering": "1-based: segment 1 is at the base",
                            "events": [e.to_dict() for e in events], "thresholds": thresholds.to_dict()}
     doc.update(extra or {})
     return json.dumps(doc, indent=2, allow_nan=False, default=_json_default) + "\n"
@@ -680,7 +685,8 @@ class ContactReport:
 
         Channels: ``observer/tau_ext`` [N m], ``observer/ratio`` [-], ``observer/effort``,
         ``observer/q`` [rad], ``observer/qd`` [rad/s], ``contact/active`` [-] (0/1),
-        ``contact/segment`` [-] (-1 outside events), ``contact/force`` [N] (fx, fy; NaN outside).
+        ``contact/segment`` [-] (1-based contact segment; 0 outside events), ``contact/force`` [N]
+        (fx, fy; NaN outside).
         """
         from sensing.io.recording import Channel, Recording
 
@@ -697,7 +703,7 @@ class ContactReport:
             "observer/qd": Channel(t, self.qd, unit="rad/s", source="state estimate", fields=seg_f),
             "contact/active": Channel(t, self.active.astype(np.float64), unit="1", source="detector",
                                       fields=("active",)),
-            "contact/segment": Channel(t, self.segment.astype(np.float64), unit="1", source="detector",
+            "contact/segment": Channel(t, self.segment.astype(np.float64) + 1.0, unit="1", source="detector",
                                        fields=("segment",)),
             "contact/force": Channel(t, self.force, unit="N", source="detector", fields=("fx", "fy")),
         }

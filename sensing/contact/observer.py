@@ -64,10 +64,10 @@ from typing import Any
 import numpy as np
 from numba import njit
 
-from sysid.simulate import kernels as kern
-from sysid._validation import as_array
+from sysid.checks import as_array
 from sysid.errors import DataError, ParameterError, ShapeError
 from sysid.model.params import ArmParams
+from sysid.simulate import kernels as kern
 
 __all__ = [
     "MomentumObserver",

@@ -37,10 +37,10 @@ from typing import Any
 import numpy as np
 
 from sensing.io.recording import Channel, Recording
-from sysid.simulate.contact import PointForcePulse, Wall
 from sysid.errors import DataError, ParameterError
 from sysid.fileio import atomic_dir
 from sysid.model.params import ArmParams
+from sysid.simulate.contact import PointForcePulse, Wall
 
 __all__ = [
     "ContactScenario",
@@ -97,7 +97,7 @@ class TrueContact:
     contact : int
         Contact column (see the module notes).
     segment : int
-        0-based segment of the contact point.
+        0-based segment of the contact point (:meth:`to_dict` numbers it from 1).
     arc_length_m : float [m]
     start_s, end_s : float [s]
         First and last sample with a contact force.
@@ -123,8 +123,9 @@ class TrueContact:
         return float(math.hypot(*self.peak_force_N))
 
     def to_dict(self) -> dict[str, Any]:
-        """Plain-JSON form."""
+        """Plain-JSON form (the segment numbered from 1, as everywhere a user reads it)."""
         d = asdict(self)
+        d["segment"] = self.segment + 1
         d["peak_force_norm_N"] = self.peak_force_norm_N
         return d
 
@@ -154,7 +155,7 @@ class ScenarioRun:
 
 
 def _rest(params: ArmParams, u: np.ndarray) -> np.ndarray:
-    from sysid.identify.arm import rest_state
+    from sysid.identify.output_error import rest_state
 
     return rest_state(params, u)
 
@@ -521,11 +522,12 @@ def scenario_manifest(params: ArmParams) -> str:
 def _truth_json(run: ScenarioRun) -> str:
     doc = {
         "format": "softarm.contact_truth", "format_version": 1, "scenario": run.scenario.name,
-        "contacts": [{"column": k, "kind": kind, "segment": seg, "arc_length_m": s}
+        "segment_numbering": "1-based",
+        "contacts": [{"column": k, "kind": kind, "segment": seg + 1, "arc_length_m": s}
                      for k, (kind, seg, s) in enumerate(run.contacts)],
         "events": [c.to_dict() for c in run.truth],
         "external": [
-            {"kind": "pulse", "segment": e.segment, "s_m": e.s, "t_start_s": e.t_start, "t_end_s": e.t_end,
+            {"kind": "pulse", "segment": e.segment + 1, "s_m": e.s, "t_start_s": e.t_start, "t_end_s": e.t_end,
              "force_N": list(e.force)} if isinstance(e, PointForcePulse) else
             {"kind": "wall", "point_m": list(e.point), "normal": list(e.normal), "stiffness_N_per_m": e.stiffness,
              "damping_Ns_per_m": e.damping, "friction": e.friction, "slip_velocity_m_per_s": e.slip_velocity,

@@ -36,7 +36,7 @@ from sensing.io.recording import Recording
 from sysid.errors import FileFormatError, ParameterError
 
 if TYPE_CHECKING:  # pragma: no cover
-    from sensing.io.manifest import Manifest
+    from sensing.io.manifest_roles import Manifest
 
 __all__ = [
     "read_recording",
@@ -173,7 +173,7 @@ def read_recording(
     fn = _backend(fmt)
     man = None
     if manifest is not None:
-        from sensing.io.manifest import Manifest
+        from sensing.io.manifest_roles import Manifest
 
         man = manifest if isinstance(manifest, Manifest) else Manifest.load(manifest)
         accepted = {n for n, p in inspect.signature(fn).parameters.items()
@@ -181,7 +181,7 @@ def read_recording(
         options = {k: v for k, v in man.reader_options().items() if k in accepted} | options
     rec = fn(Path(path), **_check_options(fn, options, fmt))
     if man is not None:
-        from sensing.io.manifest import apply_manifest
+        from sensing.io.manifest_apply import apply_manifest
 
         rec = apply_manifest(rec, man)
     return rec

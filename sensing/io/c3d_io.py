@@ -29,7 +29,7 @@ from typing import Literal
 
 import numpy as np
 
-from sensing.io.tables import check_file, file_metadata, mark_missing, si_scale, warn
+from sensing.io.reader_common import check_file, file_metadata, mark_missing, si_scale, warn
 from sensing.io.recording import Channel, Gap, Recording
 from sysid.errors import FileFormatError
 

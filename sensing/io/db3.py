@@ -24,9 +24,19 @@ from typing import Any, Literal
 
 import numpy as np
 
-from sensing.io import mcap_io, ros2_schemas
-from sensing.io.mcap_io import TopicInfo
+from sensing.io import ros2_schemas
+from sensing.io.mcap_io.read import TopicInfo, count_mcap, feed_mcap, feed_mcap_bytes, topic_info
+from sensing.io.mcap_io.records import describe_head
 from sensing.io.recording import Recording
+from sensing.io.ros2_decode import (
+    FAST_TEMPLATES,
+    Assembler,
+    Decoder,
+    GenericDecoder,
+    RecordingReadWarning,
+    TemplateDecoder,
+    ros2_generic_decoder,
+)
 from sysid.errors import FileFormatError
 from sysid.fileio import sha256_file
 
@@ -110,7 +120,7 @@ def _connect(path: Path, data: bytes | None) -> sqlite3.Connection:
 def _check_sqlite(path: Path, head: bytes) -> None:
     if not head.startswith(_SQLITE_MAGIC):
         raise FileFormatError(
-            f"{path} is not a rosbag2 SQLite bag: it looks like {mcap_io._describe(head)}; a .db3 file "
+            f"{path} is not a rosbag2 SQLite bag: it looks like {describe_head(head)}; a .db3 file "
             "starts with 'SQLite format 3'"
         )
 
@@ -125,17 +135,16 @@ def _definitions(con: sqlite3.Connection) -> dict[str, tuple[str, str]]:
 
 
 def _db3_decoder(topic: str, type_name: str, fmt: str, defs: dict[str, tuple[str, str]],
-                 asm: mcap_io._Assembler) -> mcap_io._Decoder | None:
+                 asm: Assembler) -> Decoder | None:
     canon = ros2_schemas.canonical_name(type_name)
     asm.topic(topic, type_name, fmt)
     if fmt != "cdr":
         asm.skip(topic, type_name, fmt, f"serialization format {fmt!r} is not supported (softarm reads 'cdr')")
         return None
-    if canon in mcap_io._FAST:
-        return mcap_io._TemplateDecoder(topic, canon, asm, mcap_io._FAST[canon])
+    if canon in FAST_TEMPLATES:
+        return TemplateDecoder(topic, canon, asm, FAST_TEMPLATES[canon])
     if canon in ros2_schemas.KNOWN_TYPES:
-        return mcap_io._GenericDecoder(topic, canon, asm,
-                                       mcap_io._ros2_generic(canon, ros2_schemas.schema_text(canon)))
+        return GenericDecoder(topic, canon, asm, ros2_generic_decoder(canon, ros2_schemas.schema_text(canon)))
     enc, text = defs.get(type_name, defs.get(canon, ("", "")))
     if enc != "ros2msg" or not text.strip():
         asm.skip(topic, type_name, fmt, "unknown message type: no built-in definition and none stored in "
@@ -146,12 +155,12 @@ def _db3_decoder(topic: str, type_name: str, fmt: str, defs: dict[str, tuple[str
     try:
         if len(parts) == 3 and parts[1] == "srv" and parts[2].endswith("_Event"):
             name, text = ros2_schemas.service_event_schema(canon, text)
-        fn = mcap_io._ros2_generic(name, text)
+        fn = ros2_generic_decoder(name, text)
     except Exception as err:  # noqa: BLE001 - DataError from either step; keep the reason
         asm.skip(topic, type_name, fmt, f"the definition stored in the bag does not parse ({err})")
         return None
     asm.topics[topic]["definition"] = "from the bag's message_definitions table"
-    return mcap_io._GenericDecoder(topic, canon, asm, fn)
+    return GenericDecoder(topic, canon, asm, fn)
 
 
 def _decompressor(compression: str) -> Any:
@@ -162,7 +171,7 @@ def _decompressor(compression: str) -> Any:
     return zstandard.ZstdDecompressor()
 
 
-def _feed_db3(path: Path, asm: mcap_io._Assembler, *, data: bytes | None = None,
+def _feed_db3(path: Path, asm: Assembler, *, data: bytes | None = None,
               message_compression: str = "") -> dict[str, Any]:
     """Decode one ``.db3`` file (or its decompressed bytes) into ``asm``."""
     if data is None:
@@ -185,7 +194,7 @@ def _feed_db3(path: Path, asm: mcap_io._Assembler, *, data: bytes | None = None,
         except sqlite3.DatabaseError as err:
             raise FileFormatError(f"{path}: no rosbag2 'topics' table ({err}); is this a rosbag2 bag?") from err
         defs = _definitions(con)
-        decoders: dict[int, mcap_io._Decoder | None] = {}
+        decoders: dict[int, Decoder | None] = {}
         names: dict[int, str] = {}
         for tid, name, type_name, fmt in topics:
             names[int(tid)] = str(name)
@@ -251,7 +260,7 @@ def read_db3(
 ) -> Recording:
     """Read one rosbag2 SQLite file (see :func:`read_rosbag2` for folders and the arguments)."""
     path = Path(path)
-    asm = mcap_io._Assembler(stamps, on_error, topics)
+    asm = Assembler(stamps, on_error, topics)
     info = _feed_db3(path, asm)
     meta: dict[str, Any] = {"reader": "sensing.io.db3.read_db3", "format": "rosbag2-sqlite3",
                             "source": str(path), "sha256": info["sha256"], "files": [info]}
@@ -278,7 +287,7 @@ def _bag_files(folder: Path, meta: dict[str, Any]) -> list[Path]:
     return sorted(files, key=key)
 
 
-def _feed_file(f: Path, asm: mcap_io._Assembler, message_compression: str) -> dict[str, Any]:
+def _feed_file(f: Path, asm: Assembler, message_compression: str) -> dict[str, Any]:
     name = f.name
     if name.endswith(".zstd"):
         import zstandard
@@ -291,22 +300,12 @@ def _feed_file(f: Path, asm: mcap_io._Assembler, message_compression: str) -> di
         if inner.suffix == ".db3":
             info = _feed_db3(f, asm, data=data, message_compression=message_compression)
         else:
-            info = _feed_mcap_bytes(f, data, asm)
+            info = feed_mcap_bytes(f, data, asm)
         info["sha256"] = sha256_file(f)
         return info
     if f.suffix == ".db3":
         return _feed_db3(f, asm, message_compression=message_compression)
-    return mcap_io._feed_mcap(f, asm)
-
-
-def _feed_mcap_bytes(f: Path, data: bytes, asm: mcap_io._Assembler) -> dict[str, Any]:
-    sink = mcap_io._DecodeSink(asm)
-    run = mcap_io._McapPass(f, data, sink)
-    run.run()
-    rec = run.metadata.get(mcap_io.METADATA_RECORD)
-    if rec is not None:
-        asm.apply_record(rec)
-    return {"path": str(f), "bytes": len(data), "messages": run.messages, "format": "mcap"}
+    return feed_mcap(f, asm)
 
 
 def read_rosbag2(
@@ -339,7 +338,7 @@ def read_rosbag2(
     path = Path(path)
     if not path.exists():
         raise FileFormatError(f"{path} does not exist; check the path")
-    asm = mcap_io._Assembler(stamps, on_error, topics)
+    asm = Assembler(stamps, on_error, topics)
     if path.is_dir():
         meta_yaml = bag_metadata(path)
         files = _bag_files(path, meta_yaml)
@@ -395,17 +394,12 @@ def rosbag2_summary(path: str | Path) -> list[TopicInfo]:
             for topic, (t, enc, logs) in _db3_log_times(f).items():
                 merged.setdefault(topic, (t, enc, []))[2].append(logs)
         elif f.suffix == ".mcap":
-            fh, buf = mcap_io._open_buffer(f)
-            sink = mcap_io._CountSink()
-            try:
-                mcap_io._McapPass(f, buf, sink).run()
-            finally:
-                mcap_io._close_buffer(fh, buf)
+            sink = count_mcap(f)
             for msg in sink.problems:
-                warnings.warn(msg, mcap_io.RecordingReadWarning, stacklevel=2)
+                warnings.warn(msg, RecordingReadWarning, stacklevel=2)
             for topic, (t, enc) in sink.info.items():
                 merged.setdefault(topic, (t, enc, []))[2].extend(sink.logs[topic])
         else:
             raise FileFormatError(f"{f}: summaries of compressed bag files are not supported; decompress first")
-    return [mcap_io.topic_info(topic, t, enc, np.concatenate(parts) if parts else np.zeros(0, np.int64))
+    return [topic_info(topic, t, enc, np.concatenate(parts) if parts else np.zeros(0, np.int64))
             for topic, (t, enc, parts) in sorted(merged.items())]

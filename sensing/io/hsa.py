@@ -40,16 +40,9 @@ from pathlib import Path
 
 import numpy as np
 
-from sensing.io.tables import (
-    NAN_TOKENS,
-    POSE_FIELDS,
-    decimal_to_ns,
-    file_metadata,
-    gaps_from_mask,
-    seconds_to_ns,
-    warn,
-)
+from sensing.io.reader_common import NAN_TOKENS, POSE_FIELDS, file_metadata, gaps_from_mask, warn
 from sensing.io.recording import Channel, Gap, Recording
+from sensing.io.time_units import decimal_to_ns, seconds_to_ns
 from sysid.errors import DataError, FileFormatError
 from sysid.fileio import sha256_file
 

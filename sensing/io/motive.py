@@ -39,20 +39,19 @@ from pathlib import Path
 
 import numpy as np
 
-from sensing.io.tables import (
+from sensing.io.reader_common import (
     POSE_FIELDS,
-    TextLines,
     check_file,
     file_metadata,
     gaps_from_mask,
     mark_missing,
-    seconds_to_ns,
     si_scale,
-    split_rows,
     too_big_error,
     warn,
 )
 from sensing.io.recording import Channel, Gap, Recording
+from sensing.io.text_blocks import TextLines, split_rows
+from sensing.io.time_units import seconds_to_ns
 from sysid.errors import DataError, FileFormatError
 
 __all__ = ["read_motive_csv", "is_motive_csv"]

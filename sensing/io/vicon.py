@@ -33,8 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
-from sensing.io.tables import (
-    TextLines,
+from sensing.io.reader_common import (
     check_file,
     file_metadata,
     gaps_from_mask,
@@ -44,6 +43,7 @@ from sensing.io.tables import (
     warn,
 )
 from sensing.io.recording import Channel, Gap, Recording
+from sensing.io.text_blocks import TextLines
 from sysid.errors import DataError, FileFormatError
 
 __all__ = ["read_vicon_csv", "is_vicon_csv", "VICON_SECTIONS"]

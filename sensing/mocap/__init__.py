@@ -1,69 +1,86 @@
 """Motion capture to configuration: poses, marker clusters, PCC curvatures, state estimation.
 
-``frames`` turns rigid-body frames into q (planar and 000's 3D parametrisation) and
-checks PCC consistency; ``aruco`` tracks markers in video; ``estimate`` smooths q
+``rotations`` holds quaternions, rotation matrices and pose rows; ``markers`` fits marker
+clusters to rigid-body poses (SE(3)) and puts channels on one clock; ``frames`` turns
+rigid-body frames into q (planar and 000's 3D parametrisation) and checks PCC consistency;
+``conventions`` detects or applies the bodies' axis conventions and holds the self-checks of
+mocap -> q; ``aruco`` tracks markers in video; ``estimate`` smooths q
 (Kalman/RTS, Savitzky-Golay) and bridges gaps; ``synthetic`` makes lab-like mocap
 recordings of simulated arms with known truth.
 """
 
 from sensing.mocap.aruco import (
     MarkerTrack,
-    marker_object_points,
     iter_images,
-    track_markers,
+    marker_object_points,
     recording_from_video,
+    track_markers,
+)
+from sensing.mocap.conventions import (
+    TANGENT_AXES,
+    TangentAxis,
+    detect_tangent_axis,
+    tangent_rotation,
 )
 from sensing.mocap.estimate import (
-    StateEstimate,
-    TimeGap,
-    Stretch,
     Bridged,
     ClockOffset,
-    transition,
-    process_noise,
-    measurement_variance,
-    kalman_states,
-    savgol_states,
-    find_gaps,
-    split_at_gaps,
+    StateEstimate,
+    Stretch,
+    TimeGap,
     bridge_gaps,
     clock_offset,
     experiment_from_recording,
+    find_gaps,
+    kalman_states,
+    measurement_variance,
+    process_noise,
+    savgol_states,
+    split_at_gaps,
+    transition,
 )
 from sensing.mocap.frames import (
-    RigidFit,
-    homogeneous,
-    MarkerCluster,
-    MarkerPoses,
-    PCCConsistency,
     ConfigurationResult,
-    quat_to_matrix,
-    matrix_to_quat,
-    poses_to_matrices,
-    matrices_to_poses,
-    rotation_log,
-    twist_angle,
-    fit_rigid,
-    cluster_poses,
+    PCCConsistency,
+    check_position_units,
+    configuration_from_recording,
+    curvatures_3d,
     detect_plane,
+    frames_3d,
+    pcc_consistency,
     planar_curvatures,
     planar_curvatures_from_positions,
     planar_frames,
-    segment_transform_3d,
     segment_params_3d,
-    curvatures_3d,
-    frames_3d,
-    pcc_consistency,
+    segment_transform_3d,
     straight_calibration,
-    check_position_units,
-    configuration_from_recording,
-    gaps_from_mask,
+)
+from sensing.mocap.markers import (
+    UNIT_SCALE,
+    MarkerCluster,
+    MarkerPoses,
+    RigidFit,
+    cluster_poses,
     common_clock,
+    fit_rigid,
+    gaps_from_mask,
+    scale_of,
+)
+from sensing.mocap.rotations import (
     POSE_FIELDS,
+    homogeneous,
+    matrices_to_poses,
+    matrix_to_quat,
+    poses_to_matrices,
+    quat_to_matrix,
+    rodrigues,
+    rotation_log,
+    twist_angle,
+    wrap_angle,
 )
 from sensing.mocap.synthetic import (
-    mocap_recording,
     EMBED_Y_UP,
+    mocap_recording,
 )
 
 __all__ = [
@@ -79,7 +96,10 @@ __all__ = [
     "RigidFit",
     "StateEstimate",
     "Stretch",
+    "TANGENT_AXES",
+    "TangentAxis",
     "TimeGap",
+    "UNIT_SCALE",
     "bridge_gaps",
     "check_position_units",
     "clock_offset",
@@ -88,6 +108,7 @@ __all__ = [
     "configuration_from_recording",
     "curvatures_3d",
     "detect_plane",
+    "detect_tangent_axis",
     "experiment_from_recording",
     "find_gaps",
     "fit_rigid",
@@ -109,13 +130,17 @@ __all__ = [
     "process_noise",
     "quat_to_matrix",
     "recording_from_video",
+    "rodrigues",
     "rotation_log",
     "savgol_states",
+    "scale_of",
     "segment_params_3d",
     "segment_transform_3d",
     "split_at_gaps",
     "straight_calibration",
+    "tangent_rotation",
     "track_markers",
     "transition",
     "twist_angle",
+    "wrap_angle",
 ]

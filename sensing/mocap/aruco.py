@@ -29,9 +29,10 @@ from typing import Any
 
 import numpy as np
 
-from sensing.mocap.frames import POSE_FIELDS, gaps_from_mask, homogeneous, matrix_to_quat
 from sensing.io.recording import Channel, Gap, Recording
-from sysid._validation import as_array, check_positive
+from sensing.mocap.markers import gaps_from_mask
+from sensing.mocap.rotations import POSE_FIELDS, homogeneous, matrix_to_quat
+from sysid.checks import as_array, check_positive
 from sysid.errors import DataError, FileFormatError, ParameterError
 
 __all__ = ["MarkerTrack", "marker_object_points", "iter_images", "track_markers", "recording_from_video"]

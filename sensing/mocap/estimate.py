@@ -19,6 +19,10 @@ Gaps and clocks
 ---------------
 :func:`find_gaps`, :func:`split_at_gaps` and :func:`bridge_gaps` deal with occlusions: gaps up to
 ``max_bridge_s`` are bridged (and flagged), longer ones split the experiment.
+The default :data:`DEFAULT_MAX_BRIDGE_S` (0.2 s) bridges mocap dropouts of up to ~150 ms at 100 Hz;
+the smoother predicts through them (``q_var`` grows towards the gap's middle).  Each split and each
+piece dropped (< ``min_duration_s``) warns once and is listed in ``source["occlusions"]``; a piece
+after a split has ``source["initial_state"] = "measured"`` (it starts mid-motion, not at rest).
 :func:`clock_offset` estimates the offset between two streams by cross-correlation.
 :func:`experiment_from_recording` puts it all together and returns one
 :class:`~sysid.identify.experiment.Experiment` per gap-free stretch.
@@ -27,6 +31,7 @@ Gaps and clocks
 from __future__ import annotations
 
 import re
+import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Literal
@@ -34,7 +39,7 @@ from typing import Literal
 import numpy as np
 
 from sensing.io.recording import Recording
-from sysid._validation import as_array, as_vector, check_positive
+from sysid.checks import as_array, as_vector, check_positive
 from sysid.errors import DataError, ParameterError, ShapeError
 from sysid.identify.experiment import Experiment
 
@@ -50,11 +55,17 @@ __all__ = [
     "kalman_states",
     "savgol_states",
     "find_gaps",
+    "count_missing",
     "split_at_gaps",
     "bridge_gaps",
     "clock_offset",
     "experiment_from_recording",
+    "DEFAULT_MAX_BRIDGE_S",
+    "describe_occlusion",
 ]
+
+DEFAULT_MAX_BRIDGE_S = 0.2
+"""Longest gap [s] between valid samples that is bridged by default (mocap dropouts up to ~150 ms)."""
 
 Model = Literal["white_jerk", "constant_acceleration"]
 
@@ -499,6 +510,43 @@ def find_gaps(t_s: np.ndarray, q: np.ndarray, *, nominal_dt_s: float | None = No
     return out
 
 
+def count_missing(t_ns: np.ndarray, values: np.ndarray, *, regular_share: float = 0.8) -> tuple[int, int]:
+    """``(gaps, missing samples)`` of one channel: NaN rows, and absent stamps on a regular clock.
+
+    Parameters
+    ----------
+    t_ns : (N,) [ns]
+        Stamps, increasing.
+    values : (N,) or (N, k)
+        A row is missing when any column is not finite.
+    regular_share
+        Absent stamps (intervals above 1.5 times the median) are counted only when at least this
+        share of the intervals lies within 25 % of the median: a mocap or sensor clock, not
+        commands sent when they change.
+
+    Returns
+    -------
+    (int, int)
+        Number of gaps (runs of missing samples) and of missing samples.
+    """
+    t = np.asarray(t_ns, dtype=np.int64).ravel()
+    valid = _valid_rows(values)
+    n_nan = int((~valid).sum())
+    if t.size < 3:
+        return int(n_nan > 0), n_nan
+    d = np.diff(t).astype(np.float64)
+    h = float(np.median(d))
+    regular = h > 0 and float(np.mean(np.abs(d - h) <= 0.25 * h)) >= regular_share
+    if not regular:  # count the runs of NaN rows only
+        runs = int(np.sum(np.diff(np.concatenate([[0], (~valid).astype(np.int8)])) == 1))
+        return runs, n_nan
+    gaps = find_gaps(t * 1e-9, values, nominal_dt_s=h * 1e-9)
+    n_lead = int(np.argmax(valid)) if valid.any() else t.size  # NaN rows before the first / after the last valid
+    n_trail = int(np.argmax(valid[::-1])) if valid.any() else 0
+    edge = int(n_lead > 0) + int(n_trail > 0)
+    return len(gaps) + edge, sum(g.n_missing for g in gaps) + n_lead + n_trail
+
+
 def split_at_gaps(
     t_s: np.ndarray, q: np.ndarray, *, max_bridge_s: float, min_duration_s: float = 0.0,
     nominal_dt_s: float | None = None,
@@ -772,7 +820,7 @@ def experiment_from_recording(
     plane: object = "base",
     straight: tuple[float, float] | None = None,
     position_unit: str | None = None,
-    max_bridge_s: float = 0.1,
+    max_bridge_s: float = DEFAULT_MAX_BRIDGE_S,
     min_duration_s: float = 1.0,
     model: Model = "white_jerk",
     measurement_var: float | Sequence[float] | np.ndarray | None = None,
@@ -803,8 +851,9 @@ def experiment_from_recording(
         Passed to :func:`sensing.mocap.frames.configuration_from_recording`.
     max_bridge_s
         Gaps up to this [s] (between valid samples) are bridged and flagged; longer ones split.
+        Each split warns once with its span.
     min_duration_s
-        Shorter stretches [s] are dropped.
+        Shorter stretches [s] are dropped; each dropped piece warns once with its span.
     model, measurement_var, process_var
         Kalman settings (see :func:`kalman_states`); estimated per stretch when not given.
     savgol_window_s
@@ -816,7 +865,11 @@ def experiment_from_recording(
     -------
     list of Experiment
         ``source`` holds ``bridged`` ((N,) bool: samples estimated across an occlusion), the
-        stretch bounds (``t0_ns``), the noise settings and the PCC-consistency summary.
+        stretch bounds (``t0_ns``), the noise settings, the PCC-consistency summary,
+        ``occlusions`` (every split and dropped piece of the recording: dicts with ``kind``
+        ``"split"`` or ``"dropped"``, ``start_s``, ``end_s`` [s from the first valid sample] and
+        ``reason``) and ``initial_state`` (``"measured"`` for a piece that starts after a split,
+        mid-motion; ``"rest"`` otherwise).
     """
     from sensing.mocap.frames import configuration_from_recording
 
@@ -849,9 +902,20 @@ def experiment_from_recording(
     h = h_meas if rate_hz is None else 1.0 / float(rate_hz)
     if rate_hz is not None:
         check_positive("rate_hz", rate_hz, unit="Hz")
-    stretches = split_at_gaps(t_meas, z, max_bridge_s=max_bridge_s, min_duration_s=min_duration_s,
-                              nominal_dt_s=h_meas)
-    gaps = [g for g in find_gaps(t_meas, z, nominal_dt_s=h_meas) if g.duration_s <= max_bridge_s]
+    check_positive("max_bridge_s", max_bridge_s, strict=False, unit="s")
+    stretches = split_at_gaps(t_meas, z, max_bridge_s=max_bridge_s, min_duration_s=0.0, nominal_dt_s=h_meas)
+    all_gaps = find_gaps(t_meas, z, nominal_dt_s=h_meas)
+    gaps = [g for g in all_gaps if g.duration_s <= max_bridge_s]
+    label0 = name or "experiment"
+    occlusions: list[dict[str, object]] = [
+        {"kind": "split", "start_s": g.t_before_s, "end_s": g.t_after_s, "duration_s": g.duration_s,
+         "n_missing": g.n_missing, "reason": f"gap of {1e3 * g.duration_s:.0f} ms > max_bridge_s = "
+                                             f"{1e3 * max_bridge_s:.0f} ms"}
+        for g in all_gaps if g.duration_s > max_bridge_s]
+    first_valid = float(t_meas[valid][0])
+
+    def dropped(a: float, b: float, why: str) -> None:
+        occlusions.append({"kind": "dropped", "start_s": a, "end_s": b, "duration_s": b - a, "reason": why})
     cmd_chans = [recording[c] for c in cmd_names]
     units = {c.unit for c in cmd_chans}
     unit = units.pop() if len(units) == 1 else "mixed"
@@ -862,6 +926,7 @@ def experiment_from_recording(
         u = np.concatenate([c.resample(grid_ns) for c in cmd_chans], axis=1)
         has_u = np.all(np.isfinite(u), axis=1)
         if not has_u.any():
+            dropped(st.start_s, st.end_s, "no commands recorded over it")
             continue
         keep = np.arange(int(np.argmax(has_u)), grid.size)
         if (~has_u[keep]).any():
@@ -869,6 +934,8 @@ def experiment_from_recording(
                             f"{grid[keep][~has_u[keep]][0]:.3f} s; check the command channels")
         grid, grid_ns, u = grid[keep], grid_ns[keep], u[keep]
         if grid.size < 4 or grid[-1] - grid[0] < min_duration_s:
+            dropped(float(grid[0]), float(grid[-1]), f"{grid[-1] - grid[0]:.2f} s with commands < min_duration_s = "
+                                                     f"{min_duration_s:g} s")
             continue
         sl = slice(st.i0, st.i1)
         tm, zm = t_meas[sl], z[sl]
@@ -900,16 +967,35 @@ def experiment_from_recording(
             settings = {"measurement_var": est.measurement_var.tolist(), "model": est.model}
         else:
             raise ParameterError(f"smoother: expected 'rts', 'kalman' or 'savgol', got {smoother!r}")
-        label = name if len(stretches) == 1 else f"{name}#{k}"
+        label = name if len(stretches) == 1 else f"{name}#{len(out)}"
+        mid_motion = st.start_s > first_valid + 0.5 * h_meas  # after a split: the arm is moving
         out.append(Experiment(
             t=grid - grid[0], u=u, q=q_out, qd=qd, qdd=qdd, q_var=q_var, command_unit=unit,
             source={"recording": dict(recording.metadata), "commands": cmd_names,
                     "configuration": q_ch.source, "t0_ns": int(grid_ns[0]), "stretch": k,
                     "bridged": bridged, "n_bridged": int(bridged.sum()), "smoother": smoother,
-                    "rate_hz": 1.0 / h, **settings, "pcc_consistency": consistency},
+                    "rate_hz": 1.0 / h, **settings, "pcc_consistency": consistency,
+                    "initial_state": "measured" if mid_motion else "rest"},
             name=label,
         ))
+    occlusions.sort(key=lambda ev: (float(ev["start_s"]), str(ev["kind"])))  # type: ignore[arg-type]
+    for ev in occlusions:
+        warnings.warn(f"{label0}: {describe_occlusion(ev)}", UserWarning, stacklevel=2)
     if not out:
-        raise DataError(f"{name or 'experiment'}: no stretch of at least {min_duration_s} s with commands "
+        raise DataError(f"{label0}: no stretch of at least {min_duration_s} s with commands "
                         "and configuration; lower min_duration_s or raise max_bridge_s")
+    for e in out:
+        e.source["occlusions"] = [dict(ev) for ev in occlusions]
+    if len(stretches) > 1 and len(out) == 1:  # one piece kept of several: name it by the recording
+        out[0] = Experiment(t=out[0].t, u=out[0].u, q=out[0].q, qd=out[0].qd, qdd=out[0].qdd, q_var=out[0].q_var,
+                            command_unit=out[0].command_unit, source=out[0].source, name=name)
     return out
+
+
+def describe_occlusion(event: dict[str, object]) -> str:
+    """One line for a split or dropped piece from ``Experiment.source["occlusions"]``."""
+    a, b = float(event["start_s"]), float(event["end_s"])  # type: ignore[arg-type]
+    if event["kind"] == "split":
+        return (f"split at the occlusion {a:.3f}-{b:.3f} s ({event['reason']}); the piece after it starts from "
+                "its measured state (raise max_bridge_s to bridge it)")
+    return (f"dropped the piece {a:.3f}-{b:.3f} s ({event['reason']}); lower min_duration_s to keep it")

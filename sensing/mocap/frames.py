@@ -2,10 +2,9 @@
 
 The path is ``markers -> rigid-body poses (SE(3)) -> relative poses -> q``:
 
-* :func:`fit_rigid` fits a cluster's known marker layout to the measured markers of every frame
-  (Kabsch/Umeyama least squares with a reflection guard, vectorised over frames) and reports the
-  RMS residual; frames with fewer than 3 markers, collinear markers or a residual above a
-  threshold become missing (NaN), with the reason recorded.
+* :func:`sensing.mocap.markers.fit_rigid` fits a cluster's known marker layout to the measured
+  markers of every frame (:mod:`sensing.mocap.markers`; rotations and poses are in
+  :mod:`sensing.mocap.rotations`).
 * :func:`planar_curvatures` turns a chain of frames (base + one frame at the end of every segment)
   into the planar degrees of curvature ``q_i`` [rad] of 001 eq. (1): the relative rotation
   between consecutive frames about the normal of the arm's plane, unwrapped over time.
@@ -52,6 +51,7 @@ alternating sign, so orientations should be preferred when available.
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Literal
@@ -59,24 +59,36 @@ from typing import Literal
 import numpy as np
 
 from sensing.io.recording import Channel, Gap, Recording
-from sysid._validation import as_array, as_vector, check_positive
+from sensing.mocap.conventions import (
+    PCC_MEDIAN_LIMIT,
+    PCC_P95_LIMIT,
+    PLANE_ANGLE_LIMIT_DEG,
+    Q_CHECKS,
+    TANGENT_AXES,
+    check_frame_order,
+    check_position_units,
+    detect_tangent_axis,
+    orient_normal,
+    pcc_residual_failures,
+    plane_angle_deg,
+    tangent_rotation,
+)
+from sensing.mocap.markers import UNIT_SCALE, common_clock, gaps_from_mask, scale_of
+from sensing.mocap.rotations import (
+    matrix_to_quat,
+    poses_to_matrices,
+    quat_to_matrix,
+    rodrigues,
+    rotation_log,
+    twist_angle,
+    wrap_angle,
+)
+from sysid.checks import as_array, as_vector, check_positive
 from sysid.errors import DataError, ParameterError, ShapeError
 
 __all__ = [
-    "RigidFit",
-    "homogeneous",
-    "MarkerCluster",
-    "MarkerPoses",
     "PCCConsistency",
     "ConfigurationResult",
-    "quat_to_matrix",
-    "matrix_to_quat",
-    "poses_to_matrices",
-    "matrices_to_poses",
-    "rotation_log",
-    "twist_angle",
-    "fit_rigid",
-    "cluster_poses",
     "detect_plane",
     "planar_curvatures",
     "planar_curvatures_from_positions",
@@ -89,180 +101,7 @@ __all__ = [
     "straight_calibration",
     "check_position_units",
     "configuration_from_recording",
-    "gaps_from_mask",
-    "common_clock",
-    "POSE_FIELDS",
 ]
-
-POSE_FIELDS = ("x", "y", "z", "qx", "qy", "qz", "qw")
-_UNIT_SCALE = {"m": 1.0, "mm": 1e-3, "cm": 1e-2}
-
-
-# ============================================================ rotations and poses
-def quat_to_matrix(quat: np.ndarray) -> np.ndarray:
-    """Rotation matrices from quaternions ``[qx, qy, qz, qw]``.
-
-    Parameters
-    ----------
-    quat : (..., 4)
-        Quaternions, scalar last; normalised here (NaN stays NaN).
-
-    Returns
-    -------
-    numpy.ndarray
-        ``(..., 3, 3)`` rotation matrices.
-    """
-    q = np.asarray(quat, dtype=np.float64)
-    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
-    x, y, z, w = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
-    r = np.empty(q.shape[:-1] + (3, 3))
-    r[..., 0, 0] = 1 - 2 * (y * y + z * z)
-    r[..., 0, 1] = 2 * (x * y - z * w)
-    r[..., 0, 2] = 2 * (x * z + y * w)
-    r[..., 1, 0] = 2 * (x * y + z * w)
-    r[..., 1, 1] = 1 - 2 * (x * x + z * z)
-    r[..., 1, 2] = 2 * (y * z - x * w)
-    r[..., 2, 0] = 2 * (x * z - y * w)
-    r[..., 2, 1] = 2 * (y * z + x * w)
-    r[..., 2, 2] = 1 - 2 * (x * x + y * y)
-    return r
-
-
-def matrix_to_quat(rot: np.ndarray) -> np.ndarray:
-    """Quaternions ``[qx, qy, qz, qw]`` (``qw >= 0``) from rotation matrices.
-
-    Shepperd's method: the largest of the four squared components is computed from the diagonal
-    and the others from off-diagonal sums, so the result is accurate for every rotation.
-
-    Parameters
-    ----------
-    rot : (..., 3, 3)
-        Rotation matrices (NaN rows give NaN quaternions).
-
-    Returns
-    -------
-    numpy.ndarray
-        ``(..., 4)`` unit quaternions.
-    """
-    r = np.asarray(rot, dtype=np.float64)
-    m00, m11, m22 = r[..., 0, 0], r[..., 1, 1], r[..., 2, 2]
-    tr = m00 + m11 + m22
-    cand = np.stack([m00, m11, m22, tr], axis=-1)
-    k = np.argmax(np.nan_to_num(cand, nan=-np.inf), axis=-1)
-    out = np.empty(r.shape[:-2] + (4,))
-    with np.errstate(invalid="ignore", divide="ignore"):
-        # k = 3: w largest
-        s = np.sqrt(np.maximum(1.0 + tr, 0.0)) * 2.0
-        qw = np.stack([(r[..., 2, 1] - r[..., 1, 2]) / s, (r[..., 0, 2] - r[..., 2, 0]) / s,
-                       (r[..., 1, 0] - r[..., 0, 1]) / s, 0.25 * s], axis=-1)
-        s = np.sqrt(np.maximum(1.0 + m00 - m11 - m22, 0.0)) * 2.0
-        qx = np.stack([0.25 * s, (r[..., 0, 1] + r[..., 1, 0]) / s, (r[..., 0, 2] + r[..., 2, 0]) / s,
-                       (r[..., 2, 1] - r[..., 1, 2]) / s], axis=-1)
-        s = np.sqrt(np.maximum(1.0 - m00 + m11 - m22, 0.0)) * 2.0
-        qy = np.stack([(r[..., 0, 1] + r[..., 1, 0]) / s, 0.25 * s, (r[..., 1, 2] + r[..., 2, 1]) / s,
-                       (r[..., 0, 2] - r[..., 2, 0]) / s], axis=-1)
-        s = np.sqrt(np.maximum(1.0 - m00 - m11 + m22, 0.0)) * 2.0
-        qz = np.stack([(r[..., 0, 2] + r[..., 2, 0]) / s, (r[..., 1, 2] + r[..., 2, 1]) / s, 0.25 * s,
-                       (r[..., 1, 0] - r[..., 0, 1]) / s], axis=-1)
-    out[:] = np.where((k == 0)[..., None], qx, np.where((k == 1)[..., None], qy,
-                                                         np.where((k == 2)[..., None], qz, qw)))
-    out = np.where(out[..., 3:4] < 0, -out, out)
-    return out / np.linalg.norm(out, axis=-1, keepdims=True)
-
-
-def homogeneous(rotation: np.ndarray, position: np.ndarray) -> np.ndarray:
-    """``(..., 4, 4)`` homogeneous transforms from rotations ``(..., 3, 3)`` and positions ``(..., 3)`` [m]."""
-    t = np.zeros(np.shape(position)[:-1] + (4, 4))
-    t[..., :3, :3] = rotation
-    t[..., :3, 3] = position
-    t[..., 3, 3] = 1.0
-    return t
-
-
-def poses_to_matrices(poses: np.ndarray) -> np.ndarray:
-    """Homogeneous transforms from pose rows ``(x, y, z, qx, qy, qz, qw)``.
-
-    Parameters
-    ----------
-    poses : (..., 7)
-        Position [m] and quaternion (scalar last).
-
-    Returns
-    -------
-    numpy.ndarray
-        ``(..., 4, 4)``; NaN where the pose is NaN.
-    """
-    p = as_array("poses", poses, (7,), hint="rows are (x, y, z, qx, qy, qz, qw)")
-    return homogeneous(quat_to_matrix(p[..., 3:7]), p[..., :3])
-
-
-def matrices_to_poses(frames: np.ndarray) -> np.ndarray:
-    """Pose rows ``(x, y, z, qx, qy, qz, qw)`` from homogeneous transforms ``(..., 4, 4)``."""
-    t = as_array("frames", frames, (4, 4))
-    return np.concatenate([t[..., :3, 3], matrix_to_quat(t[..., :3, :3])], axis=-1)
-
-
-def rotation_log(rot: np.ndarray) -> np.ndarray:
-    """Rotation vectors (axis times angle [rad], angle in [0, pi]) of rotation matrices.
-
-    Parameters
-    ----------
-    rot : (..., 3, 3)
-
-    Returns
-    -------
-    numpy.ndarray
-        ``(..., 3)``; exact and smooth through the identity (no 0/0).
-    """
-    q = matrix_to_quat(rot)
-    v, w = q[..., :3], q[..., 3]
-    nv = np.linalg.norm(v, axis=-1)
-    angle = 2.0 * np.arctan2(nv, w)
-    # angle / |v| -> 2 / w as |v| -> 0 (w >= 0 from matrix_to_quat)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        scale = np.where(nv > 1e-12, angle / np.where(nv > 1e-12, nv, 1.0), 2.0 / np.maximum(w, 1e-300))
-    return v * scale[..., None]
-
-
-def _rodrigues(w: np.ndarray) -> np.ndarray:
-    """``exp([w]x)`` for rotation vectors ``w`` ``(..., 3)`` -> ``(..., 3, 3)``, smooth at 0."""
-    th2 = np.sum(w * w, axis=-1)
-    th = np.sqrt(th2)
-    a = np.sinc(th / np.pi)  # sin(th)/th
-    b = 0.5 * np.sinc(th / (2 * np.pi)) ** 2  # (1 - cos th)/th^2
-    k = np.zeros(w.shape[:-1] + (3, 3))
-    k[..., 0, 1], k[..., 0, 2] = -w[..., 2], w[..., 1]
-    k[..., 1, 0], k[..., 1, 2] = w[..., 2], -w[..., 0]
-    k[..., 2, 0], k[..., 2, 1] = -w[..., 1], w[..., 0]
-    eye = np.broadcast_to(np.eye(3), k.shape)
-    return eye + a[..., None, None] * k + b[..., None, None] * (k @ k)
-
-
-def twist_angle(rot: np.ndarray, axis: np.ndarray) -> np.ndarray:
-    """Angle [rad] of the twist of ``rot`` about ``axis`` (swing-twist decomposition).
-
-    For a rotation about ``axis`` this is its angle; for a general rotation it is the angle of
-    the closest rotation about ``axis`` (the part a planar model can represent).
-
-    Parameters
-    ----------
-    rot : (..., 3, 3)
-        Rotation matrices.
-    axis : (..., 3)
-        Unit axes (broadcast against ``rot``'s leading dimensions).
-
-    Returns
-    -------
-    numpy.ndarray
-        ``(...)`` angles in (-pi, pi].
-    """
-    q = matrix_to_quat(rot)
-    proj = np.sum(q[..., :3] * np.asarray(axis, dtype=np.float64), axis=-1)
-    return _wrap(2.0 * np.arctan2(proj, q[..., 3]))
-
-
-def _wrap(a: np.ndarray) -> np.ndarray:
-    return np.angle(np.exp(1j * np.asarray(a)))
 
 
 def _unwrap_columns(q: np.ndarray) -> np.ndarray:
@@ -283,278 +122,6 @@ def _unit(v: np.ndarray, name: str) -> np.ndarray:
     return v / n
 
 
-# ============================================================ markers -> SE(3)
-@dataclass(frozen=True, eq=False)
-class RigidFit:
-    """Per-frame least-squares rigid fit of a marker cluster.
-
-    Attributes
-    ----------
-    rotation : (N, 3, 3)
-        Body-to-world rotation (NaN where missing).
-    position : (N, 3)
-        Body origin in the world [m] (NaN where missing).
-    rms_m : (N,)
-        RMS distance [m] between the measured markers and the fitted layout (NaN where fewer
-        than 3 markers).
-    n_markers : (N,)
-        Number of markers used.
-    valid : (N,)
-        True where the pose is usable.
-    reason : (N,)
-        ``""`` where valid, else why the frame is missing (``"fewer than 3 markers"``,
-        ``"collinear markers"``, ``"residual above max_rms_m"``).
-    """
-
-    rotation: np.ndarray
-    position: np.ndarray
-    rms_m: np.ndarray
-    n_markers: np.ndarray
-    valid: np.ndarray
-    reason: np.ndarray
-
-    @property
-    def frames(self) -> np.ndarray:
-        """``(N, 4, 4)`` homogeneous transforms (NaN where missing)."""
-        return homogeneous(self.rotation, self.position)
-
-    @property
-    def missing(self) -> dict[str, np.ndarray]:
-        """Reason -> indices of the frames missing for that reason."""
-        out: dict[str, np.ndarray] = {}
-        for r in np.unique(self.reason[~self.valid]):
-            out[str(r)] = np.flatnonzero(self.reason == r)
-        return out
-
-
-def fit_rigid(
-    model: np.ndarray,
-    measured: np.ndarray,
-    *,
-    max_rms_m: float | None = None,
-) -> RigidFit:
-    """Fit a marker layout to measured markers, frame by frame (Kabsch/Umeyama, no scale).
-
-    Minimises ``sum_k |R a_k + p - b_k|^2`` over the valid markers of each frame; the reflection
-    guard (``diag(1, 1, sign det)``) keeps ``R`` a proper rotation.
-
-    Parameters
-    ----------
-    model : (k, 3)
-        Marker positions in the body frame [m] (the cluster's known layout).
-    measured : (N, k, 3)
-        Measured marker positions in the world [m]; NaN marks an occluded marker.
-    max_rms_m
-        Frames whose RMS residual exceeds this [m] become missing (a swapped or ghost marker).
-
-    Returns
-    -------
-    RigidFit
-    """
-    a = as_array("model", model, (None, 3), hint="one row (x, y, z) [m] per marker")
-    if a.ndim != 2:
-        raise ShapeError(f"model: expected (k, 3), got {a.shape}")
-    k = a.shape[0]
-    b = as_array("measured", measured, (k, 3), hint=f"expected (N, {k}, 3): frames x markers x xyz")
-    if b.ndim == 2:
-        b = b[None]
-    if b.ndim != 3:
-        raise ShapeError(f"measured: expected (N, {k}, 3), got {b.shape}")
-    if k < 3:
-        raise ParameterError(f"model: a rigid body needs at least 3 markers, got {k}")
-    sv = np.linalg.svd(a - a.mean(0), compute_uv=False)
-    if sv[1] < 1e-9 * max(sv[0], 1e-300):
-        raise ParameterError("model: the markers are collinear, so rotation about their line is "
-                             "undetermined; use at least 3 non-collinear markers")
-    w = np.all(np.isfinite(b), axis=2).astype(np.float64)  # (N, k)
-    n = w.sum(1)
-    bz = np.where(w[..., None] > 0, b, 0.0)
-    safe_n = np.maximum(n, 1.0)[:, None]
-    ca = (w @ a) / safe_n  # (N, 3)
-    cb = np.einsum("nk,nki->ni", w, bz) / safe_n
-    a0 = a[None] - ca[:, None, :]
-    b0 = (bz - cb[:, None, :]) * w[..., None]
-    h = np.einsum("nki,nkj->nij", a0 * w[..., None], b0)  # sum a b^T
-    u, s, vt = np.linalg.svd(h)
-    v = np.swapaxes(vt, -1, -2)
-    ut = np.swapaxes(u, -1, -2)
-    d = np.sign(np.linalg.det(v @ ut))
-    d = np.where(d == 0, 1.0, d)
-    dm = np.zeros_like(h)
-    dm[:, 0, 0] = 1.0
-    dm[:, 1, 1] = 1.0
-    dm[:, 2, 2] = d
-    rot = v @ dm @ ut
-    pos = cb - np.einsum("nij,nj->ni", rot, ca)
-    pred = np.einsum("nij,kj->nki", rot, a) + pos[:, None, :]
-    res2 = np.sum(((pred - bz) ** 2) * w[..., None], axis=(1, 2))
-    rms = np.sqrt(res2 / safe_n[:, 0])
-    # collinear subsets: the model points actually used have a rank-1 spread
-    spread = np.einsum("nki,nkj->nij", a0 * w[..., None], a0)
-    ev = np.linalg.eigvalsh(spread)  # ascending
-    collinear = ev[:, 1] < 1e-9 * np.maximum(ev[:, 2], 1e-300)
-    reason = np.full(b.shape[0], "", dtype=object)
-    few = n < 3
-    reason[collinear & ~few] = "collinear markers"
-    reason[few] = "fewer than 3 markers"
-    if max_rms_m is not None:
-        reason[(reason == "") & (rms > max_rms_m)] = "residual above max_rms_m"
-    valid = reason == ""
-    rot[~valid] = np.nan
-    pos[~valid] = np.nan
-    rms[few] = np.nan
-    return RigidFit(rotation=rot, position=pos, rms_m=rms, n_markers=n.astype(np.int64),
-                    valid=valid, reason=reason)
-
-
-@dataclass(frozen=True, eq=False)
-class MarkerCluster:
-    """A rigid body defined by its markers.
-
-    Parameters
-    ----------
-    name
-        Name of the body (becomes the pose channel's name).
-    markers
-        Channel names of the markers in a recording, each with fields (x, y, z).
-    positions : (k, 3)
-        Marker positions in the body frame [m].
-    """
-
-    name: str
-    markers: tuple[str, ...]
-    positions: np.ndarray
-
-    def __post_init__(self) -> None:
-        object.__setattr__(self, "markers", tuple(self.markers))
-        pos = as_array(f"cluster {self.name!r} positions", self.positions, (len(self.markers), 3),
-                       hint="one body-frame position [m] per marker name")
-        if pos.ndim != 2:
-            raise ShapeError(f"cluster {self.name!r}: positions must be (k, 3), got {pos.shape}")
-        pos = np.array(pos, copy=True)
-        pos.setflags(write=False)
-        object.__setattr__(self, "positions", pos)
-
-    @classmethod
-    def from_reference(
-        cls, name: str, markers: Sequence[str], measured: np.ndarray,
-        rotation: np.ndarray | None = None,
-    ) -> MarkerCluster:
-        """Define the body frame from one reference sample of the markers.
-
-        The origin is the markers' centroid; the axes are the world axes (or those of
-        ``rotation``, a body-to-world rotation ``(3, 3)``) at that moment.
-
-        Parameters
-        ----------
-        measured : (k, 3) or (N, k, 3)
-            Marker positions [m]; several samples are averaged (NaN ignored).
-        """
-        m = as_array("measured", measured, (len(markers), 3))
-        if m.ndim == 3:
-            m = np.nanmean(m, axis=0)
-        if not np.all(np.isfinite(m)):
-            raise DataError(f"cluster {name!r}: a marker is missing in every reference sample; "
-                            "choose reference samples where all markers are seen")
-        rel = m - m.mean(0)
-        if rotation is not None:
-            rel = rel @ np.asarray(rotation, dtype=np.float64)  # R^T (m - c)
-        return cls(name=name, markers=tuple(markers), positions=rel)
-
-
-@dataclass(frozen=True, eq=False)
-class MarkerPoses:
-    """Poses of one marker cluster from a recording.
-
-    Attributes
-    ----------
-    pose : Channel
-        Kind ``"pose"``, fields :data:`POSE_FIELDS`, unit ``"m"``; NaN where missing.
-    rms : Channel
-        RMS marker residual [m].
-    gaps : tuple of Gap
-        Where the pose is missing, with the reason.
-    fit : RigidFit
-        The per-frame fit.
-    """
-
-    pose: Channel
-    rms: Channel
-    gaps: tuple[Gap, ...]
-    fit: RigidFit
-
-
-def cluster_poses(
-    recording: Recording,
-    cluster: MarkerCluster,
-    *,
-    position_unit: str | None = None,
-    max_rms_m: float | None = 0.005,
-    max_gap_s: float | None = None,
-) -> MarkerPoses:
-    """Fit a marker cluster in every frame of a recording.
-
-    The markers are put on one clock (the union of their timestamps; a marker without a sample at
-    a stamp counts as occluded there).
-
-    Parameters
-    ----------
-    recording
-        Holds one channel per marker (fields x, y, z).
-    cluster
-        Marker channel names and body-frame layout [m].
-    position_unit
-        Unit of the marker positions (``"m"``, ``"mm"``, ``"cm"``); default: the channels' unit,
-        else metres.
-    max_rms_m
-        Residual [m] above which a frame is rejected (``None``: never).
-    max_gap_s
-        A marker sample farther than this [s] from a stamp of the common clock is not used there
-        (default: 0.4 of the median sample interval; see :func:`common_clock`).
-
-    Returns
-    -------
-    MarkerPoses
-    """
-    chans = [recording[m] for m in cluster.markers]
-    unit = position_unit or (chans[0].unit or "m")
-    scale = _scale_of(unit)
-    t_ns, meas = common_clock(chans, max_gap_s)
-    meas = meas[..., :3] * scale
-    fit = fit_rigid(cluster.positions, meas, max_rms_m=max_rms_m)
-    poses = np.concatenate([fit.position, matrix_to_quat(fit.rotation)], axis=1)
-    src = f"markers:{','.join(cluster.markers)}"
-    pose = Channel(t_ns, poses, unit="m", source=src, fields=POSE_FIELDS, kind="pose")
-    rms = Channel(t_ns, fit.rms_m[:, None], unit="m", source=src, fields=("rms",), kind="continuous")
-    gaps: list[Gap] = []
-    for r in np.unique(fit.reason[~fit.valid]):
-        gaps += gaps_from_mask(cluster.name, t_ns, fit.reason == r, str(r))
-    gaps.sort(key=lambda g: g.start_ns)
-    return MarkerPoses(pose=pose, rms=rms, gaps=tuple(gaps), fit=fit)
-
-
-def gaps_from_mask(channel: str, t_ns: np.ndarray, missing: np.ndarray, reason: str) -> list[Gap]:
-    """One :class:`~sensing.io.recording.Gap` per run of ``missing`` samples.
-
-    Parameters
-    ----------
-    channel
-        Channel name recorded in the gaps.
-    t_ns : (N,)
-        Sample times [ns].
-    missing : (N,)
-        True where a sample is missing.
-    reason
-        Why.
-    """
-    m = np.asarray(missing, dtype=bool)
-    if not m.any():
-        return []
-    d = np.diff(np.r_[0, m.astype(np.int8), 0])
-    starts, stops = np.flatnonzero(d == 1), np.flatnonzero(d == -1)
-    return [Gap(channel, int(t_ns[s]), int(t_ns[e - 1]), int(e - s), reason) for s, e in zip(starts, stops)]
-
-
 # ============================================================ planar arm
 def detect_plane(frames: np.ndarray) -> np.ndarray:
     """Normal of the arm's plane from a chain of frames, by SVD.
@@ -571,9 +138,11 @@ def detect_plane(frames: np.ndarray) -> np.ndarray:
     Returns
     -------
     numpy.ndarray
-        ``(3,)`` unit normal.  Its sign is not observable from positions: it is chosen so that its
-        largest-magnitude world component is positive; give the normal explicitly to fix the sign
-        of ``q``.
+        ``(3,)`` unit normal.  Its sign is not observable from positions: it is the one on the side
+        of the base frame's (frame 0's) +z, the PCC convention, for any base rotation in the world
+        (level, vertical, hanging, tilted); only when the base's z lies within 11.5 deg of the plane
+        (it does not follow the convention) is the sign chosen so that the normal's largest world
+        component is positive, and the normal should then be given explicitly.
 
     Raises
     ------
@@ -601,6 +170,10 @@ def detect_plane(frames: np.ndarray) -> np.ndarray:
     if normal is None:
         raise DataError("cannot detect the arm's plane: positions are collinear and segments never "
                         "bend; give the plane normal explicitly (plane=(nx, ny, nz))")
+    base_z = t[:, 0, :3, 2] if t.ndim == 4 else t[0, :3, 2]
+    oriented, cosine = orient_normal(normal, base_z)
+    if cosine >= 0.2:
+        return oriented
     i = int(np.argmax(np.abs(normal)))
     return normal * np.sign(normal[i])
 
@@ -703,7 +276,7 @@ def planar_curvatures_from_positions(
     q = np.empty(alpha.shape)
     theta = np.zeros(p.shape[0])
     for i in range(alpha.shape[1]):
-        q[:, i] = _wrap(2.0 * (alpha[:, i] - theta))
+        q[:, i] = wrap_angle(2.0 * (alpha[:, i] - theta))
         theta = theta + q[:, i]
     return _unwrap_columns(q) if unwrap else q
 
@@ -778,7 +351,7 @@ def segment_transform_3d(q3: np.ndarray, chamber_distance: np.ndarray, rest_leng
     w = np.stack([np.zeros_like(dx), -dy / d, dx / d], axis=-1)
     th = np.linalg.norm(w, axis=-1)
     t = np.zeros(q3.shape[:-1] + (4, 4))
-    t[..., :3, :3] = _rodrigues(w)
+    t[..., :3, :3] = rodrigues(w)
     ell = ell0 + dl
     b = 0.5 * np.sinc(th / (2 * np.pi)) ** 2  # (1 - cos th)/th^2
     t[..., 0, 3] = ell * np.sinc(th / np.pi)
@@ -1006,73 +579,10 @@ def straight_calibration(frames: np.ndarray, *, plane: object = "auto", model: s
         axis = np.cross(x0, tangent)
         ang = np.arctan2(np.linalg.norm(axis), x0 @ tangent)
         w = _unit(axis, "axis") * ang if np.linalg.norm(axis) > 1e-12 else np.zeros(3)
-        target = _rodrigues(w) @ rb
+        target = rodrigues(w) @ rb
     else:
         raise ParameterError(f"model: expected 'planar' or '3d', got {model!r}")
     return np.swapaxes(r_mean, -1, -2) @ target
-
-
-# ============================================================ units
-def _scale_of(unit: str) -> float:
-    try:
-        return _UNIT_SCALE[unit]
-    except KeyError as err:
-        raise ParameterError(f"position_unit: expected one of {', '.join(_UNIT_SCALE)}, got {unit!r}") from err
-
-
-def check_position_units(positions: np.ndarray, lengths: np.ndarray, *, position_unit: str = "m",
-                         base_measured: bool = True) -> float:
-    """Compare the distances between consecutive frames with the declared segment lengths.
-
-    A PCC segment's chord is at most its length and, for ``|q| <= pi``, at least ``2/pi`` of it,
-    so the median ratio is near 1 for consistent units.
-
-    Parameters
-    ----------
-    positions : (N, F, 3)
-        Frame positions, already converted to metres with ``position_unit``.
-    lengths : (n,)
-        Declared segment lengths [m].
-    position_unit
-        The unit that was declared (for the message).
-    base_measured
-        False when frame 0 is not a measured base (its chord is then skipped).
-
-    Returns
-    -------
-    float
-        The median chord/length ratio.
-
-    Raises
-    ------
-    DataError
-        If the ratio says the positions are in another unit (about 1000x, 100x or 1/1000x) or
-        otherwise do not match the lengths.
-    """
-    p = as_array("positions", positions, (None, 3))
-    chords = np.linalg.norm(np.diff(p, axis=1), axis=-1)
-    ell = as_vector("lengths", lengths, chords.shape[1])
-    ratio = chords / ell
-    if not base_measured:
-        ratio = ratio[:, 1:]
-    ratio = ratio[np.isfinite(ratio)]
-    if ratio.size == 0:
-        return float("nan")
-    r = float(np.median(ratio))
-    if 0.3 <= r <= 1.5:
-        return r
-    declared = position_unit
-    if 300 <= r <= 3000 and declared == "m":
-        raise DataError(f"positions look like mm; declare position_unit = 'mm' (frame spacing is {r:.0f}x "
-                        "the segment lengths)")
-    if 30 <= r < 300 and declared == "m":
-        raise DataError(f"positions look like cm; declare position_unit = 'cm' (frame spacing is {r:.0f}x "
-                        "the segment lengths)")
-    if 3e-4 <= r <= 3e-3 and declared == "mm":
-        raise DataError(f"positions look like metres; declare position_unit = 'm' (read as mm, the frame "
-                        f"spacing is {r:.4f}x the segment lengths)")
-    raise DataError(f"frame spacing is {r:.3g}x the declared segment lengths (expected 0.64-1 for a "
-                    f"PCC arm); check lengths [m], position_unit ({declared!r}) and the frame order")
 
 
 # ============================================================ recording level
@@ -1100,6 +610,9 @@ class ConfigurationResult:
         World normal used (planar, when not per-sample ``"base"``).
     chord_ratio : float
         Median chord/length ratio found by the unit check.
+    tangent_axis : str
+        The body axis taken as the backbone tangent (declared or detected;
+        :func:`sensing.mocap.conventions.tangent_rotation`); ``"x"`` after a straight calibration.
     """
 
     q: Channel
@@ -1111,6 +624,7 @@ class ConfigurationResult:
     plane_normal: np.ndarray | None
     chord_ratio: float
     name: str = "q"
+    tangent_axis: str = "x"
 
     def channels(self) -> dict[str, Channel]:
         """Channels to add to a recording: ``name``, ``name/pcc_error`` (and ``name/torsion``)."""
@@ -1120,58 +634,136 @@ class ConfigurationResult:
         return out
 
 
-def common_clock(channels: Sequence[Channel], tolerance_s: float | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """Put channels sampled by one system on one clock, sample by sample (no interpolation).
+def _fail(message: str, mode: str) -> None:
+    """Raise or warn, as the check mode says (``"error"`` / ``"warn"``)."""
+    if mode == "error":
+        raise DataError(message)
+    warnings.warn(message, stacklevel=3)
 
-    The clock is the union of the channels' stamps, with stamps closer than the tolerance merged
-    (the first kept); each channel contributes its nearest sample within the tolerance, or NaN
-    where it has none (a dropped or occluded frame).
 
-    Parameters
-    ----------
-    channels
-        The channels.
-    tolerance_s
-        Largest distance [s] between a clock stamp and a channel's sample (default: 0.4 of the
-        median sample interval).
+def _with_tangent(tf: np.ndarray, axis: str, base_measured: bool) -> np.ndarray:
+    """Frames with the bodies turned so that their PCC x is the body's ``axis`` (world base kept)."""
+    out = tf.copy()
+    first = 0 if base_measured else 1
+    out[:, first:, :3, :3] = out[:, first:, :3, :3] @ tangent_rotation(axis)
+    return out
 
-    Returns
-    -------
-    t_ns : numpy.ndarray
-        ``(M,)`` int64 clock [ns].
-    values : numpy.ndarray
-        ``(M, C, k)`` values (``k`` the smallest channel width).
-    """
-    chans = list(channels)
-    t_all = np.unique(np.concatenate([c.t_ns for c in chans]))
-    if t_all.size == 0:
-        raise DataError("the channels have no samples")
-    if tolerance_s is None:
-        d = np.diff(t_all)
-        d = d[d > 0]
-        med = np.median(np.concatenate([np.diff(c.t_ns) for c in chans if c.n_samples > 1] or [d]))
-        tol = int(0.4 * med) if np.isfinite(med) else 0
+
+def _q_core(tf: np.ndarray, ell: np.ndarray, plane: object, model: str, d: np.ndarray | None,
+            positions_only: bool) -> tuple[np.ndarray, PCCConsistency, np.ndarray | None, np.ndarray | None]:
+    """``q`` ``(N, n)`` or ``(N, 3n)``, its consistency, the world normal used (planar, or None) and torsion (3D)."""
+    n = ell.size
+    if model == "planar":
+        normal_out = None if isinstance(plane, str) else _unit(np.asarray(plane, dtype=np.float64), "plane normal")
+        if positions_only:
+            normal_vec = tf[:, 0, :3, 2] if normal_out is None else normal_out
+            q = np.full((tf.shape[0], n), np.nan)
+            ok = np.all(np.isfinite(tf[:, 0, :3, :3].reshape(-1, 9)), axis=1)
+            if ok.any():
+                nv = normal_vec[ok] if normal_out is None else normal_out
+                q[ok] = planar_curvatures_from_positions(tf[ok][..., :3, 3], normal=nv,
+                                                         heading=tf[ok, 0, :3, 0], unwrap=False)
+            q = _unwrap_columns(q)
+        else:
+            q = planar_curvatures(tf, plane=plane if normal_out is None else normal_out)
+        cons = pcc_consistency(tf, q, ell, plane=plane if normal_out is None else normal_out)
+        return q, cons, normal_out, None
+    assert d is not None
+    q3, tors = curvatures_3d(tf, d, ell)
+    pred = frames_3d(q3, d, ell, tf[:, 0])
+    err = np.linalg.norm(pred[:, 1:, :3, 3] - tf[:, 1:, :3, 3], axis=-1)
+    rel_pred = segment_transform_3d(q3, d, ell)
+    rel = _relative(tf)
+    local = np.linalg.norm(
+        np.einsum("nkij,nkj->nki", tf[:, :-1, :3, :3], rel_pred[..., :3, 3] - rel[..., :3, 3]), axis=-1)
+    return q3.reshape(q3.shape[0], 3 * n), PCCConsistency(error_m=err, local_error_m=local), None, tors
+
+
+def _vec(v: np.ndarray) -> str:
+    return "(" + ", ".join(f"{x:.2f}" for x in np.asarray(v) + 0.0) + ")"
+
+
+def _problems(tf: np.ndarray, ell: np.ndarray, cons: PCCConsistency, normal_out: np.ndarray | None,
+              model: str, base_measured: bool) -> list[tuple[str, str]]:
+    """What the plane check (planar) and the local PCC residual find: ``(measured, default cause)``."""
+    generic = ("the frames do not follow constant curvature with these axes; check [units] up_axis, the "
+               "quaternion order, or give [arm] straight_s (a stretch where the arm is straight)")
+    out = []
+    if model == "planar":
+        if normal_out is not None:
+            nrm = normal_out
+        else:
+            z = tf[:, 0, :3, 2]
+            z = z[np.all(np.isfinite(z), axis=1)]
+            nrm = _unit(np.median(z, axis=0), "base z") if z.size else None
+        first = 0 if base_measured else 1
+        pa = None if nrm is None else plane_angle_deg(nrm, tf[:, first:, :3, 3])
+        if pa is not None and pa[0] > PLANE_ANGLE_LIMIT_DEG:
+            head = (f"the plane normal used {_vec(nrm)} is {pa[0]:.0f} deg from the plane the frames lie in "
+                    f"(normal {_vec(pa[1])}, limit {PLANE_ANGLE_LIMIT_DEG:.0f} deg)")
+            if normal_out is not None:
+                out.append((head, 'check [units] up_axis and [arm] plane (plane = "detect" finds it)'))
+            else:
+                out.append((head, "the base body's z is not the plane normal; declare [arm] tangent_axis, "
+                                  'plane = "detect", or give [arm] straight_s (a stretch where the arm is straight)'))
+    fails = pcc_residual_failures(cons.local_error_m, ell)
+    if fails and not out:
+        seg, med, p95, length = fails[0]
+        out.append((f"segment {seg}: PCC residual median {1e3 * med:.1f} mm ({100 * med / length:.0f} % of its "
+                    f"{1e3 * length:.0f} mm length, limit {100 * PCC_MEDIAN_LIMIT:.0f} %), 95th percentile "
+                    f"{1e3 * p95:.1f} mm (limit {100 * PCC_P95_LIMIT:.0f} %)", generic))
+    return out
+
+
+def _self_check(tf_raw: np.ndarray, tf: np.ndarray, ell: np.ndarray, cons: PCCConsistency, plane: object,
+                normal_out: np.ndarray | None, model: str, d: np.ndarray | None, positions_only: bool,
+                base_measured: bool, mode: str, tangent_used: str, calibrated: bool) -> None:
+    """The plane (planar arms) and the local PCC residual; raise or warn with the likely cause."""
+    found = _problems(tf, ell, cons, normal_out, model, base_measured)
+    if not found:
+        return
+    head, cause = found[0]
+    if calibrated:
+        cause += "; the straight_s stretch must be one where the arm is straight"
     else:
-        tol = int(round(tolerance_s * 1e9))
-    if tol > 0 and t_all.size > 1 and np.any(np.diff(t_all) <= tol):
-        # merge near-duplicate stamps: one within tol of the previous kept stamp is dropped
-        kept = [int(t_all[0])]
-        for ts in t_all[1:]:
-            if ts - kept[-1] > tol:
-                kept.append(int(ts))
-        t_all = np.asarray(kept, dtype=np.int64)
-    width = min(c.width for c in chans)
-    out = np.full((t_all.size, len(chans), width), np.nan)
-    for j, c in enumerate(chans):
-        if c.n_samples == 0:
-            continue
-        i = np.clip(np.searchsorted(c.t_ns, t_all), 1, max(c.n_samples - 1, 1))
-        lo = np.clip(i - 1, 0, c.n_samples - 1)
-        hi = np.clip(i, 0, c.n_samples - 1)
-        nearest = np.where(np.abs(c.t_ns[hi] - t_all) < np.abs(c.t_ns[lo] - t_all), hi, lo)
-        ok = np.abs(c.t_ns[nearest] - t_all) <= tol
-        out[ok, j] = c.values[nearest[ok], :width]
-    return t_all, out
+        cause = _diagnose(tf_raw, ell, plane, model, d, positions_only, base_measured, tangent_used) or cause
+    _fail(f"mocap -> q: {head}: {cause}; [arm] q_checks = \"warn\" (or --no-q-checks) goes on regardless", mode)
+
+
+def _diagnose(tf_raw: np.ndarray, ell: np.ndarray, plane: object, model: str, d: np.ndarray | None,
+              positions_only: bool, base_measured: bool, tangent_used: str) -> str | None:
+    """The likely cause of a failed check: the first convention change after which every check passes."""
+    from sysid.errors import SoftarmError
+
+    raw = tf_raw[np.unique(np.linspace(0, tf_raw.shape[0] - 1, min(tf_raw.shape[0], 1000)).astype(int))]
+    first = 0 if base_measured else 1
+
+    def passes(tfx: np.ndarray) -> bool:
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                pl = detect_plane(tfx) if isinstance(plane, str) and plane == "auto" else plane
+                _, c, nrm, _ = _q_core(tfx, ell, pl, model, d, positions_only)
+        except SoftarmError:
+            return False
+        ok = np.isfinite(c.local_error_m).any(axis=0)
+        return bool(ok.all()) and not _problems(tfx, ell, c, nrm, model, base_measured)
+
+    for shift, order in ((-1, "wxyz"), (1, "xyzw")):
+        tfx = raw.copy()
+        quat = np.roll(matrix_to_quat(raw[:, first:, :3, :3]), shift, axis=-1)
+        tfx[:, first:, :3, :3] = quat_to_matrix(quat)
+        if passes(tfx):
+            return (f"the quaternions read in another order fit constant curvature; set [units] quaternion_order "
+                    f'= "{order}" (or name the quaternion columns)')
+    for axis in TANGENT_AXES:
+        if axis != tangent_used and passes(_with_tangent(raw, axis, base_measured)):
+            return f'the bodies\' tangent is their {axis} axis, not {tangent_used}; declare [arm] tangent_axis = "{axis}"'
+    rev = raw.copy()
+    rev[:, first:] = raw[:, first:][:, ::-1]
+    if any(passes(_with_tangent(rev, a, base_measured)) for a in ("x", "-x")):
+        return "the frames look listed tip -> base; list [frame.0] (base) to the tip"
+    return None
 
 
 def configuration_from_recording(
@@ -1187,13 +779,15 @@ def configuration_from_recording(
     straight: tuple[float, float] | None = None,
     max_gap_s: float | None = None,
     name: str = "q",
+    tangent_axis: str = "detect",
+    check: str = "error",
 ) -> ConfigurationResult:
     """Configuration channel(s) from the pose channels of a recording.
 
     Parameters
     ----------
     recording
-        Holds one pose channel (kind ``"pose"``, fields :data:`POSE_FIELDS`) per frame.
+        Holds one pose channel (kind ``"pose"``, fields :data:`~sensing.mocap.rotations.POSE_FIELDS`) per frame.
     frames
         Channel names: the base then every segment end (``n + 1`` names), or only the ``n``
         segment ends (the base is then the world frame, identity).
@@ -1215,14 +809,32 @@ def configuration_from_recording(
         straight: constant body-to-PCC rotations are estimated there and applied throughout.
     max_gap_s
         A pose farther than this [s] from a stamp of the common clock is not used there (default:
-        0.4 of the median interval, :func:`common_clock`); frames missing at a stamp make the
+        0.4 of the median interval, :func:`~sensing.mocap.markers.common_clock`); frames missing at a stamp make the
         affected ``q`` NaN there, never interpolated.
     name
         Name of the configuration channel.
+    tangent_axis
+        The bodies' axis along the backbone tangent: one of
+        :data:`~sensing.mocap.conventions.TANGENT_AXES` (the other axes follow by
+        :func:`~sensing.mocap.conventions.tangent_rotation`), or ``"detect"``: the body axis best
+        aligned with the segments' chords (:func:`~sensing.mocap.conventions.detect_tangent_axis`),
+        used with a warning when it is not x.  Not used with ``straight`` (the calibration sets it).
+    check
+        What a failed self-check does (frame order, the plane of a planar arm, the local PCC
+        residual against :data:`~sensing.mocap.conventions.PCC_MEDIAN_LIMIT` and
+        :data:`~sensing.mocap.conventions.PCC_P95_LIMIT`): ``"error"`` raises
+        :class:`~sysid.errors.DataError` naming the likely cause, ``"warn"`` warns, ``"off"``.
 
     Returns
     -------
     ConfigurationResult
+
+    Raises
+    ------
+    DataError
+        With ``check="error"``: units, frame order, plane or PCC residual do not fit (one line with
+        the numbers and the likely cause: up axis, quaternion order, frame order, tangent axis,
+        missing straight calibration).
     """
     names = list(frames)
     ell = np.asarray(lengths, dtype=np.float64).ravel()
@@ -1239,16 +851,45 @@ def configuration_from_recording(
     for c, cname in zip(chans, names):
         if c.kind != "pose" or c.width < 7:
             raise DataError(f"channel {cname!r} is not a pose channel (kind {c.kind!r}, {c.width} "
-                            "columns); fit marker clusters first (sensing.mocap.frames.cluster_poses)")
+                            "columns); fit marker clusters first (sensing.mocap.markers.cluster_poses)")
     t_ns, poses = common_clock(chans, max_gap_s)
     poses = poses[..., :7]
-    unit = position_unit or (chans[0].unit if chans[0].unit in _UNIT_SCALE else "m")
-    poses[..., :3] *= _scale_of(unit)
+    unit = position_unit or (chans[0].unit if chans[0].unit in UNIT_SCALE else "m")
+    poses[..., :3] *= scale_of(unit)
     tf = poses_to_matrices(poses)
     if not base_measured:
         base = np.broadcast_to(np.eye(4), (tf.shape[0], 1, 4, 4))
         tf = np.concatenate([base, tf], axis=1)
     ratio = check_position_units(tf[..., :3, 3], ell, position_unit=unit, base_measured=base_measured)
+    if check not in Q_CHECKS:
+        raise ParameterError(f"check: expected one of {', '.join(Q_CHECKS)}, got {check!r}")
+    if model not in ("planar", "3d"):
+        raise ParameterError(f"model: expected 'planar' or '3d', got {model!r}")
+    d = None
+    if model == "3d":
+        if chamber_distance is None:
+            raise ParameterError("model='3d' needs chamber_distance=d [m] (distance of the chambers or "
+                                 "tendons from the backbone), one value or one per segment")
+        d = as_vector("chamber_distance", chamber_distance, n)
+        check_positive("chamber_distance", d, unit="m")
+    if check != "off":
+        order = check_frame_order(tf[..., :3, 3], ell, base_measured=base_measured)
+        if order is not None:
+            _fail(f"mocap -> q: {order}", check)
+    tf_raw = tf.copy()
+    tangent_used = "x"
+    if tangent_axis != "detect":
+        tangent_used = tangent_axis
+        tf = _with_tangent(tf, tangent_axis, base_measured)
+    elif straight is None:
+        found = detect_tangent_axis(tf, base_measured=base_measured)
+        if found.usable and found.axis != "x":
+            tangent_used = found.axis
+            tf = _with_tangent(tf, found.axis, base_measured)
+            also = " (or the frames are listed tip -> base)" if found.axis == "-x" else ""
+            warnings.warn(f"mocap -> q: the bodies' backbone tangent is their {found.axis} axis (chords within "
+                          f"{np.degrees(np.arccos(min(found.alignment, 1.0))):.0f} deg of it){also}; using it: "
+                          f'declare [arm] tangent_axis = "{found.axis}" to confirm', stacklevel=2)
     calib = None
     if straight is not None:
         m = (t_ns >= round(straight[0] * 1e9)) & (t_ns <= round(straight[1] * 1e9))
@@ -1259,6 +900,10 @@ def configuration_from_recording(
         if model == "planar" and calib_plane is None:
             if plane == "auto":
                 calib_plane = detect_plane(tf)
+                if base_measured and orient_normal(calib_plane, tf[:, 0, :3, 2])[1] < 0.2:
+                    warnings.warn(f"mocap -> q: the base body's z lies in the arm's plane, so it does not set the "
+                                  f"sign of q; using the normal {_vec(calib_plane)}: give [arm] plane = [nx, ny, nz] "
+                                  "(q > 0 bends counter-clockwise about it)", stacklevel=2)
             elif not base_measured:
                 calib_plane = np.array([0.0, 0.0, 1.0])
             else:
@@ -1270,57 +915,31 @@ def configuration_from_recording(
         tf[..., :3, :3] = tf[..., :3, :3] @ calib
         if model == "planar":
             plane = calib_plane
+        tangent_used = "x"
     src = "mocap:" + ",".join(names)
     missing = ~np.all(np.isfinite(tf.reshape(tf.shape[0], -1)), axis=1)
-    normal_out = None
+    if model == "planar" and isinstance(plane, str) and plane == "auto":
+        plane = detect_plane(tf)
+    if not base_measured and isinstance(plane, str) and plane == "base":
+        plane = np.array([0.0, 0.0, 1.0])
+    q, cons, normal_out, tors = _q_core(tf, ell, plane, model, d, positions_only)
+    if check != "off":
+        _self_check(tf_raw, tf, ell, cons, plane, normal_out, model, d, positions_only, base_measured,
+                    check, tangent_used, straight is not None)
     torsion_ch = None
     if model == "planar":
-        if isinstance(plane, str) and plane == "auto":
-            plane = detect_plane(tf)
-        if not base_measured and isinstance(plane, str) and plane == "base":
-            plane = np.array([0.0, 0.0, 1.0])
-        if not isinstance(plane, str):
-            normal_out = _unit(np.asarray(plane, dtype=np.float64), "plane normal")
-        if positions_only:
-            normal_vec = tf[:, 0, :3, 2] if normal_out is None else normal_out
-            q = np.full((tf.shape[0], n), np.nan)
-            ok = np.all(np.isfinite(tf[:, 0, :3, :3].reshape(-1, 9)), axis=1)
-            if ok.any():
-                nv = normal_vec[ok] if normal_out is None else normal_out
-                q[ok] = planar_curvatures_from_positions(tf[ok][..., :3, 3], normal=nv,
-                                                         heading=tf[ok, 0, :3, 0], unwrap=False)
-            q = _unwrap_columns(q)
-        else:
-            q = planar_curvatures(tf, plane=plane if normal_out is None else normal_out)
-        cons = pcc_consistency(tf, q, ell, plane=plane if normal_out is None else normal_out)
         fields = tuple(f"q{i + 1}" for i in range(n))
         q_ch = Channel(t_ns, q, unit="rad", source=src, fields=fields, kind="continuous")
-        err = cons.error_m
-    elif model == "3d":
-        if chamber_distance is None:
-            raise ParameterError("model='3d' needs chamber_distance=d [m] (distance of the chambers or "
-                                 "tendons from the backbone), one value or one per segment")
-        d = as_vector("chamber_distance", chamber_distance, n)
-        check_positive("chamber_distance", d, unit="m")
-        q3, tors = curvatures_3d(tf, d, ell)
-        pred = frames_3d(q3, d, ell, tf[:, 0])
-        err = np.linalg.norm(pred[:, 1:, :3, 3] - tf[:, 1:, :3, 3], axis=-1)
-        rel_pred = segment_transform_3d(q3, d, ell)
-        rel = _relative(tf)
-        local = np.linalg.norm(
-            np.einsum("nkij,nkj->nki", tf[:, :-1, :3, :3], rel_pred[..., :3, 3] - rel[..., :3, 3]), axis=-1)
-        cons = PCCConsistency(error_m=err, local_error_m=local)
+    else:
         fields = tuple(f"{k}{i + 1}" for i in range(n) for k in ("dx", "dy", "dL"))
-        q_ch = Channel(t_ns, q3.reshape(q3.shape[0], 3 * n), unit="m", source=src, fields=fields,
-                       kind="continuous")
+        q_ch = Channel(t_ns, q, unit="m", source=src, fields=fields, kind="continuous")
         torsion_ch = Channel(t_ns, tors, unit="rad", source=src,
                              fields=tuple(f"torsion{i + 1}" for i in range(n)), kind="continuous")
-    else:
-        raise ParameterError(f"model: expected 'planar' or '3d', got {model!r}")
+    err = cons.error_m
     err_ch = Channel(t_ns, err, unit="m", source=src, fields=tuple(f"e{i + 1}" for i in range(n)),
                      kind="continuous")
     q_missing = ~np.all(np.isfinite(q_ch.values), axis=1)
     gaps = tuple(gaps_from_mask(name, t_ns, q_missing | missing, "frame missing"))
     return ConfigurationResult(q=q_ch, pcc_error=err_ch, torsion=torsion_ch, consistency=cons,
                                gaps=gaps, calibration=calib, plane_normal=normal_out,
-                               chord_ratio=ratio, name=name)
+                               chord_ratio=ratio, name=name, tangent_axis=tangent_used)

@@ -14,9 +14,9 @@ from collections.abc import Mapping, Sequence
 
 import numpy as np
 
-from sensing.mocap.frames import POSE_FIELDS, _rodrigues, matrix_to_quat
 from sensing.io.recording import Channel, Gap, Recording
-from sysid._validation import as_array, check_positive
+from sensing.mocap.rotations import POSE_FIELDS, matrix_to_quat, rodrigues
+from sysid.checks import as_array, check_positive
 from sysid.errors import DataError, ParameterError, ShapeError
 
 __all__ = ["mocap_recording", "EMBED_Y_UP"]
@@ -46,6 +46,9 @@ def mocap_recording(
     z_up: bool = True,
     extra_channels: Mapping[str, Channel] | None = None,
     command_unit: str = "unit",
+    world_from_plane: np.ndarray | None = None,
+    origin_m: Sequence[float] = (0.0, 0.0, 0.0),
+    body_rotation: np.ndarray | None = None,
 ) -> Recording:
     """A motion-capture + command recording of a simulated planar arm.
 
@@ -83,6 +86,16 @@ def mocap_recording(
         More channels to include (e.g. sensor logs).
     command_unit
         Unit recorded for the commands.
+    world_from_plane : (3, 3), optional
+        Proper rotation whose columns are the world images of the planar x, y axes and of the
+        plane normal (overrides ``z_up``): any base rotation, e.g. an arm hanging in a vertical
+        plane.
+    origin_m : (3,)
+        World position of the planar origin [m].
+    body_rotation : (3, 3) or (n+1, 3, 3), optional
+        Constant rotation(s) ``B`` of the rigid bodies as the mocap program defines them: each
+        recorded orientation is ``R_pcc @ B`` (default identity, the PCC convention); e.g. for
+        bodies whose z axis is the tangent, ``B`` has rows x, y, z = PCC ``(y, z, x)``.
 
     Returns
     -------
@@ -130,12 +143,18 @@ def mocap_recording(
     rot[..., 0, 0], rot[..., 0, 1], rot[..., 1, 0], rot[..., 1, 1] = c, -s, s, c
     rot[..., 2, 2] = 1.0
     embed = np.eye(3) if z_up else EMBED_Y_UP
-    pos = pos @ embed.T
+    if world_from_plane is not None:
+        embed = as_array("world_from_plane", world_from_plane, (3, 3))
+        if not np.allclose(embed.T @ embed, np.eye(3), atol=1e-9) or np.linalg.det(embed) < 0:
+            raise ParameterError("world_from_plane: expected a proper rotation matrix (orthonormal, det +1)")
+    pos = pos @ embed.T + as_array("origin_m", origin_m, (3,))
     rot = embed @ rot
+    if body_rotation is not None:
+        rot = rot @ as_array("body_rotation", body_rotation, (3, 3))
     # ---- noise
     pos = pos + rng.normal(scale=pos_noise_m, size=pos.shape)
     eps = rng.normal(scale=np.deg2rad(rot_noise_deg), size=(m_count, n_frames, 3))
-    rot = rot @ _rodrigues(eps)
+    rot = rot @ rodrigues(eps)
     quat = matrix_to_quat(rot)
     t_m_ns = _to_ns(t_m)
 

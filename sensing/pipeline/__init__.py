@@ -1,13 +1,24 @@
 """Orchestration: recordings to experiments, fit and validate, reports, the bundled datasets.
 
-``workflow`` chains the stages as ``softarm fit`` and ``softarm validate`` do;
-``report`` writes the HTML reports; ``datasets`` makes and checks the bundled datasets.
+The library side of ``softarm fit`` and ``softarm validate`` (and of the fit stage of
+``softarm demo``)::
+
+    recordings + manifest ──load_experiments──► ExperimentSet ──fit_arm──► ArmFit ──write_fit_outputs──► out/
+      (read_recording, apply_manifest,           (experiments,      (ArmIdentifier)     params.toml
+       mocap → q, RTS smoother,                   commands on their                     report/{metrics.json,
+       known loads → f_ext)                       own clock, raw q)                            summary.md,
+                                                                                               report.html, *.png}
+    params.toml + held-out recordings ──load_experiments──► validate_arm ──write_validation_outputs──► out/
+
+``settings`` holds :class:`FitSettings`; ``load`` turns recordings into an :class:`ExperimentSet`;
+``fit`` identifies the arm (:func:`fit_arm`); ``validation`` compares it with held-out records;
+``outputs`` writes the fit's and the validation's folders; ``report`` writes the HTML reports;
+``datasets`` makes and checks the bundled datasets.
 """
 
 from __future__ import annotations
 
-import importlib
-from typing import Any
+from sysid.lazy import lazy_attributes
 
 _WHERE = {
     "DatasetInfo": "sensing.pipeline.datasets",
@@ -32,32 +43,27 @@ _WHERE = {
     "plot_tracking": "sensing.pipeline.report",
     "plot_surface": "sensing.pipeline.report",
     "plot_observer": "sensing.pipeline.report",
-    "ArmFit": "sensing.pipeline.workflow",
-    "ExperimentSet": "sensing.pipeline.workflow",
-    "FitOutputs": "sensing.pipeline.workflow",
-    "FitSettings": "sensing.pipeline.workflow",
-    "ValidationOutputs": "sensing.pipeline.workflow",
-    "arm_guess": "sensing.pipeline.workflow",
-    "fit_arm": "sensing.pipeline.workflow",
-    "grid_from_spec": "sensing.pipeline.workflow",
-    "load_experiments": "sensing.pipeline.workflow",
-    "measured_fit_percent": "sensing.pipeline.workflow",
-    "piecewise_constant": "sensing.pipeline.workflow",
-    "step_response_metrics": "sensing.pipeline.workflow",
-    "validate_arm": "sensing.pipeline.workflow",
-    "write_fit_outputs": "sensing.pipeline.workflow",
-    "write_validation_outputs": "sensing.pipeline.workflow",
+    "FitSettings": "sensing.pipeline.settings",
+    "Progress": "sensing.pipeline.settings",
+    "grid_from_spec": "sensing.pipeline.settings",
+    "say": "sensing.pipeline.settings",
+    "ExperimentSet": "sensing.pipeline.load",
+    "arm_guess": "sensing.pipeline.load",
+    "load_experiments": "sensing.pipeline.load",
+    "piecewise_constant": "sensing.pipeline.load",
+    "ArmFit": "sensing.pipeline.fit",
+    "fit_arm": "sensing.pipeline.fit",
+    "measured_fit_percent": "sensing.pipeline.validation",
+    "validate_arm": "sensing.pipeline.validation",
+    "FitOutputs": "sensing.pipeline.outputs",
+    "ValidationOutputs": "sensing.pipeline.outputs",
+    "prediction_recordings": "sensing.pipeline.outputs",
+    "step_response_metrics": "sensing.pipeline.outputs",
+    "write_fit_outputs": "sensing.pipeline.outputs",
+    "write_validation_outputs": "sensing.pipeline.outputs",
 }
 """Public name -> the module that defines it (imported on first use)."""
 
 __all__ = sorted(_WHERE)
 
-
-def __getattr__(name: str) -> Any:
-    if name in _WHERE:
-        return getattr(importlib.import_module(_WHERE[name]), name)
-    raise AttributeError(f"module 'sensing.pipeline' has no attribute {name!r}")
-
-
-def __dir__() -> list[str]:
-    return sorted(set(globals()) | set(_WHERE))
+__getattr__, __dir__ = lazy_attributes(__name__, _WHERE)

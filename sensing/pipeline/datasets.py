@@ -339,7 +339,8 @@ def _mocap_run(truth: Any, t_u: np.ndarray, u: np.ndarray, duration: float, seed
 def _write_mcap(rec: Recording, path: Path, layout: Mapping[str, str] | None = None) -> None:
     from sensing.io.mcap_io import write_mcap
 
-    write_mcap(quantise_recording(rec), path, compression="none", layout=layout)
+    # one chunk: small generated files that tests read often (reading many 1-s chunks costs about 2x)
+    write_mcap(quantise_recording(rec), path, compression="none", layout=layout, chunk_duration_s=None)
 
 
 _MOCAP_NOISE_LINES = [
@@ -395,7 +396,7 @@ def _build_steps(out: Path) -> _Card:
 
 
 def _build_validation(out: Path) -> _Card:
-    from sysid.identify.arm import rest_state
+    from sysid.identify.output_error import rest_state
     from sysid.model.params import arm_001
     from sysid.simulate.integrator import random_steps
 
@@ -413,7 +414,7 @@ def _build_validation(out: Path) -> _Card:
         what="A 12 s held-out validation record of 001's arm: every 0.75 s all five actuators jump to new "
              "independent random levels (uniform in [-900, 900] ticks, whole ticks).",
         how=["`sysid.simulate.integrator.random_steps(12.0, 66.7, 0.75, -900, 900, 5, seed=2000)`, rounded to whole ticks",
-             "simulated from rest in the equilibrium of the first command (`sysid.identify.arm.rest_state`)",
+             "simulated from rest in the equilibrium of the first command (`sysid.identify.output_error.rest_state`)",
              "`sensing.mocap.synthetic.mocap_recording` (seed 2001), 100 Hz, then MCAP without compression"],
         noise=list(_MOCAP_NOISE_LINES), truth=list(_ARM001_TRUTH),
         use=["validate: `softarm validate fit/params.toml random_steps.mcap --manifest manifest.toml`",
@@ -424,9 +425,9 @@ def _build_validation(out: Path) -> _Card:
 
 
 def _build_known_load(out: Path) -> _Card:
-    from sysid.simulate.contact import PointForcePulse
-    from sysid.identify.arm import rest_state
+    from sysid.identify.output_error import rest_state
     from sysid.model.params import arm_001
+    from sysid.simulate.contact import PointForcePulse
 
     truth = arm_001()
     duration = 3.0
@@ -452,7 +453,7 @@ def _build_known_load(out: Path) -> _Card:
              "(0, 0.2) N (base frame) at the tip (end of segment 5), e.g. a calibrated weight over a pulley. "
              "On a level plane the step records fix only the ratios of stiffness, damping and gains; this "
              "record fixes their absolute scale.",
-        how=["the static equilibrium under the load (`sysid.identify.arm.rest_state`) is the initial state; "
+        how=["the static equilibrium under the load (`sysid.identify.output_error.rest_state`) is the initial state; "
              "`simulate` with a `PointForcePulse` acting throughout confirms it stays there",
              "`/load/tip`: `geometry_msgs/WrenchStamped` at 100 Hz holding the applied force (exact: a known "
              "weight, not a noisy sensor)", "`sensing.mocap.synthetic.mocap_recording` (seed 3000)"],
@@ -540,9 +541,9 @@ def _build_contact(out: Path) -> _Card:
         simulate_scenario,
         wall_and_pulses,
     )
-    from sysid.simulate.contact import Wall
-    from sysid.identify.arm import rest_state
+    from sysid.identify.output_error import rest_state
     from sysid.model.params import arm_001
+    from sysid.simulate.contact import Wall
 
     truth = arm_001()
     duration = 13.0
@@ -563,7 +564,8 @@ def _build_contact(out: Path) -> _Card:
     (out / MANIFEST_NAME).write_text(scenario_manifest(truth), encoding="utf-8")
     events = {
         "format": "softarm.contact_truth", "format_version": 1, "scenario": scen.name,
-        "contacts": [{"column": k, "kind": kind, "segment": seg, "arc_length_m": s}
+        "segment_numbering": "1-based",
+        "contacts": [{"column": k, "kind": kind, "segment": seg + 1, "arc_length_m": s}
                      for k, (kind, seg, s) in enumerate(run.contacts)],
         "events": [_rounded(c.to_dict()) for c in run.truth],
     }
@@ -783,7 +785,7 @@ def verify_dataset(folder: str | Path) -> list[str]:
 # ============================================================================ locating and reading
 def bundled_root() -> Path | None:
     """The ``datasets/`` folder beside the package (a source checkout), or None when absent."""
-    root = Path(__file__).resolve().parent.parent / "datasets"
+    root = Path(__file__).resolve().parents[2] / "datasets"
     return root if (root / CARD_NAME).is_file() else None
 
 
@@ -829,7 +831,7 @@ def arm_experiments(folder: str | Path, files: Sequence[str] | None = None, *, l
                     ) -> tuple[list[Any], list[tuple[np.ndarray, np.ndarray]]]:
     """Experiments and exact command records of a dataset folder's recordings, ready for identification.
 
-    A convenience over :func:`sensing.pipeline.workflow.load_experiments` (the path ``softarm fit`` takes):
+    A convenience over :func:`sensing.pipeline.load.load_experiments` (the path ``softarm fit`` takes):
     each recording is read with the folder's manifest, turned into experiments (mocap -> q, RTS
     smoother for q', q''), given its known load as ``f_ext`` (a ``load/<name>`` channel; the
     manifest says where it acts) and its commands on their own clock (for
@@ -849,7 +851,7 @@ def arm_experiments(folder: str | Path, files: Sequence[str] | None = None, *, l
     experiments : list of sysid.Experiment
     commands : list of (t_u (N_u,) [s], u (N_u, m))
     """
-    from sensing.pipeline.workflow import load_experiments
+    from sensing.pipeline.load import load_experiments
 
     folder = Path(folder)
     names = list(files) if files is not None else sorted(p.name for p in folder.glob("*.mcap"))

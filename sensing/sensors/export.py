@@ -788,9 +788,9 @@ def train_sensor_model(
     """
     import time
 
-    from sensing.sensors.regressors import make_regressor
     from sensing.sensors.dataset import build_dataset
     from sensing.sensors.metrics import evaluate
+    from sensing.sensors.regressors import make_regressor
 
     est0 = make_regressor(kind, **dict(params or {}))
     window = max(int(dataset_options.pop("window", 64)), est0.window_)

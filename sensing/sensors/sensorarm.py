@@ -56,9 +56,10 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from sensing.mocap.frames import POSE_FIELDS, frames_3d, matrices_to_poses, matrix_to_quat, quat_to_matrix
 from sensing.io.recording import Channel, Recording
-from sysid._validation import check_positive
+from sensing.mocap.frames import frames_3d
+from sensing.mocap.rotations import POSE_FIELDS, matrices_to_poses, matrix_to_quat, quat_to_matrix
+from sysid.checks import check_positive
 from sysid.errors import ParameterError
 
 __all__ = [

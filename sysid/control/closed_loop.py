@@ -30,8 +30,13 @@ from typing import Any
 
 import numpy as np
 
-from sysid._validation import as_array, check_finite
-from sysid.control.controllers import CartesianImpedanceController, CurvatureController, SurfaceTask, reference_001
+from sysid.checks import as_array, check_finite
+from sysid.control.controllers import (
+    CartesianImpedanceController,
+    CurvatureController,
+    SurfaceTask,
+    reference_001,
+)
 from sysid.errors import ParameterError, ShapeError
 from sysid.model.params import ArmParams
 

@@ -38,7 +38,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from sysid._validation import as_array, check_finite
+from sysid.checks import as_array, check_finite
 from sysid.errors import ParameterError
 from sysid.model.params import ArmParams
 

@@ -1,7 +1,8 @@
 """Identification: actuators, the arm's stiffness, damping and gains, intervals and validation.
 
 ``actuator`` fits alpha/(gamma s+1)^2 with dead time per actuator; ``arm`` the grid search,
-least squares and output-error refinement of the arm (:class:`ArmIdentifier`);
+least squares and output-error refinement of the arm (:class:`ArmIdentifier`), on
+``regression`` (the filtered equation error and its grid) and ``output_error`` (the simulations);
 ``identifiability`` the rank and Cramér-Rao checks; ``validation`` the output-error
 validation; ``experiment`` the :class:`Experiment` type; ``results`` params.toml;
 ``plots`` the figures.
@@ -9,8 +10,7 @@ validation; ``experiment`` the :class:`Experiment` type; ``results`` params.toml
 
 from __future__ import annotations
 
-import importlib
-from typing import Any
+from sysid.lazy import lazy_attributes
 
 _WHERE = {
     "ActuatorFit": "sysid.identify.actuator",
@@ -23,15 +23,6 @@ _WHERE = {
     "step_metrics": "sysid.identify.actuator",
     "step_metrics_table": "sysid.identify.actuator",
     "ArmIdentifier": "sysid.identify.arm",
-    "EquationFilter": "sysid.identify.arm",
-    "GridProblem": "sysid.identify.arm",
-    "Regressor": "sysid.identify.arm",
-    "SavitzkyGolay": "sysid.identify.arm",
-    "ScaleReference": "sysid.identify.arm",
-    "build_regressor": "sysid.identify.arm",
-    "grid_costs": "sysid.identify.arm",
-    "rest_state": "sysid.identify.arm",
-    "simulate_experiments": "sysid.identify.arm",
     "Experiment": "sysid.identify.experiment",
     "bootstrap_intervals": "sysid.identify.identifiability",
     "check_excitation": "sysid.identify.identifiability",
@@ -43,12 +34,25 @@ _WHERE = {
     "regressor_diagnostics": "sysid.identify.identifiability",
     "SCALE_WEAK_FACTOR": "sysid.identify.identifiability",
     "SCALE_WEAK_MIN_HALF_WIDTH": "sysid.identify.identifiability",
+    "rest_state": "sysid.identify.output_error",
+    "simulate_experiments": "sysid.identify.output_error",
+    "OE_MAX_STEPS": "sysid.identify.output_error",
+    "OE_MAX_STEPS_PER_S": "sysid.identify.output_error",
+    "SIM_ATOL": "sysid.identify.output_error",
+    "SIM_RTOL": "sysid.identify.output_error",
     "figure_metadata": "sysid.identify.plots",
     "plot_actuator_fit": "sysid.identify.plots",
     "plot_cost_landscape": "sysid.identify.plots",
     "plot_intervals": "sysid.identify.plots",
     "plot_measured_vs_predicted": "sysid.identify.plots",
     "save_figure": "sysid.identify.plots",
+    "EquationFilter": "sysid.identify.regression",
+    "GridProblem": "sysid.identify.regression",
+    "Regressor": "sysid.identify.regression",
+    "SavitzkyGolay": "sysid.identify.regression",
+    "ScaleReference": "sysid.identify.regression",
+    "build_regressor": "sysid.identify.regression",
+    "grid_costs": "sysid.identify.regression",
     "FitResult": "sysid.identify.results",
     "Interval": "sysid.identify.results",
     "LandscapeSummary": "sysid.identify.results",
@@ -66,12 +70,4 @@ _WHERE = {
 
 __all__ = sorted(_WHERE)
 
-
-def __getattr__(name: str) -> Any:
-    if name in _WHERE:
-        return getattr(importlib.import_module(_WHERE[name]), name)
-    raise AttributeError(f"module 'sysid.identify' has no attribute {name!r}")
-
-
-def __dir__() -> list[str]:
-    return sorted(set(globals()) | set(_WHERE))
+__getattr__, __dir__ = lazy_attributes(__name__, _WHERE)

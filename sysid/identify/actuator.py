@@ -5,17 +5,19 @@ command ``u_j`` (native unit, zero-order held between its samples) is delayed by
 ``tau_j`` and filtered by ``1 / (gamma_j s + 1)^2``; the filter output ``x_j`` keeps the command's
 unit and the actuator effort is ``e_j = alpha_j x_j``.
 
-Discretisation is exact: between two events (an output sample or a command change) the filter
-input is constant, and the state of the double pole moves by the matrix exponential of its Jordan
-block,
+The response is exact: with the command held between its changes ``du_k`` at (delayed) times
+``t_k``, the filter output is the superposition of shifted step responses,
 
-.. math::  \\exp(A h) = e^{-h/\\gamma} \\begin{bmatrix} 1 & 0 \\\\ h/\\gamma & 1 \\end{bmatrix},
-           \\qquad A = \\frac{1}{\\gamma}\\begin{bmatrix} -1 & 0 \\\\ 1 & -1 \\end{bmatrix},
+.. math::  x(t) = v(t) - \\sum_{t_k \\le t} du_k \\left(1 + \\frac{t - t_k}{\\gamma}\\right)
+           e^{-(t - t_k)/\\gamma},
 
-evaluated once per event interval ``h`` for a whole grid of ``gamma`` values at once.  When the
-command changes rarely (steps) the same exact output is computed as a superposition of shifted step
-responses ``1 - (1 + t/gamma) e^{-t/gamma}``, which is faster.  Before its first sample the command
-is taken as held at ``u[0]`` with the filter at rest there (experiments start at rest).
+with ``v`` the held command.  The sum is evaluated for all sample times at once by cumulative sums
+of ``du_k e^{(t_k - c)/gamma}`` (and the same times ``(t_k - c)/gamma``), rebased every 200 time
+constants to a block start ``c`` so that no exponential overflows; no per-sample Python loop.  A
+dead time ``tau`` is the undelayed response read at ``t - tau``: on a uniform clock with dead times
+on multiples of its step, the whole dead-time grid costs about one response per ``gamma``.  Before
+its first sample the command is taken as held at ``u[0]`` with the filter at rest there
+(experiments start at rest).
 
 Step metrics follow 002 (§4.2): rise time from 10 % to 90 % of the way from the initial to the
 steady-state value, settling time into a 2 % band around the final value, overshoot [%] and
@@ -25,6 +27,7 @@ steady-state error.
 from __future__ import annotations
 
 import math
+import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -32,10 +35,11 @@ from typing import Any
 import numpy as np
 from scipy.optimize import least_squares
 
-from sysid._validation import as_array, as_vector, check_finite, check_positive
+from sysid.checks import as_array, as_vector, check_finite, check_positive
 from sysid.errors import DataError, NotIdentifiableError, ParameterError, ShapeError
 
 __all__ = [
+    "DEFAULT_DEAD_TIME_GRID",
     "ActuatorFit",
     "StepMetrics",
     "double_pole_step",
@@ -48,6 +52,9 @@ __all__ = [
 ]
 
 _GAMMA_ZERO = 1e-12  # [s] below this the filter is a pass-through (no state to integrate)
+
+DEFAULT_DEAD_TIME_GRID: np.ndarray = np.linspace(0.0, 1.0, 51)
+"""Dead times searched by default [s]: 0 to 1 s in 20-ms steps (real servos lag 0.37-0.41 s)."""
 
 
 # --------------------------------------------------------------------------- validation helpers
@@ -135,55 +142,100 @@ def filter_bank(
         raise ShapeError("gammas and dead_times: expected non-empty 1-D arrays [s]")
     check_positive("gammas", g, strict=False, unit="s")
     check_positive("dead_times", tau, strict=False, unit="s")
+    jumps, du = _changes(u)
     out = np.empty((tau.size, g.size, t.size))
-    jumps = np.flatnonzero(np.diff(u) != 0.0) + 1  # indices where the held value changes
-    du = u[jumps] - u[jumps - 1]
-    for a, delay in enumerate(tau):
-        t_change = t_u[jumps] + delay
-        if jumps.size <= 8:  # few changes (steps): superposition is cheapest
-            out[a] = _superpose(t, t_change, du, u[0], g)
-        else:
-            out[a] = _recurse(t, t_change, du, u[0], g)
+    q, inv = _query_times(t, t_u[jumps], tau)
+    for b, gamma in enumerate(g):
+        out[:, b, :] = _response(q, t_u[jumps], du, u[0], float(gamma))[inv]
     return out
 
 
-def _superpose(t: np.ndarray, t_change: np.ndarray, du: np.ndarray, u0: float, g: np.ndarray) -> np.ndarray:
-    """Exact output as ``u0 + sum_k du_k h(t - t_k)`` (few changes)."""
-    x = np.full((g.size, t.size), u0)
-    if t_change.size == 0:
-        return x
-    lag = t[None, :] - t_change[:, None]  # (K, N)
-    for b, gamma in enumerate(g):
-        x[b] += du @ double_pole_step(lag, gamma)
-    return x
+def _changes(u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Indices where the held command changes, and the change at each."""
+    jumps = np.flatnonzero(np.diff(u) != 0.0) + 1
+    return jumps, u[jumps] - u[jumps - 1]
 
 
-def _recurse(t: np.ndarray, t_change: np.ndarray, du: np.ndarray, u0: float, g: np.ndarray) -> np.ndarray:
-    """Exact event-by-event propagation of the two filter states (many changes)."""
-    n_out = t.size
-    ev_t = np.concatenate([t, t_change])
-    ev_kind = np.concatenate([np.arange(n_out), -1 - np.arange(t_change.size)])  # >=0: output, <0: change
-    order = np.lexsort((ev_kind, ev_t))  # at equal times apply the change (kind < 0) before sampling
-    ev_t, ev_kind = ev_t[order], ev_kind[order]
-    h = np.diff(ev_t, prepend=ev_t[0])  # interval since previous event [s]
-    passthrough = g <= _GAMMA_ZERO
-    gs = np.where(passthrough, 1.0, g)
-    r = h[:, None] / gs[None, :]  # (E, G)
-    e = np.exp(-r)  # diagonal of the Jordan-block exponential, one per event interval and gamma
-    x1 = np.full(g.size, u0)
-    x2 = np.full(g.size, u0)
-    v = u0
-    out = np.empty((g.size, n_out))
-    for k in range(ev_t.size):
-        d1 = x1 - v
-        d2 = x2 - v
-        x1 = v + e[k] * d1
-        x2 = v + e[k] * (d2 + r[k] * d1)
-        kind = ev_kind[k]
-        if kind < 0:
-            v = v + du[-1 - kind]
-            continue
-        out[:, kind] = np.where(passthrough, v, x2)
+def _query_times(t: np.ndarray, t_change: np.ndarray, tau: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Times at which the undelayed response is needed for every dead time: ``t - tau``, deduplicated.
+
+    Delaying the command by ``tau`` is evaluating the undelayed response at ``t - tau``; on a
+    uniform clock with dead times on multiples of its step these times coincide, so the whole grid
+    costs about one response.  Times are matched to 1 ns (the recordings' own resolution).
+
+    Returns
+    -------
+    q : (Q,) [s]
+        Sorted distinct query times.
+    inv : (T, N) int
+        ``q[inv[a, i]]`` is ``t[i] - tau[a]``.
+    """
+    shifted = t[None, :] - tau[:, None]
+    if tau.size == 1:
+        return shifted[0], np.arange(t.size)[None, :]
+    origin = float(t[0])
+    key = np.round((shifted - origin) * 1e9).astype(np.int64)
+    uniq, first, inv = np.unique(key.ravel(), return_index=True, return_inverse=True)
+    return shifted.ravel()[first], inv.reshape(key.shape)
+
+
+# A block of queries spans at most this many time constants: the superposition below scales the
+# exponentials by exp((t_k - c)/gamma) with c the block's start, so they stay below e^200 (no
+# overflow, rounding ~ 200 eps of the command's change).  Changes older than _LOOKBACK time
+# constants before a block contribute below (1 + 60) e^-60 ~ 1e-25 of their size and are left out.
+_BLOCK = 200.0
+_LOOKBACK = 60.0
+
+
+def _response(q: np.ndarray, t_change: np.ndarray, du: np.ndarray, u0: float, gamma: float) -> np.ndarray:
+    """Exact response of ``1/(gamma s + 1)^2`` to a held command, at sorted times ``q``.
+
+    ``x(q) = v(q) - sum_{t_k <= q} du_k (1 + (q - t_k)/gamma) exp(-(q - t_k)/gamma)`` with ``v`` the
+    held command (``u0`` before the first change): the superposition of the step responses,
+    summed with cumulative sums in blocks of :data:`_BLOCK` time constants.
+
+    Parameters
+    ----------
+    q : (Q,) [s]
+        Query times, sorted ascending.
+    t_change : (K,) [s]
+        Times of the command's changes (already delayed), ascending.
+    du : (K,) [unit]
+        The changes.
+    u0 : [unit]
+        Held value before the first change (filter at rest there).
+    gamma : [s]
+        Time constant.
+
+    Returns
+    -------
+    (Q,) [unit]
+    """
+    n_before = np.searchsorted(t_change, q, side="right")  # changes at or before each query
+    held = np.concatenate([[u0], u0 + np.cumsum(du)])[n_before]
+    if gamma <= _GAMMA_ZERO or t_change.size == 0:
+        return held
+    out = held.copy()
+    span = _BLOCK * gamma
+    n_q = q.size
+    i = int(np.searchsorted(q, t_change[0], side="left"))  # queries before the first change: at rest
+    while i < n_q:
+        c = float(q[i])
+        j = int(np.searchsorted(q, c + span, side="left"))
+        j = max(j, i + 1)
+        k0 = int(np.searchsorted(t_change, c - _LOOKBACK * gamma, side="left"))
+        k1 = int(n_before[j - 1])
+        if k1 > k0:
+            s = (t_change[k0:k1] - c) / gamma
+            w = du[k0:k1] * np.exp(s)
+            a = np.cumsum(w)
+            b = np.cumsum(w * s)
+            idx = n_before[i:j] - 1 - k0  # last included change for each query (-1: none)
+            ok = idx >= 0
+            r = (q[i:j][ok] - c) / gamma
+            ii = idx[ok]
+            out[i:j][ok] -= np.exp(-r) * ((1.0 + r) * a[ii] - b[ii])
+        i = j
     return out
 
 
@@ -282,7 +334,7 @@ def fit_actuators(
     u: Any,
     *,
     gamma_grid: Any = None,
-    dead_time_grid: Any = (0.0,),
+    dead_time_grid: Any = None,
     offset: bool = False,
     refine: bool = True,
     gamma_bounds: tuple[float, float] | None = None,
@@ -309,7 +361,9 @@ def fit_actuators(
     gamma_grid : (G,) [s]
         Candidate time constants; default 41 values from 0 to 0.5 s.
     dead_time_grid : (T,) [s]
-        Candidate dead times; default ``(0,)``.
+        Candidate dead times; default :data:`DEFAULT_DEAD_TIME_GRID` (0 to 1 s in 20-ms steps;
+        real servos lag 0.37-0.41 s).  ``(0,)``: no dead time.  An optimum on the grid's largest
+        dead time (or largest gamma) is warned about: the truth may lie beyond it.
     offset
         Also fit a constant output offset per channel.
     refine
@@ -339,7 +393,7 @@ def fit_actuator_records(
     records: Sequence[tuple[Any, Any, Any, Any]],
     *,
     gamma_grid: Any = None,
-    dead_time_grid: Any = (0.0,),
+    dead_time_grid: Any = None,
     offset: bool = False,
     refine: bool = True,
     gamma_bounds: tuple[float, float] | None = None,
@@ -390,7 +444,8 @@ def fit_actuator_records(
         m = u_arr.shape[1]
         recs.append((t_arr, y_arr, t_u_arr, u_arr))
     g_grid = np.linspace(0.0, 0.5, 41) if gamma_grid is None else np.atleast_1d(np.asarray(gamma_grid, float))
-    tau_grid = np.atleast_1d(np.asarray(dead_time_grid, dtype=np.float64))
+    tau_grid = DEFAULT_DEAD_TIME_GRID.copy() if dead_time_grid is None else \
+        np.atleast_1d(np.asarray(dead_time_grid, dtype=np.float64))
     check_positive("gamma_grid", g_grid, strict=False, unit="s")
     check_positive("dead_time_grid", tau_grid, strict=False, unit="s")
     g_lo, g_hi = gamma_bounds if gamma_bounds is not None else (0.0, 1.5 * float(g_grid.max()) + 1e-3)
@@ -421,14 +476,20 @@ def fit_actuator_records(
         # (with an offset, y is first shifted by its mean: the fit does not change, and the sum of
         # squares is not a small difference of large numbers, e.g. pressures near 100 kPa)
         shift = float(np.mean(np.concatenate([p[1] for p in parts]))) if offset else 0.0
-        n_tot, sxx, sxy, sx = 0, 0.0, 0.0, 0.0
+        n_tot = 0
+        sxx, sxy, sx = (np.zeros((tau_grid.size, g_grid.size)) for _ in range(3))
         sy, syy = 0.0, 0.0
+        changes = []
         for tj, yj, tuj, uj in parts:
-            bank = filter_bank(tj, tuj, uj, g_grid, tau_grid)  # (T, G, N_r)
+            jumps, du = _changes(uj)
+            changes.append((tuj[jumps], du, float(uj[0])))
+            q, inv = _query_times(tj, tuj[jumps], tau_grid)
             yc = yj - shift
-            sxx = sxx + np.einsum("abi,abi->ab", bank, bank)
-            sxy = sxy + bank @ yc
-            sx = sx + bank.sum(-1)
+            for b, gamma in enumerate(g_grid):  # the response for every dead time at once, then (T, N_r)
+                xb = _response(q, tuj[jumps], du, float(uj[0]), float(gamma))[inv]
+                sxx[:, b] += np.einsum("ai,ai->a", xb, xb)
+                sxy[:, b] += xb @ yc
+                sx[:, b] += xb.sum(-1)
             n_tot += yj.size
             sy += float(yc.sum())
             syy += float(yc @ yc)
@@ -445,13 +506,16 @@ def fit_actuator_records(
             b_all = np.zeros_like(a_all)
             sse = syy - a_all * sxy
         ia, ib = np.unravel_index(int(np.argmin(sse)), sse.shape)
+        _warn_on_edge(j, float(tau_grid[ia]), tau_grid, "dead time", "dead_time_grid")
+        _warn_on_edge(j, float(g_grid[ib]), g_grid, "gamma", "gamma_grid")
         gam, tau = float(g_grid[ib]), float(tau_grid[ia])
         gain, off = float(a_all[ia, ib]), float(b_all[ia, ib]) + shift
         y_all = np.concatenate([p[1] for p in parts])
 
-        def predict(gain: float, gam: float, tau: float, off: float, parts: list = parts) -> np.ndarray:
-            return np.concatenate([gain * filter_bank(tj, tuj, uj, [gam], [tau])[0, 0] + off
-                                   for tj, _, tuj, uj in parts])
+        def predict(gain: float, gam: float, tau: float, off: float, parts: list = parts,
+                    changes: list = changes) -> np.ndarray:
+            return np.concatenate([gain * _response(p[0] - tau, tc, du, u0, max(gam, 0.0)) + off
+                                   for p, (tc, du, u0) in zip(parts, changes)])
 
         if refine:
             def resid(p: np.ndarray, y_all: np.ndarray = y_all, predict: Any = predict) -> np.ndarray:
@@ -492,6 +556,14 @@ def fit_actuator_records(
         gamma_std=np.array([sd[1] for sd in res["std"]]),
         dead_time_std=np.array([sd[2] for sd in res["std"]]),
     )
+
+
+def _warn_on_edge(j: int, best: float, grid: np.ndarray, what: str, option: str) -> None:
+    """Warn when the grid optimum is the grid's largest value (the cost may fall further beyond it)."""
+    if grid.size > 1 and best >= float(np.max(grid)) and best > 0:
+        warnings.warn(f"actuator {j}: the best {what} {best:.4g} s is the largest of {option} "
+                      f"(0-{float(np.max(grid)):.4g} s); the optimum may lie beyond it: widen {option}",
+                      stacklevel=3)
 
 
 def _standard_errors(predict: Any, y: np.ndarray, r: np.ndarray, gain: float, gam: float, tau: float, off: float,

@@ -29,8 +29,8 @@ from scipy import stats
 
 from sysid.errors import NotIdentifiableError
 from sysid.identify.experiment import Experiment
-from sysid.model.params import ArmParams
 from sysid.identify.results import Interval
+from sysid.model.params import ArmParams
 
 __all__ = [
     "bootstrap_intervals",
@@ -52,7 +52,8 @@ SCALE_WEAK_FACTOR = 5.0
 SCALE_WEAK_MIN_HALF_WIDTH = 0.01
 
 
-def _z(level: float) -> float:
+def z_value(level: float) -> float:
+    """Two-sided standard-normal quantile for a confidence ``level`` (1.96 at 0.95)."""
     return float(stats.norm.ppf(0.5 + level / 2.0))
 
 
@@ -209,7 +210,7 @@ def _scale_block(x: np.ndarray, jac: np.ndarray, cov: np.ndarray, names: Sequenc
     rel_sv = float(np.linalg.norm(jv) / s_max) if s_max > 0 else 0.0
     w = v / v.sum()
     sd = float(math.sqrt(max(w @ cov @ w, 0.0)))
-    z = _z(level)
+    z = z_value(level)
     half = float(math.expm1(min(z * sd, 700.0)))
     # ratio sharpness: log-ratio of every scale parameter against the first one
     idx = np.flatnonzero(mask)
@@ -372,7 +373,7 @@ def interval_check(
     x = np.asarray(an["x"], dtype=np.float64)
     cov = np.asarray(an["cov"], dtype=np.float64)
     sigma2 = float(an["sigma2"])
-    z = _z(level)
+    z = z_value(level)
     r0 = fun(x)
     c0 = float(r0 @ r0)
     lo, hi = (np.full(x.size, -np.inf), np.full(x.size, np.inf)) if bounds is None else bounds
@@ -458,7 +459,7 @@ def family_intervals(
     (masses when known, dead times when not gridded) are left out.
     """
     fixed = dict(layout_fixed or {})
-    z = _z(level)
+    z = z_value(level)
     names = an["names"]
     cov = an["cov"]
     n, m = params.n_segments, params.n_actuators
@@ -507,7 +508,7 @@ def ratio_intervals(
     of the segment where tendon pair ``j`` ends (tendons) when stiffness is per segment.
     """
     fixed = dict(fixed or {})
-    z = _z(level)
+    z = z_value(level)
     cov = an["cov"]
     n, m = params.n_segments, params.n_actuators
     names = an["names"]

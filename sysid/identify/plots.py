@@ -16,8 +16,8 @@ from typing import Any
 import numpy as np
 
 from sysid.errors import ParameterError, ShapeError
-from sysid.identify.experiment import Experiment
 from sysid.fileio import atomic_write_bytes, check_writable, output_time
+from sysid.identify.experiment import Experiment
 from sysid.identify.results import FitResult, Interval, LandscapeSummary
 
 __all__ = ["figure_metadata", "plot_actuator_fit", "plot_cost_landscape", "plot_intervals",

@@ -183,7 +183,7 @@ def validate(
     -------
     ValidationReport
     """
-    from sysid.identify.arm import simulate_experiments
+    from sysid.identify.output_error import simulate_experiments
 
     if not isinstance(params, ArmParams):
         raise ParameterError(f"params: expected ArmParams, got {type(params).__name__}")

@@ -7,19 +7,19 @@ the exact-through-zero PCC maps (frames, Jacobians); ``planar`` the planar PCC m
 
 from sysid.model.kinematics import (
     SERIES_THRESHOLD,
-    sinc_terms,
-    segment_transform,
-    frames,
-    backbone_point,
-    backbone_jacobian,
-    chord_midpoints,
-    chord_midpoint_jacobians,
     backbone_curve,
+    backbone_jacobian,
+    backbone_point,
+    chord_midpoint_jacobians,
+    chord_midpoints,
+    frames,
+    segment_transform,
+    sinc_terms,
 )
 from sysid.model.params import (
+    PARAMS_FORMAT_VERSION,
     Actuation,
     ArmParams,
-    PARAMS_FORMAT_VERSION,
     arm_001,
     arm_002,
     tendon_arm_002_stiffness,

@@ -38,7 +38,7 @@ import math
 
 import numpy as np
 
-from sysid._validation import as_array
+from sysid.checks import as_array
 from sysid.errors import ParameterError
 
 __all__ = [
@@ -166,7 +166,7 @@ def _q_and_lengths(q: object, lengths: object) -> tuple[np.ndarray, np.ndarray]:
     return qa, _lengths(lengths, qa.shape[-1])
 
 
-def _chain(q: np.ndarray, lengths: np.ndarray, order: int = 1) -> dict[str, np.ndarray]:
+def chain(q: np.ndarray, lengths: np.ndarray, order: int = 1) -> dict[str, np.ndarray]:
     """Complex chords of the full segments and their derivatives.
 
     Returns a dict with (all ``(..., n)``): ``th0`` start orientation of each segment [rad],
@@ -187,13 +187,13 @@ def _chain(q: np.ndarray, lengths: np.ndarray, order: int = 1) -> dict[str, np.n
     return out
 
 
-def _masks(n: int) -> tuple[np.ndarray, np.ndarray]:
+def masks(n: int) -> tuple[np.ndarray, np.ndarray]:
     """``strict[i, j] = j < i`` and ``half = strict + eye / 2`` as float arrays."""
     strict = np.tril(np.ones((n, n)), -1)
     return strict, strict + 0.5 * np.eye(n)
 
 
-def _midpoint_jacobian(ch: dict[str, np.ndarray], strict: np.ndarray, half: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def midpoint_jacobian(ch: dict[str, np.ndarray], strict: np.ndarray, half: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Complex chord-midpoint positions ``(..., n)`` and Jacobians ``(..., n_mass, n_q)``.
 
     For mass ``i`` and an earlier segment ``j < i``: ``J_ij = de_j + 1j (p_ci - p_j)`` (segment ``j``
@@ -206,7 +206,8 @@ def _midpoint_jacobian(ch: dict[str, np.ndarray], strict: np.ndarray, half: np.n
     return pc, jac
 
 
-def _to_real(z: np.ndarray, axis: int = -1) -> np.ndarray:
+def to_real(z: np.ndarray, axis: int = -1) -> np.ndarray:
+    """Complex planar vectors as real ``(x, y)`` pairs stacked along ``axis``."""
     return np.stack((z.real, z.imag), axis=axis)
 
 
@@ -225,14 +226,14 @@ def _check_s(s: object, length: float, segment: int) -> np.ndarray:
     return sa
 
 
-def _backbone(
+def backbone_terms(
     q: np.ndarray, lengths: np.ndarray, segment: int, s: np.ndarray, jacobian: bool
 ) -> tuple[np.ndarray, np.ndarray | None]:
     """Complex backbone point ``(...)`` and, optionally, its Jacobian ``(..., n)``."""
     n = q.shape[-1]
     i = _check_segment(segment, n)
     s = _check_s(s, float(lengths[i]), i)
-    ch = _chain(q, lengths)
+    ch = chain(q, lengths)
     beta = s / (2.0 * lengths[i])
     x = q[..., i] * beta
     f0, f1, _ = sinc_terms(x)
@@ -301,7 +302,7 @@ def frames(q: np.ndarray, lengths: np.ndarray | float) -> np.ndarray:
         001 eq. (1) over segments ``0..i``.
     """
     q, lengths = _q_and_lengths(q, lengths)
-    ch = _chain(q, lengths)
+    ch = chain(q, lengths)
     theta, p = ch["theta"], ch["p"]
     out = np.zeros(q.shape[:-1] + (q.shape[-1] + 1, 3, 3))
     out[..., 0, 0, 0] = out[..., 0, 1, 1] = 1.0
@@ -337,8 +338,8 @@ def backbone_point(q: np.ndarray, lengths: np.ndarray | float, segment: int, s: 
         ``(x, y)`` in the base frame; the batch shape is ``broadcast(q.shape[:-1], s.shape)``.
     """
     q, lengths = _q_and_lengths(q, lengths)
-    point, _ = _backbone(q, lengths, segment, s, jacobian=False)
-    return _to_real(point)
+    point, _ = backbone_terms(q, lengths, segment, s, jacobian=False)
+    return to_real(point)
 
 
 def backbone_jacobian(q: np.ndarray, lengths: np.ndarray | float, segment: int, s: np.ndarray | float) -> np.ndarray:
@@ -361,8 +362,8 @@ def backbone_jacobian(q: np.ndarray, lengths: np.ndarray | float, segment: int, 
         ``d p / d q``; columns beyond ``segment`` are zero.
     """
     q, lengths = _q_and_lengths(q, lengths)
-    _, jac = _backbone(q, lengths, segment, s, jacobian=True)
-    return _to_real(jac, axis=-2)
+    _, jac = backbone_terms(q, lengths, segment, s, jacobian=True)
+    return to_real(jac, axis=-2)
 
 
 def chord_midpoints(q: np.ndarray, lengths: np.ndarray | float) -> np.ndarray:
@@ -382,8 +383,8 @@ def chord_midpoints(q: np.ndarray, lengths: np.ndarray | float) -> np.ndarray:
         mean of the segment's two end points.
     """
     q, lengths = _q_and_lengths(q, lengths)
-    ch = _chain(q, lengths)
-    return _to_real(ch["p"] - 0.5 * ch["e"])
+    ch = chain(q, lengths)
+    return to_real(ch["p"] - 0.5 * ch["e"])
 
 
 def chord_midpoint_jacobians(q: np.ndarray, lengths: np.ndarray | float) -> np.ndarray:
@@ -402,9 +403,9 @@ def chord_midpoint_jacobians(q: np.ndarray, lengths: np.ndarray | float) -> np.n
         ``[..., i, :, j] = d p_ci / d q_j`` (zero for ``j > i``).
     """
     q, lengths = _q_and_lengths(q, lengths)
-    strict, half = _masks(q.shape[-1])
-    _, jac = _midpoint_jacobian(_chain(q, lengths), strict, half)
-    return _to_real(jac, axis=-2)
+    strict, half = masks(q.shape[-1])
+    _, jac = midpoint_jacobian(chain(q, lengths), strict, half)
+    return to_real(jac, axis=-2)
 
 
 def backbone_curve(q: np.ndarray, lengths: np.ndarray | float, points_per_segment: int = 20) -> np.ndarray:
@@ -430,7 +431,7 @@ def backbone_curve(q: np.ndarray, lengths: np.ndarray | float, points_per_segmen
             or points_per_segment < 1:
         raise ParameterError(f"points_per_segment: expected an integer >= 1, got {points_per_segment!r}")
     n = q.shape[-1]
-    ch = _chain(q, lengths)
+    ch = chain(q, lengths)
     frac = np.arange(1, points_per_segment + 1) / points_per_segment  # (P,)
     s = lengths[:, None] * frac  # (n, P)
     x = q[..., :, None] * (0.5 * frac)  # (..., n, P)
@@ -439,4 +440,4 @@ def backbone_curve(q: np.ndarray, lengths: np.ndarray | float, points_per_segmen
     pts = start + s * f0 * np.exp(1j * (ch["th0"][..., :, None] + x))
     pts = pts.reshape(q.shape[:-1] + (n * points_per_segment,))
     base = np.zeros(q.shape[:-1] + (1,), dtype=np.complex128)
-    return _to_real(np.concatenate((base, pts), axis=-1))
+    return to_real(np.concatenate((base, pts), axis=-1))

@@ -28,7 +28,7 @@ from typing import Any, Literal
 
 import numpy as np
 
-from sysid._validation import as_vector, check_finite, check_positive
+from sysid.checks import as_vector, check_finite, check_positive
 from sysid.errors import FileFormatError, ParameterError
 
 __all__ = ["Actuation", "ArmParams", "PARAMS_FORMAT_VERSION", "arm_001", "arm_002", "tendon_arm_002_stiffness"]

@@ -20,16 +20,16 @@ from __future__ import annotations
 
 import numpy as np
 
-from sysid._validation import as_array
+from sysid.checks import as_array
 from sysid.errors import ParameterError
 from sysid.model.kinematics import (
-    _backbone,
-    _chain,
-    _masks,
-    _midpoint_jacobian,
-    _to_real,
+    backbone_terms,
+    chain,
     frames,
+    masks,
+    midpoint_jacobian,
     sinc_terms,
+    to_real,
 )
 from sysid.model.params import ArmParams
 
@@ -95,7 +95,7 @@ class PlanarPCC:
         self._d = np.asarray(params.damping, dtype=np.float64)
         g = params.gravity_vector
         self._g = complex(g[0], g[1])
-        self._strict, self._half = _masks(self.n)
+        self._strict, self._half = masks(self.n)
         self._eye = np.eye(self.n)
         act = params.actuation
         self._tendon = act.kind == "tendon"
@@ -116,8 +116,8 @@ class PlanarPCC:
         return as_array("effort", effort, (self.m,), hint=f"pass one effort per actuator, shape (..., {self.m})")
 
     def _mass_jac(self, q: np.ndarray, order: int = 1) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray]:
-        ch = _chain(q, self._L, order)
-        pc, jac = _midpoint_jacobian(ch, self._strict, self._half)
+        ch = chain(q, self._L, order)
+        pc, jac = midpoint_jacobian(ch, self._strict, self._half)
         return ch, pc, jac
 
     def _bias(self, ch: dict[str, np.ndarray], qd: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -173,8 +173,8 @@ class PlanarPCC:
         (..., 2) [m]
             Position in the base frame.
         """
-        point, _ = _backbone(self._q(q), self._L, segment, s, jacobian=False)
-        return _to_real(point)
+        point, _ = backbone_terms(self._q(q), self._L, segment, s, jacobian=False)
+        return to_real(point)
 
     def jacobian(self, q: np.ndarray, segment: int, s: float) -> np.ndarray:
         """Jacobian of :meth:`point` with respect to ``q``.
@@ -193,8 +193,8 @@ class PlanarPCC:
         (..., 2, n) [m/rad]
             ``d point / d q``; columns beyond ``segment`` are zero.
         """
-        _, jac = _backbone(self._q(q), self._L, segment, s, jacobian=True)
-        return _to_real(jac, axis=-2)
+        _, jac = backbone_terms(self._q(q), self._L, segment, s, jacobian=True)
+        return to_real(jac, axis=-2)
 
     def tip(self, q: np.ndarray) -> np.ndarray:
         """End point of the last segment.

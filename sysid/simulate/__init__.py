@@ -8,8 +8,7 @@ that importing the package does not compile anything.
 
 from __future__ import annotations
 
-import importlib
-from typing import Any
+from sysid.lazy import lazy_attributes
 
 _WHERE = {
     "ExternalModel": "sysid.simulate.contact",
@@ -29,12 +28,4 @@ _WHERE = {
 
 __all__ = sorted(_WHERE)
 
-
-def __getattr__(name: str) -> Any:
-    if name in _WHERE:
-        return getattr(importlib.import_module(_WHERE[name]), name)
-    raise AttributeError(f"module 'sysid.simulate' has no attribute {name!r}")
-
-
-def __dir__() -> list[str]:
-    return sorted(set(globals()) | set(_WHERE))
+__getattr__, __dir__ = lazy_attributes(__name__, _WHERE)

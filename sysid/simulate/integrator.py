@@ -35,13 +35,13 @@ from typing import Any, Literal
 
 import numpy as np
 
-from sysid.simulate import kernels as kern
-from sysid.model import kinematics
-from sysid._validation import as_array, check_finite
-from sysid.simulate.contact import PackedExternal, pack_external
+from sysid.checks import as_array, check_finite
 from sysid.errors import DataError, ParameterError, ShapeError
 from sysid.identify.experiment import Experiment
+from sysid.model import kinematics
 from sysid.model.params import ArmParams
+from sysid.simulate import kernels as kern
+from sysid.simulate.contact import PackedExternal, pack_external
 
 __all__ = [
     "SimResult",
@@ -409,7 +409,7 @@ def _run_radau(pr: _Problem) -> tuple[np.ndarray, dict[str, Any]]:
         ta, tb = float(pr.brk[b]), float(pr.brk[b + 1])
         ucur = np.ascontiguousarray(pr.ucmd[b])
         pon = np.ascontiguousarray(pr.pon[b])
-        through = gamma <= kern._GAMMA_ZERO
+        through = gamma <= kern.GAMMA_ZERO
         y[2 * n:2 * n + m][through] = ucur[through]
         y[2 * n + m:][through] = ucur[through]
         last = b == n_br - 1

@@ -56,7 +56,8 @@ _JIT = {"cache": True, "nogil": True}
 _SERIES = 0.1  # below |x| < 0.1 the Taylor series of sin(x)/x and its derivatives are used
 _FD_REL = 1.4901161193847656e-08  # sqrt(machine epsilon): forward-difference step, relative
 _FD_CENTRAL = 6.0554544523933395e-06  # machine epsilon ** (1/3): central-difference step, relative
-_GAMMA_ZERO = 1e-12  # [s] a filter time constant at or below this is a pass-through
+#: [s] a filter time constant at or below this is a pass-through (a compile-time constant of the kernels)
+GAMMA_ZERO = 1e-12
 
 # Rodas4 coefficients (Hairer & Wanner, rodas.f, METH = 1)
 _GAM = 0.25
@@ -405,7 +406,7 @@ def rhs(y, seg, act, glob, pulses, walls, contacts, pon, ucmd, tau_extra, wv, jc
                       dy[n:o1])
     for j in range(m):
         g = act[j, 1]
-        if g > _GAMMA_ZERO:
+        if g > GAMMA_ZERO:
             dy[o1 + j] = (ucmd[j] - y[o1 + j]) / g
             dy[o2 + j] = (y[o1 + j] - y[o2 + j]) / g
         else:
@@ -567,7 +568,7 @@ def stage_solve(c, sm, piv, aq, av, ax, act, r, z1, out) -> None:
     o2 = 2 * n + m
     for j in range(m):
         g = act[j, 1]
-        if g > _GAMMA_ZERO:
+        if g > GAMMA_ZERO:
             d = c + 1.0 / g
             z3 = r[o1 + j] / d
             out[o1 + j] = z3
@@ -657,7 +658,7 @@ def solve(seg, act, glob, pulses, walls, contacts, brk, ucmd, pon_all, y0, t_out
         ucur = ucmd[b]
         pon = pon_all[b]
         for j in range(m):  # pass-through actuators follow the held command at once
-            if act[j, 1] <= _GAMMA_ZERO:
+            if act[j, 1] <= GAMMA_ZERO:
                 y[o1 + j] = ucur[j]
                 y[o2 + j] = ucur[j]
         last = b == n_br - 1
@@ -902,7 +903,7 @@ def full_jacobian(y, seg, act, glob, pulses, walls, contacts, pon, ucmd, tau_ext
             out[n + i, o2 + j] = ax[i, j]
     for j in range(m):
         g = act[j, 1]
-        if g > _GAMMA_ZERO:
+        if g > GAMMA_ZERO:
             out[o1 + j, o1 + j] = -1.0 / g
             out[o2 + j, o1 + j] = 1.0 / g
             out[o2 + j, o2 + j] = -1.0 / g

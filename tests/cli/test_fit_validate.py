@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 
 from cli.main import main
-from sysid.model.params import ArmParams, arm_001
 from sysid.identify.results import read_params_toml
+from sysid.model.params import ArmParams, arm_001
 
 
 @pytest.fixture(scope="module")

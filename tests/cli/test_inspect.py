@@ -85,3 +85,33 @@ def test_inspect_mcap_lists_topics(tmp_path, capsys):
     assert text.splitlines()[0].split()[:3] == ["topic", "type", "count"]
     assert "/arm/cmd" in text
     assert [c.channel for c in Manifest.load(out).commands] == ["/arm/cmd"]
+
+
+def test_inspect_counts_dropped_frames_and_drafts_a_load_for_a_wrench(tmp_path, capsys):
+    from sensing.io.mcap_io import write_mcap
+    from sensing.io.recording import Channel, Recording
+
+    t_ns = np.arange(401, dtype=np.int64) * 10_000_000  # 100 Hz, 4 s
+    pose = np.tile([0.0, 0.0, 0.1, 0.0, 0.0, 0.0, 1.0], (401, 1))
+    keep = np.ones(401, dtype=bool)
+    keep[[50, 51, 200, 300, 301]] = False  # 5 of the 401 frames never arrived
+    wrench = np.tile([0.0, 0.2, 0.0, 0.0, 0.0, 0.0], (401, 1))
+    rec = Recording({
+        "/tf/tip": Channel(t_ns[keep], pose[keep], unit="m", source="/tf", kind="pose",
+                           fields=("x", "y", "z", "qx", "qy", "qz", "qw")),
+        "/cell": Channel(t_ns, wrench, unit="N, N m", source="/cell", fields=("fx", "fy", "fz", "tx", "ty", "tz")),
+    }, (), {"frame_ids": {"/cell": "tip"}})
+    log = write_mcap(rec, tmp_path / "run.mcap", layout={"/cell": "WrenchStamped"})
+    out = tmp_path / "draft.toml"
+    assert main(["inspect", str(log), "--manifest-out", str(out)]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    head = next(i for i, ln in enumerate(lines) if ln.startswith("channel"))
+    cols = lines[head].split()
+    row = next(ln.split() for ln in lines[head + 2:] if ln.split()[0] == "/tf/tip")
+    # the reader records no gap for absent messages; inspect counts them on the 100 Hz clock:
+    # three runs (50-51, 200, 300-301), five frames
+    assert row[-3:-1] == ["3", "5"] and cols[-3:-1] == ["gaps", "missing"]
+    # the wrench (no "force" in its name, unit "N, N m") gets a load role, with its frame declared
+    m = Manifest.load(out)
+    assert [(ld.channel, ld.fields, ld.frame) for ld in m.loads] == [("/cell", ("fx", "fy", "fz"), "world")]
+    assert "header.frame_id 'tip'" in out.read_text(encoding="utf-8")

@@ -43,11 +43,12 @@ def test_observe_writes_residuals_events_and_thresholds(scenario, capsys):
                                               "thresholds.json"}
     doc = json.loads((out / "events.json").read_text())
     truth = json.loads(files["truth"].read_text())["events"]
+    assert doc["segment_numbering"].startswith("1-based")
     # with the true params every true contact is found, on its segment; the RTS smoother (offline)
     # sees the data on both sides, so an event may start a little before its contact
     for c, e in zip(truth, _matches(doc["events"], truth)):
         assert e is not None, c
-        assert e["segment"] == c["segment"]
+        assert e["segment"] == c["segment"]  # events.json and the truth both number segments from 1
         assert abs(e["start_s"] - c["start_s"]) < 0.25
     assert f"{len(doc['events'])} contact events" in captured.out
     assert doc["provenance"]["inputs"]["recording"]["sha256"] == __import__("sysid").fileio.sha256_file(files["mcap"])
@@ -65,8 +66,8 @@ def test_observe_writes_residuals_events_and_thresholds(scenario, capsys):
     np.testing.assert_array_equal(res_c["observer/tau_ext"].values, tau.values)
     active = res_m["contact/active"].values[:, 0]
     seg = res_m["contact/segment"].values[:, 0]
-    assert set(np.unique(seg[active == 1])) <= {0, 1, 2, 3, 4}
-    assert np.all(seg[active == 0] == -1)
+    assert set(np.unique(seg[active == 1])) <= {1, 2, 3, 4, 5}  # 1-based, as in events.json
+    assert np.all(seg[active == 0] == 0)
     assert np.all(np.isnan(res_m["contact/force"].values[active == 0]))
 
 

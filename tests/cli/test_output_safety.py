@@ -68,9 +68,9 @@ def params(tmp_path: Path) -> Path:
 @pytest.fixture
 def no_reading(monkeypatch: pytest.MonkeyPatch) -> None:
     """Every input reader raises: a command that reads before checking its output fails the test."""
-    import sensing.io
     import sensing.contact.observer
-    import sensing.pipeline.workflow
+    import sensing.io
+    import sensing.pipeline.load
     import sensing.sensors.export
     import sysid.identify.results
 
@@ -78,7 +78,7 @@ def no_reading(monkeypatch: pytest.MonkeyPatch) -> None:
         raise AssertionError(f"an input was read before the output was checked: {args}")
 
     for mod, name in ((sensing.io, "read_recording"), (sensing.io, "detect_format"),
-                      (sensing.pipeline.workflow, "load_experiments"), (sysid.identify.results, "read_params_toml"),
+                      (sensing.pipeline.load, "load_experiments"), (sysid.identify.results, "read_params_toml"),
                       (sensing.contact.observer, "load_params"), (sensing.sensors.export, "load_model")):
         monkeypatch.setattr(mod, name, boom)
 
@@ -203,7 +203,7 @@ _LIMITED = """
 import resource, signal, sys
 signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # a write past the limit then fails with EFBIG
 from cli.main import main
-import sensing.pipeline.workflow, sensing.pipeline.report, sysid.identify.plots, sysid.identify.validation  # imported before the limit
+import sensing.pipeline.outputs, sensing.pipeline.report, sysid.identify.plots, sysid.identify.validation  # imported before the limit
 limit = int(sys.argv[1])
 resource.setrlimit(resource.RLIMIT_FSIZE, (limit, resource.getrlimit(resource.RLIMIT_FSIZE)[1]))
 sys.exit(main(sys.argv[2:]))

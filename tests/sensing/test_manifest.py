@@ -147,8 +147,8 @@ arc_length_m = 0.1
 def test_apply_renames_converts_and_keeps_gaps():
     rec = _recording()
     out = apply_manifest(rec, _manifest())
-    assert out.names == ["actuator_output/0", "command/0", "command/1", "frame/0", "frame/1", "frame/2/marker/0",
-                         "frame/2/marker/1", "frame/2/marker/2", "load/tip", "sensor/0"]
+    assert out.names == ["actuator_output/0", "command/0", "command/1", "frame/0", "frame/1", "frame/2",
+                         "frame/2/marker/0", "frame/2/marker/1", "frame/2/marker/2", "load/tip", "sensor/0"]
     c0 = out["command/0"]
     assert c0.kind == "command" and c0.unit == "tick"
     np.testing.assert_array_equal(c0.values[:, 0], 2.0 * rec["/arm/command"].values[:, 1])
@@ -162,6 +162,13 @@ def test_apply_renames_converts_and_keeps_gaps():
     want = c @ Rotation.from_quat(rec["/tf/mid"].values[:, 3:]).as_matrix() @ c.T
     np.testing.assert_allclose(Rotation.from_quat(mid.values[:, 3:]).as_matrix(), want, atol=1e-12)
     np.testing.assert_allclose(out["frame/2/marker/2"].values[0], [0.0, -0.01, 0.2], atol=1e-15)
+    # the cluster is a pose: its layout (x, -x, z) lies along x, -x and -y of the Z-up world (the
+    # y-up world turned by C), so the body sits at the markers' centre 0.2 m up with rotation C
+    tip = out["frame/2"]
+    assert tip.kind == "pose" and tip.fields == POSE
+    np.testing.assert_allclose(tip.values[:, :3], np.tile([0.0, 0.0, 0.2], (50, 1)), atol=1e-12)
+    np.testing.assert_allclose(Rotation.from_quat(tip.values[:, 3:]).as_matrix(), np.broadcast_to(c, (50, 3, 3)),
+                               atol=1e-9)
     np.testing.assert_allclose(out["load/tip"].values, rec["/ft/wrench"].values[:, :3] @ c.T, atol=1e-15)  # a world vector
     assert out["sensor/0"].values is rec["kirigami/raw"].values
     assert out.metadata["roles"]["frame/1"] == "/tf/mid"
@@ -240,14 +247,32 @@ def test_draft_guesses_roles_and_loads():
     apply_manifest(rec, m)  # the draft is usable as it is
 
 
-def test_draft_proposes_marker_clusters_commented():
+def test_draft_groups_markers_by_label_prefix_into_frames():
     t = np.arange(5) * 10_000_000
-    chans = {f"markers/{c}:{k}": Channel(t, np.ones((5, 3)), unit="m", fields=("x", "y", "z"))
-             for c in ("base", "tip") for k in ("a", "b", "c")}
+    chans = {f"markers/{c}{sep}{k}": Channel(t, np.ones((5, 3)), unit="m", fields=("x", "y", "z"))
+             for c, sep in (("seg10", "_"), ("base", ":"), ("seg2", "_"), ("seg1", "_")) for k in ("a", "b", "c")}
+    chans["markers/stray"] = Channel(t, np.ones((5, 3)), unit="m", fields=("x", "y", "z"))
     text = draft_manifest(Recording(chans))
-    assert "# [frame.0]  # cluster 'base'" in text
-    assert '# markers = ["markers/base:a", "markers/base:b", "markers/base:c"]' in text
-    assert Manifest.from_toml(text).frames == ()
+    m = Manifest.from_toml(text)  # loads as it is: the layouts are estimated over straight_s
+    assert [f.markers for f in m.frames] == [tuple(f"markers/{c}{sep}{k}" for k in "abc") for c, sep in
+                                             (("base", ":"), ("seg1", "_"), ("seg2", "_"), ("seg10", "_"))]
+    assert m.arm.n_segments == 3 and m.arm.straight_s == (0.0, 0.5)
+    assert "#   markers/stray" in text  # a lone marker is no cluster
+
+
+def test_draft_takes_pose_columns_of_a_table(tmp_path):
+    csv = tmp_path / "run.csv"
+    bodies = {"base": 0.0, "tip": 0.2, "mid": 0.1}  # height [m]; listed out of order on purpose
+    cols = [f"{b}_{s}" for b in bodies for s in ("x", "y", "z", "qx", "qy", "qz", "qw")]
+    lines = ["t," + ",".join(cols) + ",cmd"]
+    for i in range(5):
+        vals = [v for z in bodies.values() for v in (0.0, 0.0, z, 0.0, 0.0, 0.0, 1.0)]
+        lines.append(",".join(map(str, [0.01 * i, *vals, i])))
+    csv.write_text("\n".join(lines) + "\n")
+    m = Manifest.from_toml(draft_manifest(read_recording(csv)))
+    assert [f.columns for f in m.frames] == [tuple(f"{b}_{s}" for s in ("x", "y", "z", "qx", "qy", "qz", "qw"))
+                                             for b in ("base", "mid", "tip")]
+    assert m.arm.n_segments == 2
 
 
 def test_read_recording_applies_a_manifest_file_with_reader_options(tmp_path):

@@ -689,9 +689,9 @@ def test_zstd_chunks_without_content_size(tmp_path):
     """Some writers omit the zstd frame content size; such chunks decompress through a stream."""
     import zstandard
 
-    from sensing.io.mcap_io import _McapPass
+    from sensing.io.mcap_io.read import McapPass
 
     raw = bytes(range(256)) * 40
     frame = zstandard.ZstdCompressor(write_content_size=False).compress(raw)
     assert zstandard.frame_content_size(frame) == -1
-    assert _McapPass._zstd(memoryview(frame), len(raw)) == raw
+    assert McapPass._zstd(memoryview(frame), len(raw)) == raw

@@ -12,6 +12,7 @@ import pyarrow.parquet as pq
 import pytest
 
 from sensing.io import describe, detect_format, read_recording
+from sensing.io.recording import Channel, Gap, Recording
 from sensing.io.tables import (
     ReaderWarning,
     decimal_to_ns,
@@ -21,7 +22,6 @@ from sensing.io.tables import (
     write_csv,
     write_parquet,
 )
-from sensing.io.recording import Channel, Gap, Recording
 from sysid.errors import DataError, FileFormatError, OutputExistsError, ParameterError
 
 
@@ -357,3 +357,140 @@ def test_facade_reads_mcap_written_by_the_official_library(tmp_path):
     cmd = rec["/arm/command"]
     assert cmd.n_samples == 10
     np.testing.assert_array_equal(cmd.values[:, list(cmd.fields).index("u1")], 2.0 * np.arange(0, 20, 2))
+
+
+# ------------------------------------------------------------------------------- sparse wide tables
+
+
+def _wide_sparse(tmp_path, time_name="t"):
+    """A PlotJuggler-style table by hand: one row per stamp of any signal, empty cells elsewhere.
+
+    Mocap ``tip`` at 100 Hz from t = 0; a command at 10 Hz on its own clock (offset 3 ms), so no
+    row holds both; ``tip`` misses the stamps 0.20-0.22 s (a dropout: those rows are absent).
+    """
+    t_m = np.arange(100) * 0.01
+    keep = ~((t_m > 0.195) & (t_m < 0.225))
+    t_m = t_m[keep]
+    t_c = 0.003 + np.arange(10) * 0.1
+    u = np.arange(10) * 100.0 + 50.0
+    rows = sorted([(t, "m") for t in t_m] + [(t, "c") for t in t_c])
+    lines = [f"{time_name},tip.x,tip.y,cmd.u0"]
+    for t, kind in rows:
+        if kind == "m":
+            lines.append(f"{t:.3f},{np.sin(t):.6f},{np.cos(t):.6f},")
+        else:
+            lines.append(f"{t:.3f},,,{u[int(round((t - 0.003) / 0.1))]:.1f}")
+    path = tmp_path / "wide.csv"
+    path.write_text("\n".join(lines) + "\n", encoding="utf-8")
+    ns = lambda s: np.round(s * 1e6).astype(np.int64) * 1000  # noqa: E731  (stamps written to 1 ms)
+    return path, ns(t_m), ns(t_c), u
+
+
+def test_sparse_wide_csv_channels_keep_their_own_rows(tmp_path):
+    path, t_m, t_c, u = _wide_sparse(tmp_path)
+    rec = read_csv(path, time_unit="s")
+    assert rec.metadata["layout"] == "sparse"
+    assert any("sparse table" in w for w in rec.metadata["warnings"])
+    # each channel holds exactly its own samples: no NaN rows, no gaps for the other signal's rows
+    np.testing.assert_array_equal(rec["cmd"].t_ns, t_c)
+    np.testing.assert_array_equal(rec["cmd"].values[:, 0], u)
+    np.testing.assert_array_equal(rec["tip"].t_ns, t_m)
+    assert np.all(np.isfinite(rec["tip"].values)) and not rec.gaps
+    # as a command the channel holds its value between its own samples (zero-order hold), so the
+    # mocap clock sees no missing command after the first one
+    from sensing.io.manifest import CommandRole, Manifest, apply_manifest
+
+    cmd = apply_manifest(rec, Manifest(commands=(CommandRole(index=0, channel="cmd", field="u0"),)))["command/0"]
+    assert cmd.kind == "command"
+    after = t_m[t_m >= t_c[0]]
+    held = u[np.searchsorted(t_c, after, side="right") - 1]  # the last command at or before each stamp
+    np.testing.assert_array_equal(cmd.resample(after)[:, 0], held)
+    # declared dense, the empty cells are missing samples again (gaps), as in a table with dropouts
+    dense = read_csv(path, time_unit="s", layout="dense")
+    assert dense.metadata["layout"] == "dense"
+    assert dense["cmd"].n_samples == t_m.size + t_c.size
+    assert {g.channel for g in dense.gaps} == {"tip", "cmd"}
+    with pytest.raises(ParameterError, match="layout"):
+        read_csv(path, layout="wide")
+
+
+def test_sparse_parquet_nulls_are_no_samples(tmp_path):
+    path, t_m, t_c, u = _wide_sparse(tmp_path)
+    df = pd.read_csv(path)  # empty cells -> NaN; written back as nulls by pyarrow
+    table = pa.Table.from_pandas(df, preserve_index=False)
+    pq.write_table(table, tmp_path / "wide.parquet")
+    rec = read_parquet(tmp_path / "wide.parquet", time_unit="s")
+    assert rec.metadata["layout"] == "sparse"
+    np.testing.assert_array_equal(rec["cmd"].t_ns, t_c)
+    np.testing.assert_array_equal(rec["tip"].t_ns, t_m)
+
+
+def test_dense_table_with_dropouts_stays_dense(tmp_path):
+    # 5 of 100 rows lose one channel: a dropout (gap), not a sparse layout
+    t = np.arange(100) * 0.01
+    a = np.sin(t)
+    lines = ["t,a,b"] + [f"{x:.2f},{'' if 40 <= i < 45 else f'{y:.5f}'},{i}" for i, (x, y) in enumerate(zip(t, a))]
+    (tmp_path / "d.csv").write_text("\n".join(lines) + "\n", encoding="utf-8")
+    rec = read_csv(tmp_path / "d.csv", time_unit="s")
+    assert rec.metadata["layout"] == "dense"
+    assert rec["a"].n_samples == 100
+    assert [(g.channel, g.n_missing, g.reason) for g in rec.gaps] == [("a", 5, "nan")]
+
+
+def test_plotjuggler_time_and_bracketed_indices(tmp_path):
+    lines = ["__time,p_des[0],p_des[1],q[0] [deg],x [mm],y (mm),v (V),M[1][2]",
+             "1700000000.000,1,2,90,5,6,7,8", "1700000000.010,3,4,180,5,6,7,8", "1700000000.020,5,6,45,5,6,7,8"]
+    (tmp_path / "pj.csv").write_text("\n".join(lines) + "\n", encoding="utf-8")
+    rec = read_csv(tmp_path / "pj.csv")
+    assert rec.metadata["time_column"] == "__time"
+    assert rec["p_des"].t_ns[0] == 1_700_000_000 * 10**9  # Unix seconds, exact
+    # a bracket with a whole number is an index: channel p_des with fields 0 and 1, no unit
+    assert rec["p_des"].fields == ("0", "1") and rec["p_des"].unit == ""
+    np.testing.assert_array_equal(rec["p_des"].values, [[1, 2], [3, 4], [5, 6]])
+    # an index and a unit together; units in their usual forms are still units
+    assert rec["q"].fields == ("0",) and rec["q"].unit == "rad"
+    np.testing.assert_allclose(rec["q"].values[:, 0], np.deg2rad([90, 180, 45]), rtol=1e-15)
+    assert (rec["x"].unit, rec["y"].unit, rec["v"].unit) == ("m", "m", "V")
+    np.testing.assert_allclose(rec["x"].values[:, 0], 0.005, rtol=1e-15)
+    assert rec["M"].fields == ("1_2",)
+
+
+def test_header_false_and_explicit_column_names(tmp_path):
+    # a file whose first row is data but which read_csv would take as a header ("nan" is text)
+    (tmp_path / "h.csv").write_text("0,1,nan,5\n1,3,4,6\n2,5,6,7\n", encoding="utf-8")
+    rec = read_csv(tmp_path / "h.csv", header=False, columns=["t", "arm.x", "arm.y", "u"], time_unit="s")
+    assert rec["arm"].fields == ("x", "y") and rec["arm"].n_samples == 3
+    np.testing.assert_array_equal(rec["u"].values[:, 0], [5, 6, 7])
+    # a wrong header replaced by columns=
+    (tmp_path / "w.csv").write_text("time,a\n0,1,2\n1,3,4\n", encoding="utf-8")
+    rec = read_csv(tmp_path / "w.csv", columns=["t", "a", "b"], time_unit="s")
+    np.testing.assert_array_equal(rec["b"].values[:, 0], [2, 4])
+    with pytest.raises(ParameterError, match="repeated a"):
+        read_csv(tmp_path / "w.csv", columns=["t", "a", "a"])
+    # the same through a manifest's [reader] table
+    from sensing.io.manifest import Manifest
+
+    man = Manifest.from_toml('version = 1\nsensors = ["u"]\n[reader]\nheader = false\n'
+                             'columns = ["t", "arm.x", "arm.y", "u"]\ntime_unit = "s"\n')
+    assert man.reader.header is False and man.reader.columns == ("t", "arm.x", "arm.y", "u")
+    assert Manifest.from_toml(man.to_toml()) == man
+    rec = read_recording(tmp_path / "h.csv", manifest=man)
+    np.testing.assert_array_equal(rec["sensor/0"].values[:, 0], [5, 6, 7])
+    with pytest.raises(ParameterError, match=r"\[reader\] header"):
+        Manifest.from_toml('version = 1\n[reader]\nheader = "no"\n')
+
+
+def test_header_row_count_mismatch_has_its_own_message(tmp_path):
+    # 19 names in the header, 23 values in every row (a header line from another export)
+    header = ",".join(["t"] + [f"c{i}" for i in range(18)])
+    rows = "\n".join(",".join([str(i)] + ["1.5"] * 22) for i in range(5))
+    (tmp_path / "m.csv").write_text(header + "\n" + rows + "\n", encoding="utf-8")
+    with pytest.warns(ReaderWarning), pytest.raises(
+            DataError, match=r"the header names 19 columns but rows have 23 values \(first at line 2\); "
+                             r"check the header line or give \[reader\] columns") as info:
+        read_csv(tmp_path / "m.csv")
+    assert "delimiter" not in str(info.value)
+    # a wrong delimiter is still reported as such
+    (tmp_path / "d.csv").write_text("t;a;b\n0|1|2\n1|3|4\n", encoding="utf-8")
+    with pytest.warns(ReaderWarning), pytest.raises(DataError, match="check the delimiter"):
+        read_csv(tmp_path / "d.csv")

@@ -21,6 +21,7 @@ import pandas as pd
 import pytest
 
 import sensing.io.tables as tables
+import sensing.io.text_blocks as text_blocks
 from sensing.io.motive import read_motive_csv
 from sensing.io.tables import ReaderWarning, read_csv, read_parquet, write_csv, write_parquet
 from sensing.io.vicon import read_vicon_csv
@@ -163,7 +164,7 @@ def test_binary_without_nul_bytes_is_refused_from_its_first_block(tmp_path):
 
 def test_endless_line_is_refused(tmp_path):
     path = tmp_path / "line.csv"
-    path.write_bytes(b"t,a\n" + b"1" * (tables.MAX_LINE_CHARS + 2 * MiB))
+    path.write_bytes(b"t,a\n" + b"1" * (text_blocks.MAX_LINE_CHARS + 2 * MiB))
     with pytest.raises(FileFormatError, match="longer than 16 Mi characters"):
         read_csv(path)
 
@@ -200,7 +201,7 @@ def _recording() -> Recording:
 def test_written_csv_reads_back_exactly_at_any_block_size(tmp_path, monkeypatch, block):
     rec = _recording()
     path = write_csv(rec, tmp_path / "r.csv")
-    monkeypatch.setattr(tables, "BLOCK_BYTES", block)
+    monkeypatch.setattr(text_blocks, "BLOCK_BYTES", block)
     back = read_csv(path)
     for name, ch in rec.channels.items():
         np.testing.assert_array_equal(back[name].t_ns, ch.t_ns)
@@ -218,7 +219,7 @@ def test_line_breaks_bom_and_bad_rows_across_block_edges(tmp_path, monkeypatch, 
     text = "\ufeff" + newline.join(rows) + newline + "0.40,1"  # a cut-off last line
     path = tmp_path / "e.csv"
     path.write_bytes(text.encode("utf-8"))
-    monkeypatch.setattr(tables, "BLOCK_BYTES", block)
+    monkeypatch.setattr(text_blocks, "BLOCK_BYTES", block)
     with pytest.warns(ReaderWarning) as got:
         rec = read_csv(path)
     msgs = " | ".join(str(w.message) for w in got)

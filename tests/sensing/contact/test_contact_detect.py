@@ -21,8 +21,8 @@ from sensing.contact.detect import (
     observe_recording,
 )
 from sysid.errors import DataError, FileFormatError, ParameterError, ShapeError
-from sysid.model.planar import PlanarPCC
 from sysid.model.params import Actuation, ArmParams, arm_001
+from sysid.model.planar import PlanarPCC
 
 
 # ------------------------------------------------------------------------------------------- thresholds
@@ -172,7 +172,7 @@ def test_events_have_the_true_times_segments_and_forces():
         assert e.condition == pytest.approx(sv[0] / sv[1], rel=0.2)  # at the peak, q moves slowly
         np.testing.assert_allclose(e.point_m, MODEL.point(q[k], seg, 0.063), atol=1e-12)
     rows = events_table(events)
-    assert [r["segment"] for r in rows] == [p[0] for p in pulses]
+    assert [r["segment"] for r in rows] == [p[0] + 1 for p in pulses]  # 1-based for users
     assert '"events"' in events_json(events, thr)
 
 
@@ -258,9 +258,9 @@ def _measure(sim, rng, rate_hz=None, sigma=None):
 @pytest.fixture(scope="module")
 def fitted():
     """The arm identified by ArmIdentifier from noisy simulated step tests and one known load."""
-    from sysid.simulate.contact import PointForcePulse
-    from sysid.identify.experiment import Experiment
     from sysid.identify.arm import ArmIdentifier
+    from sysid.identify.experiment import Experiment
+    from sysid.simulate.contact import PointForcePulse
     from sysid.simulate.integrator import simulate, step_commands
 
     truth = _truth_arm()
@@ -287,8 +287,8 @@ def fitted():
 
 
 def _observe(params, sim, t_u, u, rng):
-    from sensing.mocap.estimate import kalman_states
     from sensing.contact.observer import MomentumObserver
+    from sensing.mocap.estimate import kalman_states
 
     t, q_meas = _measure(sim, rng)
     est = kalman_states(t, q_meas, smooth=False)  # causal: what an online observer has

@@ -16,10 +16,10 @@ from sensing.contact.scenario import (
     wall_and_pulses,
     write_scenario,
 )
-from sysid.simulate.contact import PointForcePulse, Wall
 from sysid.errors import OutputExistsError, ParameterError
-from sysid.model.planar import PlanarPCC
 from sysid.model.params import arm_001, arm_002
+from sysid.model.planar import PlanarPCC
+from sysid.simulate.contact import PointForcePulse, Wall
 
 FREE_S, PERIOD_S = 5.0, 4.0
 

@@ -9,12 +9,18 @@ import pytest
 from scipy import signal
 
 import sensing.contact.observer as observer_module
-from sensing.contact.observer import MomentumObserver, QuasiStaticObserver, actuator_efforts, load_params, model_terms
-from sysid.simulate.contact import PointForcePulse
+from sensing.contact.observer import (
+    MomentumObserver,
+    QuasiStaticObserver,
+    actuator_efforts,
+    load_params,
+    model_terms,
+)
 from sysid.errors import DataError, FileFormatError, ParameterError, ShapeError
-from sysid.identify.arm import rest_state
-from sysid.model.planar import PlanarPCC
+from sysid.identify.output_error import rest_state
 from sysid.model.params import arm_001, arm_002
+from sysid.model.planar import PlanarPCC
+from sysid.simulate.contact import PointForcePulse
 from sysid.simulate.integrator import random_steps, simulate
 
 

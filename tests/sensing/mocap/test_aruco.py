@@ -7,8 +7,8 @@ import pytest
 
 cv2 = pytest.importorskip("cv2")
 
+import sensing.mocap as M  # noqa: E402
 from sensing.mocap import aruco as A  # noqa: E402
-from sensing.mocap import frames as M  # noqa: E402
 from sysid.errors import FileFormatError, ParameterError  # noqa: E402
 
 K = np.array([[600.0, 0.0, 319.5], [0.0, 600.0, 239.5], [0.0, 0.0, 1.0]])

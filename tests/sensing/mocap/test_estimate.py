@@ -7,9 +7,9 @@ import pytest
 from filterpy.common import Q_discrete_white_noise
 from filterpy.kalman import KalmanFilter
 
-from sensing.mocap import estimate as E
-from sensing.mocap import frames as M
+import sensing.mocap as M
 from sensing.io.recording import Channel, Recording
+from sensing.mocap import estimate as E
 from sensing.mocap.synthetic import mocap_recording
 from sysid.errors import DataError
 

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from sensing.mocap import frames as M
+import sensing.mocap as M
 from sensing.io.recording import Channel, Recording
 from sysid.errors import DataError, ParameterError
 
@@ -353,7 +353,11 @@ def test_configuration_with_straight_calibration_of_misaligned_bodies():
     np.testing.assert_allclose(res.q.values, q, atol=1e-9)
     assert res.consistency.max_m.max() < 1e-9
     # without calibration the twist of misaligned bodies is not the curvature
-    raw = M.configuration_from_recording(rec, names, LENGTHS, plane=base[:3, 2])
+    # (and the self-check says so: refused by default, a warning with check="warn")
+    with pytest.raises(DataError, match="straight_s"):
+        M.configuration_from_recording(rec, names, LENGTHS, plane=base[:3, 2])
+    with pytest.warns(UserWarning, match="PCC residual"):
+        raw = M.configuration_from_recording(rec, names, LENGTHS, plane=base[:3, 2], check="warn")
     assert np.abs(raw.q.values - q).max() > 0.1
 
 

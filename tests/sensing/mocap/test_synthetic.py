@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from sensing.mocap import frames as M
+import sensing.mocap as M
 from sensing.mocap.synthetic import mocap_recording
 from sysid.errors import ParameterError, ShapeError
 

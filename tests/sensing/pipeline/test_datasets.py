@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from sensing.io.recording import Channel, Recording
 from sensing.pipeline.datasets import (
     CARD_NAME,
     DATASETS,
@@ -22,12 +23,11 @@ from sensing.pipeline.datasets import (
     read_dataset_recording,
     verify_dataset,
 )
-from sensing.io.recording import Channel, Recording
 from sysid.errors import DataError, OutputExistsError, ParameterError
 from sysid.fileio import sha256_file
 from sysid.model.params import ArmParams, arm_001
 
-ROOT = Path(__file__).resolve().parent.parent / "datasets"
+ROOT = Path(__file__).resolve().parents[3] / "datasets"
 
 
 def test_every_dataset_is_bundled_with_a_matching_card():

@@ -1,4 +1,4 @@
-"""``sensing.pipeline.workflow``: recordings -> experiments -> fit -> outputs, checked piece by piece.
+"""``sensing.pipeline`` (settings, load, fit, validation, outputs): recordings -> experiments -> fit -> outputs, checked piece by piece.
 
 The recordings come from the simulator (known truth) through :func:`sensing.mocap.synthetic.mocap_recording`;
 a small two-segment arm keeps every fit here to about a second.
@@ -14,7 +14,8 @@ import numpy as np
 import pytest
 
 from sensing.io.manifest import ArmGeometry, CommandRole, FrameRole, LoadRole, Manifest, Units
-from sensing.pipeline.workflow import (
+from sensing.io.recording import Channel, Recording
+from sensing.pipeline import (
     ExperimentSet,
     FitSettings,
     arm_guess,
@@ -26,12 +27,11 @@ from sensing.pipeline.workflow import (
     write_fit_outputs,
     write_validation_outputs,
 )
-from sensing.io.recording import Channel, Recording
-from sysid.simulate.contact import PointForcePulse
 from sysid.errors import DataError, OutputExistsError, ParameterError
-from sysid.identify.arm import rest_state
-from sysid.model.params import Actuation, ArmParams
+from sysid.identify.output_error import rest_state
 from sysid.identify.results import read_params_toml
+from sysid.model.params import Actuation, ArmParams
+from sysid.simulate.contact import PointForcePulse
 from sysid.simulate.integrator import random_steps, simulate, step_commands
 
 ROT_NOISE_DEG = 0.3
@@ -264,7 +264,7 @@ def test_known_load_keeps_its_own_clock():
 
 
 def test_piecewise_constant_merges_noise_and_keeps_steps():
-    from sensing.pipeline.workflow import piecewise_constant
+    from sensing.pipeline.load import piecewise_constant
 
     rng = np.random.default_rng(2)
     t = np.arange(3000) / 1000.0
@@ -348,7 +348,7 @@ def test_fit_outputs_are_complete_atomic_and_not_clobbered(tmp_path, quick_fit, 
 
 def test_step_metrics_of_the_fit_records_match_the_truth(quick_fit, steps):
     """002's step metrics in the fit report against the same metrics of the noise-free simulation."""
-    from sensing.pipeline.workflow import step_response_metrics
+    from sensing.pipeline.outputs import step_response_metrics
     from sysid.identify.actuator import step_metrics_table
 
     data, _, fit = quick_fit

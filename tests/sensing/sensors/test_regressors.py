@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 import torch
 
-from sensing.sensors.regressors import MLPRegressor, RidgeRegressor, TemporalRegressor, make_regressor
 from sensing.sensors.dataset import build_dataset
 from sensing.sensors.metrics import evaluate, moving_mask, plot_prediction, prediction_lag, r2_score, rmse
+from sensing.sensors.regressors import MLPRegressor, RidgeRegressor, TemporalRegressor, make_regressor
 from sensing.sensors.sensorarm import simulate_sensor_arm
 from sysid.errors import DataError, NotIdentifiableError, ParameterError, ShapeError
 

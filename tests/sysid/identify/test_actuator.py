@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import warnings
 
 import numpy as np
 import pytest
@@ -10,6 +11,7 @@ from scipy.integrate import solve_ivp
 from scipy.linalg import expm
 from scipy.optimize import brentq
 
+from sysid.errors import DataError, NotIdentifiableError, ShapeError
 from sysid.identify.actuator import (
     double_pole_step,
     filter_bank,
@@ -19,7 +21,6 @@ from sysid.identify.actuator import (
     step_metrics,
     step_metrics_table,
 )
-from sysid.errors import DataError, NotIdentifiableError, ShapeError
 
 
 def closed_step(t: np.ndarray, gamma: float) -> np.ndarray:
@@ -300,3 +301,50 @@ def test_real_servos_goal_to_position(realdata):
     for j in range(4):
         slope = np.polyfit(u[ends[ok], j], y[ends[ok], j], 1)[0]
         assert fit.gain[j] == pytest.approx(slope, rel=5e-3)
+
+
+# --------------------------------------------------------------------------- whole-record filter, dead-time grid
+def test_long_record_many_time_constants_matches_matrix_exponential():
+    """A record thousands of time constants long (the superposition is rebased block by block) with
+    dead times off the sample clock: every (dead time, gamma) row equals the expm propagation."""
+    rng = np.random.default_rng(11)
+    t_u = np.concatenate([[0.0], np.sort(rng.uniform(0.0, 30.0, 90))])
+    u = rng.normal(size=t_u.size) * 100
+    t = np.arange(0.0, 30.0, 0.05)
+    taus = np.array([0.0, 0.0137, 0.3911])
+    gammas = np.array([0.004, 0.03, 0.4])  # 30 s / 0.004 s = 7,500 time constants: ~38 blocks
+    x = filter_bank(t, t_u, u, gammas, taus)
+    for a, tau in enumerate(taus):
+        for b, g in enumerate(gammas):
+            ref = expm_reference(t, t_u, u, g, tau)
+            # both exact; rounding of the rebased sums is ~200 eps of the command's changes
+            np.testing.assert_allclose(x[a, b], ref, atol=1e-10 * np.max(np.abs(u)))
+
+
+def _servo_record(seed: int, tau: float, duration: float = 10.0):
+    rng = np.random.default_rng(seed)
+    t_u = np.arange(0.0, duration, 0.02)
+    edges = np.cumsum(rng.uniform(0.3, 1.2, 40))
+    u = np.concatenate([[0.0], rng.uniform(-800, 800, edges.size)])[np.searchsorted(edges, t_u, side="right")]
+    t = np.arange(0.0, duration, 0.01)
+    y = _ode_response(t, t_u, u, 0.98, 0.09, tau) + rng.normal(scale=2.0, size=t.size)  # 2-tick noise
+    return t, y, t_u, u
+
+
+def test_default_dead_time_grid_finds_a_servo_delay():
+    """A servo-like 0.39 s dead time is found with the default grid (0-1 s), within its interval."""
+    t, y, t_u, u = _servo_record(21, 0.39)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # 0.39 s is inside the default grid: no edge warning
+        fit = fit_actuators(t, y[:, None], t_u, u[:, None], offset=True)
+    assert fit.dead_time_grid.max() == pytest.approx(1.0)
+    # 95 % intervals of the fit's own standard errors hold the truth (seeded record)
+    for est, sd, truth in ((fit.dead_time[0], fit.dead_time_std[0], 0.39), (fit.gamma[0], fit.gamma_std[0], 0.09),
+                           (fit.gain[0], fit.gain_std[0], 0.98)):
+        assert abs(est - truth) <= 1.96 * sd, (est, sd, truth)
+
+
+def test_optimum_on_the_grid_edge_is_warned():
+    t, y, t_u, u = _servo_record(22, 0.39)
+    with pytest.warns(UserWarning, match=r"actuator 0: the best dead time 0\.2 s is the largest of dead_time_grid"):
+        fit_actuators(t, y[:, None], t_u, u[:, None], dead_time_grid=np.linspace(0.0, 0.2, 11), offset=True)

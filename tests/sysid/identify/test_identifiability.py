@@ -8,8 +8,9 @@ import numpy as np
 import pytest
 
 from sysid.identify import identifiability as ident
+from sysid.identify.arm import ArmIdentifier
 from sysid.identify.experiment import Experiment
-from sysid.identify.arm import ArmIdentifier, rest_state
+from sysid.identify.output_error import rest_state
 from sysid.model.params import Actuation, ArmParams, arm_001
 from sysid.simulate.integrator import random_steps, simulate
 

@@ -7,21 +7,21 @@ import pytest
 from scipy.optimize import nnls
 
 from sysid.errors import NotIdentifiableError, ParameterError
+from sysid.identify.arm import ArmIdentifier
 from sysid.identify.experiment import Experiment
-from sysid.identify.arm import (
-    ArmIdentifier,
+from sysid.identify.output_error import rest_state
+from sysid.identify.regression import (
     EquationFilter,
     GridProblem,
+    PositiveLS,
     SavitzkyGolay,
     ScaleReference,
-    _PositiveLS,
-    _prepare,
     build_regressor,
-    rest_state,
+    prepare,
 )
+from sysid.identify.validation import validate
 from sysid.model.params import arm_001, arm_002
 from sysid.simulate.integrator import random_steps, simulate, step_commands
-from sysid.identify.validation import validate
 
 NOISE = 0.005  # [rad] mocap-like noise on q (001's motion capture)
 
@@ -43,7 +43,7 @@ def steps_001(truth, amps=(300.0, 600.0, 900.0), seed=0, noise=NOISE, duration=4
 
 
 def regressor_for(truth, exps, cmds, gammas, taus, **kw):
-    prep = _prepare(exps, SavitzkyGolay(), cmds)
+    prep = prepare(exps, SavitzkyGolay(), cmds)
     return build_regressor(truth, prep, gammas, taus, share_stiffness=kw.pop("share_stiffness", True),
                            share_damping=kw.pop("share_damping", True),
                            identify_masses=kw.pop("identify_masses", False), **kw)
@@ -107,7 +107,7 @@ def test_positive_ls_matches_scipy_nnls():
     rng = np.random.default_rng(2)
     phi = rng.normal(size=(200, 6)) * np.array([1.0, 10.0, 0.1, 1.0, 3.0, 1e-3])
     y = phi @ np.array([1.0, -0.5, 2.0, -1.0, 0.3, 50.0]) + rng.normal(scale=0.1, size=200)
-    th, cost = _PositiveLS(6).solve(phi, y)
+    th, cost = PositiveLS(6).solve(phi, y)
     ref, rnorm = nnls(phi, y)  # active-set NNLS, an independent algorithm
     # interior-point (CLARABEL) vs active set: equal optimum to the solver tolerance (~1e-8)
     assert cost == pytest.approx(rnorm**2, rel=1e-6)
@@ -258,8 +258,8 @@ def test_001_static_load_fixes_the_scale():
 
 def test_load_on_its_own_clock_is_simulated_at_its_own_times():
     """A tip load released between two frames: the output-error simulation releases it then."""
+    from sysid.identify.output_error import external_pulses
     from sysid.simulate.contact import PointForcePulse
-    from sysid.identify.arm import _external_pulses
 
     truth = arm_001()
     f, t_rel = np.array([0.0, 0.3]), 0.504  # [N], [s]: a load-cell stamp between the frames at 0.50 and 0.51 s
@@ -272,13 +272,13 @@ def test_load_on_its_own_clock_is_simulated_at_its_own_times():
     on_frames = np.where((t < t_rel)[:, None], f, 0.0)
     kw = {"t": t, "u": np.zeros((t.size, 5)), "q": exact, "f_ext": on_frames, "f_ext_point": (4, 0.063)}
     own = Experiment(**kw, f_ext_record=(t_f, f_cell))
-    pulses = _external_pulses(own)
+    pulses = external_pulses(own)
     assert len(pulses) == 1 and pulses[0].t_end == pytest.approx(0.504, abs=1e-12)
-    assert _external_pulses(Experiment(**kw))[0].t_end == pytest.approx(0.51, abs=1e-12)  # the next frame
-    from sysid.identify.arm import _simulate_q
+    assert external_pulses(Experiment(**kw))[0].t_end == pytest.approx(0.51, abs=1e-12)  # the next frame
+    from sysid.identify.output_error import simulate_q
 
-    prep = _prepare([own, Experiment(**kw)], SavitzkyGolay(), None)
-    q_own, q_frames = _simulate_q(truth, prep)
+    prep = prepare([own, Experiment(**kw)], SavitzkyGolay(), None)
+    q_own, q_frames = simulate_q(truth, prep)
     # on its own clock: the same simulation to the integrators' tolerances (rtol 1e-7 on ~0.2 rad,
     # bounded with margin at 1e-5 rad); on the frame clock released 6 ms late, at q' ~ 0.9 rad/s
     # just after the release: ~5e-3 rad off

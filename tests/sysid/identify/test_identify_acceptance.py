@@ -3,7 +3,7 @@
 Every recording is simulated (:mod:`sysid.simulate.integrator`), turned into what a lab writes
 (:func:`sensing.mocap.synthetic.mocap_recording`: TF frames at 100 Hz with 0.3 mm / 0.3 deg noise and 1 %
 dropped frames, commands at 66.7 Hz), written as ROS 2 MCAP (:func:`sensing.io.mcap_io.write_mcap`)
-beside a manifest, and read back through :func:`sensing.pipeline.workflow.load_experiments`
+beside a manifest, and read back through :func:`sensing.pipeline.load.load_experiments`
 (``read_recording`` + manifest -> mocap -> RTS estimate -> Experiment).  The truth is the arm that
 was simulated.  The protocol is 001 §IV-B's: steps of 300, 600 and 900 ticks on all actuators, 4 s
 each, plus a 12 s random-step record held out for validation (never fitted).
@@ -23,11 +23,11 @@ import numpy as np
 import pytest
 
 from sensing.io.manifest import ArmGeometry, CommandRole, FrameRole, LoadRole, Manifest, Units
-from sensing.pipeline.workflow import FitSettings, arm_guess, fit_arm, load_experiments, validate_arm
-from sysid.simulate.contact import PointForcePulse
+from sensing.pipeline import FitSettings, arm_guess, fit_arm, load_experiments, validate_arm
 from sysid.errors import NotIdentifiableError
-from sysid.identify.arm import rest_state
+from sysid.identify.output_error import rest_state
 from sysid.model.params import Actuation, arm_001, arm_002
+from sysid.simulate.contact import PointForcePulse
 from sysid.simulate.integrator import random_steps, simulate, step_commands
 
 STEPS = (300.0, 600.0, 900.0)  # [tick] 001 §IV-B
@@ -382,7 +382,7 @@ def test_recorded_pressures_give_gamma_and_sharp_per_segment_ratios(tmp_path):
     from dataclasses import replace
 
     from sensing.io.manifest import ActuatorOutputRole
-    from sensing.pipeline.workflow import write_fit_outputs
+    from sensing.pipeline.outputs import write_fit_outputs
 
     truth = random_truth(24)  # the trial whose tip segment was hardest with the known loads (2.05 %)
     recs = {}

@@ -10,10 +10,11 @@ import pytest
 
 import sysid
 from sysid.errors import FileFormatError, OutputExistsError
+from sysid.identify.arm import ArmIdentifier
 from sysid.identify.experiment import Experiment
-from sysid.identify.arm import ArmIdentifier, ScaleReference
-from sysid.model.params import Actuation, ArmParams
+from sysid.identify.regression import ScaleReference
 from sysid.identify.results import FitResult, Interval, read_params_toml, toml_safe, write_params_toml
+from sysid.model.params import Actuation, ArmParams
 from sysid.simulate.integrator import simulate, step_commands
 
 

@@ -7,11 +7,11 @@ import pytest
 
 from sysid.errors import OutputExistsError, ParameterError, ShapeError
 from sysid.identify.experiment import Experiment
-from sysid.model.params import arm_001
 from sysid.identify.plots import plot_cost_landscape, plot_intervals, plot_measured_vs_predicted, save_figure
 from sysid.identify.results import FitResult, Interval, LandscapeSummary
-from sysid.simulate.integrator import simulate, step_commands
 from sysid.identify.validation import autocorrelation, fit_percent, vaf_percent, validate, whiteness
+from sysid.model.params import arm_001
+from sysid.simulate.integrator import simulate, step_commands
 
 
 def test_fit_and_vaf_closed_forms():

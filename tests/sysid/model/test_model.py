@@ -9,8 +9,8 @@ from hypothesis import strategies as st
 
 from sysid.errors import ParameterError, ShapeError
 from sysid.model.kinematics import SERIES_THRESHOLD, chord_midpoints
-from sysid.model.planar import PlanarPCC
 from sysid.model.params import Actuation, ArmParams, arm_001, arm_002
+from sysid.model.planar import PlanarPCC
 
 
 def torque_arm(n: int = 3, gravity=(3.0, -9.81), masses=None) -> ArmParams:

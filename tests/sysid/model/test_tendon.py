@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 from scipy.optimize import brentq
 
-from sysid.model.planar import PlanarPCC
 from sysid.model.params import arm_002
+from sysid.model.planar import PlanarPCC
 
 PARAMS = arm_002()
 MODEL = PlanarPCC(PARAMS)

@@ -12,12 +12,12 @@ import pytest
 from scipy.integrate import solve_ivp
 from scipy.linalg import expm
 
-from sysid.simulate import kernels as kern
-from sysid.identify.actuator import filter_commands
-from sysid.simulate.contact import PointForcePulse, Wall, pack_external
 from sysid.errors import DataError, ParameterError, ShapeError
-from sysid.model.planar import PlanarPCC
+from sysid.identify.actuator import filter_commands
 from sysid.model.params import Actuation, ArmParams, arm_001, arm_002
+from sysid.model.planar import PlanarPCC
+from sysid.simulate import kernels as kern
+from sysid.simulate.contact import PointForcePulse, Wall, pack_external
 from sysid.simulate.integrator import (
     pack_model,
     random_steps,
