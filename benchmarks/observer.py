@@ -25,8 +25,8 @@ import time
 import numpy as np
 
 from sensing.contact.observer import MomentumObserver
-from sysid.model.planar import PlanarPCC
 from sysid.model.params import arm_001
+from sysid.model.planar import PlanarPCC
 from sysid.simulate.integrator import random_steps, simulate
 
 

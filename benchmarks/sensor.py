@@ -54,10 +54,10 @@ def main() -> None:
 
     import torch
 
-    from sensing.sensors.regressors import MLPRegressor, RidgeRegressor, TemporalRegressor
     from sensing.sensors.dataset import build_dataset
     from sensing.sensors.export import onnx_session, save_model, sliding_windows
     from sensing.sensors.metrics import evaluate
+    from sensing.sensors.regressors import MLPRegressor, RidgeRegressor, TemporalRegressor
     from sensing.sensors.sensorarm import simulate_sensor_arm
 
     torch.set_num_threads(args.threads)

@@ -42,8 +42,8 @@ from pathlib import Path
 import numpy as np
 from scipy.integrate import solve_ivp
 
-from sysid.model.planar import PlanarPCC
 from sysid.model.params import ArmParams, arm_001
+from sysid.model.planar import PlanarPCC
 from sysid.simulate.integrator import random_steps, simulate, simulate_batch, step_commands
 
 REPO = Path(__file__).resolve().parents[1]

@@ -46,9 +46,6 @@ Complete example::
     [reader]                                  # options for the file reader (tables)
     time_column = "t"
     time_unit = "ms"
-    header = false                            # optional: the first row is data
-    columns = ["t", "tip.x", "tip.y"]         # optional: column names, one per value of a row
-    layout = "auto"                           # or "sparse" (empty cell: no sample) / "dense" (a gap)
 
     [command.0]
     channel = "/arm/command"                  # Float64MultiArray topic
@@ -99,6 +96,13 @@ beyond 20 either way (a factor 1000 is millimetres read as metres, or the revers
 positions and, as ``R' = C R C^T``, to orientations (quaternion vector part ``C v``), the same
 convention as :mod:`sensing.io.hsa`.  Quaternion columns named ``qx, qy, qz, qw`` are taken by
 name; unnamed ones in ``quaternion_order``.
+
+Reader options
+--------------
+``[reader]`` takes ``time_column``, ``time_unit``, ``rate_hz``, ``zeros_as_missing``, ``header =
+false`` (the first row is data), ``columns = ["t", "tip.x", ...]`` (the column names, one per value
+of a row) and ``layout`` (``"auto"``; ``"sparse"``: an empty cell is no sample; ``"dense"``: a gap);
+see :func:`sensing.io.tables.read_csv`.  Readers that do not take an option ignore it.
 """
 
 from __future__ import annotations

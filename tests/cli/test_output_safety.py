@@ -9,6 +9,7 @@ from __future__ import annotations
 import errno
 import hashlib
 import os
+import re
 import shutil
 import stat
 import subprocess
@@ -216,14 +217,17 @@ def test_the_file_size_limit_is_one_line_and_keeps_the_old_output(tmp_path, rec,
     assert main([*argv, "--no-figures"]) == 0  # the old output (small files only)
     capsys.readouterr()
     before = _digests(val)
-    limit = 32 * 1024  # validation.json and summary.md (a few kB) fit; the first figure (about 70 kB) does not
-    assert max((val / f).stat().st_size for f in before) < limit
+    # validation.json and summary.md (a few kB) fit; the first figure (about 70 kB) and the predicted-q
+    # overlay (about 120 kB) do not
+    limit = 32 * 1024
+    assert max((val / f).stat().st_size for f in before if not str(f).startswith("predicted")) < limit
     env = {**os.environ, "PYTHONPATH": str(REPO), "OMP_NUM_THREADS": "1", "MPLBACKEND": "Agg"}
     res = subprocess.run([sys.executable, "-c", _LIMITED, str(limit), *argv, "--force"], capture_output=True,
                          text=True, env=env, cwd=tmp_path, timeout=300)
     assert res.returncode == 2, res.stderr
     line = _one_error(res.stderr)
-    assert line.startswith(f"error: cannot write {val / 'measured_vs_predicted.png'}: file too large (errno EFBIG); "), line
+    written = re.fullmatch(rf"error: cannot write {re.escape(str(val))}/(\S+): file too large \(errno EFBIG\); .+", line)
+    assert written and written.group(1) in ("measured_vs_predicted.png", "predicted/step_300.mcap"), line
     assert _digests(val) == before
     _no_temporaries(tmp_path)
 

@@ -286,9 +286,13 @@ def random_trial(seed: int, root: Path | None):
 
 @pytest.fixture(scope="module")
 def random_fits(tmp_path_factory):
-    """Seeded random truths: two through MCAP, three more in memory (the same recordings)."""
+    """Seeded random truths: two through MCAP, one more in memory (the same recordings).
+
+    Three trials keep the suite within its time budget (each is about a minute on 2 cores); the
+    README gives the figures of the 22-trial study of this protocol.
+    """
     out = []
-    for k, seed in enumerate((21, 22, 23, 24, 25)):
+    for k, seed in enumerate((21, 22, 23)):
         root = tmp_path_factory.mktemp(f"random{seed}") if k < 2 else None
         out.append((seed, root is not None, *random_trial(seed, root)))
     return out
@@ -299,7 +303,7 @@ def test_random_per_segment_truths_mcap(random_fits):
     """The issue's protocol on random arms with per-segment stiffness, at the issue's tolerances.
 
     k_i/d and alpha_i/k_i within 3 %, gamma_i within 10 %, k_i and d within 5 %, validation fit
-    >= 95 % per segment, in every trial (two through MCAP, three in memory).
+    >= 95 % per segment, in every trial (two through MCAP, one in memory).
 
     The known-load records are what make k_i/d reachable.  With per-segment stiffness each k_i
     needs its own scale; a tip load bends the tip segment least (0.02 rad at 0.5 N against 7 mrad
@@ -309,7 +313,7 @@ def test_random_per_segment_truths_mcap(random_fits):
     ~1.5 %), and the release that ends each hold shows the free decay, d/k without any actuator
     in the way (d's half-width halves).  Measured over 17 other seeded trials of this protocol:
     k_i/d within 1.8 %, k_i within 1.4 %, d within 1.3 %, alpha_i/k_i within 0.41 %, gamma_i
-    within 3.4 %, validation fit >= 95.6 %; over these five: 2.05 %, 1.7 %, 0.36 %, 0.6 %, 4.1 %,
+    within 3.4 %, validation fit >= 95.6 %; over seeds 21-25: 2.05 %, 1.7 %, 0.36 %, 0.6 %, 4.1 %,
     >= 97.0 %.
     """
     assert sum(via for _, via, *_ in random_fits) == 2
@@ -332,7 +336,8 @@ def test_random_per_segment_truths_mcap(random_fits):
 def test_random_truth_intervals_cover(random_fits):
     """The 95 % intervals contain the truth >= 90 % of the time, pooled over the seeded trials.
 
-    Five trials x 26 intervals (k_i, d, alpha_i, gamma_i, k_i/d, alpha_i/k_i).  They hold because
+    Three trials x 26 intervals (k_i, d, alpha_i, gamma_i, k_i/d, alpha_i/k_i); pooled over the
+    22-trial study the coverage was 96.9 %.  They hold because
     the fit uses the configuration measured at each frame (independent errors); fitted to the
     smoothed estimate the same intervals were ~5 times narrower and covered about half the time.
     """
@@ -347,7 +352,8 @@ def test_random_truth_intervals_cover(random_fits):
             inside = iv.contains(true[key])
             hits.setdefault(key, []).extend(inside[:1].tolist() if key == "damping_Nms_per_rad" else inside.tolist())
     pooled = np.mean([h for v in hits.values() for h in v])
-    # 130 intervals at a true 95 %: below 90 % with probability ~1e-2 if independent; the
+    # 78 intervals at a true 95 %: below 90 % with probability ~3e-2 if independent (the seeds are
+    # fixed, so the outcome is the same on every run); the
     # intervals of one trial are correlated, which widens that, hence no per-family bound
     assert pooled >= 0.90, {k: float(np.mean(v)) for k, v in hits.items()}
 

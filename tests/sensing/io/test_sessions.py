@@ -23,7 +23,7 @@ from sensing.io.sessions import read_session, session_parts
 from sensing.pipeline import load_experiments
 from sysid.errors import DataError, ParameterError
 
-DATASETS = Path(__file__).resolve().parents[2] / "datasets"
+DATASETS = Path(__file__).resolve().parents[3] / "datasets"
 STEPS = DATASETS / "arm001-steps"
 # four markers per body, 1-2 cm from its origin (a known geometry, not symmetric: a mirror fit shows)
 LAYOUT = np.array([[0.0, 0.02, 0.0], [0.015, -0.01, 0.01], [-0.012, -0.01, -0.012], [0.004, 0.003, 0.018]])

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from sensing.io import read_recording
-from sensing.io.vicon import read_vicon_csv
 from sensing.io.recording import Gap
+from sensing.io.vicon import read_vicon_csv
 from sysid.errors import FileFormatError
 
 PAD = ",,,,"  # Nexus pads every row with trailing commas

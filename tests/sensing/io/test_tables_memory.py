@@ -23,12 +23,12 @@ import pytest
 import sensing.io.tables as tables
 import sensing.io.text_blocks as text_blocks
 from sensing.io.motive import read_motive_csv
+from sensing.io.recording import Channel, Gap, Recording
 from sensing.io.tables import ReaderWarning, read_csv, read_parquet, write_csv, write_parquet
 from sensing.io.vicon import read_vicon_csv
-from sensing.io.recording import Channel, Gap, Recording
 from sysid.errors import DataError, FileFormatError
 
-ROOT = Path(__file__).resolve().parents[2]
+ROOT = Path(__file__).resolve().parents[3]
 MiB = 1 << 20
 
 pytestmark = pytest.mark.skipif(sys.platform != "linux", reason="RLIMIT_AS and sparse files as on Linux")

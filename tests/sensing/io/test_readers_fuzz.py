@@ -15,9 +15,9 @@ from hypothesis import strategies as st
 from sensing.io import read_recording
 from sensing.io.c3d_io import read_c3d
 from sensing.io.motive import read_motive_csv
+from sensing.io.recording import Channel, Recording
 from sensing.io.tables import read_csv, read_parquet, write_parquet
 from sensing.io.vicon import read_vicon_csv
-from sensing.io.recording import Channel, Recording
 from sysid.errors import SoftarmError
 
 # bounded and reproducible: a fixed number of derandomized examples per reader

@@ -10,8 +10,8 @@ import pytest
 
 from sensing.io import read_recording
 from sensing.io.motive import read_motive_csv
-from sensing.io.tables import ReaderWarning
 from sensing.io.recording import Gap
+from sensing.io.tables import ReaderWarning
 from sysid.errors import FileFormatError
 
 S45 = math.sqrt(0.5)

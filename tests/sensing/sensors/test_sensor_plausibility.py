@@ -141,7 +141,7 @@ def test_the_bundled_sessions_pass_the_check():
     def x_of(name):
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            rec = read_recording(Path(__file__).resolve().parents[2] / "datasets" / "sensorarm" / f"{name}.mcap")
+            rec = read_recording(Path(__file__).resolve().parents[3] / "datasets" / "sensorarm" / f"{name}.mcap")
         return sensor_inputs(rec, "/sensors/raw")[1]
 
     card = {"training_data": {"input_statistics": input_statistics([x_of("train_a"), x_of("train_b")])}}
