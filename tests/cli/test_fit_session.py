@@ -15,7 +15,7 @@ from sensing.io import read_recording
 from sensing.io.manifest import SourceRole
 from sysid.identify.results import read_params_toml
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "sensing"))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "sensing" / "io"))
 from test_sessions import LAYOUT, STEPS, c3d_mcap_session, marker_manifest  # noqa: E402
 
 
