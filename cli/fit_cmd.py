@@ -12,7 +12,9 @@ to ``--max-bridge-s`` (default 0.2 s) are bridged; longer ones split a record, a
 report.  Where the manifest names every actuator's output
 (``[actuator_output.<j>]``: chamber pressure, tendon force, servo position), each actuator's
 ``alpha/(gamma s + 1)^2`` is first fitted from command to output and the arm fit holds those time
-constants (``--actuator-outputs off`` to ignore them).  Data that cannot identify what was asked (no excitation, an actuator
+constants (``--actuator-outputs off`` to ignore them); ``--actuators FILE`` holds them (and the
+dead time, where the actuators' agree) from the ``actuators.toml`` that ``softarm fit-actuators``
+wrote instead, and params.toml records that file and its SHA-256.  Data that cannot identify what was asked (no excitation, an actuator
 never commanded, ...) are refused with one line and exit code 2.
 
 ``DIR`` is built in a temporary sibling and moved into place when complete; an existing ``DIR``
@@ -126,6 +128,9 @@ def fit(
     actuator_outputs: Annotated[str | None, typer.Option(
         "--actuator-outputs", help="auto (default: fit gamma from the recorded actuator outputs, "
                                    "\\[actuator_output.j] roles, when every actuator has one) or off.")] = None,
+    actuators_file: Annotated[Path | None, typer.Option(
+        "--actuators", help="actuators.toml from softarm fit-actuators: hold its gamma (and dead time) "
+                            "in the arm fit.")] = None,
     max_bridge_s: Annotated[float | None, typer.Option(
         "--max-bridge-s", help="Longest mocap occlusion bridged \\[s] (default 0.2); longer ones split the record.")] = None,
     min_duration_s: Annotated[float | None, typer.Option(
@@ -145,12 +150,14 @@ def fit(
 ) -> None:
     """Identify stiffness, damping, actuator gains and time constants from RECORDINGS."""
     from sensing.pipeline import arm_guess, fit_arm, load_experiments, write_fit_outputs
+    from sensing.pipeline.actuators import read_actuators_toml
     from sysid.errors import DataError
 
     # refuse before reading anything: an output over or inside an input, of the wrong kind, or existing
     check_output_path(out, [*recordings, *(manifest or []), *(known_load or []), *(load_manifest or []), arm,
-                            settings_file,
+                            settings_file, actuators_file,
                             *beside_manifests([*recordings, *(known_load or [])])], force=force)
+    held = read_actuators_toml(actuators_file) if actuators_file is not None else None  # its form, before the data
     say = Stage()
     settings = settings_from_options(settings_file, {
         "gamma_grid": gamma_grid, "dead_time_grid": dead_time_grid,
@@ -178,10 +185,12 @@ def fit(
         data = data + loads
     guess = arm_guess(data, masses_kg=(mass_kg[0] if mass_kg and len(mass_kg) == 1 else mass_kg),
                       gravity=gravity, params=arm)
-    result = fit_arm(data, guess, settings, progress=say)
+    # a file with another actuator count than the arm's is refused there
+    result = fit_arm(data, guess, settings, progress=say, actuators=held)
     paths = write_fit_outputs(out, result, data, force=force, figures=figures, extra_settings={
         "command": "softarm fit", "estimation_options": estimation,
         "masses_from": str(arm) if arm is not None else "--mass-kg",
+        **({"actuators_from": held.to_dict()} if held is not None else {}),
     })
     say(f"wrote {paths.params} and {paths.report}/")
     p = result.params
@@ -193,6 +202,7 @@ def fit(
         "scale_fixed_by_reference": bool(result.result.diagnostics.get("scale_fixed_by_reference", False)),
         "occlusions": data.occlusion_lines(),
         "fit_records_fit_percent": result.fit_report.fit_percent.tolist(),
-        "gamma_from_actuator_outputs": result.actuators is not None,
+        "gamma_from_actuator_outputs": result.actuators is not None and held is None,
+        "gamma_from_file": str(actuators_file) if actuators_file is not None else None,
         "warnings": list(result.warnings), "seconds": result.seconds,
     }, indent=2))

@@ -13,7 +13,9 @@ Which channels play which role comes from, in order:
 
 The configuration target needs the segment rest lengths (``--segment-length`` or the manifest)
 and the distance of the sensors from the backbone (``--sensor-radius`` or the manifest's
-``[arm] sensor_radius_m``).  The model folder
+``[arm] sensor_radius_m``).  The bodies' tangent axis and a stretch where the arm is straight
+come from the manifest's ``[arm] tangent_axis`` and ``straight_s`` (``--straight T0:T1``
+overrides the latter), as for ``softarm fit``.  The model folder
 (written atomically; an existing one only with ``--force``) holds the weights, the TorchScript and
 ONNX exports, ``card.json`` and ``report/`` with metrics and figures.  A JSON summary of the
 metrics goes to stdout.
@@ -94,6 +96,9 @@ def train_sensor(
                                 "default: the manifest's [arm] sensor_radius_m).")] = None,
     holdout: Annotated[list[Path] | None, typer.Option(
         "--holdout", help="Held-out recordings: scored only, never trained on (repeatable).")] = None,
+    straight: Annotated[str | None, typer.Option(
+        "--straight", help="T0:T1 \\[s from the start of each recording] where the arm is straight: calibrates "
+                           "the bodies' axes (overrides \\[arm] straight_s).")] = None,
     block_s: Annotated[float, typer.Option("--block-s", help="Length of the time blocks of the splits [s].")] = 10.0,
     seed: Annotated[int, typer.Option("--seed", help="Seed of the splits and of the training.")] = 0,
     max_epochs: Annotated[int | None, typer.Option("--max-epochs", help="Training epochs at most.")] = None,
@@ -106,6 +111,7 @@ def train_sensor(
     """Train a regressor from raw sensors to the configuration (or other targets) and save it."""
     import torch
 
+    from cli.fit_cmd import parse_straight
     from sensing.sensors.export import save_trained, train_sensor_model
 
     if threads < 1:
@@ -117,6 +123,7 @@ def train_sensor(
         raise ParameterError(f"--model: expected temporal, mlp or ridge, got {model!r}")
     if groups != "auto" and not groups.isdigit():
         raise ParameterError(f"--groups: expected 'auto' or a positive integer, got {groups!r}")
+    span = parse_straight(straight)
     recs = read_recordings(list(recordings), manifest)
     held = read_recordings(list(holdout), manifest) if holdout else {}
     clash = set(recs) & set(held)
@@ -141,6 +148,8 @@ def train_sensor(
         options["base_frame"] = base_frame
     if held:
         options["fractions"] = (0.8, 0.2, 0.0)
+    if span is not None:  # else each recording's manifest [arm] straight_s, if any
+        options["straight"] = span
 
     def progress(epoch: int, train_loss: float, val_loss: float) -> None:
         if epoch == 1 or epoch % 10 == 0:

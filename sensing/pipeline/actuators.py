@@ -5,7 +5,9 @@
 :func:`fit_actuators_held_out` fits each actuator's ``alpha_j / (gamma_j s + 1)^2`` with a dead
 time and an offset (:func:`sysid.identify.actuator.fit_actuator_records`) on the first part of
 every record and scores the model on the rest (held-out), and :func:`write_actuator_outputs`
-writes ``actuators.toml`` (what ``softarm fit`` can hold its time constants from) and a report.
+writes ``actuators.toml`` and a report.  :func:`read_actuators_toml` reads that file back as the
+:class:`~sysid.identify.actuator.ActuatorFit` whose time constants (and dead time)
+``softarm fit --actuators`` holds in the arm fit.
 
 Held-out split: in each record the output samples before ``t0 + (1 - holdout_fraction) T`` are
 fitted (in-sample); the model is then simulated over the whole record (the filter state at the
@@ -23,14 +25,16 @@ from typing import Any
 
 import numpy as np
 
-from sysid.errors import DataError, ParameterError
+from sysid.errors import DataError, FileFormatError, ParameterError
 from sysid.identify.actuator import ActuatorFit, filter_commands, fit_actuator_records
 
 __all__ = [
     "ActuatorData",
     "ActuatorHeldOutFit",
     "fit_actuators_held_out",
+    "HeldActuators",
     "load_actuator_data",
+    "read_actuators_toml",
     "write_actuator_outputs",
 ]
 
@@ -336,3 +340,107 @@ def write_actuator_outputs(out_dir: str | Path, res: ActuatorHeldOutFit, data: A
                      "(not fitted), the rest in-sample.")
         (rep_dir / "report.html").write_text(rep.to_html(), encoding="utf-8")
     return {"toml": out / "actuators.toml", "report": out / "report"}
+
+
+@dataclass(frozen=True, eq=False)
+class HeldActuators:
+    """Actuator models read from an ``actuators.toml`` (:func:`read_actuators_toml`).
+
+    Attributes
+    ----------
+    fit : ActuatorFit
+        Gains, time constants, dead times, offsets and their standard errors (NaN where the file
+        has none: a value at a bound of its refinement); ``fit_percent`` is the file's in-sample
+        fit and ``rmse`` its held-out RMSE.
+    path : Path
+        The file read.
+    sha256 : str
+        SHA-256 of its bytes.
+    """
+
+    fit: ActuatorFit
+    path: Path
+    sha256: str
+
+    def to_dict(self) -> dict[str, Any]:
+        """Where the held values came from (for ``[settings]`` of params.toml)."""
+        return {"file": str(self.path), "sha256": self.sha256}
+
+
+def read_actuators_toml(path: str | Path, n_actuators: int | None = None) -> HeldActuators:
+    """Read the ``actuators.toml`` written by ``softarm fit-actuators`` (:func:`write_actuator_outputs`).
+
+    Parameters
+    ----------
+    path
+        The file: one ``[actuator.<j>]`` table (``gain``, ``gamma_s``, ``dead_time_s``, ``offset``
+        and their ``*_std``) per actuator, ``j = 0 .. m-1``.
+    n_actuators
+        The arm's number of actuators ``m``; a file with another count is refused.
+
+    Returns
+    -------
+    HeldActuators
+
+    Raises
+    ------
+    FileFormatError
+        Not readable, not TOML, or not an actuators file (no ``[actuator.<j>]`` tables with
+        ``gamma_s``, gaps in the numbering, a value that is not a finite number >= 0).
+    DataError
+        The file describes another number of actuators than ``n_actuators``.
+    """
+    import math
+    import tomllib
+
+    from sysid.fileio import sha256_file
+
+    p = Path(path)
+    how = "write it with softarm fit-actuators RECORDINGS --out DIR (DIR/actuators.toml)"
+    try:
+        text = p.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as err:
+        raise FileFormatError(f"actuators file {p}: cannot read it ({getattr(err, 'strerror', None) or err}); "
+                              "check the path") from err
+    try:
+        doc = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as err:
+        raise FileFormatError(f"actuators file {p}: not valid TOML ({err}); {how}") from err
+    tables = doc.get("actuator")
+    if not isinstance(tables, dict) or not tables or not all(
+            isinstance(k, str) and k.isdigit() and isinstance(v, dict) and "gamma_s" in v for k, v in tables.items()):
+        raise FileFormatError(f"actuators file {p}: not an actuators file (no [actuator.<j>] tables with gamma_s); "
+                              f"{how}")
+    idx = sorted(int(k) for k in tables)
+    if idx != list(range(len(idx))):
+        raise FileFormatError(f"actuators file {p}: actuators {idx} are not numbered 0..{len(idx) - 1} (every actuator "
+                              "needs its recorded output to be fitted); fit every actuator's output with softarm "
+                              "fit-actuators")
+    if n_actuators is not None and len(idx) != n_actuators:
+        raise DataError(f"actuators file {p}: {len(idx)} actuator(s), the arm has {n_actuators}; give the "
+                        "actuators.toml of this arm's actuators")
+
+    def col(key: str, required: bool, low: float | None = 0.0) -> np.ndarray:
+        out = np.full(len(idx), np.nan)
+        for j in idx:
+            v = tables[str(j)].get(key)
+            if v is None:
+                if required:
+                    raise FileFormatError(f"actuators file {p}: [actuator.{j}] has no {key}; {how}")
+                continue
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) \
+                    or (low is not None and v < low):
+                raise FileFormatError(f"actuators file {p}: [actuator.{j}] {key} = {v!r} is not a finite number"
+                                      f"{'' if low is None else ' >= 0'}; {how}")
+            out[j] = float(v)
+        return out
+
+    gamma, dead = col("gamma_s", True), col("dead_time_s", True)
+    gain, offset = col("gain", False, None), col("offset", False, None)
+    fit = ActuatorFit(
+        gain=gain, gamma=gamma, dead_time=dead, offset=np.where(np.isfinite(offset), offset, 0.0),
+        rmse=col("held_out_rmse", False), fit_percent=col("in_sample_fit_percent", False, None),
+        cost_landscape=np.empty((len(idx), 0, 0)), gamma_grid=np.unique(gamma), dead_time_grid=np.unique(dead),
+        gain_std=col("gain_std", False), gamma_std=col("gamma_std_s", False), dead_time_std=col("dead_time_std_s", False),
+    )
+    return HeldActuators(fit=fit, path=p, sha256=sha256_file(p))

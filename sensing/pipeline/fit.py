@@ -18,6 +18,11 @@ Where the manifest names every actuator's output (``[actuator_output.<j>]``: cha
 tendon force, servo position), :func:`fit_arm` fits each actuator's ``alpha/(gamma s + 1)^2`` from
 command to output first and holds those ``gamma`` in the arm fit (``FitSettings.actuator_outputs``):
 each segment's ``d/k`` then no longer trades off against its actuator's time constant.
+
+The same models can come from an ``actuators.toml`` written by ``softarm fit-actuators``
+(``fit_arm(..., actuators=read_actuators_toml(path, m))``, ``softarm fit --actuators FILE``): their
+``gamma`` are held with their standard errors, and so is the dead time where the file's agree
+(the arm fit can hold one dead time for all actuators, not one each: :data:`DEAD_TIME_AGREE_S`).
 """
 
 from __future__ import annotations
@@ -31,6 +36,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from sensing.pipeline.actuators import HeldActuators
 from sensing.pipeline.load import ExperimentSet
 from sensing.pipeline.settings import FitSettings, Progress, say
 from sysid.errors import SoftarmError
@@ -43,8 +49,14 @@ if TYPE_CHECKING:  # pragma: no cover
 
 __all__ = [
     "ArmFit",
+    "DEAD_TIME_AGREE_S",
     "fit_arm",
 ]
+
+DEAD_TIME_AGREE_S = 2e-3
+"""[s] Held actuator dead times that differ by no more than this (or than twice their 95 % half-width)
+are held in the arm fit as their mean: a fifth of a 100-Hz mocap frame, not visible in ``q``."""
+
 
 @dataclass(frozen=True, eq=False)
 class ArmFit:
@@ -68,7 +80,10 @@ class ArmFit:
         Weakly identified scale, intervals whose linearisation failed, poorly determined ratios.
     actuators : ActuatorFit or None
         The fit from commands to the recorded actuator outputs, when it was made
-        (``FitSettings.actuator_outputs``); its time constants are the arm's.
+        (``FitSettings.actuator_outputs``) or read from a file (``actuators_file``); its time
+        constants are the arm's.
+    actuators_file : HeldActuators or None
+        The ``actuators.toml`` the time constants were held from (path and SHA-256), if any.
     """
 
     params: ArmParams
@@ -79,6 +94,7 @@ class ArmFit:
     seconds: float
     warnings: tuple[str, ...] = ()
     actuators: Any = None
+    actuators_file: Any = None
 
 
 def _fit_warnings(result: FitResult, settings: FitSettings, data: ExperimentSet | None) -> list[str]:
@@ -164,6 +180,7 @@ def fit_arm(
     *,
     commands: Sequence[tuple[Any, Any] | None] | None = None,
     progress: Progress | None = None,
+    actuators: Any = None,
 ) -> ArmFit:
     """Identify stiffness, damping, actuator gains and time constants from experiments.
 
@@ -179,6 +196,15 @@ def fit_arm(
     progress
         Called with one line per stage (grid, each refinement, intervals, swap check) and, while a
         refinement runs, every 5 s with its simulation count and output RMS.
+    actuators
+        Actuator models known from elsewhere: a :class:`~sensing.pipeline.actuators.HeldActuators`
+        (:func:`~sensing.pipeline.actuators.read_actuators_toml`) or an
+        :class:`~sysid.identify.actuator.ActuatorFit`, one per actuator.  Their ``gamma`` are held
+        (with their standard errors) instead of searched, and their dead time too where the
+        actuators' agree within :data:`DEAD_TIME_AGREE_S` (or twice their 95 % half-width): the
+        arm fit can hold one dead time for all actuators, not one each; otherwise a note says so and the dead
+        times come from ``settings.dead_time_grid``.  The data's own actuator outputs are then not
+        fitted.
 
     Returns
     -------
@@ -203,7 +229,13 @@ def fit_arm(
         dset = None
     m = guess.n_actuators
     t0 = time.perf_counter()
-    act = _actuator_fit(dset, settings, progress) if dset is not None else None
+    held_file = actuators if isinstance(actuators, HeldActuators) else None
+    held_notes: list[str] = []
+    if actuators is not None:
+        act = held_file.fit if held_file is not None else actuators
+        settings, held_notes = _hold_actuators(act, held_file, guess, settings, progress)
+    else:
+        act = _actuator_fit(dset, settings, progress) if dset is not None else None
     est = settings.identifier(guess, progress=None if progress is None else (lambda msg: progress(f"fit: {msg}")),
                               fixed_gamma=None if act is None else act.gamma,
                               gamma_std=None if act is None else act.gamma_std)
@@ -228,11 +260,37 @@ def fit_arm(
     seconds = time.perf_counter() - t0
     say(progress, f"fit: done in {seconds:.1f} s")
     rep = validate(est.params_, exps, commands=cmds, initial_state=settings.initial_state)
-    warn = _fit_warnings(res, settings, dset)
+    warn = held_notes + _fit_warnings(res, settings, dset)
     for w in warn:
         say(progress, f"note: {w}")
     return ArmFit(params=est.params_, result=res, estimator=est, fit_report=rep, settings=settings,
-                  seconds=seconds, warnings=tuple(warn), actuators=act)
+                  seconds=seconds, warnings=tuple(warn), actuators=act, actuators_file=held_file)
+
+
+def _hold_actuators(act: Any, held_file: Any, guess: ArmParams, settings: FitSettings,
+                    progress: Progress | None) -> tuple[FitSettings, list[str]]:
+    """Check actuator models given to :func:`fit_arm` against the arm; settings with their dead time held."""
+    from sysid.errors import DataError
+
+    where = f"actuators file {held_file.path}" if held_file is not None else "actuators"
+    m = guess.n_actuators
+    gamma = np.atleast_1d(np.asarray(act.gamma, dtype=np.float64))
+    if gamma.shape != (m,):
+        raise DataError(f"{where}: {gamma.size} actuator(s), the arm has {m}; give the actuator models of this "
+                        "arm's actuators")
+    dead = np.atleast_1d(np.asarray(act.dead_time, dtype=np.float64))
+    std = np.asarray(act.dead_time_std if act.dead_time_std is not None else np.full(m, np.nan), dtype=np.float64)
+    half = 1.96 * float(np.nanmax(std)) if np.isfinite(std).any() else 0.0
+    spread = float(dead.max() - dead.min())
+    say(progress, f"fit: time constants held at {where}'s: gamma = {np.round(gamma, 4).tolist()} s")
+    if spread <= max(DEAD_TIME_AGREE_S, 2.0 * half):
+        tau = float(dead.mean())
+        say(progress, f"fit: dead time held at {tau:.4f} s (the mean of {np.round(dead, 4).tolist()} s)")
+        return replace(settings, dead_time_grid=(tau,)), []
+    note = (f"{where}: the actuators' dead times differ ({np.round(dead, 4).tolist()} s) and the arm fit holds one "
+            f"for all actuators only; only gamma is held, the dead time comes from dead_time_grid "
+            f"({list(settings.dead_time_grid)} s)")
+    return settings, [note]
 
 
 def _load_fixes_scale(res: FitResult, data: ExperimentSet | None) -> FitResult:

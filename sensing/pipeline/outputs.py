@@ -176,7 +176,7 @@ def _fit_figures(fit: ArmFit, exps: Sequence[Experiment], data: ExperimentSet | 
     figs["cost_landscape"] = plot_cost_landscape(fit.result.landscape, cost=est.cost_landscape_,
                                                  axes_names=est.landscape_axes_, pair=pair)
     figs["intervals"] = plot_intervals(fit.result)
-    if fit.actuators is not None and data is not None:
+    if fit.actuators is not None and data is not None and data.actuator_records():  # held from a file: maybe none
         from sysid.identify.plots import plot_actuator_fit
 
         names = [e.name for e, a in zip(data.experiments, data.actuator_outputs) if a is not None]
@@ -249,6 +249,8 @@ def write_fit_outputs(
                 **dict(extra_settings or {})}
     if fit.actuators is not None:  # where the time constants came from
         settings["actuator_fit"] = {**fit.actuators.to_dict(), "source": "recorded actuator outputs"}
+        if fit.actuators_file is not None:  # fitted by softarm fit-actuators, held from its file
+            settings["actuator_fit"].update(source="actuators file", **fit.actuators_file.to_dict())
     with atomic_dir(out, force=force) as tmp:
         write_params_toml(tmp / "params.toml", fit.result, inputs=inputs, settings=settings)
         rep_dir = tmp / "report"

@@ -429,9 +429,32 @@ def _geometry(recording: Recording, n: int, length_m: Any, radius_m: Any, name: 
     return L, d
 
 
+def _frame_conventions(recording: Recording, chain: Sequence[str], tangent_axis: str | None,
+                       straight: tuple[float, float] | None) -> dict[str, Any]:
+    """``tangent_axis`` and ``straight`` (on the recording's clock) for mocap -> q of one recording.
+
+    Given values win; else the manifest's ``[arm] tangent_axis`` and ``straight_s`` (kept in
+    ``metadata["manifest"]`` by :func:`sensing.io.read_recording`); else detection and no calibration.
+    ``straight`` counts seconds from the first frame sample of the recording, as in ``softarm fit``.
+    """
+    man = recording.metadata.get("manifest")
+    arm = man.get("arm") if isinstance(man, Mapping) else None
+    arm = arm if isinstance(arm, Mapping) else {}
+    out: dict[str, Any] = {"tangent_axis": tangent_axis or arm.get("tangent_axis") or "detect"}
+    span = straight if straight is not None else arm.get("straight_s")
+    if span is not None:
+        t0, t1 = (float(v) for v in span)
+        if not 0.0 <= t0 < t1:
+            raise ParameterError(f"straight: expected 0 <= t0 < t1 [s from the start], got {list(span)}; e.g. (0, 0.5)")
+        first = min(int(recording[c].t_ns[0]) for c in chain if recording[c].t_ns.size) * 1e-9
+        out["straight"] = (first + t0, first + t1)
+    return out
+
+
 def _target_channels(recording: Recording, targets: Sequence[str], *, frames: Sequence[str] | None,
                      base_frame: str | None, length_m: Any, radius_m: Any,
-                     name: str) -> list[tuple[Channel, tuple[str, ...]]]:
+                     name: str, tangent_axis: str | None = None,
+                     straight: tuple[float, float] | None = None) -> list[tuple[Channel, tuple[str, ...]]]:
     from sensing.mocap.frames import configuration_from_recording
 
     out: list[tuple[Channel, tuple[str, ...]]] = []
@@ -451,7 +474,8 @@ def _target_channels(recording: Recording, targets: Sequence[str], *, frames: Se
                                 f"available: {', '.join(recording.names)}")
             L, d = _geometry(recording, len(fr), length_m, radius_m, name)
             chain = ([base_frame] if base_frame else []) + fr
-            res = configuration_from_recording(recording, chain, L, model="3d", chamber_distance=d)
+            res = configuration_from_recording(recording, chain, L, model="3d", chamber_distance=d,
+                                               **_frame_conventions(recording, chain, tangent_axis, straight))
             out.append((res.q, tuple(res.q.fields)))
         else:
             if tgt not in recording:
@@ -709,6 +733,8 @@ def build_dataset(
     fractions: tuple[float, float, float] = (0.7, 0.15, 0.15),
     max_offset_s: float = 0.5,
     seed: int = 0,
+    tangent_axis: str | None = None,
+    straight: tuple[float, float] | None = None,
 ) -> SensorDataset:
     """Align, block and split recordings of raw sensors and mocap into a :class:`SensorDataset`.
 
@@ -746,6 +772,14 @@ def build_dataset(
         Clock offsets are searched within ``±max_offset_s`` [s].
     seed
         Seed of the block assignment.
+    tangent_axis
+        The pose bodies' axis along the backbone (``"x"``, ``"z"``, ``"-y"``, ...; see
+        :func:`~sensing.mocap.frames.configuration_from_recording`); default: each recording's
+        manifest ``[arm] tangent_axis``, else detected.
+    straight : (t0_s, t1_s)
+        A stretch where the arm is straight, seconds from the first frame sample of each
+        recording: the bodies' axes are calibrated there; default: each recording's manifest
+        ``[arm] straight_s``, else none.
 
     Returns
     -------
@@ -797,7 +831,8 @@ def build_dataset(
             raise ShapeError(f"{name}: sensor channel(s) {', '.join(chans)} have {x.shape[1]} columns, the first "
                              f"recording {len(fields_ref)}; every recording must have the same sensors")
         tchans = _target_channels(rec, targets, frames=frames, base_frame=base_frame,
-                                  length_m=length_m, radius_m=radius_m, name=name)
+                                  length_m=length_m, radius_m=radius_m, name=name,
+                                  tangent_axis=tangent_axis, straight=straight)
         tn = tuple(n for _, cols in tchans for n in cols)
         if tnames_ref is None:
             tnames_ref = tn
@@ -856,6 +891,7 @@ def build_dataset(
         "targets": list(targets), "length_m": _jsonable(length_m), "radius_m": _jsonable(radius_m),
         "window": window, "rate_hz": rate, "block_s": block_s, "fractions": fr.tolist(),
         "max_offset_s": max_offset_s, "seed": seed, "holdout": [n for n, _ in hold_named],
+        "tangent_axis": tangent_axis, "straight_s": list(straight) if straight is not None else None,
     }
     return SensorDataset(
         blocks=tuple(blocks), window=window, rate_hz=float(rate), sensor_channel=tuple(chans_ref),

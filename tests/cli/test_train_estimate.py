@@ -210,14 +210,16 @@ def test_train_sensor_and_estimate_are_byte_reproducible(logs, tmp_path):
     for k in range(2):
         out, est = tmp_path / f"model{k}", tmp_path / f"est{k}.mcap"
         script = ("import sys, torch; torch.set_num_threads(1); from cli.main import main; "
-                  f"sys.exit(main({['train-sensor', str(logs[0]), str(logs[1]), '--holdout', str(logs[2]), '--out', str(out), '--model', 'ridge', '--block-s', '5', *GEOMETRY]!r}) "
+                  f"sys.exit(main({['train-sensor', str(logs[0]), str(logs[1]), '--holdout', str(logs[2]), '--out', str(out), '--model', 'ridge', '--block-s', '5', '--no-onnx', *GEOMETRY]!r}) "
                   f"or main({['estimate', str(out), str(logs[2]), '--out', str(est)]!r}))")
         run = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True, text=True, timeout=600,
                              cwd=Path(__file__).resolve().parents[2])
         assert run.returncode == 0, run.stderr[-2000:]
         trees.append(_tree_bytes(out))
         estimates.append((est.read_bytes(), est.with_suffix(".csv").read_bytes()))
-    assert {"report/timings.json", "model.pt", "model.onnx"} <= set(trees[0])
+    # the TorchScript archive is checked here; the ONNX export (seconds per run) is left out to keep
+    # the test cheap
+    assert {"report/timings.json", "model.pt", "card.json"} <= set(trees[0])
     timings = [t.pop("report/timings.json") for t in trees]
     assert set(trees[0]) == set(trees[1])
     assert [n for n in trees[0] if trees[0][n] != trees[1][n]] == []
