@@ -108,11 +108,11 @@ def test_fit_holds_gamma_and_dead_time_from_fit_actuators(logs, tmp_path, capsys
     doc = tomllib.loads(toml_path.read_text(encoding="utf-8"))["actuator"]
     g_file = np.array([doc[str(j)]["gamma_s"] for j in range(2)])
     tau_file = np.array([doc[str(j)]["dead_time_s"] for j in range(2)])
-    # the file is the actuator truth: 50 Pa noise on ~10-50 kPa steps, 1000 samples per chamber
-    # give gamma to ~0.5 % and the dead time to ~1 ms (tests/cli/test_fit_actuators.py measures the
-    # same fit); 3 % and 3 ms leave room for the seed
-    np.testing.assert_allclose(g_file, GAMMA, rtol=0.03)
-    np.testing.assert_allclose(tau_file, DEAD, atol=3e-3)
+    # the file holds the actuator truth: 50 Pa of noise on ~10-50 kPa steps, 1000 samples per
+    # chamber (measured: gamma within 0.03 %, dead times within 0.05 ms, standard errors 0.08 and
+    # 0.14 ms); 1 % and 1 ms are over 10 standard errors
+    np.testing.assert_allclose(g_file, GAMMA, rtol=0.01)
+    np.testing.assert_allclose(tau_file, DEAD, atol=1e-3)
 
     out = tmp_path / "fit"
     code = main(["fit", *map(str, steps), "--actuators", str(toml_path), *QUICK, "--out", str(out)])
@@ -124,7 +124,7 @@ def test_fit_holds_gamma_and_dead_time_from_fit_actuators(logs, tmp_path, capsys
     # held, not refitted: the same numbers through two TOML files (floats written with round-trip
     # precision), where the grid's nearest value is 0.04 or 0.22 s and 5 refinement steps would move it
     np.testing.assert_allclose(params.actuation.gamma, g_file, rtol=1e-12)
-    # the two chambers' dead times agree to ~1 ms: held as one, their mean
+    # the two chambers' dead times agree within 2 ms (measured: 0.06 ms): held as one, their mean
     np.testing.assert_allclose(params.actuation.dead_time, tau_file.mean(), rtol=1e-12)
     assert extra["settings"]["fit"]["dead_time_grid"] == pytest.approx([tau_file.mean()], rel=1e-12)
     src = extra["settings"]["actuators_from"]
@@ -137,10 +137,11 @@ def test_fit_holds_gamma_and_dead_time_from_fit_actuators(logs, tmp_path, capsys
     np.testing.assert_allclose(iv.std, g_std, rtol=1e-12)
     np.testing.assert_allclose((iv.high - iv.low) / 2, 1.96 * g_std, rtol=1e-4)  # 95 %: z = 1.95996
     assert "time constants held at actuators file" in cap.err
-    # with gamma and the dead time right, the steps give the arm: alpha/k to a few % (q noise
-    # ~5 mrad on ~0.3-1 rad steps; 5 refinement steps from the grid point), 10 % leaves room
+    # with gamma and the dead time right, the steps give the arm's sharp ratio alpha/k (measured:
+    # within 0.07 % after 5 refinement steps, 0.3 mm / 0.3 deg mocap noise); 2 % (the acceptance
+    # tests allow 3 % for a full fit) leaves ~30x that for other BLAS and libm
     np.testing.assert_allclose(params.actuation.gain / params.stiffness, TRUTH.actuation.gain / TRUTH.stiffness,
-                               rtol=0.10)
+                               rtol=0.02)
 
 
 def test_fit_refuses_a_wrong_actuators_file(logs, tmp_path, capsys):
@@ -160,3 +161,23 @@ def test_fit_refuses_a_wrong_actuators_file(logs, tmp_path, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "not an actuators file" in err[0], err
     assert not (tmp_path / "f2").exists()
+
+
+def test_dead_times_that_differ_are_not_held(logs):
+    """The arm fit holds one dead time for all actuators: models whose dead times differ keep only gamma."""
+    from sensing.pipeline import FitSettings, arm_guess, fit_arm, load_experiments
+    from sysid.identify.actuator import ActuatorFit
+
+    _, steps, _ = logs
+    data = load_experiments(steps)
+    two = lambda a, b: np.array([a, b])  # noqa: E731
+    given = ActuatorFit(gain=two(1.0, 1.0), gamma=GAMMA, dead_time=two(0.01, 0.05), offset=two(0.0, 0.0),
+                        rmse=two(0.0, 0.0), fit_percent=two(99.0, 99.0), cost_landscape=np.empty((2, 0, 0)),
+                        gamma_grid=GAMMA, dead_time_grid=two(0.01, 0.05))
+    quick = FitSettings(gamma_grid=(0.04, 0.22, 0.4), n_refine=1, max_nfev=5, swap_check=False)
+    fit = fit_arm(data, arm_guess(data, masses_kg=0.034), quick, actuators=given)
+    np.testing.assert_array_equal(fit.params.actuation.gamma, GAMMA)  # gamma held as given
+    # 40 ms apart: no single dead time stands for both; the settings' grid (0 s: none) is used, and said so
+    np.testing.assert_array_equal(fit.params.actuation.dead_time, 0.0)
+    assert any("dead times differ ([0.01, 0.05] s)" in w for w in fit.warnings), fit.warnings
+    assert fit.actuators_file is None and fit.settings.dead_time_grid == (0.0,)

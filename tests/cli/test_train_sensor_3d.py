@@ -105,8 +105,8 @@ def test_z_tangent_declared_or_detected_gives_the_x_tangent_targets(sessions, re
     detected = estimate(model, man, test)
     # the z recordings differ from the x ones only by the rounding of the turned quaternions
     # (~1e-16): the targets, hence the closed-form ridge models and their estimates, agree far
-    # inside the sensors' noise (~1e-4 m of dx); 1e-6 m leaves room for the sub-sample clock
-    # offset estimate
+    # inside the sensors' noise (measured: 1.2e-15 m); 1e-6 m leaves room for other BLAS and
+    # the sub-sample clock offset estimate
     for est in (declared, detected):
         assert np.nanmax(np.abs(est - reference)) < 1e-6
     # and they are the configuration, not dx = 0: the bending columns follow the truth
@@ -121,8 +121,8 @@ def test_straight_calibration_from_option_or_manifest(sessions, reference, capsy
     code, _, _ = train(d, logs["glued"], "glued_none")
     assert code == 2 and "error:" in capsys.readouterr().err
     span = f"{STRAIGHT[0]}:{STRAIGHT[1]}"
-    for name, extra, options in (("glued_option", "", ["--straight", span]),
-                                 ("glued_manifest", f"straight_s = [{STRAIGHT[0]}, {STRAIGHT[1]}]\n", [])):
+    for name, extra, options in (("glued_manifest", f"straight_s = [{STRAIGHT[0]}, {STRAIGHT[1]}]\n", []),
+                                 ("glued_option", "", ["--straight", span])):
         code, model, man = train(d, logs["glued"], name, extra, options)
         err = capsys.readouterr().err
         assert code == 0, err
@@ -130,5 +130,6 @@ def test_straight_calibration_from_option_or_manifest(sessions, reference, capsy
         assert card["model"]["kind"] == "ridge"
         est = estimate(model, man, test)
         # the calibration is estimated from 300 noisy frames per body (0.5 mrad each): its error,
-        # ~3e-5 rad, moves the targets by ~1e-6 m against dx swings of ~1e-2 m
+        # ~3e-5 rad, moves the targets slightly (measured: estimates within 4.2e-6 m of the
+        # x-tangent model's, against dx swings of ~1e-2 m); 2e-5 m is about 5x that
         assert np.nanmax(np.abs(est - reference)) < 2e-5, name
