@@ -12,7 +12,7 @@ from typing import Annotated, Any
 
 import typer
 
-from cli.app import app, check_output_path, err_console
+from cli.app import app, beside_manifests, check_output_path, err_console
 from sysid.errors import FileFormatError, ParameterError
 from sysid.fileio import atomic_dir, sha256_file
 
@@ -45,13 +45,16 @@ def _events_csv(events: Any) -> str:
 
 
 def _fmt(x: float, digits: int = 3) -> str:
+    if math.isnan(x):
+        return "-"
     return "inf" if not math.isfinite(x) else f"{x:.{digits}f}"
 
 
 @app.command("observe")
 def observe(
     params: Annotated[Path, typer.Argument(help="Identified arm: params.toml (from 'softarm fit').")],
-    recording: Annotated[Path, typer.Argument(help="Recording with commands and frames (.mcap, .csv, ...).")],
+    recording: Annotated[Path, typer.Argument(
+        help="Recording with commands and frames (.mcap, .csv, ...; a session of several files: FILE1+FILE2).")],
     manifest: Annotated[Path | None, typer.Option(
         "--manifest", help="Manifest (TOML) naming the command and frame channels.")] = None,
     out: Annotated[Path | None, typer.Option(
@@ -67,28 +70,41 @@ def observe(
         "--calibration", help="A free-motion recording of the same arm to calibrate thresholds on.")] = None,
     thresholds: Annotated[Path | None, typer.Option(
         "--thresholds", help="thresholds.json of an earlier run (no calibration).")] = None,
-    margin: Annotated[float, typer.Option(
-        "--margin", help="Threshold = margin x largest free-motion deviation.")] = 1.5,
+    method: Annotated[str | None, typer.Option(
+        "--method", help="Detector: chi2 (whitened chi-square for --false-alarm-per-s, model-based isolation; "
+                         "default) or the per-segment rules max / gaussian.")] = None,
+    false_alarm_per_s: Annotated[float, typer.Option(
+        "--false-alarm-per-s", help="chi2: wanted false events per second of free motion [1/s].")] = 1e-4,
+    margin: Annotated[float | None, typer.Option(
+        "--margin", help="max rule: threshold = margin x largest free-motion deviation (default 1.5; "
+                         "giving it without --method selects max).")] = None,
     smoother: Annotated[str, typer.Option(
-        "--smoother", help="State estimator: rts (offline), kalman (causal) or savgol.")] = "rts",
+        "--smoother", help="State estimator: kalman (causal, the default: what the chi-square detector "
+                           "is calibrated for), rts (offline) or savgol.")] = "kalman",
     configuration: Annotated[str | None, typer.Option(
         "--configuration", help="Use this channel as q [rad] instead of the frames.")] = None,
 ) -> None:
     """Residuals, contact forces and contact events of RECORDING with the arm of PARAMS.
 
     Writes OUT/residuals.mcap and residuals.csv (observer/tau_ext, observer/ratio, contact/active,
-    contact/segment, contact/force, ...), events.csv, events.json (events, thresholds, settings,
-    input checksums) and thresholds.json, all at once (nothing is left half-written) and never over
-    an existing folder without --force.
+    contact/segment, contact/force, contact/isolation, contact/statistic, contact/events, ...),
+    events.csv, events.json (events with the chosen and runner-up segment and the margin,
+    thresholds, settings, input checksums) and thresholds.json (the calibration's thresholds: with
+    --thresholds they repeat this run; the chi2 detector keeps adding the free motion it sees, and
+    events.json's settings hold its thresholds at the end), all at once (nothing is left
+    half-written) and never over an existing folder without --force.
     """
     from sensing.contact.detect import Thresholds, events_json, observe_recording
     from sensing.contact.observer import load_params
-    from sensing.io import read_recording
     from sensing.io.mcap_io import write_mcap
+    from sensing.io.sessions import read_recording_or_session, session_files
     from sensing.io.tables import write_csv
 
-    out_dir = out if out is not None else Path(f"{recording.stem}.observe")
-    check_output_path(out_dir, [params, recording, manifest, calibration, thresholds], force=force)  # before reading
+    files = session_files(recording)
+    cal_files = session_files(calibration) if calibration is not None else []
+    out_dir = out if out is not None else Path(f"{files[0].stem}.observe")
+    check_output_path(out_dir, [params, *files, *cal_files, manifest, thresholds,
+                                *beside_manifests([*files, *cal_files])], force=force)  # before reading
     given = [x for x in (free, calibration, thresholds) if x is not None]
     if len(given) > 1:
         raise ParameterError("give only one of --free, --calibration and --thresholds")
@@ -96,10 +112,17 @@ def observe(
     err_console.print(f"params {params}: {arm.name or 'arm'}, {arm.n_segments} segments", markup=False)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # reader warnings are kept in the recording's metadata
-        rec = read_recording(recording, manifest=manifest)
-        cal = read_recording(calibration, manifest=manifest) if calibration is not None else None
-    kw: dict[str, Any] = {"observer": observer, "gain": gain, "margin": margin, "smoother": smoother,
-                          "configuration": configuration}
+        rec = read_recording_or_session(recording, manifest)
+        cal = read_recording_or_session(calibration, manifest) if calibration is not None else None
+    if method is None:
+        method = "max" if margin is not None else "chi2"
+    if method not in ("chi2", "max", "gaussian"):
+        raise ParameterError(f"--method {method!r}: expected chi2, max or gaussian")
+    if margin is not None and method != "max":
+        raise ParameterError(f"--margin belongs to --method max, not {method}; leave it out or use --method max")
+    kw: dict[str, Any] = {"observer": observer, "gain": gain, "method": method,
+                          "margin": 1.5 if margin is None else margin, "false_alarm_per_s": false_alarm_per_s,
+                          "smoother": smoother, "configuration": configuration}
     if thresholds is not None:
         try:
             doc = json.loads(Path(thresholds).read_text(encoding="utf-8"))
@@ -122,10 +145,16 @@ def observe(
         if p is not None]
     import sysid
 
+    def described(p: Path) -> dict[str, Any]:
+        entry: dict[str, Any] = {"path": str(p), "sha256": sha256_file(p) if Path(p).is_file() else None}
+        parts = session_files(p)
+        if parts != [Path(p)]:  # a session: every file with its checksum
+            entry["files"] = [{"path": str(f), "sha256": sha256_file(f) if f.is_file() else None} for f in parts]
+        return entry
+
     extra = {
         "provenance": {"softarm_version": sysid.__version__,
-                       "inputs": {k: {"path": str(p), "sha256": sha256_file(p) if Path(p).is_file() else None}
-                                  for k, p in inputs}},
+                       "inputs": {k: described(p) for k, p in inputs}},
         "settings": report.settings,
         "t_ref_ns": int(report.t_ref_ns),
     }
@@ -134,15 +163,21 @@ def observe(
         write_mcap(res_rec, tmp / "residuals.mcap")
         write_csv(res_rec, tmp / "residuals.csv")
         (tmp / "events.csv").write_text(_events_csv(report.events), encoding="utf-8")
-        (tmp / "events.json").write_text(events_json(report.events, report.thresholds, extra), encoding="utf-8")
+        # the calibration's thresholds (chi2: the detector then adds the free motion it sees, the end
+        # state is in settings.thresholds_final): --thresholds with them repeats this run's events
+        calibrated = report.initial_thresholds if report.initial_thresholds is not None else report.thresholds
+        (tmp / "events.json").write_text(events_json(report.events, calibrated, extra), encoding="utf-8")
         (tmp / "thresholds.json").write_text(
             json.dumps({"format": "softarm.thresholds", "format_version": 1,
-                        "thresholds": report.thresholds.to_dict()}, indent=2) + "\n", encoding="utf-8")
+                        "thresholds": calibrated.to_dict()}, indent=2) + "\n", encoding="utf-8")
     typer.echo(f"{len(report.events)} contact events")
     if report.events:
         from cli.inspect_cmd import format_table
 
-        rows = [[_fmt(e.start_s), _fmt(e.end_s), str(e.segment + 1), _fmt(e.peak_force_N[0]), _fmt(e.peak_force_N[1]),
-                 _fmt(e.peak_force_norm_N), _fmt(e.condition, 1)] for e in report.events]
-        typer.echo(format_table(rows, ["start_s", "end_s", "segment", "peak_fx_N", "peak_fy_N", "peak_N", "cond"]))
+        rows = [[_fmt(e.start_s), _fmt(e.end_s), str(e.segment + 1),
+                 str(e.runner_up_segment + 1) if e.runner_up_segment >= 0 else "-", _fmt(e.margin, 1), e.isolation,
+                 _fmt(e.mean_force_N[0]), _fmt(e.mean_force_N[1]), _fmt(e.peak_force_norm_N), _fmt(e.condition, 1)]
+                for e in report.events]
+        typer.echo(format_table(rows, ["start_s", "end_s", "segment", "runner_up", "margin", "isolation",
+                                       "plateau_fx_N", "plateau_fy_N", "peak_N", "cond"]))
     err_console.print(f"wrote {out_dir}/ ({', '.join(OUTPUT_FILES)})", markup=False)

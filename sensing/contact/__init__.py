@@ -1,7 +1,9 @@
 """Contact: the momentum observer, event detection and isolation, and contact scenarios.
 
-``observer`` estimates the external generalised torque from q, q-dot and u; ``detect``
-turns residuals into contact events with a segment and a force; ``scenario`` simulates
+``observer`` estimates the external generalised torque from q, q-dot and u; ``noise`` models its
+free-motion noise and sets thresholds; ``isolation`` finds the contact point and force;
+``online`` detects events sample by sample; ``records`` holds events and reports; ``detect`` runs
+the whole path on a recording (and keeps the per-segment threshold rule); ``scenario`` simulates
 walls and force pulses with known truth.
 """
 
@@ -10,18 +12,28 @@ from __future__ import annotations
 from sysid.lazy import lazy_attributes
 
 _WHERE = {
-    "Thresholds": "sensing.contact.detect",
-    "ContactEvent": "sensing.contact.detect",
-    "calibrate_thresholds": "sensing.contact.detect",
+    "Thresholds": "sensing.contact.noise",
+    "ResidualNoise": "sensing.contact.noise",
+    "calibrate_thresholds": "sensing.contact.noise",
+    "chi2_levels": "sensing.contact.noise",
+    "false_alarm_rate": "sensing.contact.noise",
+    "ContactEvent": "sensing.contact.records",
+    "ContactReport": "sensing.contact.records",
+    "events_json": "sensing.contact.records",
+    "events_table": "sensing.contact.records",
+    "EVENT_COLUMNS": "sensing.contact.records",
+    "Isolation": "sensing.contact.isolation",
+    "ForceTrack": "sensing.contact.isolation",
+    "contact_candidates": "sensing.contact.isolation",
+    "isolate": "sensing.contact.isolation",
+    "force_track": "sensing.contact.isolation",
+    "ContactDetector": "sensing.contact.online",
+    "DetectorTrace": "sensing.contact.online",
+    "detect_contacts": "sensing.contact.online",
     "detect_events": "sensing.contact.detect",
     "estimate_force": "sensing.contact.detect",
     "estimate_forces": "sensing.contact.detect",
-    "events_json": "sensing.contact.detect",
-    "events_table": "sensing.contact.detect",
-    "false_alarm_rate": "sensing.contact.detect",
-    "EVENT_COLUMNS": "sensing.contact.detect",
     "RCOND": "sensing.contact.detect",
-    "ContactReport": "sensing.contact.detect",
     "observe_recording": "sensing.contact.detect",
     "MomentumObserver": "sensing.contact.observer",
     "QuasiStaticObserver": "sensing.contact.observer",

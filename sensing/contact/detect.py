@@ -1,27 +1,24 @@
 """Contact detection, isolation and force estimation from observer residuals.
 
 The observers of :mod:`sensing.contact.observer` give ``tau_hat (N, n)``: the generalised torque [N m] the
-model cannot explain.  This module turns it into contact events.
+model cannot explain.  This module turns it into contact events and runs the whole path on a recording
+(:func:`observe_recording`).
 
-Thresholds (:func:`calibrate_thresholds`)
------------------------------------------
-Residuals of a stretch of *free motion* (no contact, the same kind of commands as the use case)
-set, per segment ``i``, an offset ``o_i`` (their mean: a constant model bias) and a threshold
-``h_i`` on ``|tau_hat_i - o_i|``:
-
-* ``method="max"`` (default): ``h_i = margin * max_t |tau_hat_i(t) - o_i|``.  Model mismatch makes
-  free-motion residuals correlated with the motion and far from Gaussian, so the largest
-  deviation seen is the honest statistic.  With ``margin = 1`` a new free run of the same length
-  as the calibration exceeds it with probability about 1/2 (the larger of two exchangeable maxima);
-  the margin (default 1.5) buys the false-alarm rate, which :func:`false_alarm_rate` measures on
-  held-out free motion (the acceptance tests: no alarm in 60 s of random-step motion).
-* ``method="gaussian"``: ``h_i = z s_i`` with ``s_i`` the standard deviation and ``z`` the
-  two-sided normal quantile for a per-sample false-alarm probability ``p = rate * dt / n``
-  (``rate`` the wanted false alarms per second, Bonferroni over the ``n`` segments).  Residual
-  samples are correlated (low-passed), so the true rate is lower than ``rate``; the rule is
-  right for stationary noise-dominated residuals, optimistic when model mismatch dominates.
-
-A sample is *active* when some ``|tau_hat_i - o_i| > h_i``.
+Two detectors
+-------------
+* **Chi-square with model-based isolation** (``method="chi2"``, the default): a whitened
+  chi-square statistic against a threshold set for a false-alarm rate per second, with the
+  estimation uncertainty of the calibration window (:mod:`sensing.contact.noise`); isolation by
+  fitting a force at every candidate point and comparing likelihoods, with the runner-up
+  segment, the margin and "undecidable" (:mod:`sensing.contact.isolation`); online and offline
+  with the same numbers (:mod:`sensing.contact.online`).  :func:`detect_events` hands
+  ``"chi2"`` thresholds to :func:`sensing.contact.online.detect_contacts`.
+* **Per-segment thresholds** (``method="max"`` or ``"gaussian"`` of
+  :func:`~sensing.contact.noise.calibrate_thresholds`), described below: the earlier rule, kept for
+  thresholds files written with it.  On set-ups unlike the calibration (a short free window,
+  other motion) it can miss contacts or take the wrong segment: the largest free deviation of a
+  short window says little about the next minute, and the deepest segment over its threshold
+  is often not the contact's (the tip's own residual is the weakest of all).
 
 Isolation
 ---------
@@ -65,17 +62,21 @@ time constant shows with a lower peak.
 
 from __future__ import annotations
 
-import json
 import math
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass
 from typing import Any
 
 import numpy as np
-from scipy.stats import norm
 
+from sensing.contact.noise import (
+    DEFAULT_FALSE_ALARM_PER_S,
+    Thresholds,
+    calibrate_thresholds,
+    false_alarm_rate,
+)
+from sensing.contact.records import EVENT_COLUMNS, ContactEvent, ContactReport, events_json, events_table
 from sysid.checks import as_array
-from sysid.errors import DataError, FileFormatError, ParameterError, ShapeError
+from sysid.errors import DataError, ParameterError, ShapeError
 from sysid.model.params import ArmParams
 
 __all__ = [
@@ -93,173 +94,6 @@ __all__ = [
     "ContactReport",
     "observe_recording",
 ]
-
-
-# ============================================================================= thresholds
-@dataclass(frozen=True, eq=False)
-class Thresholds:
-    """Per-segment detection thresholds and how they were set.
-
-    Attributes
-    ----------
-    values : (n,) [N m]
-        ``h_i``: a sample is active when ``|tau_hat_i - offset_i| > h_i`` for some ``i``.
-    offset : (n,) [N m]
-        Mean free-motion residual (model bias), subtracted before comparing and estimating forces.
-    spread : (n,) [N m]
-        Standard deviation of the free-motion residual (weights of the isolation fit).
-    method : str
-        ``"max"`` or ``"gaussian"``.
-    margin : float
-        Safety factor of ``"max"`` (NaN for ``"gaussian"``).
-    false_alarm_per_s : float
-        Target rate of ``"gaussian"`` [1/s] (NaN for ``"max"``).
-    calibration_s : float
-        Length of the free-motion data used [s].
-    n_samples : int
-        Samples used.
-    """
-
-    values: np.ndarray
-    offset: np.ndarray
-    spread: np.ndarray
-    method: str
-    margin: float
-    false_alarm_per_s: float
-    calibration_s: float
-    n_samples: int
-
-    def __post_init__(self) -> None:
-        for name in ("values", "offset", "spread"):
-            a = np.asarray(getattr(self, name), dtype=np.float64).ravel().copy()
-            a.setflags(write=False)
-            object.__setattr__(self, name, a)
-        if not (self.values.size == self.offset.size == self.spread.size) or self.values.size == 0:
-            raise ShapeError("Thresholds: values, offset and spread must be (n,) alike")
-        if not np.all(np.isfinite(self.values)) or np.any(self.values <= 0):
-            raise ParameterError("Thresholds: values must be finite and > 0 [N m]")
-
-    @property
-    def n_segments(self) -> int:
-        """Number of segments."""
-        return int(self.values.size)
-
-    def to_dict(self) -> dict[str, Any]:
-        """Plain-JSON form (units in the keys)."""
-        return {"values_Nm": self.values.tolist(), "offset_Nm": self.offset.tolist(),
-                "spread_Nm": self.spread.tolist(), "method": self.method,
-                "margin": _json_float(self.margin), "false_alarm_per_s": _json_float(self.false_alarm_per_s),
-                "calibration_s": _json_float(self.calibration_s), "n_samples": int(self.n_samples)}
-
-    @classmethod
-    def from_dict(cls, d: dict[str, Any], *, source: str = "thresholds") -> Thresholds:
-        """Inverse of :meth:`to_dict`."""
-        try:
-            return cls(values=d["values_Nm"], offset=d["offset_Nm"], spread=d["spread_Nm"],
-                       method=str(d["method"]), margin=_float(d.get("margin")),
-                       false_alarm_per_s=_float(d.get("false_alarm_per_s")),
-                       calibration_s=_float(d.get("calibration_s")), n_samples=int(d.get("n_samples", 0)))
-        except (KeyError, TypeError, ValueError) as err:
-            raise FileFormatError(
-                f"{source}: not a thresholds table (needs values_Nm, offset_Nm, spread_Nm, method): {err}"
-            ) from err
-
-
-def _json_float(x: float) -> float | None:
-    return None if x is None or not math.isfinite(float(x)) else float(x)
-
-
-def _float(x: Any) -> float:
-    return float("nan") if x is None else float(x)
-
-
-def calibrate_thresholds(
-    t: Any,
-    tau_free: Any,
-    *,
-    method: str = "max",
-    margin: float = 1.5,
-    false_alarm_per_s: float = 1e-3,
-    skip_s: float = 0.2,
-) -> Thresholds:
-    """Thresholds from the residual of free motion (see the module notes).
-
-    Parameters
-    ----------
-    t : (N,) [s]
-        Sample times.
-    tau_free : (N, n) [N m]
-        Observer residual during free motion (no contact).
-    method
-        ``"max"`` (``margin`` x largest deviation) or ``"gaussian"`` (``z`` x standard deviation for
-        ``false_alarm_per_s``).
-    margin
-        Safety factor of ``"max"``, > 1.
-    false_alarm_per_s
-        Wanted false alarms per second for ``"gaussian"`` [1/s], > 0.
-    skip_s
-        The observer's start-up transient to leave out [s] (the residual starts at 0).
-
-    Returns
-    -------
-    Thresholds
-    """
-    t = np.asarray(as_array("t", t), dtype=np.float64).ravel()
-    r = np.asarray(as_array("tau_free", tau_free), dtype=np.float64)
-    if r.ndim != 2 or r.shape[0] != t.size:
-        raise ShapeError(f"calibrate_thresholds: tau_free must be (N={t.size}, n), got {r.shape}")
-    keep = t - t[0] >= float(skip_s) if t.size else np.zeros(0, bool)
-    r, tk = r[keep], t[keep]
-    if r.shape[0] < 10:
-        raise DataError(
-            f"calibrate_thresholds: only {r.shape[0]} free-motion samples after skipping {skip_s} s; "
-            "give a longer contact-free stretch (several seconds of the usual motion)"
-        )
-    if not np.all(np.isfinite(r)):
-        raise DataError("calibrate_thresholds: residuals hold NaN/inf; bridge gaps first")
-    offset = r.mean(axis=0)
-    dev = r - offset
-    spread = dev.std(axis=0, ddof=1)
-    if method == "max":
-        if not margin > 1:
-            raise ParameterError(f"margin: must be > 1 (a factor on the largest free-motion deviation), got {margin}")
-        values = margin * np.max(np.abs(dev), axis=0)
-        fa = float("nan")
-    elif method == "gaussian":
-        if not false_alarm_per_s > 0:
-            raise ParameterError(f"false_alarm_per_s: must be > 0 [1/s], got {false_alarm_per_s}")
-        dt = float(np.median(np.diff(tk)))
-        p = min(0.5, false_alarm_per_s * dt / r.shape[1])
-        values = norm.isf(p / 2) * spread
-        margin = float("nan")
-        fa = float(false_alarm_per_s)
-    else:
-        raise ParameterError(f"method: expected 'max' or 'gaussian', got {method!r}")
-    floor = 1e-12 * max(1.0, float(np.max(np.abs(r))))
-    values = np.maximum(values, floor)  # an exactly zero free residual (a noise-free model) still needs h > 0
-    return Thresholds(values=values, offset=offset, spread=np.maximum(spread, floor), method=method,
-                      margin=float(margin), false_alarm_per_s=fa, calibration_s=float(tk[-1] - tk[0]),
-                      n_samples=int(r.shape[0]))
-
-
-def false_alarm_rate(t: Any, tau: Any, thresholds: Thresholds) -> tuple[float, float]:
-    """Alarms on a (free-motion) residual.
-
-    Returns
-    -------
-    fraction : float
-        Fraction of samples that would be active.
-    per_s : float
-        Onsets (inactive -> active transitions, an event's start) per second [1/s].
-    """
-    t = np.asarray(t, dtype=np.float64).ravel()
-    r = np.asarray(tau, dtype=np.float64)
-    if r.ndim != 2 or r.shape != (t.size, thresholds.n_segments):
-        raise ShapeError(f"false_alarm_rate: tau must be (N={t.size}, {thresholds.n_segments}), got {r.shape}")
-    above = np.any(np.abs(r - thresholds.offset) > thresholds.values, axis=1)
-    onsets = int(np.count_nonzero(above[1:] & ~above[:-1]) + int(above[0]))
-    dur = float(t[-1] - t[0]) if t.size > 1 else float("nan")
-    return float(above.mean()), onsets / dur
 
 
 # ============================================================================= forces
@@ -358,93 +192,7 @@ def estimate_forces(model: Any, q: Any, tau: Any, segment: int, arc_length: floa
     return force, cond
 
 
-# ============================================================================= events
-@dataclass(frozen=True)
-class ContactEvent:
-    """One detected contact (see "Reading an event" in the module notes).
-
-    Attributes
-    ----------
-    start_s, end_s : float [s]
-        First active sample; first sample back below the release level on every segment.
-    segment : int
-        Contact segment, 0-based in code; every output a user reads (:meth:`to_dict`,
-        ``events.json``, ``events.csv``, the ``contact/segment`` channel, the CLI table) numbers
-        segments from 1 (1 = the segment at the base), like ``--known-segment`` and the manifest.
-    arc_length_m : float [m]
-        Contact point along that segment.
-    peak_time_s : float [s]
-        Sample where the residual stands highest above its thresholds.
-    peak_force_N : (float, float) [N]
-        ``f_hat`` there, base frame.
-    mean_force_N : (float, float) [N]
-        Mean ``f_hat`` over the event's active samples.
-    peak_force_norm_N : float [N]
-        ``|peak_force_N|``.
-    point_m : (float, float) [m]
-        Contact point at the peak, base frame.
-    condition : float
-        ``cond(J_c)`` at the peak (``inf``: only the moment of the force is determined).
-    peak_ratio : float
-        Largest ``|tau_hat_i - offset_i| / h_i`` in the event.
-    peak_tau_Nm : tuple of float [N m]
-        ``tau_hat - offset`` at the peak, ``(n,)``.
-    segment_by_threshold : int
-        The deepest segment whose residual crossed its threshold (before any refinement).
-    """
-
-    start_s: float
-    end_s: float
-    segment: int
-    arc_length_m: float
-    peak_time_s: float
-    peak_force_N: tuple[float, float]
-    mean_force_N: tuple[float, float]
-    peak_force_norm_N: float
-    point_m: tuple[float, float]
-    condition: float
-    peak_ratio: float
-    peak_tau_Nm: tuple[float, ...]
-    segment_by_threshold: int
-
-    @property
-    def duration_s(self) -> float:
-        """``end_s - start_s`` [s]."""
-        return self.end_s - self.start_s
-
-    def to_dict(self) -> dict[str, Any]:
-        """Plain-JSON form (infinite condition numbers become ``None``; segments 1-based)."""
-        d = asdict(self)
-        d["segment"] = self.segment + 1
-        d["segment_by_threshold"] = self.segment_by_threshold + 1
-        d["condition"] = _json_float(self.condition)
-        d["duration_s"] = self.duration_s
-        return d
-
-
-EVENT_COLUMNS: tuple[str, ...] = (
-    "start_s", "end_s", "duration_s", "segment", "arc_length_m", "peak_time_s", "peak_fx_N", "peak_fy_N",
-    "peak_force_norm_N", "mean_fx_N", "mean_fy_N", "point_x_m", "point_y_m", "condition", "peak_ratio",
-    "segment_by_threshold",
-)
-"""Columns of :func:`events_table` (``events.csv``)."""
-
-
-def events_table(events: Sequence[ContactEvent]) -> list[dict[str, Any]]:
-    """Events as flat rows (keys :data:`EVENT_COLUMNS`) for CSV; segments 1-based."""
-    rows = []
-    for e in events:
-        rows.append({
-            "start_s": e.start_s, "end_s": e.end_s, "duration_s": e.duration_s, "segment": e.segment + 1,
-            "arc_length_m": e.arc_length_m, "peak_time_s": e.peak_time_s,
-            "peak_fx_N": e.peak_force_N[0], "peak_fy_N": e.peak_force_N[1],
-            "peak_force_norm_N": e.peak_force_norm_N, "mean_fx_N": e.mean_force_N[0],
-            "mean_fy_N": e.mean_force_N[1], "point_x_m": e.point_m[0], "point_y_m": e.point_m[1],
-            "condition": e.condition, "peak_ratio": e.peak_ratio, "segment_by_threshold": e.segment_by_threshold + 1,
-        })
-    return rows
-
-
+# ============================================================================= events (per-segment threshold rules)
 def _spans(t: np.ndarray, active: np.ndarray, quiet: np.ndarray, min_duration_s: float,
            merge_gap_s: float) -> list[tuple[int, int]]:
     """Index spans ``[a, b]``: from an active sample until the first quiet one (hysteresis)."""
@@ -488,6 +236,10 @@ def _isolation_costs(model: Any, q: np.ndarray, tau: np.ndarray, weights: np.nda
     return costs
 
 
+_RULE_DEFAULTS = {"min_duration_s": 0.05, "release": 0.5, "merge_gap_s": 0.05, "search": 0, "refine_segment": True,
+                  "fit_tolerance": 4.0, "rcond": RCOND, "skip_s": 0.2, "peak_window_s": 0.1}
+
+
 def detect_events(
     t: Any,
     q: Any,
@@ -495,19 +247,24 @@ def detect_events(
     thresholds: Thresholds,
     params: ArmParams,
     *,
-    min_duration_s: float = 0.05,
-    release: float = 0.5,
-    merge_gap_s: float = 0.05,
-    search: int = 0,
-    refine_segment: bool = True,
-    fit_tolerance: float = 4.0,
-    rcond: float = RCOND,
-    skip_s: float = 0.2,
-    peak_window_s: float = 0.1,
+    min_duration_s: float | None = None,
+    release: float | None = None,
+    merge_gap_s: float | None = None,
+    search: int | None = None,
+    refine_segment: bool | None = None,
+    fit_tolerance: float | None = None,
+    rcond: float | None = None,
+    skip_s: float | None = None,
+    peak_window_s: float | None = None,
+    **chi2_options: Any,
 ) -> list[ContactEvent]:
     """Contact events in a residual.
 
-    A sample is *active* when some segment's ``|tau_hat_i - offset_i|`` exceeds its threshold; an
+    ``"chi2"`` thresholds: :func:`sensing.contact.online.detect_contacts` (``rcond``, ``skip_s``,
+    ``peak_window_s`` and ``**chi2_options`` go to :class:`~sensing.contact.online.ContactDetector`;
+    the other options belong to the per-segment rule and are refused).
+
+    Per-segment thresholds: a sample is *active* when some segment's ``|tau_hat_i - offset_i|`` exceeds its threshold; an
     event lasts from an active sample until the residual is below ``release`` x threshold on every
     segment; events closer than ``merge_gap_s`` are merged, then events shorter than
     ``min_duration_s`` dropped.
@@ -550,6 +307,25 @@ def detect_events(
     """
     from sysid.model.planar import PlanarPCC
 
+    given = {"min_duration_s": min_duration_s, "release": release, "merge_gap_s": merge_gap_s, "search": search,
+             "refine_segment": refine_segment, "fit_tolerance": fit_tolerance, "rcond": rcond, "skip_s": skip_s,
+             "peak_window_s": peak_window_s}
+    if isinstance(thresholds, Thresholds) and thresholds.method == "chi2":
+        from sensing.contact.online import detect_contacts
+
+        rule_only = sorted(k for k, v in given.items() if v is not None and k not in ("rcond", "skip_s", "peak_window_s"))
+        if rule_only:
+            raise ParameterError(f"detect_events: {', '.join(rule_only)} belong to the per-segment threshold rule; "
+                                 "chi-square thresholds take the ContactDetector settings (hold_s, decision_margin, ...)")
+        opts = {k: v for k, v in given.items() if v is not None} | chi2_options
+        return detect_contacts(t, q, tau, thresholds, params, **opts)[0]
+    if chi2_options:
+        raise ParameterError(f"detect_events: unknown options {sorted(chi2_options)} for per-segment thresholds")
+    opt = {k: (_RULE_DEFAULTS[k] if v is None else v) for k, v in given.items()}
+    min_duration_s, release, merge_gap_s, search = (opt["min_duration_s"], opt["release"], opt["merge_gap_s"],
+                                                    opt["search"])
+    refine_segment, fit_tolerance, rcond = opt["refine_segment"], opt["fit_tolerance"], opt["rcond"]
+    skip_s, peak_window_s = opt["skip_s"], opt["peak_window_s"]
     t = np.asarray(as_array("t", t), dtype=np.float64).ravel()
     q = np.asarray(as_array("q", q), dtype=np.float64)
     tau = np.asarray(as_array("tau", tau), dtype=np.float64)
@@ -608,109 +384,7 @@ def detect_events(
     return events
 
 
-def events_json(events: Sequence[ContactEvent], thresholds: Thresholds, extra: dict[str, Any] | None = None) -> str:
-    """The JSON document of ``events.json``: events, thresholds and ``extra`` (settings, provenance)."""
-    doc: dict[str, Any] = {"format": "softarm.contact_events", "format_version": 1,
-                           "segment_numbering": "1-based: segment 1 is at the base",
-                           "events": [e.to_dict() for e in events], "thresholds": thresholds.to_dict()}
-    doc.update(extra or {})
-    return json.dumps(doc, indent=2, allow_nan=False, default=_json_default) + "\n"
-
-
-def _json_default(o: Any) -> Any:
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    if isinstance(o, (np.floating, np.integer)):
-        return o.item()
-    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
-
-
-
 # ============================================================================= recordings
-@dataclass(frozen=True, eq=False)
-class ContactReport:
-    """Everything :func:`observe_recording` found, on the recording's clock.
-
-    Attributes
-    ----------
-    t_ns : (N,) int64 [ns]
-        Sample stamps (the state estimator's clock, gap-free stretches concatenated).
-    t_ref_ns : int [ns]
-        Stamp of ``t_s = 0``: the first sample.
-    q, qd : (N, n) [rad], [rad/s]
-        Configuration and rates used (from the state estimator).
-    tau_ext : (N, n) [N m]
-        Observer residual (restarts at 0 at the start of every stretch).
-    effort : (N, m) [N m] or [N]
-        Actuator efforts from the commands.
-    ratio : (N, n)
-        ``|tau_ext - offset| / threshold``.
-    active : (N,) bool
-        Inside a detected event.
-    segment : (N,) int
-        Contact segment inside events, -1 elsewhere.
-    force : (N, 2) [N]
-        Force estimate at the event's contact point inside events, NaN elsewhere.
-    thresholds : Thresholds
-    events : tuple of ContactEvent
-        Times in seconds from ``t_ref_ns``.
-    stretches : tuple of (int, int)
-        Sample index ranges ``[a, b)`` of the gap-free stretches.
-    settings : dict
-        Observer, gain, smoother, calibration and detection settings.
-    """
-
-    t_ns: np.ndarray
-    t_ref_ns: int
-    q: np.ndarray
-    qd: np.ndarray
-    tau_ext: np.ndarray
-    effort: np.ndarray
-    ratio: np.ndarray
-    active: np.ndarray
-    segment: np.ndarray
-    force: np.ndarray
-    thresholds: Thresholds
-    events: tuple[ContactEvent, ...]
-    stretches: tuple[tuple[int, int], ...]
-    settings: dict[str, Any]
-
-    @property
-    def t_s(self) -> np.ndarray:
-        """``(N,)`` seconds from ``t_ref_ns``."""
-        return (self.t_ns - self.t_ref_ns).astype(np.float64) * 1e-9
-
-    def to_recording(self) -> Any:
-        """The per-sample results as a :class:`~sensing.io.recording.Recording` (for MCAP/CSV).
-
-        Channels: ``observer/tau_ext`` [N m], ``observer/ratio`` [-], ``observer/effort``,
-        ``observer/q`` [rad], ``observer/qd`` [rad/s], ``contact/active`` [-] (0/1),
-        ``contact/segment`` [-] (1-based contact segment; 0 outside events), ``contact/force`` [N]
-        (fx, fy; NaN outside).
-        """
-        from sensing.io.recording import Channel, Recording
-
-        n = self.tau_ext.shape[1]
-        m = self.effort.shape[1]
-        t = self.t_ns
-        seg_f = tuple(f"s{i}" for i in range(n))
-        ch = {
-            "observer/tau_ext": Channel(t, self.tau_ext, unit="N m", source="observer", fields=seg_f),
-            "observer/ratio": Channel(t, self.ratio, unit="1", source="observer", fields=seg_f),
-            "observer/effort": Channel(t, self.effort, unit="N m" if self.settings.get("actuation") != "tendon" else "N",
-                                       source="observer", fields=tuple(f"e{j}" for j in range(m))),
-            "observer/q": Channel(t, self.q, unit="rad", source="state estimate", fields=seg_f),
-            "observer/qd": Channel(t, self.qd, unit="rad/s", source="state estimate", fields=seg_f),
-            "contact/active": Channel(t, self.active.astype(np.float64), unit="1", source="detector",
-                                      fields=("active",)),
-            "contact/segment": Channel(t, self.segment.astype(np.float64) + 1.0, unit="1", source="detector",
-                                       fields=("segment",)),
-            "contact/force": Channel(t, self.force, unit="N", source="detector", fields=("fx", "fy")),
-        }
-        return Recording(ch, (), {"reader": "sensing.contact.detect.observe_recording",
-                                  "t_ref_ns": int(self.t_ref_ns)})
-
-
 def _command_arrays(recording: Any, names: Sequence[str]) -> tuple[np.ndarray, np.ndarray, str]:
     """Command channels on the union of their stamps (zero-order hold), ``(t_ns, u, unit)``."""
     chans = [recording[c] for c in names]
@@ -743,6 +417,10 @@ def _numbered(recording: Any, prefix: str) -> list[str]:
     return [name for _, name in found]
 
 
+_FRAMES_Q = "observer/q_from_frames"
+"""Name of the configuration channel computed from the frames (not one a manifest makes)."""
+
+
 def _states(recording: Any, params: ArmParams, *, smoother: str, commands: Sequence[str] | None,
             frames: Sequence[str] | None, configuration: str | None, min_duration_s: float
             ) -> tuple[list[Any], np.ndarray, np.ndarray, list[str]]:
@@ -769,6 +447,14 @@ def _states(recording: Any, params: ArmParams, *, smoother: str, commands: Seque
                 f"{n} segments ({n + 1} frames); use the params identified for this arm"
             )
         frames_arg = fr or None
+        if fr:  # mocap -> q with the manifest's [arm] plane, tangent_axis, straight_s and q_checks, as in the fit
+            from sensing.mocap.conventions import manifest_conventions
+            from sensing.mocap.frames import configuration_from_recording
+
+            conf = configuration_from_recording(recording, fr, params.lengths, name=_FRAMES_Q,
+                                                **manifest_conventions(recording, fr))
+            recording = recording.with_channels(conf.channels(), conf.gaps)
+            configuration, frames_arg = _FRAMES_Q, None
     else:
         frames_arg = None
         width = recording[configuration].width
@@ -834,10 +520,10 @@ def observe_recording(
     gain: float | Any = 30.0,
     thresholds: Thresholds | None = None,
     calibration: Any = None,
-    method: str = "max",
+    method: str = "chi2",
     margin: float = 1.5,
-    false_alarm_per_s: float = 1e-3,
-    smoother: str = "rts",
+    false_alarm_per_s: float = DEFAULT_FALSE_ALARM_PER_S,
+    smoother: str = "kalman",
     commands: Sequence[str] | None = None,
     frames: Sequence[str] | None = None,
     configuration: str | None = None,
@@ -869,16 +555,21 @@ def observe_recording(
         or ``(start_s, end_s)``: a contact-free window of this recording, seconds from its first
         sample.  Needed unless ``thresholds`` is given.
     method, margin, false_alarm_per_s
-        Threshold rule (:func:`calibrate_thresholds`).
+        Threshold rule (:func:`~sensing.contact.noise.calibrate_thresholds`; default ``"chi2"``, the
+        chi-square detector of :mod:`sensing.contact.online`, whose thresholds keep learning from the
+        free motion of the recording: :attr:`ContactReport.thresholds` are those at the end).
     smoother
-        State estimator of :func:`~sensing.mocap.estimate.experiment_from_recording` (``"rts"`` offline,
-        ``"kalman"`` causal, ``"savgol"``).
+        State estimator of :func:`~sensing.mocap.estimate.experiment_from_recording`: ``"kalman"``
+        (default: causal, what an online observer has; its residual is close to Gaussian and short
+        correlated, as the chi-square detector assumes), ``"rts"`` (offline smoother: four times less
+        noise on 100-Hz mocap, but correlated over a few tenths of a second and heavy-tailed around
+        command steps, which the chi-square thresholds do not model) or ``"savgol"``.
     commands, frames, configuration
         Channel names overriding the canonical ones.
     min_duration_s
         Shortest gap-free stretch observed [s].
     **detect_options
-        Passed to :func:`detect_events`.
+        Passed to :func:`detect_events` (``"chi2"``: to :class:`~sensing.contact.online.ContactDetector`).
 
     Returns
     -------
@@ -919,6 +610,8 @@ def observe_recording(
             if not b_s > a_s:
                 raise ParameterError(f"calibration window: expected start < end [s], got {calibration!r}")
             sel = (t_s >= a_s) & (t_s <= b_s)
+            for a_k, _ in r["stretches"][1:]:  # the observer restarts after a gap: leave its start-up out
+                sel &= ~((t_s >= t_s[a_k]) & (t_s < t_s[a_k] + 0.2))
             if np.count_nonzero(sel) < 10:
                 raise DataError(
                     f"calibration window {a_s:g}..{b_s:g} s holds {int(np.count_nonzero(sel))} samples; the "
@@ -947,6 +640,9 @@ def observe_recording(
     from sysid.model.planar import PlanarPCC
 
     model = PlanarPCC(p)
+    if thr.method == "chi2":
+        return _observe_chi2(p, r, t_ref, t_s, thr, calib_desc, detect_options,
+                             {"observer": observer, "smoother": smoother})
     for a, b in r["stretches"]:
         sl = slice(a, b)
         evs = detect_events(t_s[sl], r["q"][sl], r["tau"][sl], thr, p, **detect_options)
@@ -965,3 +661,42 @@ def observe_recording(
     return ContactReport(t_ns=r["t_ns"], t_ref_ns=t_ref, q=r["q"], qd=r["qd"], tau_ext=r["tau"],
                          effort=r["effort"], ratio=ratio, active=active, segment=segment, force=force,
                          thresholds=thr, events=tuple(events), stretches=r["stretches"], settings=settings)
+
+
+def _observe_chi2(p: ArmParams, r: dict[str, Any], t_ref: int, t_s: np.ndarray, thr: Thresholds,
+                  calib_desc: dict[str, Any], options: dict[str, Any], how: dict[str, str]) -> ContactReport:
+    """:func:`observe_recording` with the chi-square detector: one detector over every stretch."""
+    from sensing.contact.isolation import force_track
+    from sensing.contact.online import ContactDetector, detect_contacts
+
+    n_t = t_s.size
+    det = ContactDetector(p, thr, **options)
+    stat = np.full((n_t, 3), np.nan)
+    events: list[ContactEvent] = []
+    for a, b in r["stretches"]:
+        evs, tr, det = detect_contacts(t_s[a:b], r["q"][a:b], r["tau"][a:b], thr, p, detector=det)
+        stat[a:b] = np.stack([tr.statistic, tr.threshold, tr.release], axis=1)
+        events.extend(evs)
+    final = det.thresholds
+    chol = np.linalg.cholesky(final.noise.covariance)
+    active = np.zeros(n_t, dtype=bool)
+    segment = np.full(n_t, -1, dtype=np.int64)
+    force = np.full((n_t, 2), np.nan)
+    for e in events:
+        idx = np.flatnonzero((t_s >= e.start_s - 1e-9) & (t_s <= e.end_s + 1e-9))
+        active[idx] = True
+        segment[idx] = e.segment
+        if idx.size:
+            force[idx] = force_track(p, r["q"][idx], r["tau"][idx] - final.offset, chol, e.segment, e.arc_length_m,
+                                     rcond=det.settings["rcond"]).force
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ratio = np.abs(r["tau"] - final.offset) / final.values
+    settings = {"observer": how["observer"], "gain_per_s": np.asarray(r["gain"]).tolist(), "smoother": how["smoother"],
+                "commands": list(r["commands"]), "calibration": calib_desc, "method": "chi2",
+                "detect": dict(det.settings), "actuation": p.actuation.kind, "params_name": p.name,
+                "thresholds_initial": {k: v for k, v in thr.to_dict().items() if k != "noise"},
+                "thresholds_final": {k: v for k, v in final.to_dict().items() if k != "noise"}}
+    return ContactReport(t_ns=r["t_ns"], t_ref_ns=t_ref, q=r["q"], qd=r["qd"], tau_ext=r["tau"],
+                         effort=r["effort"], ratio=ratio, active=active, segment=segment, force=force,
+                         thresholds=final, events=tuple(events), stretches=r["stretches"], settings=settings,
+                         statistic=stat, initial_thresholds=thr)

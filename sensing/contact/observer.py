@@ -18,6 +18,13 @@ The residual ``r(t) = K_O [p(t) - p(0) - int_0^t (beta + r) ds]`` therefore obey
 per segment, that needs no acceleration.  ``C^T q'`` is evaluated as ``dT/dq`` (``T`` the
 kinetic energy, Lagrange's equation), never by forming ``C``.
 
+The damping torque's integral is ``D (q(t) - q(0))``: the code differences ``y = p + D q`` and
+integrates ``beta + D q'`` (the same residual in continuous time).  With estimated states this
+matters: a causal state estimator's ``q'`` is noisier than the change of its ``q``, and
+integrating ``D q'`` made that noise the largest, most correlated and least Gaussian part of the
+free-motion residual (on 100-Hz mocap: lag-1 correlation 0.95 -> 0.7, and the rare excursions
+after command steps that looked like contacts gone).
+
 Quasi-static observer (Della Santina, 000)
 ------------------------------------------
 For arms whose inertia is negligible, ``D q' = -K q - G(q) + A(q) u + tau_ext``.  000 integrates
@@ -35,7 +42,8 @@ At the recording's sample times ``t_k`` both observers update
     ``r_k = a_k r_{k-1} + (1 - a_k) [(y_k - y_{k-1}) / h_k - (beta_k + beta_{k-1}) / 2]``,
     ``a_k = exp(-K_O h_k)``,  ``h_k = t_k - t_{k-1}``,
 
-with ``y = p`` (momentum) or ``y = D q`` (quasi-static) and ``r_0 = 0``.  The bracket is the
+with ``y = p + D q`` (momentum; then ``beta`` leaves out ``- D q'``) or ``y = D q`` (quasi-static) and
+``r_0 = 0``.  The bracket is the
 average of ``tau_ext`` over the step (``y`` differenced exactly, ``beta`` integrated by the
 trapezoidal rule) and the update is the exact response of ``r' = K_O (tau_ext - r)`` to that
 average held over the step; it is the integral form above with the ``r`` integral evaluated
@@ -90,7 +98,7 @@ _OK, _BAD_TIME, _NOT_FINITE = 0, 1, 2
 def _terms_one(q, qd, e, seg, act, glob, quasi, y, b, wk) -> None:  # pragma: no cover - compiled
     """Observer terms at one sample into ``y (n,)`` and ``b (n,)``.
 
-    Momentum (``quasi`` False): ``y = B(q) qd``, ``b = tau(q, e) + C^T qd - G - K q - D qd``.
+    Momentum (``quasi`` False): ``y = B(q) qd + D q``, ``b = tau(q, e) + C^T qd - G - K q``.
     Quasi-static: ``y = D q``, ``b = tau(q, e) - G - K q``.  ``wk (>= 9, n)`` is scratch space (rows 0..8).
 
     Chord ``j`` has length ``a_j = L_j S(q_j/2)`` and direction ``phi_j = theta_{j-1} + q_j/2``
@@ -170,13 +178,13 @@ def _terms_one(q, qd, e, seg, act, glob, quasi, y, b, wk) -> None:  # pragma: no
         if quasi:
             y[j] = seg[j, 3] * q[j]
         else:
-            y[j] = dcx * wx + dcy * wy + p_tail
+            y[j] = dcx * wx + dcy * wy + p_tail + seg[j, 3] * q[j]  # p + D q: the damping integrated exactly
         grav = -(mg * (dcx * gx + dcy * gy) + g_tail)
         b[j] = -grav - seg[j, 2] * q[j]
         if not quasi:
             ct = ((a2 * qd[j] * ce + a1 * phid * nx) * wx + (a2 * qd[j] * se + a1 * phid * ny) * wy
                   + 0.5 * hj + h_tail)
-            b[j] += ct - seg[j, 3] * qd[j]
+            b[j] += ct
         p_tail += an_w
         g_tail += an_g
         h_tail += hj
@@ -427,8 +435,9 @@ def model_terms(params: ArmParams, q: Any, qd: Any, effort: Any, *, quasi_static
     effort : (N, m)
         Actuator efforts [N m] or [N].
     quasi_static
-        False: ``y = B(q) qd`` [kg m^2/s] and ``beta = tau + C^T qd - G - K q - D qd`` [N m];
-        True: ``y = D q`` [N m s] and ``beta = tau - G - K q`` [N m].
+        False: ``y = B(q) qd + D q`` [N m s] and ``beta = tau + C^T qd - G - K q`` [N m] (the
+        damping integrated through ``q``, module notes); True: ``y = D q`` [N m s] and
+        ``beta = tau - G - K q`` [N m].
 
     Returns
     -------
@@ -459,10 +468,11 @@ class ObserverResult:
         Estimated generalised external torque (the residual ``r``), 0 at ``t[0]``.
     effort : (N, m) [N m] or [N]
         Actuator efforts used.
-    y : (N, n)
-        The differenced quantity: momentum ``B q'`` [kg m^2/s] or ``D q`` [N m s].
+    y : (N, n) [N m s]
+        The differenced quantity: momentum plus damping ``B q' + D q`` or ``D q`` (quasi-static).
     beta : (N, n) [N m]
-        The model's generalised force without the external one.
+        The model's generalised force without the external one and without the damping
+        (which ``y`` holds).
     kind : str
         ``"momentum"`` or ``"quasi-static"``.
     gain : (n,) [1/s]

@@ -448,6 +448,8 @@ def scenario_recording(
     drop_fraction: float = 0.0,
     truth_rate_hz: float = 200.0,
     seed: int = 0,
+    world_from_plane: np.ndarray | None = None,
+    origin_m: Sequence[float] = (0.0, 0.0, 0.0),
 ) -> Recording:
     """The run as a lab recording: mocap poses and logged commands, plus ground-truth channels.
 
@@ -462,6 +464,12 @@ def scenario_recording(
         Rate of the ``/truth/...`` channels (a divisor of the simulator's output rate).
     seed
         Noise seed.
+    world_from_plane : (3, 3), optional
+        Proper rotation from the arm's plane to the mocap world (columns: world images of the
+        planar x, y axes and of the plane normal; default: the plane is the world's x-y plane):
+        an arbitrarily mounted base.  The truth channels stay in the arm's base frame.
+    origin_m : (3,) [m]
+        World position of the arm's base.
 
     Returns
     -------
@@ -497,7 +505,8 @@ def scenario_recording(
     rec = mocap_recording(sim.t, sim.frames(), run.scenario.t_u, run.scenario.u, mocap_rate_hz=mocap_rate_hz,
                           command_rate_hz=None, pos_noise_m=pos_noise_m, rot_noise_deg=rot_noise_deg,
                           drop_fraction=drop_fraction, seed=seed, extra_channels=extra,
-                          command_unit=p.actuation.command_unit)
+                          command_unit=p.actuation.command_unit, world_from_plane=world_from_plane,
+                          origin_m=origin_m)
     meta = dict(rec.metadata)
     meta["reader"] = "sensing.contact.scenario.scenario_recording"
     meta["scenario"] = run.scenario.name

@@ -16,9 +16,14 @@ from sysid.model.params import Actuation, ArmParams, arm_001
 
 @pytest.fixture(scope="module")
 def scenario(tmp_path_factory):
-    """A 13 s scenario of 001 (5 s free, then wall, pulse, wall, pulse), as MCAP + CSV + manifest."""
+    """A 17 s scenario of 001 (5 s free, then wall, pulse, wall, pulse), as MCAP + CSV + manifest.
+
+    Periods of 6 s keep each pulse 0.5 s clear of the arm's swing away from the wall, and the pulses
+    (0.5-0.8 N) stand above the residual noise of the causal state estimate the detector uses.
+    """
     root = tmp_path_factory.mktemp("observe")
-    run = simulate_scenario(wall_and_pulses(arm_001(), duration_s=13.0, seed=3))
+    run = simulate_scenario(wall_and_pulses(arm_001(), duration_s=17.0, period_s=6.0, pulse_force=(0.5, 0.8),
+                                            seed=3))
     files = write_scenario(run, root / "scenario")
     return root, files, run
 
@@ -44,15 +49,20 @@ def test_observe_writes_residuals_events_and_thresholds(scenario, capsys):
     doc = json.loads((out / "events.json").read_text())
     truth = json.loads(files["truth"].read_text())["events"]
     assert doc["segment_numbering"].startswith("1-based")
-    # with the true params every true contact is found, on its segment; the RTS smoother (offline)
-    # sees the data on both sides, so an event may start a little before its contact
+    # with the true params every true contact is found, the tip's wall contacts on their segment; the
+    # pulses act at segment ends, on a joint, where the model-based isolation may rightly answer
+    # "undecidable" (events.json and the truth both number segments from 1)
     for c, e in zip(truth, _matches(doc["events"], truth)):
         assert e is not None, c
-        assert e["segment"] == c["segment"]  # events.json and the truth both number segments from 1
         assert abs(e["start_s"] - c["start_s"]) < 0.25
+        if c["kind"] == "wall":
+            assert e["segment"] == c["segment"] and e["isolation"] == "decided"
+            assert e["runner_up_segment"] != e["segment"] and e["margin"] >= 10
+        else:
+            assert e["segment"] == c["segment"] or e["isolation"] == "undecidable"
     assert f"{len(doc['events'])} contact events" in captured.out
     assert doc["provenance"]["inputs"]["recording"]["sha256"] == __import__("sysid").fileio.sha256_file(files["mcap"])
-    assert doc["settings"]["observer"] == "momentum" and doc["thresholds"]["method"] == "max"
+    assert doc["settings"]["observer"] == "momentum" and doc["thresholds"]["method"] == "chi2"
     # events.csv holds the same events
     with open(out / "events.csv", newline="") as fh:
         rows = list(csv.DictReader(fh))
@@ -69,6 +79,12 @@ def test_observe_writes_residuals_events_and_thresholds(scenario, capsys):
     assert set(np.unique(seg[active == 1])) <= {1, 2, 3, 4, 5}  # 1-based, as in events.json
     assert np.all(seg[active == 0] == 0)
     assert np.all(np.isnan(res_m["contact/force"].values[active == 0]))
+    # one message per event on contact/events, stamped at its start: segment, runner-up and margin
+    ev = res_m["contact/events"]
+    assert ev.values.shape == (len(doc["events"]), 11)
+    np.testing.assert_array_equal(ev.values[:, 0], [e["segment"] for e in doc["events"]])
+    np.testing.assert_array_equal(ev.values[:, 1], [e["runner_up_segment"] or 0 for e in doc["events"]])
+    assert set(res_m["contact/statistic"].fields) == {"d", "on", "off"}
 
 
 def test_csv_recording_gives_the_same_events_and_thresholds_can_be_reused(scenario):

@@ -31,11 +31,13 @@ def lowpass(t: np.ndarray, x: np.ndarray, gain: float) -> np.ndarray:
 
 
 def beta_from_model(params, sim) -> np.ndarray:
-    """tau_act + C^T qd - G - K q - D qd from the numpy model and the simulator's own tau_act."""
+    """tau_act + C^T qd - G - K q from the numpy model and the simulator's own tau_act: what the
+    momentum observer integrates by the trapezoidal rule (the damping torque it integrates exactly,
+    through D q)."""
     m = PlanarPCC(params)
     c = m.coriolis(sim.q, sim.qd)
     return (sim.tau_act + np.einsum("...ji,...j->...i", c, sim.qd) - m.gravity(sim.q)
-            - m.stiffness_torque(sim.q) - m.damping_torque(sim.qd))
+            - m.stiffness_torque(sim.q))
 
 
 def residual_bound(params, sim, gain: float, edges: list[float]) -> np.ndarray:
@@ -70,10 +72,11 @@ def test_model_terms_match_the_numpy_model(params):
     e = rng.normal(scale=0.3, size=(40, m))
     model = PlanarPCC(params)
     y, beta = model_terms(params, q, qd, e)
-    p_ref = model.momentum(q, qd)
+    # the momentum observer differences p + D q and integrates beta without the damping torque
+    p_ref = model.momentum(q, qd) + params.damping * q
     c = model.coriolis(q, qd)
     beta_ref = (model.actuation(q, e) + np.einsum("...ji,...j->...i", c, qd) - model.gravity(q)
-                - model.stiffness_torque(q) - model.damping_torque(qd))
+                - model.stiffness_torque(q))
     # two independent formulations in double precision: agreement to 1e-12 of the largest value
     np.testing.assert_allclose(y, p_ref, rtol=0, atol=1e-12 * np.abs(p_ref).max())
     np.testing.assert_allclose(beta, beta_ref, rtol=0, atol=1e-12 * np.abs(beta_ref).max())
@@ -96,7 +99,7 @@ def test_coriolis_transpose_term_is_the_kinetic_energy_gradient():
     e = np.zeros((1, 5))
     _, b = model_terms(params, q[None], qd[None], e)
     _, b0 = model_terms(params, q[None], np.zeros((1, 5)), e)
-    ct = b[0] - b0[0] + params.damping * qd  # beta(qd) - beta(0) = C^T qd - D qd
+    ct = b[0] - b0[0]  # beta(qd) - beta(0) = C^T qd (beta leaves the damping to y = p + D q)
     # central differences: O(h^2) truncation ~ 1e-12 relative, round-off ~ eps T / h ~ 1e-10
     np.testing.assert_allclose(ct, grad, rtol=0, atol=1e-8 * np.abs(grad).max())
 
@@ -228,7 +231,8 @@ def test_online_steps_equal_the_offline_run(quasi):
     t = np.cumsum(rng.uniform(0.5e-3, 1.5e-3, 2500))  # uneven sampling
     t = t[t <= 3.0]
     t[0] = 0.0
-    sim = simulate(params, t_u, u, 3.0, t_out=t)
+    # a force pulse keeps the residual well away from zero (without it only discretisation is left)
+    sim = simulate(params, t_u, u, 3.0, t_out=t, external=[PointForcePulse(3, 0.063, 1.0, 2.0, (0.1, -0.2))])
     cls = QuasiStaticObserver if quasi else MomentumObserver
     obs = cls(params, gain=[20.0, 30.0, 40.0, 50.0, 60.0])
     off = obs.run(sim.t, sim.q, t_u, u) if quasi else obs.run(sim.t, sim.q, sim.qd, t_u, u)
@@ -236,7 +240,7 @@ def test_online_steps_equal_the_offline_run(quasi):
     # the brief: the same numbers; both evaluate the same terms, the efforts by two exact filter
     # implementations (superposition or event recursion vs online event recursion): 1e-12 N m
     np.testing.assert_allclose(on, off.tau_ext, rtol=0, atol=1e-12)
-    assert np.abs(off.tau_ext).max() > 1e-4  # not trivially zero (the run's residual is discretisation)
+    assert np.abs(off.tau_ext).max() > 1e-3  # not trivially zero: the pulse's torque
     np.testing.assert_allclose(obs.effort, off.effort[-1], rtol=0, atol=1e-14)
 
 
