@@ -2,7 +2,9 @@
 
 Data: the synthetic sensorised arm (:mod:`sensing.sensors.sensorarm`, 3 segments, 12 sensors at 200 Hz,
 mocap at 120 Hz): 8 training sessions of 60 s (seeds 0..7; 80 % / 20 % train / validation time
-blocks) and 2 held-out sessions of 60 s (seeds 100, 101).
+blocks) and 2 held-out sessions of 60 s (seeds 100, 101), every session with the sensor clock 80 ms
+ahead of the mocap clock (one logger: the held-out sessions take the training sessions' offset,
+never their own).
 
 Measured, all in this process:
 
@@ -63,8 +65,16 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     n_train, dur, n_hold = (4, 40.0, 1) if args.quick else (8, 60.0, 2)
     t0 = time.perf_counter()
-    train = {f"train{i}": simulate_sensor_arm(None, dur, seed=i) for i in range(n_train)}
-    held = {f"held{i}": simulate_sensor_arm(None, dur, seed=100 + i) for i in range(n_hold)}
+    def one_clock(rec, offset_s=0.080):  # the session as recorded by one logger: sensor clock = mocap + 80 ms
+        from dataclasses import replace
+
+        s = rec["/sensors/raw"]
+        shift = round((offset_s - rec.metadata["truth"]["clock_offset_s"]) * 1e9)
+        meta = {**rec.metadata, "truth": {**rec.metadata["truth"], "clock_offset_s": offset_s}}
+        return type(rec)({**rec.channels, "/sensors/raw": replace(s, t_ns=s.t_ns + shift)}, rec.gaps, meta)
+
+    train = {f"train{i}": one_clock(simulate_sensor_arm(None, dur, seed=i)) for i in range(n_train)}
+    held = {f"held{i}": one_clock(simulate_sensor_arm(None, dur, seed=100 + i)) for i in range(n_hold)}
     t_sim = time.perf_counter() - t0
     t0 = time.perf_counter()
     ds = build_dataset(train, holdout=held, fractions=(0.8, 0.2, 0.0))
@@ -75,8 +85,9 @@ def main() -> None:
     for name, rec in {**train, **held}.items():
         errs.append(ds.clock_offsets[name].offset_s - rec.metadata["truth"]["clock_offset_s"])
     errs = np.array(errs) * 1e3
-    print(f"clock offset estimate - truth: mean {errs.mean():+.1f} ms, spread (max - min) {np.ptp(errs):.1f} ms, "
-          f"scores {min(o.score for o in ds.clock_offsets.values()):.3f}..{max(o.score for o in ds.clock_offsets.values()):.3f}")
+    scores = [o.score for o in ds.clock_offsets.values() if o.source == "estimated"]
+    print(f"clock offset estimate - truth: mean {errs.mean():+.1f} ms, spread (max - min) {np.ptp(errs):.1f} ms "
+          f"(held-out sessions: the training median), scores {min(scores):.3f}..{max(scores):.3f}")
 
     xs, ys = ds.xy("train")
     val = ds.xy("validation")

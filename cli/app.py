@@ -12,14 +12,48 @@ import errno
 import os
 from collections.abc import Iterable
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
 import typer
+import typer.core
 from rich.console import Console
 
 import sysid
 
-app = typer.Typer(
+
+def plain_brackets(text: str) -> str:
+    """``text`` with every ``[...]`` escaped for rich markup, so that units such as ``[m]`` are shown.
+
+    Help strings are plain text: ``[m]``, ``[s]`` or ``[arm] lengths_m`` would otherwise be read
+    as rich markup tags and vanish from ``--help``.  Brackets already escaped (``\\[s]``) are
+    escaped once, not twice.
+    """
+    from rich.markup import escape
+
+    return escape(text.replace("\\[", "["))
+
+
+class PlainHelpCommand(typer.core.TyperCommand):
+    """A command whose help texts (its own and its parameters') are shown as written (:func:`plain_brackets`)."""
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        if self.help:
+            self.help = plain_brackets(self.help)
+        for p in self.params:
+            if getattr(p, "help", None):
+                p.help = plain_brackets(p.help)
+
+
+class _Typer(typer.Typer):
+    """``typer.Typer`` whose commands are :class:`PlainHelpCommand` unless told otherwise."""
+
+    def command(self, *args: Any, **kwargs: Any) -> Any:
+        kwargs.setdefault("cls", PlainHelpCommand)
+        return super().command(*args, **kwargs)
+
+
+app = _Typer(
     name="softarm",
     help="Turn soft-arm lab recordings into model parameters, sensor models and contact estimates.",
     no_args_is_help=True,
@@ -53,12 +87,21 @@ def _resolved(p: str | Path) -> Path:
     return Path(os.path.realpath(os.path.abspath(os.fspath(p))))
 
 
+def input_files(inputs: Iterable[str | Path | None]) -> list[Path]:
+    """The files the inputs name: each part of a session ``a.mcap+b.c3d`` (:mod:`sensing.io.sessions`),
+    every other path as it is; ``None`` entries are skipped."""
+    from sensing.io.sessions import session_files
+
+    return [f for p in inputs if p is not None for f in session_files(p)]
+
+
 def beside_manifests(recordings: Iterable[str | Path | None], name: str = "manifest.toml") -> list[Path]:
-    """The manifests found beside the recordings (read when no ``--manifest`` is given)."""
+    """The manifests found beside the recordings, or beside each file of a session (read when no
+    ``--manifest`` is given)."""
     out = []
-    for r in recordings:
-        if r is not None and (Path(r).parent / name).is_file():
-            out.append(Path(r).parent / name)
+    for r in input_files(recordings):
+        if (r.parent / name).is_file():
+            out.append(r.parent / name)
     return out
 
 
@@ -84,7 +127,7 @@ def check_output_path(
         The output folder or file.
     inputs
         Every file or folder the command reads (recordings, manifests, params, models, settings);
-        None entries are skipped.
+        None entries are skipped, and each file of a session ``a.mcap+b.c3d`` counts.
     force
         Whether an existing output of the right kind may be replaced.
     kind
@@ -105,6 +148,8 @@ def check_output_path(
         It exists and ``force`` is false.
     ParameterError
         ``SOURCE_DATE_EPOCH`` is set but not an integer.
+    FileFormatError
+        A file of a session is not found.
     """
     from sysid.errors import OutputError
     from sysid.fileio import check_writable, output_error, source_date_epoch
@@ -112,9 +157,7 @@ def check_output_path(
     source_date_epoch()  # a malformed SOURCE_DATE_EPOCH fails now, not when the outputs are stamped
     out = Path(out)
     target = _resolved(out)
-    for p in inputs:
-        if p is None:
-            continue
+    for p in input_files(inputs):  # each file of a session a.mcap+b.c3d
         src = _resolved(p)
         if src == target:
             raise OutputError(f"{option} {out} is the input {p}; choose another output path, outside the inputs",

@@ -1,6 +1,9 @@
 """``softarm train-sensor RECORDINGS... --out MODEL_DIR``: learn a sensor-to-configuration regressor.
 
-The recordings hold the raw soft-sensor channel(s) and the mocap frames of the segment ends.
+The recordings hold the raw soft-sensor channel(s) and the mocap frames of the segment ends; a
+recording may be a session of several files, ``s1.mcap+s1.c3d`` (sensors in one, mocap in the
+other: :mod:`sensing.io.sessions`, with the ``[[source]] offset_s`` of the manifest, or of
+``manifest.toml`` beside the first file when no ``--manifest`` is given).
 Which channels play which role comes from, in order:
 
 1. explicit options: ``--sensor-topic`` (repeatable: columns concatenated in order), ``--frames``
@@ -8,8 +11,15 @@ Which channels play which role comes from, in order:
    ``configuration`` or a channel name such as a tip position or a load cell);
 2. a manifest (``--manifest arm.toml``, see :mod:`sensing.io.manifest`): its ``sensors`` become
    ``sensor/<k>``, its frames ``frame/<j>`` (0 = base), its loads ``load/<name>``, and its
-   ``[arm] lengths_m`` give the segment rest lengths;
+   ``[arm] lengths_m`` give the segment rest lengths; the channels it does not name stay
+   available as targets under their own names, as recorded (``--target tip``);
 3. the conventions ``/sensors/raw`` and ``/tf/seg<i>``.
+
+The sensor clock's offset from the mocap clock is declared by ``--clock-offset`` (or the
+manifest's ``sensor_clock_offset_s``; ``--max-offset 0`` for one clock), else estimated on each
+recording's training blocks only; a ``--holdout`` recording is never aligned with its own targets
+but takes the training recordings' median (with a warning when they disagree), and that median
+goes into the card when they agree, for ``softarm estimate`` to stamp its output on the mocap clock.
 
 The configuration target needs the segment rest lengths (``--segment-length`` or the manifest)
 and the distance of the sensors from the backbone (``--sensor-radius`` or the manifest's
@@ -17,46 +27,68 @@ and the distance of the sensors from the backbone (``--sensor-radius`` or the ma
 come from the manifest's ``[arm] tangent_axis`` and ``straight_s`` (``--straight T0:T1``
 overrides the latter), as for ``softarm fit``.  The model folder
 (written atomically; an existing one only with ``--force``) holds the weights, the TorchScript and
-ONNX exports, ``card.json`` and ``report/`` with metrics and figures.  A JSON summary of the
-metrics goes to stdout.
+ONNX exports, ``card.json`` and ``report/`` with metrics and figures (``--no-figures``: none).
+A JSON summary of the metrics goes to stdout.
+
+``--session-calibration`` is for sensors that are remounted or re-zeroed between sessions: each
+training recording is mapped into a common channel space by its own per-channel affine map (fitted
+on its mocap), the model learns on those channels with random gains, offsets and drifts added, and
+the card keeps what ``softarm estimate --calibrate`` / ``--calibrate-rest`` need
+(:mod:`sensing.sensors.calibration`); each ``--holdout`` recording is calibrated on its first
+``--calibration-s`` seconds and scored on the rest.
 """
 
 from __future__ import annotations
 
 import json
+import math
 import warnings
 from pathlib import Path
 from typing import Annotated, Any
 
 import typer
 
-from cli.app import app, check_output_path, err_console
+from cli.app import app, beside_manifests, check_output_path, err_console
 from sysid.errors import ParameterError
 
 __all__ = ["train_sensor", "read_recordings"]
 
 
-def read_recordings(paths: list[Path], manifest: Path | None) -> dict[str, Any]:
-    """Read recordings (with the manifest applied), named by file name (full path if names repeat)."""
-    from sensing.io import read_recording
+def read_recordings(paths: list[Path], manifest: Path | None, *, keep_unassigned: bool = False) -> dict[str, Any]:
+    """Read recordings (with the manifest applied), named by file name (full path if names repeat).
 
-    names = [p.name for p in paths]
+    ``keep_unassigned`` keeps, beside the manifest's roles, the channels it does not name (they
+    may be targets: a tip position, a force).
+
+    A path may be a session of several files, ``a.mcap+b.c3d`` (:mod:`sensing.io.sessions`: its
+    ``[[source]]`` offsets from the manifest, else from ``manifest.toml`` beside the first file);
+    it is named by its files' names joined by ``+``.
+    """
+    from sensing.io.sessions import SESSION_SEPARATOR, read_recording_or_session, session_files
+
+    def short(p: Path) -> str:
+        return SESSION_SEPARATOR.join(f.name for f in session_files(p))
+
+    names = [short(p) for p in paths]
     use_full = len(set(names)) != len(names)
     out = {}
-    for p in paths:
+    for p, name in zip(paths, names):
         err_console.print(f"reading {p}", markup=False, soft_wrap=True)
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # reader warnings are kept in the recording's metadata
-            rec = read_recording(p, manifest=manifest) if manifest is not None else read_recording(p)
-        key = str(p) if use_full else p.name
+            rec = read_recording_or_session(p, manifest, keep_unassigned=keep_unassigned)
+        key = str(p) if use_full else name
         if key in out:
             raise ParameterError(f"{p} is given twice; list each recording once")
         out[key] = rec
     return out
 
 
-def _option_or_manifest(given: list[float] | None, manifest: Path | None, key: str) -> list[float] | None:
-    """The option's values, else the manifest's ``[arm] <key>`` (``lengths_m``, ``sensor_radius_m``)."""
+def _option_or_manifest(given: list[float] | None, manifest: Path | None, key: str,
+                        recordings: dict[str, Any] | None = None) -> list[float] | None:
+    """The option's values, else the manifest's ``[arm] <key>`` (``lengths_m``, ``sensor_radius_m``):
+    the ``--manifest`` file's, else that of the manifest applied to the first recording (a
+    session's ``manifest.toml`` beside its first file)."""
     if given:
         return [float(x) for x in given]
     if manifest is not None:
@@ -65,6 +97,13 @@ def _option_or_manifest(given: list[float] | None, manifest: Path | None, key: s
         values = getattr(Manifest.load(manifest).arm, key)
         if values:
             return list(values)
+    for rec in (recordings or {}).values():
+        applied = rec.metadata.get("manifest")
+        arm = applied.get("arm") if isinstance(applied, dict) else None
+        values = arm.get(key) if isinstance(arm, dict) else None
+        if values:
+            return [float(x) for x in (values if isinstance(values, list) else [values])]
+        break
     return None
 
 
@@ -76,10 +115,13 @@ def _one_or_many(v: list[float] | None) -> float | list[float] | None:
 
 @app.command("train-sensor")
 def train_sensor(
-    recordings: Annotated[list[Path], typer.Argument(help="Training recordings (.mcap, .csv, ...).")],
+    recordings: Annotated[list[Path], typer.Argument(
+        help="Training recordings (.mcap, .csv, ...; a session of several files: FILE1+FILE2).")],
     out: Annotated[Path, typer.Option("--out", help="Model folder to create.")],
     manifest: Annotated[Path | None, typer.Option("--manifest", help="Manifest TOML naming the roles.")] = None,
-    model: Annotated[str, typer.Option("--model", help="temporal (causal TCN), mlp (static) or ridge.")] = "temporal",
+    model: Annotated[str, typer.Option(
+        "--model", help="temporal (causal TCN), mlp (static), ridge or lagged-ridge (ridge over past samples "
+                        "and their squares).")] = "temporal",
     force: Annotated[bool, typer.Option("--force", help="Replace an existing model folder.")] = False,
     sensor_topic: Annotated[list[str] | None, typer.Option(
         "--sensor-topic", help="Raw sensor channel (repeatable; default sensor/<k> or /sensors/raw).")] = None,
@@ -100,13 +142,26 @@ def train_sensor(
         "--straight", help="T0:T1 \\[s from the start of each recording] where the arm is straight: calibrates "
                            "the bodies' axes (overrides \\[arm] straight_s).")] = None,
     block_s: Annotated[float, typer.Option("--block-s", help="Length of the time blocks of the splits [s].")] = 10.0,
+    clock_offset: Annotated[float | None, typer.Option(
+        "--clock-offset", help="Sensor stamp minus mocap stamp [s] of every recording, declared (0: one clock); "
+                               "default: the manifest's sensor_clock_offset_s, else estimated on each recording's "
+                               "training blocks (held-out ones take the training recordings' median).")] = None,
+    max_offset: Annotated[float, typer.Option(
+        "--max-offset", help="Clock offsets are searched within +-this [s]; 0: the clocks are the same.")] = 0.5,
     seed: Annotated[int, typer.Option("--seed", help="Seed of the splits and of the training.")] = 0,
     max_epochs: Annotated[int | None, typer.Option("--max-epochs", help="Training epochs at most.")] = None,
     groups: Annotated[str, typer.Option(
         "--groups", help="'auto' (one sub-network per segment for configuration targets) or a number.")] = "auto",
     no_onnx: Annotated[bool, typer.Option("--no-onnx", help="Skip the ONNX export.")] = False,
+    figures: Annotated[bool, typer.Option("--figures/--no-figures", help="Draw the report figures.")] = True,
     threads: Annotated[int, typer.Option(
         "--threads", help="torch CPU threads (1 is fastest for these small models on a busy machine).")] = 1,
+    session_calibration: Annotated[bool, typer.Option(
+        "--session-calibration", help="Learn on per-session calibrated channels (sensors remounted between "
+                                      "sessions); softarm estimate then takes --calibrate or --calibrate-rest.")] = False,
+    calibration_s: Annotated[float, typer.Option(
+        "--calibration-s", help="With --session-calibration: the first seconds [s] of each --holdout recording "
+                                "calibrate it (with its mocap) and are not scored.")] = 10.0,
 ) -> None:
     """Train a regressor from raw sensors to the configuration (or other targets) and save it."""
     import torch
@@ -118,28 +173,39 @@ def train_sensor(
         raise ParameterError(f"--threads: expected >= 1, got {threads}")
     torch.set_num_threads(int(threads))
 
-    check_output_path(out, [*recordings, *(holdout or []), manifest], force=force)  # before reading anything
-    if model not in ("temporal", "mlp", "ridge"):
-        raise ParameterError(f"--model: expected temporal, mlp or ridge, got {model!r}")
+    from sensing.io.sessions import session_files
+
+    inputs = [f for p in [*recordings, *(holdout or [])] for f in session_files(p)]
+    check_output_path(out, [*inputs, manifest, *beside_manifests(inputs)], force=force)  # before reading anything
+    if model not in ("temporal", "mlp", "ridge", "lagged-ridge"):
+        raise ParameterError(f"--model: expected temporal, mlp, ridge or lagged-ridge, got {model!r}")
+    if not (math.isfinite(calibration_s) and calibration_s > 0):
+        raise ParameterError(f"--calibration-s: expected > 0 s, got {calibration_s}")
     if groups != "auto" and not groups.isdigit():
         raise ParameterError(f"--groups: expected 'auto' or a positive integer, got {groups!r}")
     span = parse_straight(straight)
-    recs = read_recordings(list(recordings), manifest)
-    held = read_recordings(list(holdout), manifest) if holdout else {}
+    if clock_offset is not None and not math.isfinite(clock_offset):
+        raise ParameterError(f"--clock-offset: expected a finite number of seconds, got {clock_offset}")
+    if not (math.isfinite(max_offset) and max_offset >= 0):
+        raise ParameterError(f"--max-offset: expected >= 0 s (0: the clocks are the same), got {max_offset}")
+    recs = read_recordings(list(recordings), manifest, keep_unassigned=True)  # other channels may be targets
+    held = read_recordings(list(holdout), manifest, keep_unassigned=True) if holdout else {}
     clash = set(recs) & set(held)
     if clash:
         raise ParameterError(f"{', '.join(sorted(clash))} given both as training and --holdout recording")
     params: dict[str, Any] = {}
-    if max_epochs is not None and model != "ridge":
+    if max_epochs is not None and model in ("temporal", "mlp"):
         params["max_epochs"] = int(max_epochs)
-    if model != "ridge":
+    if model in ("temporal", "mlp"):
         params["seed"] = int(seed)
     options: dict[str, Any] = {
         "targets": list(target) if target else ["configuration"],
-        "length_m": _one_or_many(_option_or_manifest(segment_length, manifest, "lengths_m")),
-        "radius_m": _one_or_many(_option_or_manifest(sensor_radius, manifest, "sensor_radius_m")),
-        "block_s": block_s, "seed": seed,
+        "length_m": _one_or_many(_option_or_manifest(segment_length, manifest, "lengths_m", recs)),
+        "radius_m": _one_or_many(_option_or_manifest(sensor_radius, manifest, "sensor_radius_m", recs)),
+        "block_s": block_s, "seed": seed, "max_offset_s": float(max_offset),
     }
+    if clock_offset is not None:
+        options["clock_offset_s"] = float(clock_offset)
     if sensor_topic:
         options["sensor_channel"] = list(sensor_topic)
     if frames:
@@ -157,12 +223,18 @@ def train_sensor(
 
     err_console.print(f"training {model} on {len(recs)} recording(s)", markup=False)
     result = train_sensor_model(recs, kind=model, params=params, groups=groups if groups == "auto" else int(groups),
-                                holdout=held, callback=progress, **options)
+                                holdout=held, callback=progress, session_calibration=session_calibration,
+                                calibration_s=float(calibration_s), **options)
     for name, off in result.dataset.clock_offsets.items():
-        err_console.print(f"clock offset {name}: {1e3 * off.offset_s:+.2f} ms (score {off.score:.3f})", markup=False)
+        how = f"score {off.score:.3f}" if off.source == "estimated" else off.source
+        err_console.print(f"clock offset {name}: {1e3 * off.offset_s:+.2f} ms ({how})", markup=False)
+    new_off = result.dataset.clock_offset_s
+    err_console.print("clock offset for new sessions (estimate): " + (
+        f"{1e3 * new_off:+.2f} ms" if new_off is not None else
+        "none, the training recordings' offsets differ (declare it: estimate --clock-offset)"), markup=False)
     extra = {"command": "train-sensor", "recordings": [str(p) for p in recordings],
              "holdout": [str(p) for p in holdout or []], "manifest": str(manifest) if manifest else None}
-    save_trained(result, out, force=force, onnx=not no_onnx, extra=extra)
+    save_trained(result, out, force=force, onnx=not no_onnx, extra=extra, figures=figures)
     m, b = result.metrics, result.baseline
     err_console.print(
         f"{model}: normalised RMSE {m.overall_nrmse:.4f} (ridge {b.overall_nrmse:.4f}), lag {1e3 * m.lag_s:+.1f} ms "
@@ -172,4 +244,6 @@ def train_sensor(
         "overall_nrmse": m.overall_nrmse, "ridge_overall_nrmse": b.overall_nrmse, "lag_s": m.lag_s,
         "rmse": dict(zip(m.names, map(float, m.rmse))), "training_s": result.training_s,
         "clock_offsets_s": {k: v.offset_s for k, v in result.dataset.clock_offsets.items()},
+        "clock_offset_sources": {k: v.source for k, v in result.dataset.clock_offsets.items()},
+        "clock_offset_s": new_off,
     }))

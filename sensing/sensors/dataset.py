@@ -7,20 +7,26 @@
 2. the targets are derived: by default the configuration ``(dx_i, dy_i, dL_i)`` [m] from the
    segment-end frames (:func:`sensing.mocap.frames.configuration_from_recording`, ``model="3d"``), and/or
    any recorded channels asked for (a tip position, a load cell's force);
-3. the clock offset between the sensor clock and the targets' clock is **estimated** per
-   recording by cross-correlation (:func:`estimate_clock_offset`), never assumed, and reported;
-4. the targets are resampled at the sensor samples' times on the targets' clock;
-5. each recording is cut into time blocks; blocks are assigned to train / validation / test
+3. each recording is cut into time blocks; blocks are assigned to train / validation / test
    (seeded), with a gap of at least one window between consecutive blocks so that no input
    sample is shared by two blocks, and a model's window never straddles two blocks;
+4. the clock offset between the sensor clock and the targets' clock is **declared**
+   (``clock_offset_s``, the manifest's ``sensor_clock_offset_s``, or ``max_offset_s=0`` for
+   clocks that are the same) or **estimated** per recording by cross-correlation
+   (:func:`estimate_clock_offset`) on that recording's *training* blocks only, and reported;
+5. the targets are resampled at the sensor samples' times on the targets' clock;
 6. normalisation statistics are computed on the training blocks only.
 
-Recordings given as ``holdout`` go entirely to the test split (held-out sessions).
+Recordings given as ``holdout`` go entirely to the test split (held-out sessions).  A held-out
+recording is never aligned with its own targets: without a declared offset it takes the
+training recordings' offset (their median, with a warning when they disagree), as a model
+deployed on a new session would (:attr:`SensorDataset.clock_offset_s`).
 """
 
 from __future__ import annotations
 
 import re
+import warnings
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -29,7 +35,14 @@ from typing import Any, Literal
 import numpy as np
 
 from sensing.io.recording import Channel, Recording
-from sysid.errors import DataError, NotIdentifiableError, ParameterError, ShapeError
+from sensing.sensors.clock import (
+    CLOCK_AGREEMENT_SAMPLES,
+    ClockOffset,
+    estimate_clock_offset,
+    true_runs,
+    uniform_grid,
+)
+from sysid.errors import DataError, ParameterError, ShapeError
 
 __all__ = [
     "Block",
@@ -45,6 +58,8 @@ __all__ = [
     "sensor_inputs",
     "CONFIGURATION",
     "DEFAULT_SENSOR_CHANNEL",
+    "CLOCK_AGREEMENT_SAMPLES",
+    "output_fields",
 ]
 
 CONFIGURATION = "configuration"
@@ -58,36 +73,8 @@ _SENSOR_RE = re.compile(r"^sensor/(\d+)$")
 DEFAULT_SENSOR_CHANNEL = "/sensors/raw"
 
 
+
 # ============================================================================ records
-@dataclass(frozen=True)
-class ClockOffset:
-    """The estimated offset between a sensor clock and the reference (mocap) clock.
-
-    Attributes
-    ----------
-    offset_s
-        ``sensor stamp - reference stamp`` of the same instant [s] (sub-sample).
-    score
-        Fraction [0, 1] of the (smoothed) targets' rate of change that a linear map of the
-        sensors' rate of change explains at that offset: the height of the multichannel
-        cross-correlation peak.
-    resolution_s
-        Sample interval of the grid it was searched on [s].
-    searched_s
-        ``(low, high)`` range searched [s].
-    """
-
-    offset_s: float
-    score: float
-    resolution_s: float
-    searched_s: tuple[float, float]
-
-    def to_dict(self) -> dict[str, Any]:
-        """JSON-ready form."""
-        return {"offset_s": self.offset_s, "score": self.score, "resolution_s": self.resolution_s,
-                "searched_s": list(self.searched_s)}
-
-
 @dataclass(frozen=True, eq=False)
 class Block:
     """One contiguous stretch of aligned samples.
@@ -185,6 +172,29 @@ class SensorDataset:
             raise DataError(f"no {split} blocks to take input statistics from")
         return input_statistics(xs, self.sensor_fields)
 
+    def training_clock_offset(self) -> tuple[float, float]:
+        """``(median, spread)`` [s] of the training recordings' own clock offsets (estimated or declared).
+
+        The spread is the largest minus the smallest; recordings that took the training offset
+        (held-out ones) do not count.
+        """
+        hold = set(self.settings.get("holdout", []))
+        own = [o.offset_s for k, o in self.clock_offsets.items() if k not in hold and o.source != "training"]
+        if not own:
+            raise DataError("no training recording has a clock offset of its own")
+        return float(np.median(own)), float(np.ptp(own))
+
+    @property
+    def clock_offset_s(self) -> float | None:
+        """The sensor clock's offset [s] that holds for a new session recorded the same way, or None.
+
+        The median of the training recordings' offsets when they agree within
+        :data:`CLOCK_AGREEMENT_SAMPLES` sensor samples (clocks in a fixed relation); None when they
+        do not (each session has a clock of its own: only a declared offset aligns a new one).
+        """
+        med, spread = self.training_clock_offset()
+        return med if spread <= CLOCK_AGREEMENT_SAMPLES / self.rate_hz else None
+
     def n_targets_of(self, split: str) -> int:
         """Number of samples of a split that are targets (history excluded, finite targets)."""
         n = 0
@@ -219,12 +229,6 @@ class SensorDataset:
 
 
 # ============================================================================ sensors
-def _uniform_grid(t_ns: np.ndarray, rate_hz: float) -> np.ndarray:
-    step = 1e9 / rate_hz
-    count = int(np.floor((int(t_ns[-1]) - int(t_ns[0])) / step + 1e-9)) + 1
-    return int(t_ns[0]) + np.round(np.arange(count) * step).astype(np.int64)
-
-
 def sensor_matrix(recording: Recording, channel: str, *, rate_hz: float | None = None,
                   name: str = "recording") -> tuple[np.ndarray, np.ndarray, Channel]:
     """The raw sensor channel on a uniform clock of its own.
@@ -261,7 +265,7 @@ def sensor_matrix(recording: Recording, channel: str, *, rate_hz: float | None =
     rate = ch.rate_hz if rate_hz is None else float(rate_hz)
     if not np.isfinite(rate) or rate <= 0:
         raise DataError(f"{name}: cannot tell the sample rate of {channel!r}; give rate_hz")
-    t = _uniform_grid(ch.t_ns, rate)
+    t = uniform_grid(ch.t_ns, rate)
     step_ns = 1e9 / rate
     x = ch.resample(t, max_gap_ns=int(1.5 * step_ns))
     return t, x, ch
@@ -488,6 +492,23 @@ def _target_channels(recording: Recording, targets: Sequence[str], *, frames: Se
     return out
 
 
+def output_fields(names: Sequence[str]) -> tuple[str, ...]:
+    """Field names of an estimate channel, valid in every writer (MCAP, CSV, Parquet, ...).
+
+    Each run of characters other than letters, digits and ``_`` becomes one ``_``, leading and
+    trailing ones are dropped (``/truth/tip:x`` -> ``truth_tip_x``, ``load/tip:fx`` ->
+    ``load_tip_fx``; ``dx1`` stays); a name that repeats an earlier one gets ``_2``, ``_3``, ...
+    """
+    out: list[str] = []
+    for n in names:
+        base = re.sub(r"[^A-Za-z0-9_]+", "_", str(n)).strip("_") or "target"
+        f, k = base, 2
+        while f in out:
+            f, k = f"{base}_{k}", k + 1
+        out.append(f)
+    return tuple(out)
+
+
 def _resample_targets(chans: list[tuple[Channel, tuple[str, ...]]], t_ns: np.ndarray) -> np.ndarray:
     cols = []
     for ch, _ in chans:
@@ -497,179 +518,7 @@ def _resample_targets(chans: list[tuple[Channel, tuple[str, ...]]], t_ns: np.nda
     return np.concatenate(cols, axis=1)
 
 
-# ============================================================================ clock offset
-def _grid_values(t_ns: np.ndarray, v: np.ndarray, grid: np.ndarray) -> np.ndarray:
-    """Linear interpolation of every column at ``grid`` (NaN outside each column's valid span)."""
-    out = np.empty((grid.size, v.shape[1]))
-    tf = (t_ns - t_ns[0]).astype(np.float64)
-    gf = (grid - t_ns[0]).astype(np.float64)
-    for j in range(v.shape[1]):
-        ok = np.isfinite(v[:, j])
-        if ok.sum() < 2:
-            out[:, j] = np.nan
-            continue
-        out[:, j] = np.interp(gf, tf[ok], v[ok, j], left=np.nan, right=np.nan)
-    return out
-
-
-def _finite_span(grid: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    ok = np.all(np.isfinite(v), axis=1)
-    if not ok.any():
-        return grid[:0], v[:0]
-    i0, i1 = int(np.argmax(ok)), len(ok) - int(np.argmax(ok[::-1]))
-    return grid[i0:i1], v[i0:i1]
-
-
-def _standardised_rates(v: np.ndarray) -> np.ndarray:
-    """First differences, centred and scaled to unit variance per column."""
-    d = np.diff(v, axis=0)
-    sd = d.std(axis=0)
-    return (d - d.mean(axis=0)) / np.where(sd > 0, sd, 1.0)
-
-
-def _xcorr_fft(X: np.ndarray, Y: np.ndarray, lags: np.ndarray) -> np.ndarray:
-    """``R[l, c, t] = sum_k X[k + l, c] Y[k, t]`` for every lag ``l`` (FFT)."""
-    from scipy.fft import irfft, next_fast_len, rfft
-
-    nfft = next_fast_len(X.shape[0] + Y.shape[0])
-    FX = rfft(X, nfft, axis=0)
-    FY = rfft(Y, nfft, axis=0)
-    R = np.empty((lags.size, X.shape[1], Y.shape[1]))
-    for t in range(Y.shape[1]):
-        cc = irfft(FX * np.conj(FY[:, t:t + 1]), nfft, axis=0)
-        R[:, :, t] = cc[np.mod(lags, nfft)]
-    return R
-
-
-def _explained(R: np.ndarray, G: np.ndarray, y_energy: float) -> np.ndarray:
-    """Share of the targets' energy a ridge map of the sensors explains, per lag."""
-    n_l, C, T = R.shape
-    Rm = R.transpose(1, 0, 2).reshape(C, n_l * T)
-    sol = np.linalg.solve(G, Rm).reshape(C, n_l, T)
-    return np.einsum("clt,clt->l", R.transpose(1, 0, 2), sol) / y_energy
-
-
-def _peak(score: np.ndarray) -> tuple[int, float]:
-    k = int(np.argmax(score))
-    if k == 0 or k == score.size - 1:
-        return k, 0.0
-    a, b, c = score[k - 1], score[k], score[k + 1]
-    den = a - 2 * b + c
-    frac = 0.5 * (a - c) / den if den < 0 else 0.0
-    return k, float(np.clip(frac, -0.5, 0.5))
-
-
-def estimate_clock_offset(sensor_t_ns: np.ndarray, sensor_x: np.ndarray, target_t_ns: np.ndarray,
-                          target_y: np.ndarray, *, rate_hz: float, max_offset_s: float = 0.5,
-                          smooth_hz: float = 10.0, min_score: float = 0.2) -> ClockOffset:
-    """Offset of the sensor clock from the targets' clock, by multichannel cross-correlation.
-
-    Both streams are put on uniform grids at ``rate_hz`` on their own clocks, smoothed by the
-    same zero-phase low-pass filter (``smooth_hz``; it moves no peak, it only removes camera
-    noise) and differenced (rates of change: slow drift and constant offsets do not matter and
-    the correlation peak is sharp).  For every lag ``ℓ`` the cross-correlations ``r_j(ℓ)`` of
-    every sensor with target ``j`` give the share of that target's rate of change that a
-    linear map of the sensors explains, ``s(ℓ) = Σ_j r_j(ℓ)ᵀ (XᵀX + εI)⁻¹ r_j(ℓ) / Σ_j |y_j|²``
-    (all lags at once by FFT).  A parabola through the peak and its neighbours gives the
-    sub-sample offset.
-
-    What this measures is the clock offset plus the sensors' own low-frequency response delay
-    (a viscoelastic sensor's relaxation makes its signal late as a whole): no method that sees
-    only these two streams can tell the two apart, since a clock offset and a pure sensor delay
-    change the data in the same way.  The estimate is therefore the alignment at which the
-    sensors best explain the targets instantaneously; what a model still lags behind it is what
-    :func:`sensing.sensors.metrics.prediction_lag` reports.  For one sensor set the delay part
-    is the same in every session, so the offsets of different sessions agree within a few
-    milliseconds (``benchmarks/sensor.py`` reports the figures on the synthetic arm).
-
-    Parameters
-    ----------
-    sensor_t_ns : (Ns,) int64 [ns]
-    sensor_x : (Ns, C)
-        Raw sensors on their own clock.
-    target_t_ns : (Nm,) int64 [ns]
-    target_y : (Nm, T)
-        Targets on the reference clock (NaN allowed).
-    rate_hz
-        Grid rate [Hz] (the sensor rate).
-    max_offset_s
-        Offsets within ``±max_offset_s`` [s] of equal stamps are searched.
-    smooth_hz
-        Cut-off of the zero-phase smoothing [Hz] (capped at 0.2 × the sample rate).
-    min_score
-        Below this peak score the streams are declared unrelated.
-
-    Returns
-    -------
-    ClockOffset
-        ``offset_s`` such that ``sensor stamp = reference stamp + offset_s`` for one instant.
-
-    Raises
-    ------
-    NotIdentifiableError
-        If the streams do not overlap, the peak is too low or lies on the edge of the search
-        range.
-    """
-    from scipy.signal import butter, sosfiltfilt
-
-    sx = np.asarray(sensor_x, dtype=np.float64)
-    ty = np.asarray(target_y, dtype=np.float64)
-    sx = sx[:, None] if sx.ndim == 1 else sx
-    ty = ty[:, None] if ty.ndim == 1 else ty
-    st = np.asarray(sensor_t_ns, dtype=np.int64)
-    tt = np.asarray(target_t_ns, dtype=np.int64)
-    if not np.isfinite(max_offset_s) or max_offset_s <= 0:
-        raise ParameterError(f"max_offset_s: expected > 0 s, got {max_offset_s!r}")
-    h = 1.0 / float(rate_hz)
-    gs = _uniform_grid(st, rate_hz)
-    gm = _uniform_grid(tt, rate_hz)
-    gs, xg = _finite_span(gs, _grid_values(st, sx, gs))
-    gm, yg = _finite_span(gm, _grid_values(tt, ty, gm))
-    if gs.size < 50 or gm.size < 50:
-        raise NotIdentifiableError("clock offset: fewer than 50 valid samples in the sensor or target stream; "
-                                   "record longer or check for gaps")
-    fc = min(float(smooth_hz), 0.2 * float(rate_hz))
-    sos = butter(2, fc, fs=float(rate_hz), output="sos")
-    X = _standardised_rates(sosfiltfilt(sos, xg, axis=0))
-    Y = _standardised_rates(sosfiltfilt(sos, yg, axis=0))
-    base = (int(gs[0]) - int(gm[0])) * 1e-9  # offset when grid sample k of both is the same instant
-    lo = int(np.ceil((-max_offset_s - base) / h))
-    hi = int(np.floor((max_offset_s - base) / h))
-    if hi - lo < 3 or lo >= X.shape[0] or hi <= -Y.shape[0]:
-        raise NotIdentifiableError(
-            f"clock offset: the sensor and target stamps are {base:+.3f} s apart, farther than "
-            f"max_offset_s={max_offset_s} s; check that they are from the same session or widen max_offset_s"
-        )
-    lags = np.arange(lo, hi + 1)
-    G = X.T @ X
-    G = G + 1e-6 * np.trace(G) / G.shape[0] * np.eye(G.shape[0])
-    score = _explained(_xcorr_fft(X, Y, lags), G, float(np.sum(Y * Y)))
-    k, frac = _peak(score)
-    searched = (base + lo * h, base + hi * h)
-    if score[k] < min_score:
-        raise NotIdentifiableError(
-            f"clock offset: sensors and targets are not correlated at any offset within ±{max_offset_s} s "
-            f"(best score {score[k]:.2f} < {min_score}); check that they come from the same session, or "
-            "widen max_offset_s"
-        )
-    if k == 0 or k == lags.size - 1:
-        raise NotIdentifiableError(
-            f"clock offset: the correlation peak lies on the edge of the searched range "
-            f"{searched[0]:+.3f}..{searched[1]:+.3f} s; widen max_offset_s"
-        )
-    return ClockOffset(offset_s=float(base + (lags[k] + frac) * h), score=float(score[k]), resolution_s=h,
-                       searched_s=searched)
-
-
 # ============================================================================ blocks
-def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
-    """``[start, stop)`` index ranges where ``mask`` is True."""
-    if not mask.any():
-        return []
-    d = np.diff(np.r_[0, mask.astype(np.int8), 0])
-    return list(zip(np.flatnonzero(d == 1), np.flatnonzero(d == -1)))
-
-
 def _cut(start: int, stop: int, block_len: int, gap: int, min_len: int) -> list[tuple[int, int]]:
     n = stop - start
     if n < min_len:
@@ -701,6 +550,24 @@ def _assign(n_blocks: int, fractions: Sequence[float], rng: np.random.Generator)
     labels = [s for s, c in zip(SPLITS, counts) for _ in range(c)]
     order = rng.permutation(n_blocks)
     return [labels[i] for i in np.argsort(order)]
+
+
+def _train_each(labels: list[str], owners: Sequence[str], need: set[str]) -> None:
+    """Swap split labels (in place) so that each recording in ``need`` has a training block.
+
+    A recording whose clock offset is estimated needs a training block to estimate it on; it
+    takes one from a recording that has more than one (the split counts stay the same).
+    """
+    for name in dict.fromkeys(owners):
+        own = [i for i, o in enumerate(owners) if o == name]
+        if name not in need or any(labels[i] == "train" for i in own):
+            continue
+        count: dict[str, int] = {}
+        for o, lab in zip(owners, labels):
+            count[o] = count.get(o, 0) + (lab == "train")
+        donor = next((i for i, (o, lab) in enumerate(zip(owners, labels)) if lab == "train" and count[o] > 1), None)
+        if donor is not None:
+            labels[own[0]], labels[donor] = labels[donor], labels[own[0]]
 
 
 def _named(recordings: Sequence[Recording] | Mapping[str, Recording], start: int = 0) -> list[tuple[str, Recording]]:
@@ -735,6 +602,7 @@ def build_dataset(
     seed: int = 0,
     tangent_axis: str | None = None,
     straight: tuple[float, float] | None = None,
+    clock_offset_s: float | Mapping[str, float] | None = None,
 ) -> SensorDataset:
     """Align, block and split recordings of raw sensors and mocap into a :class:`SensorDataset`.
 
@@ -769,7 +637,8 @@ def build_dataset(
     fractions
         Shares of train / validation / test blocks of ``recordings`` (zeros allowed).
     max_offset_s
-        Clock offsets are searched within ``±max_offset_s`` [s].
+        Clock offsets are searched within ``±max_offset_s`` [s]; 0 declares the clocks the same
+        (offset 0, nothing searched) for every recording without a declared offset.
     seed
         Seed of the block assignment.
     tangent_axis
@@ -780,6 +649,12 @@ def build_dataset(
         A stretch where the arm is straight, seconds from the first frame sample of each
         recording: the bodies' axes are calibrated there; default: each recording's manifest
         ``[arm] straight_s``, else none.
+    clock_offset_s
+        Declared ``sensor stamp - reference stamp`` [s]: one value for every recording (training
+        and held out), or recording name -> value (the others as if not given).  Default: the
+        recording's manifest ``sensor_clock_offset_s``, else estimated on the recording's
+        training blocks (:func:`estimate_clock_offset` with ``within_ns``); a held-out recording,
+        or one without a training block, takes the median of the training recordings' offsets.
 
     Returns
     -------
@@ -792,6 +667,12 @@ def build_dataset(
         between recordings, a missing target, or too little data.
     NotIdentifiableError
         If a clock offset cannot be found.
+
+    Warns
+    -----
+    UserWarning
+        A recording takes the training recordings' offset while those disagree by more than
+        :data:`CLOCK_AGREEMENT_SAMPLES` samples (their clocks are not in a fixed relation).
     """
     if isinstance(window, bool) or int(window) != window or window < 1:
         raise ParameterError(f"window: expected an integer >= 1, got {window!r}")
@@ -801,6 +682,8 @@ def build_dataset(
     fr = np.asarray(fractions, dtype=np.float64)
     if fr.shape != (3,) or np.any(fr < 0) or fr.sum() <= 0 or fr[0] <= 0:
         raise ParameterError(f"fractions: expected (train > 0, validation >= 0, test >= 0), got {fractions!r}")
+    if not np.isfinite(max_offset_s) or max_offset_s < 0:
+        raise ParameterError(f"max_offset_s: expected >= 0 s (0: the clocks are the same), got {max_offset_s!r}")
     targets = [targets] if isinstance(targets, str) else list(targets)
     train_named = _named(recordings)
     hold_named = _named(holdout, start=len(train_named))
@@ -810,6 +693,7 @@ def build_dataset(
     if len(set(names)) != len(names):
         raise DataError(f"recording names must be unique, got {names}; pass a mapping name -> recording")
 
+    declared = _declared_offsets(clock_offset_s, train_named + hold_named, max_offset_s)
     rng = np.random.default_rng(seed)
     fields_ref: tuple[str, ...] | None = None
     unit_ref = ""
@@ -818,10 +702,10 @@ def build_dataset(
     tunits: tuple[str, ...] = ()
     offsets: dict[str, ClockOffset] = {}
     sources: dict[str, dict[str, Any]] = {}
-    pieces: list[tuple[str, bool, np.ndarray, np.ndarray, np.ndarray]] = []
+    pieces: list[dict[str, Any]] = []
     rate = rate_hz
+    hold_names = {n for n, _ in hold_named}
     for name, rec in train_named + hold_named:
-        is_hold = name in {n for n, _ in hold_named}
         t_s, x, fields, unit, chans = sensor_inputs(rec, sensor_channel, rate_hz=rate, name=name)
         rate = 1e9 / float(np.median(np.diff(t_s))) if rate is None else rate
         check_sensor_columns(x, fields, name=name, channel=",".join(chans))
@@ -839,42 +723,78 @@ def build_dataset(
             tunits = tuple(ch_.unit for ch_, cols in tchans for _ in cols)
         elif tn != tnames_ref:
             raise DataError(f"{name}: targets {tn} differ from the first recording's {tnames_ref}")
-        # the targets share one (reference) clock: estimate against all of them on the first's stamps
-        t_ref = tchans[0][0].t_ns
-        y_ref = _resample_targets(tchans, t_ref)
-        if not np.isfinite(y_ref).any():
-            raise DataError(f"{name}: the targets have no valid sample; check the frames/target channels")
-        x_ok = np.all(np.isfinite(x), axis=1)
-        off = estimate_clock_offset(t_s[x_ok], x[x_ok], t_ref, y_ref, rate_hz=rate, max_offset_s=max_offset_s)
-        offsets[name] = off
-        t_on_ref = t_s - int(round(off.offset_s * 1e9))
-        y = _resample_targets(tchans, t_on_ref)
-        pieces.append((name, is_hold, t_s, x, y))
+        piece: dict[str, Any] = {"name": name, "hold": name in hold_names, "t": t_s, "x": x, "tchans": tchans,
+                                 "y": None}
+        off = declared[name]
+        if off is not None:
+            offsets[name] = ClockOffset(off, float("nan"), 1.0 / rate, (off, off), source="declared")
+            piece["y"] = _resample_targets(tchans, t_s - int(round(off * 1e9)))
+            if not np.isfinite(piece["y"]).any():
+                raise DataError(f"{name}: no target sample at the sensor samples' times with the declared clock "
+                                f"offset {off:+g} s; check the offset (sensor stamp minus mocap stamp) and the targets")
+        pieces.append(piece)
         meta = rec.metadata
-        sources[name] = {k: meta[k] for k in ("path", "source", "sha256", "name", "seed") if k in meta}
+        # a session of several files lists each file with its checksum and clock offset under "sources"
+        sources[name] = {k: meta[k] for k in ("path", "source", "sha256", "name", "seed", "sources") if k in meta}
 
     block_len = max(int(round(block_s * rate)), 2 * window)
+    margin_ns = int(round(max_offset_s * 1e9))
     cut: list[tuple[str, bool, int, int, int]] = []  # (name, hold, piece index, start, stop)
-    for pi, (name, is_hold, _t, x, y) in enumerate(pieces):
+    for pi, pc in enumerate(pieces):
+        t, x, y = pc["t"], pc["x"], pc["y"]
         ok = np.all(np.isfinite(x), axis=1)
-        has_y = np.any(np.isfinite(y), axis=1)
-        if has_y.any():
-            first, last = int(np.argmax(has_y)), len(has_y) - int(np.argmax(has_y[::-1]))
-            ok[:first] = False
-            ok[last:] = False
-        else:
-            ok[:] = False
-        for a, b in _runs(ok):
-            for s, e in _cut(a, b, block_len, window, 2 * window):
-                cut.append((name, is_hold, pi, s, e))
+        if y is not None:
+            has_y = np.any(np.isfinite(y), axis=1)
+            if has_y.any():
+                first, last = int(np.argmax(has_y)), len(has_y) - int(np.argmax(has_y[::-1]))
+                ok[:first] = False
+                ok[last:] = False
+            else:
+                ok[:] = False
+        else:  # the offset is not known yet: keep the samples whose targets exist at every offset searched
+            t0, t1 = _target_span(pc["tchans"], pc["name"])
+            ok &= (t >= t0 + margin_ns) & (t <= t1 - margin_ns)
+        for a, b in true_runs(ok):
+            for s_, e in _cut(a, b, block_len, window, 2 * window):
+                cut.append((pc["name"], pc["hold"], pi, s_, e))
     train_blocks = [c for c in cut if not c[1]]
-    labels = _assign(len(train_blocks), fr, rng)
-    blocks: list[Block] = []
-    it = iter(labels)
-    for name, is_hold, pi, s, e in cut:
-        split = "test" if is_hold else next(it)
-        _, _, t, x, y = pieces[pi]
-        blocks.append(Block(recording=name, split=split, t_ns=t[s:e], x=x[s:e], y=y[s:e]))
+    assigned = _assign(len(train_blocks), fr, rng)
+    _train_each(assigned, [c[0] for c in train_blocks], {pc["name"] for pc in pieces if pc["y"] is None})
+    labels = iter(assigned)
+    splits = ["test" if hold else next(labels) for _, hold, _, _, _ in cut]
+
+    # clock offsets of the training recordings, each on its own training blocks only
+    for pi, pc in enumerate(pieces):
+        if pc["y"] is not None or pc["hold"]:
+            continue
+        spans = [(int(pc["t"][s_]), int(pc["t"][e - 1])) for (_, _, i, s_, e), sp in zip(cut, splits)
+                 if i == pi and sp == "train"]
+        if not spans:
+            continue
+        t_ref = pc["tchans"][0][0].t_ns  # the targets share one (reference) clock: the first's stamps
+        x_ok = np.all(np.isfinite(pc["x"]), axis=1)
+        off_ = estimate_clock_offset(pc["t"][x_ok], pc["x"][x_ok], t_ref, _resample_targets(pc["tchans"], t_ref),
+                                     rate_hz=rate, max_offset_s=max_offset_s, within_ns=spans)
+        offsets[pc["name"]] = off_
+        pc["y"] = _resample_targets(pc["tchans"], pc["t"] - int(round(off_.offset_s * 1e9)))
+    # held-out recordings (and any without a training block): the training recordings' offset
+    rest = [pc for pc in pieces if pc["y"] is None]
+    if rest:
+        own = np.array([offsets[pc["name"]].offset_s for pc in pieces if pc["name"] in offsets and not pc["hold"]])
+        med, spread = float(np.median(own)), float(np.ptp(own))
+        if spread > CLOCK_AGREEMENT_SAMPLES / rate:
+            warnings.warn(
+                f"{', '.join(pc['name'] for pc in rest)}: aligned with the training recordings' median clock offset "
+                f"{1e3 * med:+.1f} ms (never with their own targets), but the training offsets differ by "
+                f"{1e3 * spread:.0f} ms: their clocks are not in a fixed relation, and these scores include up to "
+                "that misalignment; declare the offsets (clock_offset_s, --clock-offset or the manifest's "
+                "sensor_clock_offset_s)", UserWarning, stacklevel=2)
+        for pc in rest:
+            offsets[pc["name"]] = ClockOffset(med, float("nan"), 1.0 / rate, (med, med), source="training")
+            pc["y"] = _resample_targets(pc["tchans"], pc["t"] - int(round(med * 1e9)))
+    offsets = {pc["name"]: offsets[pc["name"]] for pc in pieces}  # in recording order
+    blocks = [Block(recording=name, split=sp, t_ns=pieces[pi]["t"][s_:e], x=pieces[pi]["x"][s_:e],
+                    y=pieces[pi]["y"][s_:e]) for (name, _, pi, s_, e), sp in zip(cut, splits)]
     tr = [b for b in blocks if b.split == "train"]
     X = np.concatenate([b.x for b in tr])
     Ytr = np.concatenate([b.y for b in tr])
@@ -890,7 +810,8 @@ def build_dataset(
         "sensor_channel": list(chans_ref), "frames": list(frames) if frames else None, "base_frame": base_frame,
         "targets": list(targets), "length_m": _jsonable(length_m), "radius_m": _jsonable(radius_m),
         "window": window, "rate_hz": rate, "block_s": block_s, "fractions": fr.tolist(),
-        "max_offset_s": max_offset_s, "seed": seed, "holdout": [n for n, _ in hold_named],
+        "max_offset_s": max_offset_s, "clock_offset_s": _jsonable_offsets(clock_offset_s),
+        "seed": seed, "holdout": [n for n, _ in hold_named],
         "tangent_axis": tangent_axis, "straight_s": list(straight) if straight is not None else None,
     }
     return SensorDataset(
@@ -906,3 +827,46 @@ def _jsonable(v: Any) -> Any:
         return None
     arr = np.asarray(v, dtype=np.float64)
     return arr.tolist()
+
+
+def _jsonable_offsets(v: float | Mapping[str, float] | None) -> Any:
+    if isinstance(v, Mapping):
+        return {str(k): float(x) for k, x in v.items()}
+    return None if v is None else float(v)
+
+
+def _declared_offsets(given: float | Mapping[str, float] | None, named: Sequence[tuple[str, Recording]],
+                      max_offset_s: float) -> dict[str, float | None]:
+    """Recording name -> declared clock offset [s]: the argument, else the manifest's, else 0 when nothing is searched."""
+    if isinstance(given, Mapping):
+        unknown = sorted(set(map(str, given)) - {n for n, _ in named})
+        if unknown:
+            raise ParameterError(f"clock_offset_s: no recording named {', '.join(unknown)}; the recordings are "
+                                 f"{', '.join(n for n, _ in named)}")
+    out: dict[str, float | None] = {}
+    for name, rec in named:
+        man = rec.metadata.get("manifest")
+        v: Any = given.get(name) if isinstance(given, Mapping) else given
+        where = "clock_offset_s"
+        if v is None and isinstance(man, Mapping) and man.get("sensor_clock_offset_s") is not None:
+            v, where = man["sensor_clock_offset_s"], "the manifest's sensor_clock_offset_s"
+        if v is None and max_offset_s == 0:
+            v = 0.0
+        if v is not None and (isinstance(v, bool) or not isinstance(v, (int, float, np.floating, np.integer))
+                              or not np.isfinite(v)):
+            raise ParameterError(f"{name}: {where}: expected a finite number of seconds, got {v!r}")
+        out[name] = None if v is None else float(v)
+    return out
+
+
+def _target_span(tchans: list[tuple[Channel, tuple[str, ...]]], name: str) -> tuple[int, int]:
+    """First and last stamp [ns] at which any target has a valid sample."""
+    firsts, lasts = [], []
+    for ch, _ in tchans:
+        ok = np.any(np.isfinite(ch.values), axis=1)
+        if ok.any():
+            firsts.append(int(ch.t_ns[np.argmax(ok)]))
+            lasts.append(int(ch.t_ns[len(ok) - 1 - np.argmax(ok[::-1])]))
+    if not firsts:
+        raise DataError(f"{name}: the targets have no valid sample; check the frames/target channels")
+    return min(firsts), max(lasts)

@@ -19,11 +19,19 @@ metrics (the ``softarm train-sensor`` command is a thin wrapper around it and
 :func:`save_trained`).
 
 :func:`estimate_recording` runs a model over a recording's raw sensors and returns ``q̂(t)`` as
-a :class:`~sensing.Recording` (channel ``/estimate/<target>``, on the sensor clock).  It first
+a :class:`~sensing.Recording` (channel ``/estimate/q``, or ``/estimate/targets`` for other targets; on the
+mocap clock when the clock offset is known, else on the sensor clock).  It first
 compares the inputs with the training inputs recorded in the card (:func:`check_inputs`): sensors
 in another unit, in another order or recalibrated give numbers that look fine and are wrong, so
 inputs far outside the training data are named in a :class:`SensorInputWarning` (or refused with
 ``strict=True``).
+
+A model trained with ``session_calibration=True`` (:mod:`sensing.sensors.calibration`) takes
+*calibrated* channels: its card keeps the training channel space, and :func:`estimate_recording`
+maps a recording's raw channels with the session's calibration (a stretch with mocap, or a straight
+pose) before the model runs; without one it uses the training sessions' median map and checks the
+channels' agreement with each other (:mod:`sensing.sensors.shift`), naming the channels that
+differ beyond what the model saw.  Its TorchScript and ONNX modules take calibrated channels too.
 """
 
 from __future__ import annotations
@@ -324,7 +332,7 @@ def _n_parameters(estimator: Any) -> int:
 
 def model_card(estimator: Any, dataset: Any, *, metrics: Mapping[str, Any] | None = None,
                geometry: Mapping[str, Any] | None = None, training_s: float | None = None,
-               extra: Mapping[str, Any] | None = None) -> dict[str, Any]:
+               extra: Mapping[str, Any] | None = None, session_calibration: Any = None) -> dict[str, Any]:
     """The JSON model card of a trained regressor.
 
     Parameters
@@ -343,6 +351,10 @@ def model_card(estimator: Any, dataset: Any, *, metrics: Mapping[str, Any] | Non
         runs; :func:`save_trained` writes it to ``report/timings.json``.
     extra
         Anything else to record (settings of the command, ...).
+    session_calibration
+        The :class:`~sensing.sensors.calibration.SessionCalibration` of a model trained on
+        calibrated channels (``dataset`` is then the calibrated one), recorded as
+        ``session_calibration``.
 
     Returns
     -------
@@ -359,7 +371,13 @@ def model_card(estimator: Any, dataset: Any, *, metrics: Mapping[str, Any] | Non
             training[k.rstrip("_")] = getattr(estimator, k)
     channels = list(dataset.sensor_channel) if isinstance(dataset.sensor_channel, (list, tuple)) \
         else [dataset.sensor_channel]
-    return {
+    layout = ("(batch, window, columns) float32, oldest sample first, raw values in the input unit; "
+              "the output is for the last sample of each window")
+    if session_calibration is not None:
+        layout = ("(batch, window, columns) float32, oldest sample first, calibrated channels z = (x - offset) / "
+                  "gain of the session's calibration (session_calibration); the output is for the last sample of "
+                  "each window")
+    card = {
         "format": CARD_FORMAT,
         "format_version": CARD_VERSION,
         "softarm_version": sysid.__version__,
@@ -370,8 +388,10 @@ def model_card(estimator: Any, dataset: Any, *, metrics: Mapping[str, Any] | Non
             "channels": channels, "fields": list(dataset.sensor_fields), "unit": dataset.sensor_unit,
             "n_columns": int(estimator.n_features_in_), "rate_hz": float(dataset.rate_hz),
             "window_samples": int(estimator.window_), "window_s": float(estimator.window_ / dataset.rate_hz),
-            "layout": "(batch, window, columns) float32, oldest sample first, raw values in the input unit; "
-                      "the output is for the last sample of each window",
+            "layout": layout,
+            # sensor stamp - mocap stamp of a new session on the same clocks (None: each had its own)
+            "clock_offset_s": dataset.clock_offset_s,
+            "clock_offset_spread_s": dataset.training_clock_offset()[1],
         },
         "outputs": {"names": list(dataset.target_names), "units": list(dataset.target_units),
                     "targets": list(dataset.settings.get("targets", [])), "geometry": dict(geometry or {})},
@@ -386,6 +406,9 @@ def model_card(estimator: Any, dataset: Any, *, metrics: Mapping[str, Any] | Non
         "metrics": dict(metrics or {}),
         "extra": dict(extra or {}),
     }
+    if session_calibration is not None:
+        card["session_calibration"] = session_calibration.to_dict()
+    return card
 
 
 def write_model_files(estimator: Any, folder: str | Path, card: Mapping[str, Any], *, onnx: bool = True,
@@ -619,7 +642,8 @@ def check_inputs(model: LoadedModel | Mapping[str, Any], x: np.ndarray) -> Input
 
 def estimate_recording(model: LoadedModel | str | Path, recording: Recording, *,
                        sensor_channels: Sequence[str] | None = None, name: str = "recording",
-                       channel_name: str | None = None, strict: bool = False) -> Recording:
+                       channel_name: str | None = None, strict: bool = False,
+                       calibration: Any = None, clock_offset_s: float | None = None) -> Recording:
     """Run a trained model over a recording's raw sensors.
 
     Parameters
@@ -636,36 +660,63 @@ def estimate_recording(model: LoadedModel | str | Path, recording: Recording, *,
         Name of the output channel (default :data:`ESTIMATE_CHANNEL` for configuration targets,
         ``/estimate/targets`` otherwise).
     strict
-        Refuse sensor inputs far outside the training inputs (:func:`check_inputs`) instead of
-        warning about them.
+        Refuse sensor inputs far outside the training inputs (:func:`check_inputs`), or
+        channels that disagree with each other beyond what the model saw
+        (:func:`sensing.sensors.shift.check_shift`, models trained with session calibration),
+        instead of warning about them.
+    calibration
+        The session's :class:`~sensing.sensors.calibration.ChannelMap`
+        (:func:`~sensing.sensors.calibration.calibration_from_recording`,
+        :func:`~sensing.sensors.calibration.rest_calibration`), for a model trained with session
+        calibration; ``None``: the training sessions' median map, checked channel by channel.
+    clock_offset_s
+        The recording's ``sensor stamp - reference stamp`` [s], declared; default: the
+        recording's manifest ``sensor_clock_offset_s``, else the model card's
+        (:func:`~sensing.sensors.clock.output_clock_offset`).
 
     Returns
     -------
     Recording
-        One continuous channel on the sensor clock with the target fields and units (NaN for the
-        first ``window - 1`` samples of each stretch without gaps, which lack history);
-        metadata names the model and the source recording.
+        One continuous channel with the target fields
+        (:func:`~sensing.sensors.dataset.output_fields`) and units (NaN for
+        the first ``window - 1`` samples of each stretch without gaps, which lack history),
+        stamped on the reference (mocap) clock when a clock offset is known (each sample at its
+        sensor stamp minus the offset), else on the sensor clock; ``metadata["estimate"]`` says
+        which (``clock``, ``clock_offset_s``, ``clock_offset_from``),
+        metadata names the model and the source recording (and the calibration used and the
+        flagged channels, for a model trained with session calibration).
 
     Raises
     ------
     DataError
         The sensor channel is missing, has a constant (dead) column or another sample rate; or,
-        with ``strict``, the inputs are far outside the training inputs.
+        with ``strict``, the inputs are far outside the training inputs; or a calibration is
+        given for a model trained on raw channels.
     ShapeError
         The number of sensor columns differs from the model's.
 
     Warns
     -----
     SensorInputWarning
-        The inputs are far outside the training inputs (without ``strict``), or the card has no
-        training input statistics to compare with (the check was skipped).
+        The inputs are far outside the training inputs, or channels disagree beyond what the
+        model saw (without ``strict``), or the card has no training input statistics to compare
+        with (the check was skipped).
     """
+    from sensing.sensors.calibration import calibrate_inputs
+
     loaded = model if isinstance(model, LoadedModel) else load_model(model)
     card = loaded.card
     channels = list(sensor_channels) if sensor_channels else list(card["inputs"]["channels"])
     t_ns, x = _sensor_inputs(recording, channels, card, name)
+    x, used, shift = calibrate_inputs(card, x, calibration, name=name)
+    if shift is not None and not shift.ok:
+        if strict:
+            raise DataError(shift.message(name, used.hint()))
+        warnings.warn(shift.message(name, used.hint()), SensorInputWarning, stacklevel=2)
     check = check_inputs(loaded, x)
-    if check is None:
+    if shift is not None and not shift.ok:
+        pass  # the channels are already named; their spread would only repeat it
+    elif check is None:
         warnings.warn(f"{loaded.folder}: the model card records no statistics of the training inputs (saved by an "
                       "older softarm); the check of the sensor inputs against them was skipped; train the model "
                       "again to enable it", SensorInputWarning, stacklevel=2)
@@ -684,15 +735,25 @@ def estimate_recording(model: LoadedModel | str | Path, recording: Recording, *,
     unit = units[0] if len(set(units)) == 1 else "mixed"
     is_q = "configuration" in card["outputs"].get("targets", [])
     ch_name = channel_name or (ESTIMATE_CHANNEL if is_q else "/estimate/targets")
-    fields = tuple(n.replace("/", "_").replace(":", ".") for n in loaded.target_names)
-    ch = Channel(t_ns, out, unit=unit, source=ch_name, fields=fields, kind="continuous")
+    from sensing.sensors.clock import output_clock_offset
+    from sensing.sensors.dataset import output_fields
+
+    fields = output_fields(loaded.target_names)
+    offset, offset_from = output_clock_offset(card, recording, clock_offset_s)
+    t_out = t_ns if offset is None else t_ns - int(round(offset * 1e9))
+    ch = Channel(t_out, out, unit=unit, source=ch_name, fields=fields, kind="continuous")
     meta = {
         "name": f"{name} (estimate)",
         "estimate": {"model_folder": str(loaded.folder), "model_kind": card["model"]["kind"],
                      "model_files": card.get("files", {}), "sensor_channels": channels,
                      "source_sha256": recording.metadata.get("sha256"), "units": list(units),
-                     "window_samples": loaded.window},
+                     "window_samples": loaded.window, "targets": list(loaded.target_names),
+                     "clock": "sensor" if offset is None else "reference", "clock_offset_s": offset,
+                     "clock_offset_from": offset_from},
     }
+    if used is not None:
+        meta["estimate"]["calibration"] = used.to_dict()
+        meta["estimate"]["flagged_channels"] = list(shift.flagged_fields) if shift is not None else []
     return Recording({ch_name: ch}, (), meta)
 
 
@@ -719,6 +780,9 @@ class TrainResult:
         Wall time of the model's fit [s].
     geometry
         Segment rest lengths and sensor radius used for configuration targets [m].
+    calibration
+        The :class:`~sensing.sensors.calibration.SessionCalibration` when trained on calibrated
+        channels (``dataset`` is then the calibrated one), else ``None``.
     """
 
     estimator: Any
@@ -730,13 +794,14 @@ class TrainResult:
     baseline_predictions: list[np.ndarray]
     training_s: float
     geometry: Mapping[str, Any]
+    calibration: Any = None
 
     def card(self, extra: Mapping[str, Any] | None = None) -> dict[str, Any]:
         """The model card (without file checksums and parity, added when saved)."""
         metrics = {"split": self.split, "model": self.metrics.to_dict(), "ridge_baseline": self.baseline.to_dict(),
                    "nrmse_ratio_to_ridge": float(self.metrics.overall_nrmse / self.baseline.overall_nrmse)}
         return model_card(self.estimator, self.dataset, metrics=metrics, geometry=self.geometry,
-                          training_s=self.training_s, extra=extra)
+                          training_s=self.training_s, extra=extra, session_calibration=self.calibration)
 
 
 def auto_groups(dataset: Any) -> int:
@@ -745,13 +810,34 @@ def auto_groups(dataset: Any) -> int:
     Returns ``n`` when the targets are exactly the configuration (``3 n`` columns) and the
     sensor columns split into ``n`` equal groups (ordered segment by segment), else 1.
     """
-    targets = list(dataset.settings.get("targets", []))
-    T, C = len(dataset.target_names), len(dataset.sensor_fields)
-    if targets == ["configuration"] and T % 3 == 0:
-        n = T // 3
-        if n > 1 and C % n == 0:
-            return n
-    return 1
+    from sensing.sensors.calibration import segment_groups
+
+    return segment_groups(dataset)
+
+
+def _holdout_offsets(holdout: Any, calibration_s: float, options: Mapping[str, Any], start: int = 0) -> dict[
+        str, float]:
+    """Clock offsets of held-out sessions estimated on their calibration stretches (those not declared)."""
+    from sensing.sensors.session_maps import stretch_clock_offset
+
+    given = options.get("clock_offset_s")
+    if given is not None and not isinstance(given, Mapping):
+        return {}  # one value declared for every recording
+    named = dict(holdout) if isinstance(holdout, Mapping) else {
+        str(r.metadata.get("name") or Path(str(r.metadata.get("path") or r.metadata.get("source")
+                                                  or f"recording{start + i}")).name): r
+        for i, r in enumerate(holdout)}  # named as build_dataset names them
+    out = {}
+    keys = ("sensor_channel", "targets", "frames", "base_frame", "length_m", "radius_m", "tangent_axis",
+            "max_offset_s", "rate_hz")
+    for name, rec in named.items():
+        man = rec.metadata.get("manifest")
+        if (isinstance(given, Mapping) and name in given) or (isinstance(man, Mapping) and
+                                                               man.get("sensor_clock_offset_s") is not None):
+            continue
+        out[name] = stretch_clock_offset(rec, (0.0, float(calibration_s)), name=name,
+                                         **{k: options[k] for k in keys if options.get(k) is not None})
+    return out
 
 
 def train_sensor_model(
@@ -762,6 +848,8 @@ def train_sensor_model(
     groups: int | str = "auto",
     holdout: Sequence[Recording] | Mapping[str, Recording] = (),
     callback: Any = None,
+    session_calibration: bool = False,
+    calibration_s: float = 10.0,
     **dataset_options: Any,
 ) -> TrainResult:
     """Recordings of raw sensors and mocap -> a trained regressor, its metrics and a ridge baseline.
@@ -771,13 +859,22 @@ def train_sensor_model(
     recordings, holdout
         Training sessions and held-out sessions (see :func:`~sensing.sensors.dataset.build_dataset`).
     kind
-        ``"temporal"``, ``"mlp"`` or ``"ridge"``.
+        ``"temporal"``, ``"mlp"``, ``"ridge"`` or ``"lagged-ridge"``.
     params
         Hyperparameters of the model (see :mod:`sensing.sensors.regressors`).
     groups
-        ``"auto"`` (:func:`auto_groups`) or an integer; ignored by ridge.
+        ``"auto"`` (:func:`auto_groups`) or an integer; ignored by the ridge models.
     callback
         ``callback(epoch, train_loss, val_loss)`` during training.
+    session_calibration
+        Learn on calibrated channels (:func:`sensing.sensors.calibration.calibrate_dataset`):
+        every training session is mapped into the training channel space by its own map, the
+        MLP and the temporal model are trained with random gains, offsets and drifts
+        (:data:`~sensing.sensors.calibration.AUGMENT_DEFAULTS` unless ``params`` sets them), and
+        each held-out session is calibrated on its first ``calibration_s`` seconds with mocap
+        (its clock offset estimated there, unless declared) and scored on the rest.
+    calibration_s
+        Length of a held-out session's calibration stretch [s].
     **dataset_options
         Passed to :func:`~sensing.sensors.dataset.build_dataset` (``sensor_channel``, ``frames``,
         ``targets``, ``length_m``, ``radius_m``, ``block_s``, ``fractions``, ``seed``, ...).
@@ -794,9 +891,23 @@ def train_sensor_model(
 
     est0 = make_regressor(kind, **dict(params or {}))
     window = max(int(dataset_options.pop("window", 64)), est0.window_)
+    cal = None
+    if session_calibration and holdout:
+        declared = _holdout_offsets(holdout, calibration_s, dataset_options,
+                                    start=0 if isinstance(recordings, Mapping) else
+                                    1 if isinstance(recordings, Recording) else len(recordings))
+        if declared:
+            given = dataset_options.get("clock_offset_s")
+            dataset_options["clock_offset_s"] = {**(dict(given) if isinstance(given, Mapping) else {}), **declared}
     ds = build_dataset(recordings, holdout=holdout, window=window, **dataset_options)
     p = dict(params or {})
-    if kind != "ridge" and "groups" not in p:
+    if session_calibration:
+        from sensing.sensors.calibration import AUGMENT_DEFAULTS, calibrate_dataset
+
+        aug = {k: float(p.get(k, v)) for k, v in AUGMENT_DEFAULTS.items()} if kind in ("mlp", "temporal") else {}
+        p.update(aug)
+        ds, cal = calibrate_dataset(ds, calibration_s=calibration_s, augmentation=aug)
+    if kind in ("mlp", "temporal") and "groups" not in p:
         p["groups"] = auto_groups(ds) if groups == "auto" else int(groups)
     est = make_regressor(kind, **p)
     Xtr, ytr = ds.xy("train")
@@ -817,7 +928,7 @@ def train_sensor_model(
     geometry = {k: ds.settings.get(k) for k in ("length_m", "radius_m")}
     return TrainResult(estimator=est, dataset=ds, split=split, metrics=evaluate(ye, pred, **opts),
                        baseline=evaluate(ye, pred_r, **opts), predictions=pred, baseline_predictions=pred_r,
-                       training_s=training_s, geometry=geometry)
+                       training_s=training_s, geometry=geometry, calibration=cal)
 
 
 def _fmt(v: Any, scale: float = 1.0, digits: int = 4) -> str:
@@ -826,7 +937,7 @@ def _fmt(v: Any, scale: float = 1.0, digits: int = 4) -> str:
     return f"{v * scale:.{digits}g}"
 
 
-def _report_md(result: TrainResult, card: Mapping[str, Any]) -> str:
+def _report_md(result: TrainResult, card: Mapping[str, Any], figures: bool = True) -> str:
     m, b = result.metrics, result.baseline
     ds = result.dataset
     lines = [
@@ -853,9 +964,14 @@ def _report_md(result: TrainResult, card: Mapping[str, Any]) -> str:
     for j, n in enumerate(m.names):
         lines.append(f"| {n} | {m.units[j]} | {_fmt(m.rmse[j])} | {_fmt(m.r2[j])} | {_fmt(m.rmse_steady[j])} | "
                      f"{_fmt(m.rmse_moving[j])} | {_fmt(m.lag_per_target_s[j], 1e3, 3)} | {_fmt(b.rmse[j])} |")
-    lines += ["", "Clock offsets (sensor stamp minus mocap stamp, estimated by cross-correlation):", ""]
+    lines += ["", "Clock offsets (sensor stamp minus mocap stamp; estimated by cross-correlation on each recording's "
+              "training blocks, declared, or the training recordings' median for held-out ones):", ""]
     for k, v in ds.clock_offsets.items():
-        lines.append(f"- {k}: {1e3 * v.offset_s:+.2f} ms (score {v.score:.3f})")
+        how = f"score {v.score:.3f}" if v.source == "estimated" else v.source
+        lines.append(f"- {k}: {1e3 * v.offset_s:+.2f} ms ({how})")
+    off = card.get("inputs", {}).get("clock_offset_s")
+    lines.append(f"- for a new session (estimate): {1e3 * off:+.2f} ms" if off is not None else
+                 "- for a new session (estimate): none (the training offsets differ: declare it)")
     par = card.get("parity", {})
     if par:
         lines += ["", "Export parity (max |export - eager| / target scale): "
@@ -863,14 +979,18 @@ def _report_md(result: TrainResult, card: Mapping[str, Any]) -> str:
     tr = card["model"]["training"]
     lines += ["", "Training: " + (f"{tr['n_epochs']} epochs (best {tr['best_epoch']})" if "n_epochs" in tr
                                   else "closed form") + "; wall time in timings.json", "",
-              "Figures: timeseries.png, scatter.png" + (", training.png" if "n_epochs" in tr else "")]
+              ("Figures: timeseries.png, scatter.png" + (", training.png" if "n_epochs" in tr else "")
+               if figures else "Figures: not drawn")]
     return "\n".join(lines) + "\n"
 
 
-def _write_report(result: TrainResult, card: Mapping[str, Any], folder: Path) -> None:
+def _write_report(result: TrainResult, card: Mapping[str, Any], folder: Path, figures: bool = True) -> None:
+    folder.mkdir(parents=True, exist_ok=True)
+    if not figures:
+        _write_report_text(result, card, folder, figures=False)
+        return
     from sensing.sensors.metrics import moving_mask, plot_prediction, plot_scatter, plot_training
 
-    folder.mkdir(parents=True, exist_ok=True)
     ds = result.dataset
     blocks = ds.blocks_of(result.split)
     b0 = max(range(len(blocks)), key=lambda i: blocks[i].n_samples)
@@ -889,16 +1009,20 @@ def _write_report(result: TrainResult, card: Mapping[str, Any], folder: Path) ->
     hist = getattr(result.estimator, "history_", None)
     if hist:
         plot_training(hist, result.estimator.best_epoch_).savefig(folder / "training.png", dpi=90)
+    _write_report_text(result, card, folder)
+
+
+def _write_report_text(result: TrainResult, card: Mapping[str, Any], folder: Path, figures: bool = True) -> None:
     (folder / "metrics.json").write_text(json.dumps(card["metrics"], indent=2, default=_json_default) + "\n",
                                          encoding="utf-8")
-    (folder / "report.md").write_text(_report_md(result, card), encoding="utf-8")
+    (folder / "report.md").write_text(_report_md(result, card, figures), encoding="utf-8")
     # wall times vary from run to run: kept out of the card and the report so that those are reproducible
     (folder / "timings.json").write_text(json.dumps({"training_s": result.training_s}, indent=2) + "\n",
                                          encoding="utf-8")
 
 
 def save_trained(result: TrainResult, folder: str | Path, *, force: bool = False, onnx: bool = True,
-                 extra: Mapping[str, Any] | None = None) -> Path:
+                 extra: Mapping[str, Any] | None = None, figures: bool = True) -> Path:
     """Write the model folder and its report atomically (nothing is left behind on failure).
 
     Parameters
@@ -913,6 +1037,9 @@ def save_trained(result: TrainResult, folder: str | Path, *, force: bool = False
         Also export ``model.onnx``.
     extra
         Recorded in the card (e.g. the command line).
+    figures
+        Draw the report figures (``timeseries.png``, ``scatter.png``, ``training.png``); without
+        them the report holds ``metrics.json``, ``report.md`` and ``timings.json``.
 
     Returns
     -------
@@ -923,5 +1050,5 @@ def save_trained(result: TrainResult, folder: str | Path, *, force: bool = False
     parity_x = max(xs, key=len)[: max(512, result.estimator.window_ + 255)]
     with atomic_dir(folder, force=force) as tmp:
         card = write_model_files(result.estimator, tmp, card, onnx=onnx, parity_x=parity_x)
-        _write_report(result, card, tmp / "report")
+        _write_report(result, card, tmp / "report", figures=figures)
     return Path(folder)

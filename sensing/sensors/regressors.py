@@ -8,7 +8,14 @@ returns ``self``):
 * :class:`MLPRegressor`: a static multilayer perceptron on the current sample;
 * :class:`TemporalRegressor`: a causal temporal convolutional network (TCN: dilated 1-D
   convolutions with residual connections) over a window of past samples, which can undo the
-  sensors' viscoelastic lag and hysteresis.
+  sensors' viscoelastic lag and hysteresis;
+* :class:`LaggedRidgeRegressor`: closed-form ridge over the current sample, a few past samples
+  and their squares (the strong linear baseline for the temporal model), its penalty chosen on
+  the last 20 % of the training data.
+
+The MLP and the TCN can be trained with random per-channel gains, offsets and drifts added to
+their inputs (``augment_gain``, ``augment_offset``, ``augment_drift``; off by default), so that
+they do not rely on a perfect per-session calibration (:mod:`sensing.sensors.calibration`).
 
 Data are time series: ``X`` is ``(N, C)`` raw sensor samples on a uniform clock and ``y`` is
 ``(N, T)`` targets (NaN = missing, masked out of the loss), or lists of such arrays (one per
@@ -35,7 +42,8 @@ import numpy as np
 
 from sysid.errors import DataError, NotIdentifiableError, ParameterError, ShapeError
 
-__all__ = ["RidgeRegressor", "MLPRegressor", "TemporalRegressor", "make_regressor", "REGRESSORS"]
+__all__ = ["RidgeRegressor", "LaggedRidgeRegressor", "MLPRegressor", "TemporalRegressor", "make_regressor",
+           "REGRESSORS"]
 
 Callback = Callable[[int, float, float], None]
 
@@ -112,6 +120,34 @@ def _check_groups(groups: Any, n_in: int, n_out: int) -> int:
             "(e.g. 4 sensors and 3 coordinates per segment); use groups=1"
         )
     return g
+
+
+def _augment(z: Any, params: Any, rng: np.random.Generator) -> Any:
+    """Random per-channel gain, offset and linear drift on standardised inputs (a training batch).
+
+    ``z`` is ``(B, C)`` (one sample each) or ``(B, C, L)`` (crops; the drift runs linearly from
+    ``-d/2`` to ``+d/2`` over the crop).  Gains act about the training mean (``z = 0``): ``z' =
+    (1 + g) z + o + drift`` with ``g``, ``o``, ``d`` normal with standard deviations
+    ``augment_gain`` [1], ``augment_offset`` and ``augment_drift`` [training std].
+    """
+    import torch
+
+    sg, so, sd = float(params.augment_gain), float(params.augment_offset), float(params.augment_drift)
+    if sg == 0.0 and so == 0.0 and (sd == 0.0 or z.ndim == 2):
+        return z
+    shape = (z.shape[0], z.shape[1]) + ((1,) if z.ndim == 3 else ())
+    g = torch.as_tensor(rng.normal(0.0, 1.0, size=shape) * sg, dtype=z.dtype)
+    o = torch.as_tensor(rng.normal(0.0, 1.0, size=shape) * so, dtype=z.dtype)
+    out = z * (1.0 + g) + o
+    if z.ndim == 3 and sd > 0.0:
+        d = torch.as_tensor(rng.normal(0.0, 1.0, size=shape) * sd, dtype=z.dtype)
+        out = out + d * torch.linspace(-0.5, 0.5, z.shape[2], dtype=z.dtype)
+    return out
+
+
+def _check_augment(est: Any) -> None:
+    for k in ("augment_gain", "augment_offset", "augment_drift"):
+        _check_positive_float(k, getattr(est, k), allow_zero=True)
 
 
 class _Base:
@@ -269,6 +305,158 @@ class RidgeRegressor(_Base):
         return _WindowModule(_LastSample(lin), self, 1)
 
 
+# =============================================================================== lagged ridge
+class LaggedRidgeRegressor(_Base):
+    """Ridge regression over the current sample, ``lags - 1`` past samples and their squares.
+
+    The features of sample ``k`` are the standardised channels at ``k, k - stride, ...,
+    k - (lags - 1) stride`` and (with ``squares``) their squares, each feature standardised; a
+    ridge penalty ``alpha`` is chosen from ``alphas`` by the error on the last
+    ``holdout_fraction`` of the training samples (in the order given: with blocks of several
+    sessions in turn, the last session's), fitting on the rest; the model is then fitted on all
+    of them with that penalty.  A linear filter over the history undoes a linear lag; the squares
+    a quadratic sensor nonlinearity.
+
+    Parameters
+    ----------
+    lags
+        Samples of history used, ``N >= 1`` (the current one included).
+    stride
+        Spacing of those samples [samples]; the window is ``1 + (N - 1) stride``.
+    squares
+        Also use the squares of the lagged channels.
+    alphas
+        Candidate penalties [1] (relative to the number of samples, as for :class:`RidgeRegressor`).
+    holdout_fraction
+        Share of the training samples, at the end, on which the penalty is chosen.
+
+    Attributes
+    ----------
+    coef_ : (F, T)
+        Weights on the standardised features, in standardised target units.
+    intercept_ : (T,)
+    f_mean_, f_scale_ : (F,)
+        Standardisation of the features.
+    alpha_
+        The penalty chosen.
+    validation_mse_ : (len(alphas),)
+        Mean squared error of the standardised targets on the held-back samples, per candidate.
+    x_mean_, x_scale_, y_mean_, y_scale_
+        Normalisation statistics of the training data.
+    window_
+        ``1 + (lags - 1) stride``.
+    """
+
+    kind = "lagged-ridge"
+    _param_names = ("lags", "stride", "squares", "alphas", "holdout_fraction")
+    _learned = _Base._learned + ("coef_", "intercept_", "f_mean_", "f_scale_", "alpha_")
+
+    def __init__(self, lags: int = 8, stride: int = 8, squares: bool = True,
+                 alphas: Sequence[float] = (1e-8, 1e-7, 1e-6, 1e-5, 1e-4, 1e-3, 1e-2, 1e-1),
+                 holdout_fraction: float = 0.2) -> None:
+        self.lags = lags
+        self.stride = stride
+        self.squares = squares
+        self.alphas = alphas
+        self.holdout_fraction = holdout_fraction
+
+    @property
+    def window_(self) -> int:
+        return 1 + (int(self.lags) - 1) * int(self.stride)
+
+    def get_params(self) -> dict[str, Any]:
+        p = super().get_params()
+        p["alphas"] = [float(a) for a in p["alphas"]]
+        p["squares"] = bool(p["squares"])
+        return p
+
+    @property
+    def delays(self) -> list[int]:
+        """Delays of the lagged samples [samples], newest first."""
+        return [i * int(self.stride) for i in range(int(self.lags))]
+
+    def _features(self, x: np.ndarray) -> np.ndarray:
+        """``(N - W + 1, F)`` raw features of the samples that have a full window."""
+        z = (x - self.x_mean_) / self.x_scale_
+        W, N = self.window_, x.shape[0]
+        lin = np.concatenate([z[W - 1 - d:N - d] for d in self.delays], axis=1)
+        return np.concatenate([lin, lin * lin], axis=1) if self.squares else lin
+
+    def fit(self, X: Any, y: Any, *, validation: tuple[Any, Any] | None = None,
+            callback: Callback | None = None) -> LaggedRidgeRegressor:
+        """Fit in closed form, the penalty chosen on the end of the training data (``validation`` unused)."""
+        _check_positive_int("lags", self.lags)
+        _check_positive_int("stride", self.stride)
+        frac = _check_positive_float("holdout_fraction", self.holdout_fraction)
+        if not frac < 1.0:
+            raise ParameterError(f"holdout_fraction: expected a share in (0, 1), got {self.holdout_fraction!r}")
+        alphas = np.asarray([_check_positive_float("alphas[i]", a, allow_zero=True) for a in self.alphas])
+        if alphas.size == 0:
+            raise ParameterError("alphas: give at least one candidate penalty")
+        xs, ys, _ = _blocks(X, y)
+        self.x_mean_, self.x_scale_, self.y_mean_, self.y_scale_ = _stats(xs, ys)
+        self.n_features_in_, self.n_outputs_ = xs[0].shape[1], ys[0].shape[1]
+        W = self.window_
+        use = [i for i, a in enumerate(xs) if a.shape[0] >= W]
+        if not use:
+            raise DataError(f"every training block is shorter than the model's window ({W} samples); use longer "
+                            "blocks or fewer lags")
+        F = np.concatenate([self._features(xs[i]) for i in use])
+        Y = np.concatenate([(ys[i][W - 1:] - self.y_mean_) / self.y_scale_ for i in use])
+        ok = np.all(np.isfinite(Y), axis=1)
+        F, Y = F[ok], Y[ok]
+        n = F.shape[0]
+        n_fit = int(round((1.0 - frac) * n))
+        if n_fit < 2 * F.shape[1] or n - n_fit < 10:
+            raise DataError(f"lagged ridge: {n} complete training samples for {F.shape[1]} features; need at least "
+                            f"{2 * F.shape[1]} to fit and 10 to choose the penalty (record longer or use fewer lags)")
+        self.f_mean_, self.f_scale_ = F[:n_fit].mean(axis=0), F[:n_fit].std(axis=0)
+        self.f_scale_ = np.where(self.f_scale_ > 0, self.f_scale_, 1.0)
+        A = (F - self.f_mean_) / self.f_scale_
+
+        def solve(rows: slice, alpha_list: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
+            a, yv = A[rows], Y[rows]
+            am, ym = a.mean(axis=0), yv.mean(axis=0)
+            ac = a - am
+            # one eigendecomposition of the centred Gram matrix serves every penalty
+            lam, V = np.linalg.eigh(ac.T @ ac)
+            proj = V.T @ (ac.T @ (yv - ym))
+            out = []
+            for al in alpha_list:
+                w = V @ (proj / (np.maximum(lam, 0.0) + al * a.shape[0])[:, None])
+                out.append((w, ym - am @ w))
+            return out
+
+        sols = solve(slice(0, n_fit), alphas)
+        A_v, Y_v = A[n_fit:], Y[n_fit:]
+        self.validation_mse_ = np.array([float(np.mean((A_v @ w + b - Y_v) ** 2)) for w, b in sols])
+        best = int(np.argmin(self.validation_mse_))
+        self.alpha_ = np.asarray(float(alphas[best]))
+        (w, b), = solve(slice(0, n), alphas[best:best + 1])
+        self.coef_, self.intercept_ = w, b
+        return self
+
+    def _predict_block(self, x: np.ndarray) -> np.ndarray:
+        out = np.full((x.shape[0], self.n_outputs_), np.nan)
+        W = self.window_
+        if x.shape[0] < W:
+            return out
+        A = (self._features(x) - self.f_mean_) / self.f_scale_
+        out[W - 1:] = (A @ self.coef_ + self.intercept_) * self.y_scale_ + self.y_mean_
+        return out
+
+    def export_module(self) -> Any:
+        import torch
+
+        lin = torch.nn.Linear(self.coef_.shape[0], self.n_outputs_)
+        with torch.no_grad():
+            lin.weight.copy_(torch.as_tensor(self.coef_.T, dtype=torch.float32))
+            lin.bias.copy_(torch.as_tensor(self.intercept_, dtype=torch.float32))
+        net = _torch_modules()["LaggedFeatures"](lin, self.window_, self.delays, bool(self.squares), self.f_mean_,
+                                                 self.f_scale_)
+        return _WindowModule(net, self, self.window_)
+
+
 # =============================================================================== torch pieces
 def _torch_modules() -> Any:
     """Module classes, defined on first use so that importing this file does not import torch."""
@@ -349,6 +537,23 @@ def _torch_modules() -> Any:
         def forward(self, z: torch.Tensor) -> torch.Tensor:
             return self.inner(z[:, :, -1]).unsqueeze(-1)
 
+    class LaggedFeatures(nn.Module):
+        """``(B, C, W)`` standardised windows -> ``(B, T, 1)``: lagged samples, squares, a linear map."""
+
+        def __init__(self, inner: nn.Module, window: int, delays: Sequence[int], squares: bool,
+                     f_mean: np.ndarray, f_scale: np.ndarray) -> None:
+            super().__init__()
+            self.inner = inner
+            self.register_buffer("index", torch.as_tensor([window - 1 - d for d in delays], dtype=torch.long))
+            self.squares = squares
+            self.register_buffer("f_mean", torch.as_tensor(f_mean, dtype=torch.float32))
+            self.register_buffer("f_inv_scale", torch.as_tensor(1.0 / f_scale, dtype=torch.float32))
+
+        def forward(self, z: torch.Tensor) -> torch.Tensor:
+            lin = z.index_select(2, self.index).transpose(1, 2).reshape(z.shape[0], -1)  # delay-major
+            f = torch.cat([lin, lin * lin], dim=1) if self.squares else lin
+            return self.inner((f - self.f_mean) * self.f_inv_scale).unsqueeze(-1)
+
     class WindowModule(nn.Module):
         """Raw ``(B, W, C)`` windows -> ``(B, T)`` targets, normalisation included."""
 
@@ -367,7 +572,8 @@ def _torch_modules() -> Any:
             out = self.net(z)[:, :, -1]
             return out * self.y_scale + self.y_mean
 
-    _TORCH_CACHE = {"MLP": MLP, "TCN": TCN, "LastSample": LastSample, "WindowModule": WindowModule}
+    _TORCH_CACHE = {"MLP": MLP, "TCN": TCN, "LastSample": LastSample, "LaggedFeatures": LaggedFeatures,
+                    "WindowModule": WindowModule}
     return _TORCH_CACHE
 
 
@@ -496,6 +702,11 @@ class MLPRegressor(_TorchBase):
         Seed of the initial weights and the shuffling.
     progress
         ``None``: a progress bar on a terminal only; ``True``/``False``: always / never.
+    augment_gain, augment_offset
+        Standard deviations of a random gain [1] and offset [training std] drawn per sample and
+        channel during training (0: none).
+    augment_drift
+        Unused by the static model (accepted for a common interface).
 
     Attributes
     ----------
@@ -511,11 +722,12 @@ class MLPRegressor(_TorchBase):
 
     kind = "mlp"
     _param_names = ("hidden_sizes", "groups", "learning_rate", "weight_decay", "batch_size", "max_epochs",
-                    "patience", "seed", "progress")
+                    "patience", "seed", "progress", "augment_gain", "augment_offset", "augment_drift")
 
     def __init__(self, hidden_sizes: Sequence[int] = (64, 64), groups: int = 1, learning_rate: float = 3e-3,
                  weight_decay: float = 0.0, batch_size: int = 512, max_epochs: int = 150, patience: int = 15,
-                 seed: int = 0, progress: bool | None = None) -> None:
+                 seed: int = 0, progress: bool | None = None, augment_gain: float = 0.0,
+                 augment_offset: float = 0.0, augment_drift: float = 0.0) -> None:
         self.hidden_sizes = hidden_sizes
         self.groups = groups
         self.learning_rate = learning_rate
@@ -525,6 +737,9 @@ class MLPRegressor(_TorchBase):
         self.patience = patience
         self.seed = seed
         self.progress = progress
+        self.augment_gain = augment_gain
+        self.augment_offset = augment_offset
+        self.augment_drift = augment_drift
 
     @property
     def window_(self) -> int:
@@ -544,6 +759,7 @@ class MLPRegressor(_TorchBase):
         import torch
 
         self._common_checks()
+        _check_augment(self)
         if not self.hidden_sizes or any(_check_positive_int("hidden_sizes[i]", h) < 1 for h in self.hidden_sizes):
             raise ParameterError(f"hidden_sizes: expected positive layer widths, got {self.hidden_sizes!r}")
         xs, ys, _ = _blocks(X, y)
@@ -561,7 +777,7 @@ class MLPRegressor(_TorchBase):
             order = keep[rng.permutation(keep.size)]
             for i in range(0, order.size, bs):
                 idx = torch.as_tensor(order[i:i + bs])
-                yield Z[idx], Y[idx], M[idx]
+                yield _augment(Z[idx], self, rng), Y[idx], M[idx]
 
         val_fn = None
         if validation is not None:
@@ -624,6 +840,9 @@ class TemporalRegressor(_TorchBase):
         Seed of the initial weights and the crops.
     progress
         ``None``: a progress bar on a terminal only; ``True``/``False``: always / never.
+    augment_gain, augment_offset, augment_drift
+        Standard deviations of a random gain [1], offset [training std] and linear drift over the
+        crop [training std] drawn per crop and channel during training (0: none).
 
     Attributes
     ----------
@@ -637,11 +856,13 @@ class TemporalRegressor(_TorchBase):
 
     kind = "temporal"
     _param_names = ("channels", "kernel_size", "levels", "groups", "learning_rate", "weight_decay", "batch_size",
-                    "crop", "max_epochs", "patience", "seed", "progress")
+                    "crop", "max_epochs", "patience", "seed", "progress", "augment_gain", "augment_offset",
+                    "augment_drift")
 
     def __init__(self, channels: int = 16, kernel_size: int = 3, levels: int = 5, groups: int = 1,
                  learning_rate: float = 1e-2, weight_decay: float = 0.0, batch_size: int = 16, crop: int = 256,
-                 max_epochs: int = 150, patience: int = 15, seed: int = 0, progress: bool | None = None) -> None:
+                 max_epochs: int = 150, patience: int = 15, seed: int = 0, progress: bool | None = None,
+                 augment_gain: float = 0.0, augment_offset: float = 0.0, augment_drift: float = 0.0) -> None:
         self.channels = channels
         self.groups = groups
         self.kernel_size = kernel_size
@@ -654,6 +875,9 @@ class TemporalRegressor(_TorchBase):
         self.patience = patience
         self.seed = seed
         self.progress = progress
+        self.augment_gain = augment_gain
+        self.augment_offset = augment_offset
+        self.augment_drift = augment_drift
 
     @property
     def window_(self) -> int:
@@ -669,6 +893,7 @@ class TemporalRegressor(_TorchBase):
         import torch
 
         self._common_checks()
+        _check_augment(self)
         _check_positive_int("channels", self.channels)
         _check_positive_int("kernel_size", self.kernel_size, 2)
         _check_positive_int("levels", self.levels)
@@ -698,7 +923,7 @@ class TemporalRegressor(_TorchBase):
         def batches(rng: np.random.Generator) -> Any:
             for _ in range(steps):
                 pick = starts[rng.integers(0, starts.shape[0], size=bs)]
-                xb = torch.stack([zs[b][:, s:s + L] for b, s in pick])
+                xb = _augment(torch.stack([zs[b][:, s:s + L] for b, s in pick]), self, rng)
                 yb = torch.stack([yt[b][:, s + W - 1:s + L] for b, s in pick])
                 mb = torch.stack([ms[b][:, s + W - 1:s + L] for b, s in pick])
                 yield xb, yb, mb
@@ -745,12 +970,13 @@ class TemporalRegressor(_TorchBase):
         return _WindowModule(copy.deepcopy(self.module_), self, self.window_)
 
 
-REGRESSORS: dict[str, type[_Base]] = {"ridge": RidgeRegressor, "mlp": MLPRegressor, "temporal": TemporalRegressor}
+REGRESSORS: dict[str, type[_Base]] = {"ridge": RidgeRegressor, "lagged-ridge": LaggedRidgeRegressor,
+                                      "mlp": MLPRegressor, "temporal": TemporalRegressor}
 """Model kinds by name."""
 
 
 def make_regressor(kind: str, **params: Any) -> _Base:
-    """A regressor by kind (``"ridge"``, ``"mlp"``, ``"temporal"``) and hyperparameters."""
+    """A regressor by kind (``"ridge"``, ``"lagged-ridge"``, ``"mlp"``, ``"temporal"``) and hyperparameters."""
     try:
         cls = REGRESSORS[kind]
     except KeyError as err:

@@ -20,7 +20,7 @@ from cli.main import main
 from sensing.io import read_recording
 from sensing.io.mcap_io import write_mcap
 from sensing.sensors.export import ESTIMATE_CHANNEL, estimate_recording
-from sensing.sensors.sensorarm import simulate_sensor_arm
+from sensing.sensors.sensorarm import SensorArmParams, simulate_sensor_arm
 
 torch.set_num_threads(1)
 
@@ -89,21 +89,117 @@ def test_estimate_writes_mcap_and_csv_beside_the_input(ridge_model, logs, tmp_pa
 
 
 def test_manifest_names_the_roles(logs, tmp_path, capsys):
+    # the manifest names sensors and frames only: /truth/tip has no role and stays a possible target
     man = tmp_path / "arm.toml"
     man.write_text('version = 1\nsensors = ["/sensors/raw"]\n[arm]\nn_segments = 3\nlengths_m = [0.1, 0.1, 0.1]\n'
                    'sensor_radius_m = [0.01, 0.01, 0.01]\n'
                    + "".join(f'[frame.{i}]\nchannel = "/tf/seg{i}"\n' for i in (1, 2, 3)))
     out = tmp_path / "m"
     code = main(["train-sensor", str(logs[0]), str(logs[1]), "--manifest", str(man), "--out", str(out),
-                 "--model", "ridge", "--block-s", "5"])  # lengths and sensor radii from the manifest
+                 "--model", "ridge", "--block-s", "5", "--target", "configuration", "--target", "/truth/tip",
+                 "--no-onnx", "--no-figures"])  # lengths and sensor radii from the manifest
     assert code == 0, capsys.readouterr().err
     card = json.loads((out / "card.json").read_text())
     assert card["inputs"]["channels"] == ["sensor/0"]
+    assert card["outputs"]["names"][-3:] == ["/truth/tip:x", "/truth/tip:y", "/truth/tip:z"]
     assert card["outputs"]["geometry"]["length_m"] == [0.1, 0.1, 0.1]
     assert card["outputs"]["geometry"]["radius_m"] == [0.01, 0.01, 0.01]
     log = tmp_path / "x.mcap"
     log.write_bytes(logs[2].read_bytes())
     assert main(["estimate", str(out), str(log), "--manifest", str(man)]) == 0
+    for p in (tmp_path / "x.qhat.mcap", tmp_path / "x.qhat.csv"):
+        ch = read_recording(p)[ESTIMATE_CHANNEL]
+        assert ch.fields[-3:] == ("truth_tip_x", "truth_tip_y", "truth_tip_z") and ch.width == 12
+
+
+LINEAR_ARM = SensorArmParams(visco_fraction=(0.0, 0.0), play_strain=(0.0, 0.0), saturation_strain=(1e3, 1e3),
+                             quadratic=(0.0, 0.0), bend_max_rad=0.3)
+"""Instantaneous sensors (the estimated offset is the clock's) and bends up to 0.3 rad."""
+CLOCK_S = 0.0831  # every session of this logger: sensor stamp = mocap stamp + 83.1 ms
+STEP_S = 0.005  # sensor sample interval (200 Hz)
+
+
+@pytest.fixture(scope="module")
+def one_clock_logs(tmp_path_factory):
+    """Three 20-s sessions whose sensor clock is CLOCK_S ahead of the mocap clock."""
+    d = tmp_path_factory.mktemp("one_clock")
+    out = []
+    for i in range(3):
+        rec = simulate_sensor_arm(LINEAR_ARM, 20.0, seed=60 + i)
+        s = rec["/sensors/raw"]
+        shift = round((CLOCK_S - rec.metadata["truth"]["clock_offset_s"]) * 1e9)
+        out.append(write_mcap(rec.with_channels({"/sensors/raw": replace(s, t_ns=s.t_ns + shift)}),
+                              d / f"run{i}.mcap"))
+    return out
+
+
+def test_a_tip_position_is_a_target_without_a_manifest(one_clock_logs, tmp_path, capsys):
+    logs = one_clock_logs
+    out = tmp_path / "tip"
+    assert main(["train-sensor", str(logs[0]), str(logs[1]), "--out", str(out), "--model", "ridge",
+                 "--target", "/truth/tip", "--block-s", "5", "--no-onnx", "--no-figures",
+                 "--clock-offset", str(CLOCK_S)]) == 0  # no geometry needed for this target
+    log = tmp_path / "new.mcap"
+    log.write_bytes(logs[2].read_bytes())
+    capsys.readouterr()
+    assert main(["estimate", str(out), str(log)]) == 0
+    assert "stamped on the mocap clock" in capsys.readouterr().err  # the card's (declared) offset
+    for p in (tmp_path / "new.qhat.mcap", tmp_path / "new.qhat.csv"):
+        ch = read_recording(p)["/estimate/targets"]
+        assert ch.fields == ("truth_tip_x", "truth_tip_y", "truth_tip_z") and ch.unit == "m"
+    # against the noiseless tip at the estimates' (mocap-clock) stamps
+    tip = read_recording(logs[2])["/truth/tip"].resample(ch.t_ns)
+    ok = np.all(np.isfinite(ch.values) & np.isfinite(tip), axis=1)
+    nrmse = np.sqrt(np.mean((ch.values[ok] - tip[ok]) ** 2, axis=0)) / tip[ok].std(axis=0)
+    # for bends up to 0.3 rad the lateral tip coordinates y, z are nearly linear in the sensors: ridge
+    # follows them on the new session (nRMSE 0.04-0.06 measured; 1.0 is predicting the mean); x, along
+    # the arm, moves with the squares of the bends, which no linear map follows: only its level is checked
+    assert np.all(nrmse[1:] < 0.2), nrmse
+    assert abs(np.mean(ch.values[ok, 0]) - np.mean(tip[ok, 0])) < 2 * tip[ok, 0].std()
+
+
+def test_estimates_are_stamped_on_the_mocap_clock(one_clock_logs, tmp_path, capsys):
+    logs = one_clock_logs
+    out = tmp_path / "m"
+    capsys.readouterr()
+    assert main(["train-sensor", str(logs[0]), str(logs[1]), "--holdout", str(logs[2]), "--out", str(out),
+                 "--model", "ridge", "--block-s", "5", "--no-onnx", "--no-figures", *GEOMETRY]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["clock_offset_sources"] == {"run0.mcap": "estimated", "run1.mcap": "estimated",
+                                               "run2.mcap": "training"}  # never its own targets
+    assert summary["clock_offset_s"] == pytest.approx(CLOCK_S, abs=0.2 * STEP_S)  # a fifth of a sample
+    assert json.loads((out / "card.json").read_text())["inputs"]["clock_offset_s"] == summary["clock_offset_s"]
+    est = tmp_path / "e.mcap"
+    assert main(["estimate", str(out), str(logs[2]), "--out", str(est)]) == 0
+    assert "stamped on the mocap clock" in capsys.readouterr().err
+    rec = read_recording(logs[2])
+    raw_t = rec["/sensors/raw"].t_ns
+    ch = read_recording(est)[ESTIMATE_CHANNEL]
+    # each estimate at the true (mocap-clock) time of its sensor sample, within one sample
+    assert np.max(np.abs((ch.t_ns - (raw_t - round(CLOCK_S * 1e9))) * 1e-9)) <= STEP_S
+    # and in step with the truth there: no lag beyond a sample (metrics' lag of the rates of change)
+    from sensing.sensors.metrics import prediction_lag
+
+    q = rec["/truth/q"].resample(ch.t_ns)
+    ok = np.all(np.isfinite(ch.values) & np.isfinite(q), axis=1)
+    assert abs(prediction_lag(q[ok], ch.values[ok], STEP_S)[0]) <= STEP_S
+    # a declared offset wins over the card's
+    assert main(["estimate", str(out), str(logs[2]), "--out", str(est), "--force", "--clock-offset", "0.02"]) == 0
+    assert "from the declared" in capsys.readouterr().err
+    np.testing.assert_array_equal(read_recording(est)[ESTIMATE_CHANNEL].t_ns, raw_t - 20_000_000)  # integer ns
+
+
+def test_a_declared_clock_offset_is_used_for_training(one_clock_logs, tmp_path, capsys):
+    out = tmp_path / "d"
+    capsys.readouterr()
+    assert main(["train-sensor", str(one_clock_logs[0]), "--out", str(out), "--model", "ridge", "--block-s", "5",
+                 "--no-onnx", "--no-figures", "--clock-offset", str(CLOCK_S), *GEOMETRY]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["clock_offset_sources"] == {"run0.mcap": "declared"}
+    assert summary["clock_offsets_s"] == {"run0.mcap": CLOCK_S}  # as given, not estimated
+    assert main(["train-sensor", str(one_clock_logs[0]), "--out", str(tmp_path / "z"), "--model", "ridge",
+                 "--block-s", "5", "--no-onnx", "--no-figures", "--max-offset", "0", *GEOMETRY]) == 0
+    assert json.loads(capsys.readouterr().out)["clock_offsets_s"] == {"run0.mcap": 0.0}  # 0: one clock
 
 
 def test_bad_input_is_one_line_with_exit_code_2(ridge_model, logs, tmp_path, capsys):
@@ -111,7 +207,7 @@ def test_bad_input_is_one_line_with_exit_code_2(ridge_model, logs, tmp_path, cap
         assert main(args) == 2
         return capsys.readouterr().err
 
-    assert "expected temporal, mlp or ridge" in err_of(
+    assert "--model: expected temporal, mlp" in err_of(
         ["train-sensor", str(logs[0]), "--out", str(tmp_path / "a"), "--model", "gru", *GEOMETRY])
     assert "no sensor channel '/kirigami'" in err_of(
         ["train-sensor", str(logs[0]), "--out", str(tmp_path / "b"), "--sensor-topic", "/kirigami", *GEOMETRY])

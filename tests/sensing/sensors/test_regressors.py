@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 import torch
@@ -197,10 +199,20 @@ def test_evaluate_and_plot_on_blocks():
 # ------------------------------------------------------------------ acceptance
 @pytest.mark.slow
 def test_acceptance_on_held_out_sessions_of_the_sensorised_arm():
-    """Reduced version of the benchmark (4 x 40 s of training data instead of 8 x 60 s)."""
-    train = {f"r{i}": simulate_sensor_arm(None, 40.0, seed=i) for i in range(4)}
-    held = {"h": simulate_sensor_arm(None, 40.0, seed=100)}
+    """Reduced version of the benchmark (4 x 40 s of training data instead of 8 x 60 s).
+
+    The sessions share one clock relation (the sensor logger 80 ms ahead of the mocap in every
+    session): the held-out session is aligned with the training sessions' offset, never its own.
+    """
+    def one_clock(rec):
+        s = rec["/sensors/raw"]
+        shift = round((0.080 - rec.metadata["truth"]["clock_offset_s"]) * 1e9)
+        return rec.with_channels({"/sensors/raw": replace(s, t_ns=s.t_ns + shift)})
+
+    train = {f"r{i}": one_clock(simulate_sensor_arm(None, 40.0, seed=i)) for i in range(4)}
+    held = {"h": one_clock(simulate_sensor_arm(None, 40.0, seed=100))}
     ds = build_dataset(train, holdout=held, fractions=(0.8, 0.2, 0.0))
+    assert ds.clock_offsets["h"].source == "training" and ds.clock_offset_s is not None
     (xs, ys), val, (xt, yt) = ds.xy("train"), ds.xy("validation"), ds.xy("test")
     opts = {"rate_hz": ds.rate_hz, "skip": ds.window - 1}
     ridge = evaluate(yt, RidgeRegressor().fit(xs, ys).predict(xt), **opts)

@@ -35,6 +35,8 @@ def test_offset_of_instantaneous_sensors_is_recovered_to_a_fraction_of_a_sample(
 
 def test_offsets_of_one_sensor_set_agree_between_sessions(sessions):
     ds = build_dataset(sessions, window=64)
+    # each session has a training block, on which its own offset is estimated
+    assert {o.source for o in ds.clock_offsets.values()} == {"estimated"}
     err = np.array([ds.clock_offsets[k].offset_s - r.metadata["truth"]["clock_offset_s"] for k, r in sessions.items()])
     # the viscoelastic relaxation (same sensors in every session) makes every estimate late by the
     # same ~20 ms; what differs between sessions is the clock, recovered within a sample (5 ms)
@@ -47,7 +49,8 @@ def test_offset_estimate_refuses_unrelated_streams():
     t = np.arange(4000) * 5_000_000
     with pytest.raises(NotIdentifiableError, match="not correlated"):
         estimate_clock_offset(t, rng.normal(size=(4000, 4)), t, rng.normal(size=(4000, 2)), rate_hz=200.0)
-    with pytest.raises(NotIdentifiableError, match="farther than max_offset_s"):
+    with pytest.raises(NotIdentifiableError, match=r"do not overlap at any offset within ±0.5 s \(their first "
+                                                    r"stamps are \+100.000 s apart\)"):
         estimate_clock_offset(t + 10**11, rng.normal(size=(4000, 4)), t, rng.normal(size=(4000, 2)),
                               rate_hz=200.0)
 
@@ -55,7 +58,9 @@ def test_offset_estimate_refuses_unrelated_streams():
 def test_blocks_are_disjoint_separated_and_split_as_asked(sessions):
     hold = {"h": simulate_sensor_arm(None, 30.0, seed=9)}
     W = 64
-    ds = build_dataset(sessions, holdout=hold, window=W, block_s=5.0, fractions=(0.6, 0.2, 0.2), seed=1)
+    # every simulated session has a clock of its own: "h" takes the training median, with a warning
+    with pytest.warns(UserWarning, match="not in a fixed relation"):
+        ds = build_dataset(sessions, holdout=hold, window=W, block_s=5.0, fractions=(0.6, 0.2, 0.2), seed=1)
     step_ns = 5_000_000
     for name in list(sessions) + ["h"]:
         blocks = sorted((b for b in ds.blocks if b.recording == name), key=lambda b: b.t_ns[0])
@@ -73,7 +78,8 @@ def test_blocks_are_disjoint_separated_and_split_as_asked(sessions):
     # largest-remainder assignment of the 60/20/20 fractions
     assert abs(counts["train"] - 0.6 * n) <= 1 and abs(counts["validation"] - 0.2 * n) <= 1
     # a different seed assigns blocks differently, the same seed identically
-    ds2 = build_dataset(sessions, holdout=hold, window=W, block_s=5.0, fractions=(0.6, 0.2, 0.2), seed=1)
+    with pytest.warns(UserWarning, match="not in a fixed relation"):
+        ds2 = build_dataset(sessions, holdout=hold, window=W, block_s=5.0, fractions=(0.6, 0.2, 0.2), seed=1)
     assert [b.split for b in ds2.blocks] == [b.split for b in ds.blocks]
 
 

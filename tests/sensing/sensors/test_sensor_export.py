@@ -133,6 +133,9 @@ def test_estimate_recording_on_the_sensor_clock(trained, files):
     rec = read_recording(files[2])
     est = estimate_recording(folder, rec, name="run2")
     ch = est[ESTIMATE_CHANNEL]
+    # the simulated sessions have clocks of their own: the card keeps no offset for a new session,
+    # and with none declared the estimates stay on the sensor clock
+    assert res.dataset.clock_offset_s is None and est.metadata["estimate"]["clock"] == "sensor"
     np.testing.assert_array_equal(ch.t_ns, rec["/sensors/raw"].t_ns)  # uniform 200 Hz stamps kept
     assert ch.fields[:3] == ("dx1", "dy1", "dL1") and ch.unit == "m"
     W = res.estimator.window_
