@@ -102,7 +102,10 @@ def _stage_fit(root: Path, out: Path, report: Any, quick: bool, say: _Progress, 
     guess = arm_guess(data, masses_kg=GUESS_MASS_KG)
     grid = np.linspace(0.02, 0.4, 8 if quick else 20)
     say(f"fit: grid of {grid.size}^5 = {grid.size ** 5:,} actuator time constants, then output-error refinement")
-    settings = FitSettings(gamma_grid=tuple(grid), n_refine=1 if quick else 2, max_nfev=30 if quick else 60)
+    # the demo's held-out part is a whole record of its own (arm001-validation, the next stage), so
+    # the fit keeps all three steps
+    settings = FitSettings(gamma_grid=tuple(grid), n_refine=1 if quick else 2, max_nfev=30 if quick else 60,
+                           holdout="none")
     fit = _quiet(fit_arm, data, guess, settings)
     est = fit.estimator
     write_params_toml(out / "params.toml", fit.result, inputs=inputs,
@@ -145,7 +148,8 @@ def _stage_fit(root: Path, out: Path, report: Any, quick: bool, say: _Progress, 
     ])
     ctx["timings"]["fit_grid_s"] = float(fit.result.landscape.seconds)
     fit_rep = _quiet(validate, p, exps, commands=cmds)
-    fig = plot_measured_vs_predicted(exps, fit_rep.predictions, title="fit records: measured q (dots), model (lines)")
+    fig = plot_measured_vs_predicted(exps, fit_rep.predictions,
+                                     title="fit records (in-sample): measured q (dots), model (lines)")
     sec.figure(_save_fig(fig, out / "figures", "fit_measured_vs_predicted"),
                "Measured (dots) and simulated (lines) curvature of each segment on the four fit records, with "
                "the identified parameters.")
@@ -191,7 +195,7 @@ def _stage_validate(root: Path, out: Path, report: Any, quick: bool, say: _Progr
                          "never saw, and compared with the q measured there.")
     rows = [[f"q[{i}]", _fmt(1e3 * rep.rmse[i], 3), _fmt(rep.fit_percent[i], 4), _fmt(rep.vaf_percent[i], 4),
              _fmt(1e3 * rep.max_error[i], 3)] for i in range(rep.rmse.size)]
-    sec.table(["segment", "RMSE [mrad]", "fit [%]", "VAF [%]", "max error [mrad]"], rows,
+    sec.table(["segment", "RMSE [mrad]", "held-out fit [%]", "VAF [%]", "max error [mrad]"], rows,
               caption="fit = 100 (1 - |y - y_hat| / |y - mean y|) (100: perfect, 0: no better than the mean); "
                       "VAF = variance accounted for.  The measurement noise of q (about 1-2 mrad after the mocap "
                       "pipeline) bounds both below 100.")
@@ -206,7 +210,8 @@ def _stage_validate(root: Path, out: Path, report: Any, quick: bool, say: _Progr
     fig = plot_residuals(exps, rep.predictions, title="validation residuals (measured - predicted)")
     sec.figure(_save_fig(fig, out / "figures", "validation_residuals"),
                "Residuals measured - predicted per segment [mrad].")
-    ctx["summary"]["validate"] = {"rmse_rad": rep.rmse.tolist(), "fit_percent": rep.fit_percent.tolist()}
+    ctx["summary"]["validate"] = {"rmse_rad": rep.rmse.tolist(), "fit_percent": rep.fit_percent.tolist(),
+                                  "fit_basis": "held-out"}
 
 
 def _stage_sensor(root: Path, out: Path, report: Any, quick: bool, say: _Progress, ctx: dict[str, Any]) -> None:
@@ -230,9 +235,12 @@ def _stage_sensor(root: Path, out: Path, report: Any, quick: bool, say: _Progres
         if epoch % 20 == 0:
             say(f"train-sensor: epoch {epoch}: train {train_loss:.4g}, validation {val_loss:.4g}")
 
+    # each bundled session has a sensor clock of its own: the held-out one is never aligned with its own
+    # targets, so its offset is declared (the simulator's, in truth.json; in a lab, a sync event)
+    held_off = {"test": float(truth["sessions"]["test"]["clock_offset_s"])}
     result = train_sensor_model(recs, kind=kind, params={"max_epochs": epochs, "seed": 0}, holdout={"test": test},
                                 callback=progress, length_m=geo["length_m"], radius_m=geo["radius_m"],
-                                fractions=(0.8, 0.2, 0.0), seed=0)
+                                fractions=(0.8, 0.2, 0.0), seed=0, clock_offset_s=held_off)
     save_trained(result, out / "sensor_model", onnx=not quick,
                  extra={"command": "softarm demo", "dataset": "sensorarm"})
     say("estimate: running the saved model over the held-out session")
@@ -244,11 +252,14 @@ def _stage_sensor(root: Path, out: Path, report: Any, quick: bool, say: _Progres
                          "A causal temporal convolutional network maps the 12 raw sensor voltages of the "
                          "sensorised arm to its 3D PCC configuration (dx, dy, dL per segment), trained on two "
                          "sessions against mocap-derived targets; the clock offset between sensors and mocap is "
-                         "estimated by cross-correlation.  Scores are on the held-out test session.")
+                         "estimated by cross-correlation on the training blocks.  Scores are on the held-out test "
+                         "session, whose offset is declared (it is never aligned with its own targets), so they "
+                         "include the sensors' own delay that the training offsets absorb.")
     offs = result.dataset.clock_offsets
     true_off = {k: v["clock_offset_s"] for k, v in truth["sessions"].items()}
-    sec.table(["session", "estimated clock offset [ms]", "true offset [ms]"],
-              [[k, _fmt(1e3 * v.offset_s, 4), _fmt(1e3 * true_off.get(k, math.nan), 4)] for k, v in offs.items()],
+    sec.table(["session", "clock offset [ms]", "how", "true offset [ms]"],
+              [[k, _fmt(1e3 * v.offset_s, 4), v.source, _fmt(1e3 * true_off.get(k, math.nan), 4)]
+               for k, v in offs.items()],
               caption="The sensor clock's offset from the mocap clock, estimated by cross-correlating sensor "
                       "and target rates; a constant difference from the truth is the sensors' own lag "
                       "(viscoelasticity), which the correlation cannot tell from a clock offset.")
@@ -314,21 +325,28 @@ def _stage_observe(root: Path, out: Path, report: Any, quick: bool, say: _Progre
     matched = _match_events(events, true_events)
     sec = report.section("4. Contact observer (observe)",
                          f"The generalised-momentum observer (K_O = {gain:g} 1/s) with the fitted parameters "
-                         "estimates the external torque from q, q' and the commands; thresholds come from the "
-                         f"record's contact-free first {free_s:g} s (1.5 x the largest residual per segment); an "
-                         "event is a stretch above them, isolated to the deepest segment whose residual crossed "
-                         "its threshold (sensing.contact.detect.observe_recording, as softarm observe).")
+                         "estimates the external torque from q, q' (causal Kalman estimate) and the commands; a "
+                         "whitened chi-square statistic is compared with a threshold set for 1e-4 false events per "
+                         f"second from the record's contact-free first {free_s:g} s (and the free motion after it); "
+                         "each event is isolated by fitting a force at every candidate point and comparing "
+                         "likelihoods, with the runner-up segment and the margin "
+                         "(sensing.contact.detect.observe_recording, as softarm observe).")
     rows = []
     for tev, dev, note in matched:
         rows.append([tev["kind"], str(tev["segment"]), _fmt(tev["start_s"], 4), _fmt(tev["end_s"], 4),
                      _fmt(tev["peak_force_norm_N"], 3), note,
                      "-" if dev is None else f"{dev.start_s:.2f} .. {dev.end_s:.2f}",
-                     "-" if dev is None else str(dev.segment + 1), "-" if dev is None else _fmt(dev.peak_force_norm_N, 3)])
+                     "-" if dev is None else str(dev.segment + 1),
+                     "-" if dev is None or dev.runner_up_segment < 0 else str(dev.runner_up_segment + 1),
+                     "-" if dev is None else f"{_fmt(dev.margin, 3)} ({dev.isolation})",
+                     "-" if dev is None else _fmt(dev.peak_force_norm_N, 3)])
     sec.table(["true contact", "segment", "start [s]", "end [s]", "|f| peak [N]", "detection", "detected [s]",
-               "detected segment", "estimated |f| [N]"], rows,
+               "detected segment", "runner-up", "margin", "estimated |f| [N]"], rows,
               caption="Each true contact with the detected event that overlaps it most (one detection per contact; "
-                      "segments numbered from 1; seconds from the first sample).  The estimated force is the band-limited "
-                      "one the observer sees, at the peak of the residual.")
+                      "segments numbered from 1; seconds from the first sample).  The margin is 2 log of the "
+                      "likelihood ratio of the detected segment over the runner-up (below 10: undecidable; a push "
+                      "at a segment's end acts on a joint).  The estimated force is the band-limited one the "
+                      "observer sees, at its peak.")
     found = sum(1 for _, d, _ in matched if d is not None)
     n_false = sum(1 for x in events if not any(d is x for _, d, _ in matched)
                   and not any(_overlap(x.start_s, x.end_s, t["start_s"], t["end_s"]) > 0 for t in true_events))

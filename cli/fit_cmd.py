@@ -6,14 +6,15 @@ The recordings (any format ``softarm inspect`` reads) go through the manifest (`
 FILE.toml`` (its ``[fit]`` table; keys as :class:`sensing.pipeline.settings.FitSettings`), then the options
 given.  The absolute scale of stiffness, damping and gains needs a reference on a level plane:
 ``--known-load REC`` (a recording with a known load role in its manifest; ``--load-manifest``
-once for all of them or once per recording, in order) or ``--known-stiffness K``.  Occlusions up
+once for all of them, each ``[load.<name>]`` keyed to its recording by ``file``, or once per
+recording, in order) or ``--known-stiffness K``.  Occlusions up
 to ``--max-bridge-s`` (default 0.2 s) are bridged; longer ones split a record, and pieces under
 ``--min-duration-s`` are dropped, each reported in a ``warning:`` line, the JSON summary and the
 report.  Where the manifest names every actuator's output
 (``[actuator_output.<j>]``: chamber pressure, tendon force, servo position), each actuator's
 ``alpha/(gamma s + 1)^2`` is first fitted from command to output and the arm fit holds those time
-constants (``--actuator-outputs off`` to ignore them); ``--actuators FILE`` holds them (and the
-dead time, where the actuators' agree) from the ``actuators.toml`` that ``softarm fit-actuators``
+constants (``--actuator-outputs off`` to ignore them); ``--actuators FILE`` holds them (and
+each actuator's own dead time) from the ``actuators.toml`` that ``softarm fit-actuators``
 wrote instead, and params.toml records that file and its SHA-256.  Data that cannot identify what was asked (no excitation, an actuator
 never commanded, ...) are refused with one line and exit code 2.
 
@@ -22,6 +23,15 @@ is replaced only with ``--force``, and never when it is, holds or lies inside an
 before anything is read).  The wall times go to ``report/timings.json`` only, so that with
 ``SOURCE_DATE_EPOCH`` set two runs write the same bytes everywhere else.  Progress goes to stderr,
 a JSON summary to stdout.
+
+A part of the records is held out of the fit by default and the model scored there
+(:mod:`sensing.pipeline.holdout`: the least excited of three or more step records whole, else the
+last 30 % of each record with a command change there; ``--holdout FRACTION``, ``--no-holdout``).
+Every fit % says which it is: ``in_sample_fit_percent`` and ``held_out_fit_percent`` in the JSON
+summary, the same keys in ``[metrics]`` of params.toml, labelled tables in the report.  When the
+model does not fit the data (residuals not white, above the noise, records that disagree, held-out
+error above the in-sample one: :mod:`sysid.identify.mismatch`) ``model_mismatch`` is true and
+the intervals are marked as not to be trusted.
 """
 
 from __future__ import annotations
@@ -87,8 +97,9 @@ def fit(
     known_load: Annotated[list[Path] | None, typer.Option(
         "--known-load", help="Recording with a known load (its manifest has a \\[load.<name>] role); repeatable.")] = None,
     load_manifest: Annotated[list[Path] | None, typer.Option(
-        "--load-manifest", help="Manifest of the --known-load recordings: once for all or once per --known-load, "
-                                "in the same order (default: manifest.toml beside each).")] = None,
+        "--load-manifest", help="Manifest of the --known-load recordings: once for all (its \\[load.<name>] "
+                                "tables keyed to their recording with file = \"NAME.mcap\") or once per "
+                                "--known-load, in the same order (default: manifest.toml beside each).")] = None,
     mass_kg: Annotated[list[float] | None, typer.Option(
         "--mass-kg", help="Segment mass \\[kg]: once for all segments or once per segment.")] = None,
     gravity: Annotated[tuple[float, float] | None, typer.Option(
@@ -100,7 +111,11 @@ def fit(
     gamma_grid: Annotated[str | None, typer.Option(
         "--gamma-grid", help='Actuator time constants to search \\[s]: "start:stop:count" or "a,b,c".')] = None,
     dead_time_grid: Annotated[str | None, typer.Option(
-        "--dead-time-grid", help='Dead times to search \\[s] (default "0": none).')] = None,
+        "--dead-time-grid", help='Dead times to search \\[s] (default "0": none); more than one value: each '
+                                 'actuator\'s own is identified.')] = None,
+    share_dead_time: Annotated[bool | None, typer.Option(
+        "--share-dead-time/--per-actuator-dead-time",
+        help="One dead time for all actuators (default: one per actuator).")] = None,
     per_segment_stiffness: Annotated[bool | None, typer.Option(
         "--per-segment-stiffness/--shared-stiffness", help="One stiffness per segment (default: shared).")] = None,
     per_segment_damping: Annotated[bool | None, typer.Option(
@@ -129,15 +144,15 @@ def fit(
         "--actuator-outputs", help="auto (default: fit gamma from the recorded actuator outputs, "
                                    "\\[actuator_output.j] roles, when every actuator has one) or off.")] = None,
     actuators_file: Annotated[Path | None, typer.Option(
-        "--actuators", help="actuators.toml from softarm fit-actuators: hold its gamma (and dead time) "
-                            "in the arm fit.")] = None,
+        "--actuators", help="actuators.toml from softarm fit-actuators: hold its gamma and each "
+                            "actuator's dead time in the arm fit.")] = None,
     max_bridge_s: Annotated[float | None, typer.Option(
         "--max-bridge-s", help="Longest mocap occlusion bridged \\[s] (default 0.2); longer ones split the record.")] = None,
     min_duration_s: Annotated[float | None, typer.Option(
         "--min-duration-s", help="Pieces shorter than this \\[s] are dropped, with a warning (default 1).")] = None,
     measurement_var: Annotated[float | None, typer.Option(
         "--measurement-var", metavar="RAD2", help="Noise variance of the measured q \\[rad^2] for the smoother "
-                                                  "(default: estimated per record from evenly spaced samples).")] = None,
+                                                  "(default: estimated per record on its own stamps).")] = None,
     smoother: Annotated[str, typer.Option("--smoother", help="rts (default), kalman or savgol.")] = "rts",
     straight: Annotated[str | None, typer.Option(
         "--straight", help="T0:T1 \\[s from the start of each recording] where the arm is straight: calibrates "
@@ -145,6 +160,13 @@ def fit(
     q_checks: Annotated[bool, typer.Option(
         "--q-checks/--no-q-checks", help="Refuse a q that fails the mocap self-checks (default); "
                                          "--no-q-checks only warns.")] = True,
+    holdout: Annotated[str | None, typer.Option(
+        "--holdout", metavar="auto|FRACTION", help="What the fit keeps out to score the model on: auto (default: "
+                                                   "the least excited of 3+ step records whole, else the last 30 % "
+                                                   "of each record with a command change there) or FRACTION "
+                                                   "(the last FRACTION of each such record).")] = None,
+    no_holdout: Annotated[bool, typer.Option(
+        "--no-holdout", help="Fit every record whole (every fit % is then in-sample).")] = False,
     figures: Annotated[bool, typer.Option("--figures/--no-figures", help="Draw the report figures.")] = True,
     force: Annotated[bool, typer.Option("--force", help="Replace an existing output folder.")] = False,
 ) -> None:
@@ -158,16 +180,19 @@ def fit(
                             settings_file, actuators_file,
                             *beside_manifests([*recordings, *(known_load or [])])], force=force)
     held = read_actuators_toml(actuators_file) if actuators_file is not None else None  # its form, before the data
+    if no_holdout and holdout is not None:
+        raise DataError(f"--holdout {holdout} and --no-holdout: give one of them")
     say = Stage()
     settings = settings_from_options(settings_file, {
         "gamma_grid": gamma_grid, "dead_time_grid": dead_time_grid,
         "share_stiffness": None if per_segment_stiffness is None else not per_segment_stiffness,
         "share_damping": None if per_segment_damping is None else not per_segment_damping,
-        "share_gamma": share_gamma, "known_stiffness": known_stiffness, "known_damping": known_damping,
+        "share_gamma": share_gamma, "share_dead_time": share_dead_time,
+        "known_stiffness": known_stiffness, "known_damping": known_damping,
         "known_segment": known_segment, "q_source": q_source, "n_refine": n_refine, "max_nfev": max_nfev,
         "n_bootstrap": bootstrap, "seed": seed, "initial_state": initial_state, "swap_check": swap_check,
         "actuator_outputs": actuator_outputs, "max_bridge_s": max_bridge_s, "min_duration_s": min_duration_s,
-        "measurement_var": measurement_var,
+        "measurement_var": measurement_var, "holdout": "none" if no_holdout else holdout,
     })
     estimation = {"smoother": smoother}
     gaps = {"max_bridge_s": settings.max_bridge_s, "min_duration_s": settings.min_duration_s,
@@ -177,7 +202,8 @@ def fit(
     if load_manifest and not known_load:
         raise DataError("--load-manifest without --known-load: give the known-load recordings it describes")
     if known_load:
-        loads = load_experiments(known_load, _manifest_arg(load_manifest), smoother=smoother, progress=say, **gaps)
+        loads = load_experiments(known_load, _manifest_arg(load_manifest), smoother=smoother, progress=say,
+                                 check_load_files=recordings, **gaps)
         if loads.n_known_load < len(loads):
             bad = [e.name for e in loads.experiments if e.f_ext is None]
             raise DataError(f"--known-load {', '.join(bad)}: no load role; its manifest needs a [load.<name>] table "
@@ -201,7 +227,12 @@ def fit(
         "scale_weakly_identified": result.result.scale_weakly_identified,
         "scale_fixed_by_reference": bool(result.result.diagnostics.get("scale_fixed_by_reference", False)),
         "occlusions": data.occlusion_lines(),
-        "fit_records_fit_percent": result.fit_report.fit_percent.tolist(),
+        "in_sample_fit_percent": result.fit_report.fit_percent.tolist(),
+        "held_out_fit_percent": None if result.held_out is None else result.held_out.fit_percent.tolist(),
+        "held_out_noise_ceiling_fit_percent": result.result.metrics.get("held_out_noise_ceiling_fit_percent"),
+        "held_out": result.result.metrics.get("holdout", {}).get("note"),
+        "model_mismatch": bool(result.result.diagnostics.get("model_mismatch", False)),
+        "intervals_reliable": bool(result.result.diagnostics.get("interval_check", {}).get("reliable", False)),
         "gamma_from_actuator_outputs": result.actuators is not None and held is None,
         "gamma_from_file": str(actuators_file) if actuators_file is not None else None,
         "warnings": list(result.warnings), "seconds": result.seconds,

@@ -10,7 +10,10 @@ split and dropped piece is a ``warning:`` line and listed in the outputs.  The o
 ``report.html``, the figures and, per record, ``predicted/<record>.mcap`` and ``.csv``
 (``/predicted/q`` beside ``/measured/q`` and ``/smoothed/q`` on the recording's clock, to overlay
 in a viewer); it is built atomically and an existing one is replaced only with ``--force``.
-Progress goes to stderr, a JSON summary to stdout.
+Progress goes to stderr, a JSON summary to stdout.  Every fit % says whether it is held-out or
+in-sample (``fit_basis``): a recording whose checksum is among the fit's inputs in PARAMS'
+provenance is in-sample unless the fit held it out whole
+(:func:`sensing.pipeline.holdout.validation_basis`).
 """
 
 from __future__ import annotations
@@ -45,7 +48,7 @@ def validate(
         "--min-duration-s", help="Pieces shorter than this \\[s] are dropped, with a warning.")] = 1.0,
     measurement_var: Annotated[float | None, typer.Option(
         "--measurement-var", metavar="RAD2", help="Noise variance of the measured q \\[rad^2] for the smoother "
-                                                  "(default: estimated per record from evenly spaced samples).")] = None,
+                                                  "(default: estimated per record on its own stamps).")] = None,
     straight: Annotated[str | None, typer.Option(
         "--straight", help="T0:T1 \\[s from the start of each recording] where the arm is straight: calibrates "
                            "the bodies' axes (overrides \\[arm] straight_s).")] = None,
@@ -62,7 +65,9 @@ def validate(
         validate_arm,
         write_validation_outputs,
     )
+    from sensing.pipeline.holdout import validation_basis
     from sysid.errors import ParameterError
+    from sysid.fileio import sha256_file
     from sysid.identify.results import read_params_toml
 
     folder = out if out is not None else params.parent / "validation"
@@ -70,20 +75,25 @@ def validate(
     if initial_state not in ("rest", "measured"):
         raise ParameterError(f"--initial-state: expected rest or measured, got {initial_state!r}")
     say = Stage()
-    arm, _ = read_params_toml(params)
+    arm, fit_extra = read_params_toml(params)
     man = None if not manifest else (manifest[0] if len(manifest) == 1 else list(manifest))
     data = load_experiments(recordings, man, smoother=smoother, max_bridge_s=max_bridge_s,
                             min_duration_s=min_duration_s, progress=say, straight=parse_straight(straight),
                             q_checks=None if q_checks else "warn", measurement_var=measurement_var)
     say(f"validate: simulating {arm.name or 'the arm'} on {len(data)} record(s)")
     report = validate_arm(arm, data, initial_state=initial_state)
+    basis = validation_basis(fit_extra, [sha256_file(p) for p in data.inputs])  # did the fit see these records?
+    say(f"validate: {basis} fit {[round(float(v), 2) for v in report.fit_percent]} % per segment"
+        + ("" if basis == "held-out" else " (the fit saw these records: not a validation)"))
     paths = write_validation_outputs(folder, report, data, params_path=params, force=force, figures=figures,
+                                     basis=basis,
                                      extra={"command": "softarm validate", "initial_state": initial_state,
                                             "smoother": smoother, "max_bridge_s": max_bridge_s,
                                             "min_duration_s": min_duration_s})
     say(f"wrote {paths.folder}/")
     typer.echo(json.dumps({
         "folder": str(paths.folder),
+        "fit_basis": basis,
         "fit_percent": report.fit_percent.tolist(),
         "fit_percent_vs_measured_q": measured_fit_percent(report, data).tolist(),
         "rmse_rad": report.rmse.tolist(),

@@ -11,7 +11,8 @@ The library side of ``softarm fit`` and ``softarm validate`` (and of the fit sta
     params.toml + held-out recordings ──load_experiments──► validate_arm ──write_validation_outputs──► out/
 
 ``settings`` holds :class:`FitSettings`; ``load`` turns recordings into an :class:`ExperimentSet`;
-``fit`` identifies the arm (:func:`fit_arm`); ``validation`` compares it with held-out records;
+``fit`` identifies the arm (:func:`fit_arm`), keeping out the part ``holdout`` chooses and scoring
+the model there; ``validation`` compares it with held-out records;
 ``outputs`` writes the fit's and the validation's folders; ``report`` writes the HTML reports;
 ``datasets`` makes and checks the bundled datasets.
 """
@@ -51,6 +52,8 @@ _WHERE = {
     "arm_guess": "sensing.pipeline.load",
     "load_experiments": "sensing.pipeline.load",
     "piecewise_constant": "sensing.pipeline.load",
+    "HeldOutScore": "sensing.pipeline.holdout",
+    "plan_holdout": "sensing.pipeline.holdout",
     "ArmFit": "sensing.pipeline.fit",
     "fit_arm": "sensing.pipeline.fit",
     "measured_fit_percent": "sensing.pipeline.validation",

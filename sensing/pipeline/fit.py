@@ -21,8 +21,23 @@ each segment's ``d/k`` then no longer trades off against its actuator's time con
 
 The same models can come from an ``actuators.toml`` written by ``softarm fit-actuators``
 (``fit_arm(..., actuators=read_actuators_toml(path, m))``, ``softarm fit --actuators FILE``): their
-``gamma`` are held with their standard errors, and so is the dead time where the file's agree
-(the arm fit can hold one dead time for all actuators, not one each: :data:`DEAD_TIME_AGREE_S`).
+``gamma`` and each actuator's own dead time are held with their standard errors (intervals
+``method = "held (given std)"``), however much the actuators' dead times differ.
+
+Dead times
+----------
+Without held actuator models the dead times come from ``FitSettings.dead_time_grid``: one value
+is a known delay for every actuator; more are searched, one dead time per actuator by default
+(``share_dead_time = False``: a coordinate search on the grid from the best common dead time,
+then each refined by output error) or one for all (``share_dead_time = True``).
+
+Held-out part
+-------------
+By default (``FitSettings.holdout = "auto"``) a part of the records is kept out of the fit and
+the model is scored there (:mod:`sensing.pipeline.holdout`): ``ArmFit.held_out`` and
+``metrics.held_out_fit_percent`` beside the in-sample ``metrics.in_sample_fit_percent``.  A
+held-out RMSE well above the in-sample one is one of the signs of model mismatch
+(:mod:`sysid.identify.mismatch`).
 """
 
 from __future__ import annotations
@@ -37,6 +52,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from sensing.pipeline.actuators import HeldActuators
+from sensing.pipeline.holdout import add_held_out, fit_part, plan_holdout, score_held_out
 from sensing.pipeline.load import ExperimentSet
 from sensing.pipeline.settings import FitSettings, Progress, say
 from sysid.errors import SoftarmError
@@ -49,13 +65,8 @@ if TYPE_CHECKING:  # pragma: no cover
 
 __all__ = [
     "ArmFit",
-    "DEAD_TIME_AGREE_S",
     "fit_arm",
 ]
-
-DEAD_TIME_AGREE_S = 2e-3
-"""[s] Held actuator dead times that differ by no more than this (or than twice their 95 % half-width)
-are held in the arm fit as their mean: a fifth of a 100-Hz mocap frame, not visible in ``q``."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -71,8 +82,8 @@ class ArmFit:
     estimator : ArmIdentifier
         The fitted estimator (``cost_landscape_``, ``grid_point_``, ``refinements_``).
     fit_report : ValidationReport
-        The identified model simulated on the fit records (what the figures show; not a
-        validation: use held-out records for that).
+        The identified model simulated on the in-sample part of the fit records (what the figures
+        show; in-sample figures, not a validation: see ``held_out``).
     settings : FitSettings
     seconds : float
         Wall time of the fit [s].
@@ -84,6 +95,12 @@ class ArmFit:
         constants are the arm's.
     actuators_file : HeldActuators or None
         The ``actuators.toml`` the time constants were held from (path and SHA-256), if any.
+    held_out : HeldOutScore or None
+        The model on the part of the records the fit did not see (``FitSettings.holdout``,
+        :mod:`sensing.pipeline.holdout`): held-out fit % and RMSE; None when nothing was held out.
+    fit_data : ExperimentSet or None
+        The in-sample part of the records (what ``fit_report`` simulates), when the fit was given
+        an :class:`~sensing.pipeline.load.ExperimentSet`.
     """
 
     params: ArmParams
@@ -95,6 +112,8 @@ class ArmFit:
     warnings: tuple[str, ...] = ()
     actuators: Any = None
     actuators_file: Any = None
+    held_out: Any = None
+    fit_data: Any = None
 
 
 def _fit_warnings(result: FitResult, settings: FitSettings, data: ExperimentSet | None) -> list[str]:
@@ -108,6 +127,9 @@ def _fit_warnings(result: FitResult, settings: FitSettings, data: ExperimentSet 
     if not settings.share_stiffness and (data is None or data.n_known_load == 0) and settings.known_stiffness is None:
         out.append("per-segment stiffness without a known load: each segment's absolute scale rests on the inertia "
                    "alone; add a known-load recording")
+    if d.get("model_mismatch"):
+        out.append("model mismatch: " + "; ".join(d.get("model_mismatch_reasons", [])) + "; the intervals are not "
+                   "to be trusted (interval_check.reliable = false): look for what the model lacks")
     chk = d.get("interval_check", {})
     bad = list(chk.get("unreliable", []) or [])
     if bad:
@@ -199,12 +221,10 @@ def fit_arm(
     actuators
         Actuator models known from elsewhere: a :class:`~sensing.pipeline.actuators.HeldActuators`
         (:func:`~sensing.pipeline.actuators.read_actuators_toml`) or an
-        :class:`~sysid.identify.actuator.ActuatorFit`, one per actuator.  Their ``gamma`` are held
-        (with their standard errors) instead of searched, and their dead time too where the
-        actuators' agree within :data:`DEAD_TIME_AGREE_S` (or twice their 95 % half-width): the
-        arm fit can hold one dead time for all actuators, not one each; otherwise a note says so and the dead
-        times come from ``settings.dead_time_grid``.  The data's own actuator outputs are then not
-        fitted.
+        :class:`~sysid.identify.actuator.ActuatorFit`, one per actuator.  Their ``gamma`` and each
+        actuator's own dead time are held (with their standard errors) instead of searched
+        (``settings.dead_time_grid`` is then not used; a note says so when it has several values).
+        The data's own actuator outputs are then not fitted.
 
     Returns
     -------
@@ -227,18 +247,26 @@ def fit_arm(
         exps = list(data)
         cmds = list(commands) if commands is not None else None
         dset = None
+    plan = plan_holdout(exps, cmds, settings.holdout)
+    say(progress, f"fit: {plan.note}")
+    all_exps, all_cmds = exps, cmds
+    if not plan.empty:
+        exps, cmds, dset = fit_part(exps, cmds, plan, dset)
     m = guess.n_actuators
     t0 = time.perf_counter()
     held_file = actuators if isinstance(actuators, HeldActuators) else None
     held_notes: list[str] = []
+    dead: np.ndarray | None = None
+    dead_std: np.ndarray | None = None
     if actuators is not None:
         act = held_file.fit if held_file is not None else actuators
-        settings, held_notes = _hold_actuators(act, held_file, guess, settings, progress)
+        held_notes, dead, dead_std = _hold_actuators(act, held_file, guess, settings, progress)
     else:
         act = _actuator_fit(dset, settings, progress) if dset is not None else None
     est = settings.identifier(guess, progress=None if progress is None else (lambda msg: progress(f"fit: {msg}")),
                               fixed_gamma=None if act is None else act.gamma,
-                              gamma_std=None if act is None else act.gamma_std)
+                              gamma_std=None if act is None else act.gamma_std,
+                              fixed_dead_time=dead, dead_time_std=dead_std)
     dur = sum(e.duration for e in exps)
     if act is None:
         say(progress, f"fit: {len(exps)} experiment(s), {dur:.1f} s; grid of {settings.grid_points(m):,} actuator "
@@ -260,16 +288,29 @@ def fit_arm(
     seconds = time.perf_counter() - t0
     say(progress, f"fit: done in {seconds:.1f} s")
     rep = validate(est.params_, exps, commands=cmds, initial_state=settings.initial_state)
+    held = score_held_out(est.params_, all_exps, all_cmds, plan, settings.initial_state)
+    res = est.result_ = add_held_out(res, plan, held, rep, progress)
     warn = held_notes + _fit_warnings(res, settings, dset)
     for w in warn:
         say(progress, f"note: {w}")
     return ArmFit(params=est.params_, result=res, estimator=est, fit_report=rep, settings=settings,
-                  seconds=seconds, warnings=tuple(warn), actuators=act, actuators_file=held_file)
+                  seconds=seconds, warnings=tuple(warn), actuators=act, actuators_file=held_file, held_out=held,
+                  fit_data=dset)
 
 
 def _hold_actuators(act: Any, held_file: Any, guess: ArmParams, settings: FitSettings,
-                    progress: Progress | None) -> tuple[FitSettings, list[str]]:
-    """Check actuator models given to :func:`fit_arm` against the arm; settings with their dead time held."""
+                    progress: Progress | None) -> tuple[list[str], np.ndarray, np.ndarray | None]:
+    """Check actuator models given to :func:`fit_arm` against the arm.
+
+    Returns
+    -------
+    notes : list of str
+        What the report should say (a dead-time grid that is not searched).
+    dead_time : (m,) [s]
+        Each actuator's dead time, to hold.
+    dead_time_std : (m,) [s] or None
+        Their standard errors (NaN where unknown).
+    """
     from sysid.errors import DataError
 
     where = f"actuators file {held_file.path}" if held_file is not None else "actuators"
@@ -279,18 +320,17 @@ def _hold_actuators(act: Any, held_file: Any, guess: ArmParams, settings: FitSet
         raise DataError(f"{where}: {gamma.size} actuator(s), the arm has {m}; give the actuator models of this "
                         "arm's actuators")
     dead = np.atleast_1d(np.asarray(act.dead_time, dtype=np.float64))
-    std = np.asarray(act.dead_time_std if act.dead_time_std is not None else np.full(m, np.nan), dtype=np.float64)
-    half = 1.96 * float(np.nanmax(std)) if np.isfinite(std).any() else 0.0
-    spread = float(dead.max() - dead.min())
-    say(progress, f"fit: time constants held at {where}'s: gamma = {np.round(gamma, 4).tolist()} s")
-    if spread <= max(DEAD_TIME_AGREE_S, 2.0 * half):
-        tau = float(dead.mean())
-        say(progress, f"fit: dead time held at {tau:.4f} s (the mean of {np.round(dead, 4).tolist()} s)")
-        return replace(settings, dead_time_grid=(tau,)), []
-    note = (f"{where}: the actuators' dead times differ ({np.round(dead, 4).tolist()} s) and the arm fit holds one "
-            f"for all actuators only; only gamma is held, the dead time comes from dead_time_grid "
-            f"({list(settings.dead_time_grid)} s)")
-    return settings, [note]
+    if dead.shape != (m,) or not np.all(np.isfinite(dead)) or np.any(dead < 0):
+        raise DataError(f"{where}: expected one dead time >= 0 [s] per actuator ({m}), got "
+                        f"{np.round(dead, 4).tolist()}; refit the actuators with softarm fit-actuators")
+    std = None if act.dead_time_std is None else np.asarray(act.dead_time_std, dtype=np.float64).reshape(m)
+    say(progress, f"fit: time constants held at {where}'s: gamma = {np.round(gamma, 4).tolist()} s; each actuator's "
+                   f"dead time too: {np.round(dead, 4).tolist()} s")
+    notes = []
+    if len(settings.dead_time_grid) > 1:
+        notes.append(f"{where}: each actuator's dead time is held as given ({np.round(dead, 4).tolist()} s); "
+                     f"dead_time_grid ({list(settings.dead_time_grid)} s) is not searched")
+    return notes, dead, std
 
 
 def _load_fixes_scale(res: FitResult, data: ExperimentSet | None) -> FitResult:
@@ -324,5 +364,5 @@ def _actuator_fit(data: ExperimentSet, settings: FitSettings, progress: Progress
     recs = data.actuator_records()
     act = fit_actuator_records(recs, dead_time_grid=np.asarray(settings.dead_time_grid), offset=True)
     say(progress, f"fit: actuators from their recorded outputs ({len(recs)} record(s)): gamma = "
-                   f"{np.round(act.gamma, 4).tolist()} s, output fit {np.round(act.fit_percent, 2).tolist()} %")
+                   f"{np.round(act.gamma, 4).tolist()} s, in-sample output fit {np.round(act.fit_percent, 2).tolist()} %")
     return act

@@ -505,6 +505,46 @@ def _convention_options(rec: Recording, frames: Sequence[str], man: Any, straigh
     return out
 
 
+def _input_paths(r: Any) -> list[str]:
+    """The file(s) a recording argument names: a path, a session ``a+b``, or a Recording's own."""
+    from sensing.io.sessions import session_parts
+
+    if isinstance(r, Recording):  # what its reader recorded: a session's sources, the files, the path
+        meta = r.metadata
+        listed = [*(meta.get("sources") or []), *(meta.get("files") or [])]
+        paths = [str(s["path"]) for s in listed if isinstance(s, Mapping) and s.get("path")]
+        paths += [str(meta[k]) for k in ("path", "source") if isinstance(meta.get(k), str) and meta[k]]
+        return list(dict.fromkeys(paths))
+    return [str(p) for p in (session_parts(r) or [Path(r)])]
+
+
+def _check_load_keys(mans: Sequence[Any], given: Sequence[Any]) -> None:
+    """Every ``[load.<name>] file`` key of the manifests names one of the ``given`` recordings."""
+    from sensing.io.manifest_roles import file_key_matches
+
+    paths = [p for r in given for p in _input_paths(r)]
+    for man in {id(m): m for m in mans if m is not None}.values():
+        for ld in man.loads:
+            if ld.file is not None and not any(file_key_matches(ld.file, p) for p in paths):
+                names = ", ".join(dict.fromkeys(Path(p).name for p in paths)) or "none"
+                raise DataError(f"manifest [load.{ld.name}] file = {ld.file!r} names none of the recordings given "
+                                f"({names}); correct the file name or give that recording (--known-load FILE)")
+
+
+def _check_step_signs(label: str, pieces: list[tuple[Any, Any, Any, Any]], mode: str, unit: str) -> None:
+    """Raise (``mode="error"``) or warn when a segment clearly bends against its actuator's command
+    steps (:func:`sensing.mocap.conventions.step_signs`); nothing when the steps are unclear."""
+    from sensing.mocap.conventions import step_sign_failure, step_signs
+
+    msg = step_sign_failure(step_signs(pieces), unit)
+    if msg is None:
+        return
+    msg = f"{label}: {msg}; [arm] q_checks = \"warn\" (or --no-q-checks) goes on regardless"
+    if mode == "error":
+        raise DataError(msg)
+    warnings.warn(msg, UserWarning, stacklevel=3)
+
+
 def load_experiments(
     recordings: str | Path | Recording | Sequence[str | Path | Recording],
     manifest: Any = None,
@@ -518,6 +558,7 @@ def load_experiments(
     straight: tuple[float, float] | None = None,
     q_checks: str | None = None,
     measurement_var: float | Sequence[float] | None = None,
+    check_load_files: Sequence[str | Path | Recording] | None = None,
 ) -> ExperimentSet:
     """Read recordings and turn them into experiments (the whole sensing path).
 
@@ -554,10 +595,18 @@ def load_experiments(
     q_checks
         ``"error"``, ``"warn"`` or ``"off"``: what a failed mocap -> q self-check does (default:
         the manifest's ``[arm] q_checks``, else ``"error"``).  The manifest's ``[arm] tangent_axis``
-        (default ``"detect"``) is passed on too.
+        (default ``"detect"``) is passed on too.  Besides the checks of
+        :func:`~sensing.mocap.frames.configuration_from_recording`, each record's segments must
+        not clearly bend against their own actuator's command steps
+        (:func:`~sensing.mocap.conventions.step_signs`; one actuator per segment, positive gains).
     measurement_var : [rad^2], one value or (n,)
         Noise variance of the measured ``q`` for the smoother (default: estimated per record by
-        :func:`~sensing.mocap.estimate.measurement_variance`, which needs evenly spaced samples).
+        :func:`~sensing.mocap.estimate.measurement_variance`, on the actual stamps).
+    check_load_files
+        Other recordings that a manifest's ``[load.<name>] file`` key may name (e.g. the other
+        records of a fit).  When given, a key naming none of them nor of ``recordings`` is refused
+        (a misspelt name would leave its record without its load); ``None``: keys are not checked.
+        A load keyed to a file is applied only to the recording read from it.
 
     Returns
     -------
@@ -578,6 +627,8 @@ def load_experiments(
     if not recs:
         raise ParameterError("recordings: give at least one recording")
     mans = _manifests_for(recs, manifest)
+    if check_load_files is not None:
+        _check_load_keys(mans, [*recs, *check_load_files])
     labels = list(names) if names is not None else [
         (Path(r).stem if not isinstance(r, Recording) else f"recording{k}") for k, r in enumerate(recs)]
     if len(labels) != len(recs):
@@ -596,7 +647,7 @@ def load_experiments(
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")
             if isinstance(r, Recording):
-                rec = apply_manifest(r, man) if man is not None else r
+                rec = apply_manifest(r, man.for_files(_input_paths(r))) if man is not None else r
                 src = label
             else:
                 parts = session_parts(r)  # a session of several files: a.c3d+b.mcap
@@ -624,8 +675,8 @@ def load_experiments(
         if len(frames) not in (len(ell), len(ell) + 1):
             raise DataError(f"{label}: {len(frames)} frame channels for {len(ell)} segments; the manifest needs "
                             f"[frame.0] (base) to [frame.{len(ell)}] (tip), or the segment ends only")
-        conf = configuration_from_recording(rec, frames, list(ell),
-                                            **_convention_options(rec, frames, man, straight, q_checks))
+        conv = _convention_options(rec, frames, man, straight, q_checks)
+        conf = configuration_from_recording(rec, frames, list(ell), **conv)
         med = np.round(1e3 * np.asarray(conf.consistency.median_m), 2).tolist()
         rec_q = rec.with_channels(conf.channels(), conf.gaps)
         stretch = experiment_from_recording(rec_q, configuration="q", commands=cmd_names, smoother=smoother,
@@ -640,6 +691,11 @@ def load_experiments(
             outs.append(_actuator_outputs_on_clock(rec, len(cmd_names), e))
             meas.append(_measured_on_clock(conf.q, e))
             srcs.append(src)
+        if conv["check"] != "off":  # before the fit: does each segment follow its own command's steps?
+            _check_step_signs(label, [(e.t, e.u, np.where(np.isfinite(mq), mq, e.q),  # smoothed where unmeasured
+                                       e.source.get("measurement_var", np.nan))
+                                      for e, mq in zip(exps[-len(stretch):], meas[-len(stretch):])],
+                              conv["check"], stretch[0].command_unit)
         occl += [{"record": label, **ev} for ev in (stretch[0].source.get("occlusions") or [])]
         total = sum(e.duration for e in stretch)
         load = " with a known load" if stretch and stretch[-1].f_ext is not None else ""

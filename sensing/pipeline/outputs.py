@@ -94,8 +94,14 @@ def _parameter_rows(fit: ArmFit) -> list[list[str]]:
     unit = "N" if p.actuation.kind == "tendon" else "N m"
     add(f"gain alpha [{unit}/{p.actuation.command_unit}]", gain_key, p.actuation.gain, False)
     add("time constant gamma [s]", "gamma_s", p.actuation.gamma, s.share_gamma)
-    if "dead_time_s" in iv:
-        add("dead time [s]", "dead_time_s", p.actuation.dead_time, s.share_dead_time)
+    dead = np.asarray(p.actuation.dead_time, dtype=np.float64)
+    if "dead_time_s" in iv or np.any(dead > 0):  # identified, or held (given): each actuator's own
+        one = s.share_dead_time and bool(np.all(dead == dead[0]))
+        n_rows = len(rows)
+        add("dead time [s]", "dead_time_s", dead, one)
+        if "dead_time_s" not in iv:  # given, not identified: no interval
+            for r in rows[n_rows:]:
+                r[2] = "held (given)"
     for key, label in (("stiffness_over_damping_per_s", "k/d [1/s]"),
                        ("gain_over_stiffness_rad_per_unit", f"alpha/k [rad/{p.actuation.command_unit}]")):
         r = res.ratio_intervals.get(key)
@@ -108,6 +114,41 @@ def _parameter_rows(fit: ArmFit) -> list[list[str]]:
             rows.append([label if shared or r.estimate.size == 1 else f"{label}[{i + 1}]", _fmt(r.estimate[i], 5),
                          f"{_fmt(r.low[i])} .. {_fmt(r.high[i])}"])
     return rows
+
+
+def _interval_line(res: Any) -> str:
+    """One line on how far to trust the intervals (model mismatch, linearisation)."""
+    d = res.diagnostics
+    if d.get("model_mismatch"):
+        return ("Model mismatch: the intervals are NOT to be trusted (interval_check.reliable = false): "
+                + "; ".join(d.get("model_mismatch_reasons", [])) + ".")
+    chk = d.get("interval_check", {})
+    if chk and not chk.get("reliable", True):
+        return (f"No model mismatch found, but the linearised intervals of {', '.join(chk.get('unreliable', []))} do not "
+                "describe the cost well: treat them as rough.")
+    return ("No model mismatch found (residuals white and at the noise level, records agree, held-out error as "
+            "in-sample where checked); the intervals' linearisation holds.")
+
+
+def _held_out_rows(fit: ArmFit) -> tuple[list[list[str]], list[str], str]:
+    """Held-out table rows (per segment, then per part), its header and a sentence on what was held out."""
+    hold = fit.result.metrics.get("holdout", {}) or {}
+    note = str(hold.get("note", "nothing held out: every fit % is in-sample"))
+    h = fit.held_out
+    if h is None:
+        return [], [], note[:1].upper() + note[1:] + "."
+    ceil = h.noise_ceiling_fit_percent
+    header = ["segment / part", "held-out RMSE [mrad]", "held-out fit [%]"] + (
+        [] if ceil is None else ["noise ceiling of the fit [%]"])
+    rows = [[f"segment {i + 1}", _fmt(1e3 * h.rmse[i], 3), _fmt(h.fit_percent[i], 4)]
+            + ([] if ceil is None else [_fmt(ceil[i], 4)]) for i in range(h.rmse.size)]
+    if len(h.per_record) > 1:
+        for d in h.per_record:
+            where = "whole record" if d["whole"] else f"after {d['from_s']:.2f} s"
+            rows.append([f"{d['record']} ({where})", " / ".join(_fmt(1e3 * v, 3) for v in d["rmse_rad"]),
+                         " / ".join(_fmt(v, 4) for v in d["fit_percent"])] + ([] if ceil is None else ["-"]))
+    return rows, header, (f"{note[:1].upper() + note[1:]}; {h.n_samples} samples, scored against the q the fit uses "
+                          "(measured at each frame by default: its noise caps the fit % at the ceiling shown).")
 
 
 def step_response_metrics(params: ArmParams, data: ExperimentSet,
@@ -167,8 +208,12 @@ def _fit_figures(fit: ArmFit, exps: Sequence[Experiment], data: ExperimentSet | 
     figs: dict[str, Any] = {}
     preds = fit.fit_report.predictions
     figs["measured_vs_predicted"] = plot_measured_vs_predicted(
-        exps, preds, title="fit records: measured q (dots), identified model (lines)")
-    figs["residuals"] = plot_residuals(exps, preds, title="fit records: measured minus simulated q")
+        exps, preds, title="in-sample (fitted data): measured q (dots), identified model (lines)")
+    figs["residuals"] = plot_residuals(exps, preds, title="in-sample (fitted data): measured minus simulated q")
+    if getattr(fit, "held_out", None) is not None:
+        figs["held_out"] = plot_measured_vs_predicted(
+            [p for p, _ in fit.held_out.parts], [q for _, q in fit.held_out.parts],
+            title="held-out (not fitted): measured q (dots), identified model (lines)")
     est = fit.estimator
     m = fit.params.n_actuators
     pair = (0, 1) if (m >= 2 and not fit.settings.share_gamma and est.cost_landscape_ is not None
@@ -243,12 +288,19 @@ def write_fit_outputs(
 
     out = Path(out_dir)
     inputs = list(data.inputs) if data is not None else []
-    exps = (list(data.with_measured_q()) if fit.settings.q_source == "measured" else list(data.experiments)) \
-        if data is not None else []
+    fdata = data  # the in-sample part: the records less what the fit held out
+    held = getattr(fit, "held_out", None)
+    if data is not None and held is not None and len(data) == len(held.plan.split_s):
+        from sensing.pipeline.holdout import fit_part
+
+        fdata = fit_part(list(data.experiments), list(data.commands), held.plan, data)[2]
+    exps = (list(fdata.with_measured_q()) if fit.settings.q_source == "measured" else list(fdata.experiments)) \
+        if fdata is not None else []
     settings = {"fit": fit.settings.to_dict(), **({"estimation": dict(data.settings)} if data is not None else {}),
                 **dict(extra_settings or {})}
     if fit.actuators is not None:  # where the time constants came from
-        settings["actuator_fit"] = {**fit.actuators.to_dict(), "source": "recorded actuator outputs"}
+        settings["actuator_fit"] = {**fit.actuators.to_dict(), "source": "recorded actuator outputs",
+                                    "fit_percent_basis": "in-sample"}
         if fit.actuators_file is not None:  # fitted by softarm fit-actuators, held from its file
             settings["actuator_fit"].update(source="actuators file", **fit.actuators_file.to_dict())
     with atomic_dir(out, force=force) as tmp:
@@ -257,7 +309,7 @@ def write_fit_outputs(
         rep_dir.mkdir()
         files = {"params.toml": out / "params.toml"}
         res = fit.result
-        steps = step_response_metrics(fit.params, data, fit.fit_report.predictions) if data is not None else []
+        steps = step_response_metrics(fit.params, fdata, fit.fit_report.predictions) if fdata is not None else []
         metrics = {
             "softarm_version": sysid.__version__,
             "params": fit.params.to_toml_dict(),
@@ -269,7 +321,8 @@ def write_fit_outputs(
             "landscape": res.landscape.to_dict() if res.landscape is not None else None,
             "grid_point": fit.estimator.grid_point_,
             "refinements": [{k: v for k, v in r.items() if k != "start"} for r in fit.estimator.refinements_],
-            "fit_records": fit.fit_report.to_dict(),
+            "in_sample_records": fit.fit_report.to_dict(),
+            "held_out": fit.held_out.to_dict() if fit.held_out is not None else res.metrics.get("holdout"),
             "step_metrics": steps,
             "warnings": list(fit.warnings),
             "actuator_fit": fit.actuators.to_dict() if fit.actuators is not None else None,
@@ -291,19 +344,24 @@ def write_fit_outputs(
         param_rows = _parameter_rows(fit)
         fr = fit.fit_report
         seg_rows = [[str(i + 1), _fmt(1e3 * fr.rmse[i], 3), _fmt(fr.fit_percent[i], 4)] for i in range(fr.rmse.size)]
+        seg_header = ["segment", "in-sample RMSE [mrad]", "in-sample fit [%]"]
+        held_rows, held_header, held_text = _held_out_rows(fit)
         lines = [f"# softarm fit ({sysid.__version__})", "",
                  f"{len(fit.estimator.refinements_)} output-error refinement(s) from the best grid point(s) "
                  "(wall times in timings.json).", "", "## Identified parameters (95 % intervals)", "",
-                 _md_table(["parameter", "value", "interval"], param_rows), "",
-                 "## Fit records: simulated versus measured q", "",
-                 _md_table(["segment", "RMSE [mrad]", "fit [%]"], seg_rows), ""]
+                 _md_table(["parameter", "value", "interval"], param_rows), "", _interval_line(res), "",
+                 "## In-sample: simulated versus measured q on the data the fit saw", "",
+                 _md_table(seg_header, seg_rows), "", "## Held-out: simulated versus measured q on data the fit "
+                 "did not see", "", held_text, ""]
+        if held_rows:
+            lines += [_md_table(held_header, held_rows), ""]
         if fit.actuators is not None:
             a = fit.actuators
             act_rows = [[str(j + 1), _fmt(a.gain[j], 5), _fmt(a.offset[j], 5), _fmt(a.gamma[j], 4),
                          _fmt(a.dead_time[j], 3), _fmt(a.fit_percent[j], 4)] for j in range(a.gain.size)]
             lines += ["## Actuators, from their recorded outputs (time constants held in the arm fit)", "",
                       _md_table(["actuator", "gain [output/command]", "offset [output]", "gamma [s]",
-                                 "dead time [s]", "fit [%]"], act_rows), ""]
+                                 "dead time [s]", "in-sample fit [%]"], act_rows), ""]
         step_rows = [[st["name"], str(i + 1),
                       f"{_fmt(g['measured']['rise_time_s'], 3)} / {_fmt(g['model']['rise_time_s'], 3)}",
                       f"{_fmt(g['measured']['settling_time_s'], 3)} / {_fmt(g['model']['settling_time_s'], 3)}",
@@ -323,7 +381,8 @@ def write_fit_outputs(
             lines += ["## Splits and dropped pieces", ""] + [f"- {w}" for w in data.occlusion_lines()] + [""]
         if fit.warnings:
             lines += ["## Warnings", ""] + [f"- {w}" for w in fit.warnings] + [""]
-        lines += ["The fit records are not a validation: run `softarm validate params.toml HELD_OUT...`.", ""]
+        lines += ["In-sample figures are not a validation; the held-out ones are, on the part kept out of the fit. "
+                  "Another record: `softarm validate params.toml HELD_OUT...`.", ""]
         (rep_dir / "summary.md").write_text("\n".join(lines), encoding="utf-8")
         files["summary.md"] = out / "report" / "summary.md"
         if figures and exps:
@@ -334,16 +393,21 @@ def write_fit_outputs(
                                       **{f"input {i + 1}": f"{p} ({sha256_file(p)[:16]}...)" for i, p in enumerate(inputs)}})
             sec = html.section("Identified parameters")
             sec.table(["parameter", "value", "95 % interval"], param_rows,
-                      caption="Intervals from the output-error Jacobian (sigma from the residuals); the ratios are "
-                              "sharper than the absolute values when the scale is weakly identified.")
+                      caption="Intervals from the output-error Jacobian with a sandwich (HAC) covariance that allows "
+                              "for correlated residuals (the classic ones are in params.toml, [classic_intervals]); "
+                              "the ratios are sharper than the absolute values when the scale is weakly identified.")
+            sec.status(_interval_line(res), "note" if res.diagnostics.get("model_mismatch") else "ok")
             if fit.warnings:
                 for w in fit.warnings:
                     sec.status(w, "note")
             figs = _fit_figures(fit, exps, data)
             captions = {
                 "measured_vs_predicted": "Measured q (dots) and the identified model simulated from rest (lines), "
-                                         "on the fit records.",
-                "residuals": "Measured minus simulated q on the fit records: noise without structure means the "
+                                         "on the data the fit saw (in-sample).",
+                "held_out": "Held-out: measured q (dots) and the model's prediction (lines) where the fit saw no "
+                            "data, simulated from the start of each record.",
+                "residuals": "Measured minus simulated q on the data the fit saw (in-sample): noise without "
+                             "structure means the "
                              "model explains the motion.",
                 "cost_landscape": "Equation-error cost over each actuator's time constant (minimum over the "
                                   "others; dashed: the chosen grid point).",
@@ -364,7 +428,12 @@ def write_fit_outputs(
             sec3 = html.section("Records")
             if data is not None:
                 sec3.table(["name", "file", "duration [s]", "samples", "bridged", "known load"], data.rows())
-            sec3.table(["segment", "RMSE [mrad]", "fit [%]"], seg_rows, caption="Model versus the fit records.")
+            sec3.table(seg_header, seg_rows, caption="In-sample: the model versus the data the fit saw.")
+            if held_rows:
+                sec3.table(held_header, held_rows, caption="Held-out: the model versus data the fit did not see "
+                                                           "(simulated from the start of each record).")
+            else:
+                sec3.paragraph(held_text)
             html.write(rep_dir / "report.html")
             files["report.html"] = out / "report" / "report.html"
     return FitOutputs(folder=out, params=out / "params.toml", report=out / "report", files=files)
@@ -421,8 +490,13 @@ def write_validation_outputs(
     force: bool = False,
     extra: Mapping[str, Any] | None = None,
     figures: bool = True,
+    basis: str = "held-out",
 ) -> ValidationOutputs:
     """Write a validation into a new folder, atomically.
+
+    ``basis`` (``"held-out"``, ``"in-sample"`` or ``"partly in-sample"``,
+    :func:`sensing.pipeline.holdout.validation_basis`) labels every fit %: whether the fit saw these
+    records.
 
     ``validation.json`` (per-segment RMSE, fit %, VAF, maximum error, residual whiteness, per
     record, the fit against the raw measurement, inputs with SHA-256, the params file),
@@ -449,6 +523,7 @@ def write_validation_outputs(
         doc = {
             "softarm_version": sysid.__version__,
             "compared_with": "RTS-smoothed mocap q (Experiment.q)",
+            "fit_basis": basis,
             **report.to_dict(),
             "fit_percent_vs_measured_q": raw_fit.tolist(),
             "params_file": None if params_path is None else {"file": str(params_path),
@@ -465,13 +540,17 @@ def write_validation_outputs(
         files["validation.json"] = out / "validation.json"
         rows = [[str(i + 1), _fmt(1e3 * report.rmse[i], 3), _fmt(report.fit_percent[i], 4), _fmt(raw_fit[i], 4),
                  _fmt(report.vaf_percent[i], 4), _fmt(1e3 * report.max_error[i], 3)] for i in range(report.rmse.size)]
-        header = ["segment", "RMSE [mrad]", "fit [%]", "fit vs raw q [%]", "VAF [%]", "max error [mrad]"]
+        header = ["segment", "RMSE [mrad]", f"{basis} fit [%]", f"{basis} fit vs raw q [%]", "VAF [%]",
+                  "max error [mrad]"]
         per = [[d["name"], *(_fmt(v, 4) for v in d["fit_percent"])] for d in report.per_experiment]
         lines = [f"# softarm validate ({sysid.__version__})", "",
                  f"params: {params_path if params_path is not None else '(in memory)'}", "",
+                 f"These records are {basis} for that fit "
+                 + ("(the fit never saw them)." if basis == "held-out" else
+                    "(the fit saw them: these figures are optimistic, not a validation)."), "",
                  "Simulated from rest with the recorded commands, compared with the smoothed mocap q "
                  "(fit = 100 (1 - |y - y_sim| / |y - mean y|)).", "", _md_table(header, rows), "",
-                 "## Per record: fit [%] per segment", "",
+                 f"## Per record: {basis} fit [%] per segment", "",
                  _md_table(["record", *[f"q{i + 1}" for i in range(report.rmse.size)]], per), ""]
         if data.occlusions:
             lines += ["## Splits and dropped pieces", ""] + [f"- {w}" for w in data.occlusion_lines()] + [""]
@@ -486,8 +565,8 @@ def write_validation_outputs(
                 writer(rec, tmp / "predicted" / f"{stem}.{ext}")
                 files[f"predicted/{stem}.{ext}"] = out / "predicted" / f"{stem}.{ext}"
         if figures:
-            html = Report("softarm validate", "The identified arm simulated on held-out records and compared with "
-                          "the measured motion.",
+            html = Report("softarm validate", f"The identified arm simulated on {basis} records and compared "
+                          "with the measured motion.",
                           provenance={"softarm version": sysid.__version__, "params": str(params_path),
                                       **{f"input {i + 1}": str(p) for i, p in enumerate(data.inputs)}})
             sec = html.section("Figures of merit")

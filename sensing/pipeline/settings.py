@@ -25,6 +25,7 @@ if TYPE_CHECKING:  # pragma: no cover
 __all__ = [
     "FitSettings",
     "Progress",
+    "check_holdout_spec",
     "grid_from_spec",
     "say",
 ]
@@ -89,6 +90,32 @@ def grid_from_spec(spec: Any, name: str = "grid") -> tuple[float, ...]:
     return tuple(sorted(set(vals)))
 
 
+def check_holdout_spec(spec: Any) -> str | float:
+    """The held-out rule of the fit (:mod:`sensing.pipeline.holdout`): ``"auto"``, ``"none"`` or a fraction.
+
+    A fraction lies in ``(0, 0.9]`` (it may come as text, ``"0.3"``; 0 is ``"none"``).
+
+    Raises
+    ------
+    ParameterError
+        Anything else, with the accepted forms.
+    """
+    forms = 'write holdout = "auto" (default), "none", or a fraction of each record such as 0.3'
+    if isinstance(spec, str) and spec.strip().lower() in ("auto", "none"):
+        return spec.strip().lower()
+    if isinstance(spec, bool):
+        raise ParameterError(f"holdout: got {spec!r}; {forms}")
+    try:
+        f = float(spec)
+    except (TypeError, ValueError):
+        raise ParameterError(f"holdout: cannot read {spec!r}; {forms}") from None
+    if f == 0.0:
+        return "none"
+    if not (math.isfinite(f) and 0.0 < f <= 0.9):
+        raise ParameterError(f"holdout: a fraction must lie in (0, 0.9], got {spec!r}; {forms}")
+    return f
+
+
 def _linspace(start: Any, stop: Any, count: Any, name: str, forms: str) -> list[float]:
     if isinstance(count, bool) or not isinstance(count, (int, np.integer)) or count < 1:
         raise ParameterError(f"{name}: count must be an integer >= 1, got {count!r}; {forms}")
@@ -114,7 +141,10 @@ class FitSettings:
     share_gamma
         One actuator time constant for all actuators (identical actuators; ``--share-gamma``).
     share_dead_time
-        One dead time for all actuators.
+        One dead time for all actuators (``--share-dead-time``).  Default false: with more than one
+        value in ``dead_time_grid`` each actuator's own dead time is searched on the grid (a
+        coordinate search from the best common one, :class:`~sysid.identify.arm.ArmIdentifier`)
+        and refined by output error.
     known_stiffness : [N m/rad]
         A known stiffness (of segment ``known_segment``) fixing the absolute scale
         (``--known-stiffness``); ``None``: not known.
@@ -163,9 +193,15 @@ class FitSettings:
     measurement_var : [rad^2]
         Variance of the noise of the measured ``q`` (m^2 for elongations), one value for every
         coordinate or one per coordinate (``--measurement-var``); ``None`` (default): estimated
-        per record from third differences of evenly spaced samples
-        (:func:`sensing.mocap.estimate.measurement_variance`).  Give it where that estimate fails
-        (too few evenly spaced samples, e.g. an irregularly stamped log).
+        per record from third divided differences on the actual stamps, jittered or with dropped
+        samples (:func:`sensing.mocap.estimate.measurement_variance`).  Give it where the noise is
+        known better, or where a record has fewer than 10 runs of 4 close samples.
+    holdout
+        What the fit keeps out to score the model on (:mod:`sensing.pipeline.holdout`):
+        ``"auto"`` (default: the least excited of three or more step records of one kind whole,
+        else the last 30 % of each record with a command change there), ``"none"`` (fit
+        everything; ``--no-holdout``) or a fraction ``f`` in (0, 0.9] (the last ``f`` of each
+        record with a command change there; ``--holdout f``).
     """
 
     gamma_grid: tuple[float, ...] = _DEFAULT_GAMMA
@@ -173,7 +209,7 @@ class FitSettings:
     share_stiffness: bool = True
     share_damping: bool = True
     share_gamma: bool = False
-    share_dead_time: bool = True
+    share_dead_time: bool = False
     known_stiffness: float | None = None
     known_damping: float | None = None
     known_segment: int = 1
@@ -190,6 +226,7 @@ class FitSettings:
     max_bridge_s: float = DEFAULT_MAX_BRIDGE_S
     min_duration_s: float = 1.0
     measurement_var: float | tuple[float, ...] | None = None
+    holdout: str | float = "auto"
 
     def __post_init__(self) -> None:
         r = self.measurement_var
@@ -204,6 +241,7 @@ class FitSettings:
                                tuple(float(v) for v in vals) if many else float(vals[0]))
         object.__setattr__(self, "gamma_grid", grid_from_spec(self.gamma_grid, "gamma_grid"))
         object.__setattr__(self, "dead_time_grid", grid_from_spec(self.dead_time_grid, "dead_time_grid"))
+        object.__setattr__(self, "holdout", check_holdout_spec(self.holdout))
         for name in ("share_stiffness", "share_damping", "share_gamma", "share_dead_time", "swap_check"):
             if not isinstance(getattr(self, name), (bool, np.bool_)):
                 raise ParameterError(f"{name}: expected true or false, got {getattr(self, name)!r}")
@@ -284,9 +322,13 @@ class FitSettings:
         return None
 
     def identifier(self, guess: ArmParams, progress: Progress | None = None,
-                   fixed_gamma: np.ndarray | None = None, gamma_std: np.ndarray | None = None) -> ArmIdentifier:
+                   fixed_gamma: np.ndarray | None = None, gamma_std: np.ndarray | None = None,
+                   fixed_dead_time: np.ndarray | None = None,
+                   dead_time_std: np.ndarray | None = None) -> ArmIdentifier:
         """The configured (unfitted) :class:`~sysid.identify.arm.ArmIdentifier` (``progress``: its stage
-        lines; ``fixed_gamma`` (m,) [s]: actuator time constants held at known values)."""
+        lines; ``fixed_gamma`` (m,) [s]: actuator time constants held at known values, ``gamma_std``
+        their standard errors; ``fixed_dead_time`` (m,) [s]: each actuator's dead time held at a known
+        value instead of searched on ``dead_time_grid``, ``dead_time_std`` their standard errors)."""
         from sysid.identify.arm import ArmIdentifier
 
         if self.known_segment > guess.n_segments:
@@ -294,7 +336,10 @@ class FitSettings:
         fixed = fixed_gamma is not None
         return ArmIdentifier(
             guess, gamma_grid=np.asarray(fixed_gamma, dtype=np.float64)[:, None] if fixed else np.asarray(self.gamma_grid),
-            dead_time_grid=np.asarray(self.dead_time_grid), fix_gamma=fixed, gamma_std=gamma_std if fixed else None,
+            dead_time_grid=np.asarray(self.dead_time_grid) if fixed_dead_time is None
+            else np.asarray(fixed_dead_time, dtype=np.float64).reshape(-1, 1),
+            dead_time_std=dead_time_std if fixed_dead_time is not None else None,
+            fix_gamma=fixed, gamma_std=gamma_std if fixed else None,
             share_stiffness=self.share_stiffness, share_damping=self.share_damping,
             share_gamma=self.share_gamma and not fixed,
             share_dead_time=self.share_dead_time, n_refine=self.n_refine, scale_reference=self.scale_reference(),
@@ -304,7 +349,8 @@ class FitSettings:
         )
 
     def grid_points(self, n_actuators: int) -> int:
-        """Number of grid points the search evaluates for ``n_actuators`` actuators."""
+        """Number of points of the grid over the actuator time constants and one common dead time for
+        ``n_actuators`` actuators; the per-actuator dead-time search (``share_dead_time`` false, more
+        than one dead time) evaluates that grid a few more times."""
         g = len(self.gamma_grid) if self.share_gamma else len(self.gamma_grid) ** n_actuators
-        t = len(self.dead_time_grid) if self.share_dead_time else len(self.dead_time_grid) ** n_actuators
-        return g * t
+        return g * len(self.dead_time_grid)

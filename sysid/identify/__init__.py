@@ -3,8 +3,8 @@
 ``actuator`` fits alpha/(gamma s+1)^2 with dead time per actuator; ``arm`` the grid search,
 least squares and output-error refinement of the arm (:class:`ArmIdentifier`), on
 ``regression`` (the filtered equation error and its grid) and ``output_error`` (the simulations);
-``identifiability`` the rank and Cramér-Rao checks; ``validation`` the output-error
-validation; ``experiment`` the :class:`Experiment` type; ``results`` params.toml;
+``identifiability`` the rank and Cramér-Rao checks; ``mismatch`` the sandwich (HAC) intervals
+and the model-mismatch diagnosis; ``validation`` the output-error validation; ``experiment`` the :class:`Experiment` type; ``results`` params.toml;
 ``plots`` the figures.
 """
 
@@ -28,6 +28,8 @@ _WHERE = {
     "check_excitation": "sysid.identify.identifiability",
     "family_intervals": "sysid.identify.identifiability",
     "interval_check": "sysid.identify.identifiability",
+    "mismatch_diagnosis": "sysid.identify.mismatch",
+    "sandwich_covariance": "sysid.identify.mismatch",
     "linear_analysis": "sysid.identify.identifiability",
     "output_error_analysis": "sysid.identify.identifiability",
     "ratio_intervals": "sysid.identify.identifiability",

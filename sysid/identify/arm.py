@@ -17,8 +17,8 @@ exhaustively and fast, then refines:
    :class:`~sysid.identify.regression.SavitzkyGolay`, unless the experiment carries ``qd``).
    With exact data the filtered equations hold exactly; with noise they are far less biased than
    equations built from a differentiated ``q''``.
-2. **Exhaustive grid.**  For every grid point (``gamma`` per actuator or shared, dead times shared
-   or per actuator) the linear parameters solve ``min ||Phi theta - y||^2``.  Column ``j`` of the
+2. **Exhaustive grid.**  For every grid point (``gamma`` per actuator or shared, one common dead
+   time) the linear parameters solve ``min ||Phi theta - y||^2``.  Column ``j`` of the
    actuator block depends only on actuator ``j``'s own ``(gamma_j, tau_j)``, so after projecting out
    the grid-independent columns (stiffness, damping, masses) once, every grid point's residual is
    ``c0 - ||z||^2`` of a small Cholesky factorisation of normalised Gram entries precomputed per
@@ -26,6 +26,13 @@ exhaustively and fast, then refines:
    partial factors are shared by all completions: 20^5 = 3.2 M points cost a few tens of
    elementwise numpy passes (``benchmarks/fit.py``).  The value is the exact least-squares residual
    of the full joint problem at every point.
+   Dead times per actuator (``share_dead_time=False``, the default) are searched by coordinates
+   from the best common one (``dead_time_search``; ``"auto"`` does so while it stays cheap): all
+   dead times shifted together, then actuator ``j``'s over its whole grid with the others held,
+   every gamma combination exhaustively at each step, until no move lowers the cost.  Each step
+   costs one common-dead-time grid (``T G^m`` points), the search typically ``2 (m + 1)`` of them,
+   against ``T^(m-1)`` for the full product (``dead_time_search="exhaustive"``).  The grid's
+   landscape is then the one at the chosen dead times.
 3. **Positivity.**  Grid points are visited in increasing unconstrained cost (a lower bound of the
    constrained cost); where the plain solution has a negative stiffness, damping, mass or gain the
    constrained problem is solved with cvxpy (CLARABEL, built once with Parameters), until no
@@ -37,11 +44,14 @@ exhaustively and fast, then refines:
    damping and gains (see :mod:`sysid.identify.identifiability`); the output error is consistent.  Each
    simulation starts at rest in the model's own equilibrium under the first command and load
    (``initial_state="rest"``), or from the smoothed measured state (``"measured"``).
-5. **Intervals** from the output-error Jacobian with ``sigma^2`` from the residuals, optionally a
-   seeded bootstrap over experiments (:mod:`sysid.identify.identifiability`).
+5. **Intervals** from the output-error Jacobian with a sandwich (HAC) covariance that holds when
+   the residuals are coloured (the classic ``sigma^2 (J^T J)^+`` ones are kept for comparison),
+   a diagnosis of model mismatch that marks them untrusted (:mod:`sysid.identify.mismatch`), and
+   optionally a seeded bootstrap over experiments (:mod:`sysid.identify.identifiability`).
 
 Time constants known from elsewhere (fitted to the actuators' recorded outputs,
-:func:`sysid.identify.actuator.fit_actuator_records`) are held with ``fix_gamma=True``; ``progress`` receives
+:func:`sysid.identify.actuator.fit_actuator_records`) are held with ``fix_gamma=True``, known dead
+times with a one-value grid per actuator (``dead_time_grid`` of shape ``(m, 1)``); ``progress`` receives
 a line per stage and, during each refinement, the simulation count and output RMS.
 
 This module holds :class:`ArmIdentifier` and its helpers; the equation-error side (settings,
@@ -61,6 +71,7 @@ from scipy.optimize import least_squares
 
 from sysid.errors import NotIdentifiableError, ParameterError, ShapeError
 from sysid.identify import identifiability as ident
+from sysid.identify import mismatch as mism
 from sysid.identify.experiment import Experiment
 from sysid.identify.output_error import Layout, OutputErrorProblem, make_layout
 from sysid.identify.regression import (
@@ -68,15 +79,18 @@ from sysid.identify.regression import (
     GridProblem,
     PositiveLS,
     Prepared,
+    Regressor,
     SavitzkyGolay,
     ScaleReference,
     build_regressor,
+    per_actuator_grid,
     prepare,
 )
 from sysid.identify.results import FitResult, Interval, LandscapeSummary
 from sysid.model.params import ArmParams
 
 __all__ = [
+    "COORDINATE_SEARCH_POINTS",
     "ArmIdentifier",
 ]
 
@@ -94,14 +108,33 @@ class ArmIdentifier:
     gamma_grid : (G,) or (m, G) [s]
         Candidate time constants of the actuators' double pole (per actuator if 2-D).
         Default: 20 values from 0.025 to 0.5 s.
-    dead_time_grid : (T,) [s]
-        Candidate dead times; default ``(0,)`` (no dead time; not refined).
+    dead_time_grid : (T,) or (m, T) [s]
+        Candidate dead times, for all actuators or one row per actuator; default ``(0,)`` (no dead
+        time; not refined).  A single value per actuator (``(m, 1)``, e.g. each actuator's dead
+        time fitted to its recorded output) is held, not refined: a known delay per actuator.
     share_stiffness, share_damping
         One stiffness / damping for all segments (001) or one per segment.
     share_gamma
         One time constant for all actuators.
     share_dead_time
-        One dead time for all actuators.
+        One dead time for all actuators (valves or servos of one kind on one line).  Default
+        False: one dead time per actuator, searched on the grid as ``dead_time_search`` says and
+        refined per actuator by output error.
+    dead_time_search
+        How per-actuator dead times are searched on the grid: ``"coordinate"`` (from the best
+        common dead time, all of them shifted together and each actuator's over its grid, with
+        every gamma combination and the other dead times held, until none changes: typically
+        ``2 (m + 1)`` times the common grid's cost), ``"common"`` (the grid holds one common dead
+        time and the refinement separates them: the cheapest), ``"exhaustive"`` (every
+        combination: ``T^(m-1)`` times the common grid, for small grids only) or ``"auto"``
+        (default: ``"coordinate"`` while ``2 (m + 1)`` common grids stay within
+        :data:`COORDINATE_SEARCH_POINTS`, else ``"common"``, said in the progress lines).  The
+        coordinate search is a local one: it stops at a point that no single move improves (on
+        noisy records the exhaustive grid's optimum); either way the output-error refinement then
+        estimates each dead time off the grid.
+    dead_time_std : (m,) [s], optional
+        Standard errors of held dead times (a one-value grid per actuator, e.g.
+        ``ActuatorFit.dead_time_std``): their intervals (``method = "held (given std)"``).
     identify_masses
         Also identify the segment masses (needs a static experiment with a known load or a scale
         reference: otherwise every term, gravity included, scales with the unknowns).
@@ -164,7 +197,7 @@ class ArmIdentifier:
         Equation-error residual sum of squares over the grid, axes :attr:`landscape_axes_`.
     landscape_axes_ : list[str]
     grid_point_ : dict
-        The grid point chosen by equation error (``gamma_s``, ``dead_time_s``, ``cost``).
+        The grid point chosen by equation error (``gamma_s``, ``dead_time_s`` per actuator, ``cost``).
     equation_error_params_ : ArmParams
         Linear least-squares parameters at that grid point.
     refinements_ : list[dict]
@@ -180,7 +213,9 @@ class ArmIdentifier:
         share_stiffness: bool = True,
         share_damping: bool = True,
         share_gamma: bool = False,
-        share_dead_time: bool = True,
+        share_dead_time: bool = False,
+        dead_time_search: Literal["auto", "coordinate", "common", "exhaustive"] = "auto",
+        dead_time_std: Any = None,
         identify_masses: bool = False,
         fix_gamma: bool = False,
         gamma_std: Any = None,
@@ -208,6 +243,8 @@ class ArmIdentifier:
         self.share_damping = share_damping
         self.share_gamma = share_gamma
         self.share_dead_time = share_dead_time
+        self.dead_time_search = dead_time_search
+        self.dead_time_std = dead_time_std
         self.identify_masses = identify_masses
         self.fix_gamma = fix_gamma
         self.gamma_std = gamma_std
@@ -232,7 +269,8 @@ class ArmIdentifier:
     def get_params(self) -> dict[str, Any]:
         """Hyperparameters (scikit-learn convention)."""
         keys = ("gamma_grid", "dead_time_grid", "share_stiffness", "share_damping", "share_gamma",
-                "share_dead_time", "identify_masses", "fix_gamma", "gamma_std", "refine", "n_refine", "scale_reference", "initial_state", "smoother", "equation_filter",
+                "share_dead_time", "dead_time_search", "dead_time_std",
+                "identify_masses", "fix_gamma", "gamma_std", "refine", "n_refine", "scale_reference", "initial_state", "smoother", "equation_filter",
                 "gamma_bounds", "dead_time_bounds", "max_nfev", "n_workers", "n_bootstrap", "level", "random_state",
                 "keep_landscape", "progress", "progress_every_s")
         return {"params_guess": self.params_guess} | {k: getattr(self, k) for k in keys}
@@ -258,12 +296,13 @@ class ArmIdentifier:
     def _settings(self, gammas: np.ndarray, taus: np.ndarray) -> dict[str, Any]:
         s = {k: v for k, v in self.get_params().items()
              if k not in ("params_guess", "smoother", "equation_filter", "scale_reference", "progress",
-                          "progress_every_s", "gamma_std")}
-        if self.gamma_std is not None:
-            s["gamma_std"] = np.asarray(self.gamma_std, dtype=np.float64).tolist()
+                          "progress_every_s", "gamma_std", "dead_time_std")}
+        for key in ("gamma_std", "dead_time_std"):
+            if getattr(self, key) is not None:
+                s[key] = np.asarray(getattr(self, key), dtype=np.float64).tolist()
         s["gamma_grid"] = gammas.tolist() if gammas.ndim == 1 or not np.allclose(gammas, gammas[0]) \
             else gammas[0].tolist()
-        s["dead_time_grid"] = taus.tolist()
+        s["dead_time_grid"] = taus[0].tolist() if np.allclose(taus, taus[0]) else taus.tolist()
         s["smoother"] = self._smoother().to_dict()
         s["equation_filter"] = self._filter().to_dict()
         if self.scale_reference is not None:
@@ -302,9 +341,19 @@ class ArmIdentifier:
         if self.fix_gamma and g.shape[1] != 1:
             raise ParameterError(f"gamma_grid: fix_gamma=True holds one known value per actuator; pass ({m}, 1) "
                                  f"values [s] (or one value), got {g.shape[1]} per actuator")
-        taus = np.atleast_1d(np.asarray(self.dead_time_grid, dtype=np.float64))
-        if taus.ndim != 1 or taus.size < 1 or not np.all(np.isfinite(taus)) or np.any(taus < 0):
-            raise ParameterError("dead_time_grid: expected a non-empty 1-D array of values >= 0 [s]")
+        taus = per_actuator_grid("dead_time_grid", self.dead_time_grid, m)
+        if self.share_dead_time and taus.shape[1] > 1 and not np.allclose(taus, taus[0]):
+            raise ParameterError("dead_time_grid: share_dead_time=True needs one grid for all actuators; pass (T,) "
+                                 "values, or share_dead_time=False for one dead time per actuator")
+        if self.dead_time_search not in ("auto", "coordinate", "exhaustive", "common"):
+            raise ParameterError(f"dead_time_search: expected 'auto', 'coordinate', 'common' or 'exhaustive', got "
+                                 f"{self.dead_time_search!r}")
+        if self.dead_time_std is not None:
+            sd = np.asarray(self.dead_time_std, dtype=np.float64)
+            if taus.shape[1] != 1 or sd.shape != (m,):
+                raise ParameterError(f"dead_time_std: standard errors of held dead times, ({m},) values [s] with "
+                                     f"a one-value dead_time_grid per actuator; got shape {sd.shape} with "
+                                     f"{taus.shape[1]} dead time(s) per actuator")
         if not isinstance(self.n_refine, int) or self.n_refine < 1:
             raise ParameterError(f"n_refine: expected an integer >= 1, got {self.n_refine!r}")
         if self.initial_state not in ("rest", "measured"):
@@ -342,6 +391,7 @@ class ArmIdentifier:
             parameters and the experiment that would fix it.
         """
         gammas, taus = self._validate(experiments)
+        self._positive_ls: dict[tuple[int, str], PositiveLS] = {}
         exps = list(experiments)
         base = self.params_guess
         prepared = prepare(exps, self._smoother(), commands)
@@ -364,17 +414,20 @@ class ArmIdentifier:
                 "stiffness, damping, gains and masses are only defined up to a common factor; pass "
                 "scale_reference=ScaleReference(...) or add a static experiment with a known load (Experiment.f_ext)"
             )
-        problem = GridProblem(reg, share_gamma=self.share_gamma, share_dead_time=self.share_dead_time,
-                              gain_reference=gain_ref)
         t0 = time.perf_counter()
-        cost, deficient = problem.costs()
+        problem, cost, deficient, search = self._grid(reg, gain_ref)
         grid_seconds = time.perf_counter() - t0
         starts = self._select(problem, cost, deficient)
         best = starts[0]
         a_best, b_best = problem.decode(best["flat"])
-        self._say(f"grid: {cost.size:,} point{'s' if cost.size != 1 else ''} in {grid_seconds:.2f} s; best gamma = "
-                  f"{np.round([gammas[j, b_best[j]] for j in range(base.n_actuators)], 4).tolist()} s, "
-                  f"equation-error RMS {math.sqrt(best['cost'] / max(reg.y.size, 1)):.3g} N m")
+        n_points = int(search["points"])
+        how = "" if search["method"] != "coordinate" else (
+            f" (common dead time, then {search['steps']} coordinate step(s) over each actuator's dead time)")
+        self._say(f"grid: {n_points:,} point{'s' if n_points != 1 else ''}{how} in {grid_seconds:.2f} s; best gamma = "
+                  f"{np.round([gammas[j, b_best[j]] for j in range(base.n_actuators)], 4).tolist()} s"
+                  + (f", dead time = {np.round([taus[j, a_best[j]] for j in range(base.n_actuators)], 4).tolist()} s"
+                     if taus.shape[1] > 1 else "")
+                  + f", equation-error RMS {math.sqrt(best['cost'] / max(reg.y.size, 1)):.3g} N m")
         eq_params = self._params_from_theta(problem, best["theta"], a_best, b_best)
         eq_diag = ident.regressor_diagnostics(
             best["phi"], best["names"], theta=best["theta"],
@@ -385,15 +438,15 @@ class ArmIdentifier:
         self.equation_error_params_ = eq_params
         self.grid_point_ = {
             "gamma_s": [float(gammas[j, b_best[j]]) for j in range(base.n_actuators)],
-            "dead_time_s": [float(taus[a_best[j]]) for j in range(base.n_actuators)],
+            "dead_time_s": [float(taus[j, a_best[j]]) for j in range(base.n_actuators)],
             "cost": float(best["cost"]),
         }
         layout = make_layout(
             base, share_stiffness=self.share_stiffness, share_damping=self.share_damping,
             share_gamma=self.share_gamma, share_dead_time=self.share_dead_time,
-            identify_masses=self.identify_masses, fit_dead_time=taus.size > 1, scale_reference=ref,
+            identify_masses=self.identify_masses, fit_dead_time=taus.shape[1] > 1, scale_reference=ref,
             fixed_gamma=gammas[:, 0] if self.fix_gamma else None,
-            fixed_dead_time=float(taus[0]) if taus.size == 1 else None,
+            fixed_dead_time=taus[:, 0] if taus.shape[1] == 1 else None,
         )
         g_hi_default = 1.5 * float(np.max(gammas)) + 1e-3
         g_lo, g_hi = self.gamma_bounds if self.gamma_bounds is not None else (0.0, g_hi_default)
@@ -406,12 +459,78 @@ class ArmIdentifier:
             final, oe = eq_params, None
         self.params_ = final
         self._finish(final, layout, prepared, problem, cost, deficient, best, eq_diag, oe, gammas, taus,
-                     grid_seconds, exps)
+                     grid_seconds, exps, search)
         return self
 
+    # ------------------------------------------------------------------ grid
+    def _grid(self, reg: Regressor, gain_ref: tuple[int, float] | None
+              ) -> tuple[GridProblem, np.ndarray, np.ndarray, dict[str, Any]]:
+        """The equation-error landscape, with per-actuator dead times searched as configured.
+
+        Returns the problem whose landscape is kept (for a coordinate search: the one at the chosen
+        dead times, a dead-time axis of length 1), its cost and rank-deficiency arrays, and a
+        record of the search (``method``, ``points`` evaluated, ``steps``, the common start).
+        """
+        m, n_t = reg.X.shape[0], reg.X.shape[1]
+        exhaustive = not self.share_dead_time and self.dead_time_search == "exhaustive" and n_t > 1
+        problem = GridProblem(reg, share_gamma=self.share_gamma, share_dead_time=not exhaustive,
+                              gain_reference=gain_ref)
+        cost, deficient = problem.costs()
+        search = self.dead_time_search
+        if search == "auto" and not self.share_dead_time and n_t > 1:
+            search = "coordinate" if 2 * (m + 1) * cost.size <= COORDINATE_SEARCH_POINTS else "common"
+            if search == "common":
+                self._say(f"grid: one common dead time on the grid ({cost.size:,} points; a coordinate search "
+                          f"over each actuator's would take about {2 * (m + 1)} times that); each actuator's "
+                          "own is refined by output error")
+        if self.share_dead_time or exhaustive or n_t == 1 or search == "common":
+            method = "none" if n_t == 1 else ("exhaustive" if exhaustive else "common")
+            return problem, cost, deficient, {"method": method, "points": int(cost.size)}
+        points = int(cost.size)
+        ax = problem.axes.index("dead_time")
+        best = self._select(problem, cost, deficient, 1, "nnls")[0]  # positivity-constrained, as the final choice
+        a, cur = problem.decode(best["flat"])[0], float(best["cost"])
+        start = [float(reg.dead_times[j, a[j]]) for j in range(m)]
+        self._say(f"grid: {points:,} points with one common dead time ({start[0]:.4g} s best); "
+                  "searching each actuator's own")
+        # coordinate search, every gamma combination at each step: all dead times shifted together
+        # along the grid (the valley where they trade against d/k), then each actuator's over its
+        # grid with the others held; until a round of m + 1 steps changes nothing.  Each step's
+        # best constrained point includes the current one, so the cost never rises.
+        steps, settled, kinds = 0, 0, m + 1
+        while settled < kinds and steps < _MAX_DEAD_TIME_SWEEPS * kinds:
+            j = steps % kinds - 1  # -1: the common shift
+            if j < 0:
+                dmap = a[:, None] + np.arange(-int(a.min()), n_t - int(a.max()))[None, :]
+            else:
+                dmap = np.tile(a[:, None], (1, n_t))
+                dmap[j] = np.arange(n_t)
+            problem = problem.with_dead_time_map(dmap)
+            cost, deficient = problem.costs()
+            points += int(cost.size)
+            steps += 1
+            best = self._select(problem, cost, deficient, 1, "nnls")[0]
+            new = problem.decode(best["flat"])[0]
+            if np.any(new != a) and float(best["cost"]) < cur * (1.0 - 1e-12):
+                a, cur = new, float(best["cost"])
+                settled = 1  # this move is optimal given the rest; the others are to be checked again
+            else:
+                settled += 1
+        # the last step's landscape at the chosen dead times (a column of its map) is the one kept
+        keep = np.flatnonzero(np.all(problem.dead_time_map == a[:, None], axis=0))[:1]
+        cost, deficient = np.take(cost, keep, axis=ax), np.take(deficient, keep, axis=ax)
+        return problem.with_dead_time_map(a[:, None]), cost, deficient, {
+            "method": "coordinate", "points": points, "steps": steps, "converged": settled >= kinds,
+            "start_common_dead_time_s": start[0],
+            "dead_time_s": [float(reg.dead_times[k, a[k]]) for k in range(m)],
+        }
+
     # ------------------------------------------------------------------ selection
-    def _select(self, problem: GridProblem, cost: np.ndarray, deficient: np.ndarray) -> list[dict[str, Any]]:
-        """Best constrained grid points, distinct (not grid neighbours), by branch and bound."""
+    def _select(self, problem: GridProblem, cost: np.ndarray, deficient: np.ndarray,
+                n_best: int | None = None, method: Literal["cvxpy", "nnls"] = "cvxpy") -> list[dict[str, Any]]:
+        """Best constrained grid points (``n_best``, default ``n_refine``), distinct (not grid
+        neighbours), by branch and bound; ``method``: that of :class:`PositiveLS`."""
+        n_best = self.n_refine if n_best is None else n_best
         flat = cost.ravel()
         ok = ~deficient.ravel()
         if not np.any(ok):
@@ -423,14 +542,14 @@ class ArmIdentifier:
         k = min(cand.size, 4096)
         top = cand[np.argpartition(flat[cand], k - 1)[:k]] if k < cand.size else cand
         top = top[np.argsort(flat[top], kind="stable")]
-        solver: PositiveLS | None = None
+        solvers = self._positive_ls  # built once per problem size, shared by every selection of the fit
         evaluated: list[dict[str, Any]] = []
         max_eval = 400
         for n_eval, fi in enumerate(top):
             lower = float(flat[fi])
             done = sorted(evaluated, key=lambda d: d["cost"])
-            chosen = _distinct(problem, done, self.n_refine)
-            if len(chosen) >= self.n_refine and chosen[-1]["cost"] <= lower:
+            chosen = _distinct(problem, done, n_best)
+            if len(chosen) >= n_best and chosen[-1]["cost"] <= lower:
                 break
             if n_eval >= max_eval and chosen:
                 break
@@ -439,9 +558,10 @@ class ArmIdentifier:
             theta, *_ = np.linalg.lstsq(phi, y, rcond=None)
             constrained = False
             if np.any(theta < 0):
-                if solver is None:
-                    solver = PositiveLS(phi.shape[1])
-                theta, c = solver.solve(phi, y)
+                key = (phi.shape[1], method)
+                if key not in solvers:
+                    solvers[key] = PositiveLS(phi.shape[1], method)
+                theta, c = solvers[key].solve(phi, y)
                 constrained = True
             else:
                 r = phi @ theta - y
@@ -450,7 +570,7 @@ class ArmIdentifier:
             evaluated.append({"flat": int(fi), "cost": c, "theta": theta, "phi": phi, "names": names,
                               "constrained": constrained, "lower": lower})
         done = sorted(evaluated, key=lambda d: d["cost"])
-        return _distinct(problem, done, self.n_refine)
+        return _distinct(problem, done, n_best)
 
     def _params_from_theta(self, problem: GridProblem, theta: np.ndarray, a: np.ndarray, b: np.ndarray) -> ArmParams:
         reg = problem.reg
@@ -467,7 +587,7 @@ class ArmIdentifier:
             vals[ref.parameter if shared else f"{ref.parameter}[{ref.index}]"] = float(ref.value)
         for j in range(m):
             vals[f"gamma[{j}]"] = float(reg.gammas[j, b[j]])
-            vals[f"dead_time[{j}]"] = float(reg.dead_times[a[j]])
+            vals[f"dead_time[{j}]"] = float(reg.dead_times[j, a[j]])
         k = vals.get("stiffness")
         stiff = np.full(n, k) if k is not None else np.array([vals[f"stiffness[{i}]"] for i in range(n)])
         if np.any(stiff <= 0):
@@ -550,13 +670,14 @@ class ArmIdentifier:
         taus: np.ndarray,
         grid_seconds: float,
         exps: list[Experiment],
+        search: dict[str, Any],
     ) -> None:
         m = final.n_actuators
-        if oe is not None:
-            an = ident.output_error_analysis(
+        if oe is not None:  # reported: the sandwich (HAC) covariance; the classic one for comparison
+            classic, an = mism.output_error_analyses(
                 oe["x"], oe["jacobian"], oe["residual"], oe["names"],
                 log_mask=[layout.is_log(nm) for nm in oe["names"]], level=self.level,
-                scale_fixed=self.scale_reference is not None,
+                scale_fixed=self.scale_reference is not None, blocks=oe["n_per_exp"], width=final.n_segments,
             )
         else:
             phi, names, theta = best["phi"], best["names"], best["theta"]
@@ -570,11 +691,25 @@ class ArmIdentifier:
             g = final.actuation.gamma
             intervals["gamma_s"] = Interval(estimate=g, low=np.maximum(g - half, 0.0), high=g + half, std=sd,
                                             unit="s", log_scale=False, level=self.level, method="held (given std)")
+        if self.dead_time_std is not None:  # held per-actuator dead times with their own uncertainty
+            sd = np.asarray(self.dead_time_std, dtype=np.float64)
+            half = ident.z_value(self.level) * np.where(np.isfinite(sd), sd, 0.0)
+            tau = final.actuation.dead_time
+            intervals["dead_time_s"] = Interval(estimate=tau, low=np.maximum(tau - half, 0.0), high=tau + half,
+                                                std=sd, unit="s", log_scale=False, level=self.level,
+                                                method="held (given std)")
         ratios = ident.ratio_intervals(an, final, level=self.level, share_stiffness=self.share_stiffness,
                                        fixed=layout.fixed)
+        classic_iv: dict[str, Interval] = {}
+        if oe is not None:
+            classic_iv = {**ident.family_intervals(classic, final, layout_fixed=layout.fixed, level=self.level),
+                          **{k: v for k, v in intervals.items() if v.method.startswith("held")},
+                          **ident.ratio_intervals(classic, final, level=self.level,
+                                                  share_stiffness=self.share_stiffness, fixed=layout.fixed)}
         diag: dict[str, Any] = {
             "equation_error": {k: v for k, v in eq_diag.items() if k != "rank_message"},
             "grid_point_constrained": bool(best["constrained"]),
+            "dead_time_search": search,
             "grid_deficient_fraction": float(np.mean(deficient)),
         }
         diag.update(an["diagnostics"])
@@ -584,6 +719,9 @@ class ArmIdentifier:
             diag["interval_check"] = ident.interval_check(oe["fun"], an, oe["bounds"], level=self.level,
                                                           batch=oe["batch"])
             oe["model"].monitor = None
+            diag.update(mism.mismatch_diagnosis(oe["jacobian"], oe["residual"], oe["n_per_exp"], final.n_segments,
+                                                sigma2=an["sigma2"], noise_var=mism.noise_variances(exps),
+                                                names=[e.name for e in exps]))
         metrics: dict[str, Any] = {
             "equation_error_sse": float(best["cost"]),
             "equation_error_rms_Nm": float(math.sqrt(best["cost"] / max(problem.reg.y.size, 1))),
@@ -595,18 +733,18 @@ class ArmIdentifier:
             meas = np.concatenate([p.exp.q for p in prepared])
             denom = np.linalg.norm(meas - meas.mean(axis=0), axis=0)
             fit = 100.0 * (1.0 - np.linalg.norm(res, axis=0) / np.where(denom > 0, denom, np.nan))
-            metrics.update({"output_rmse_rad": rmse.tolist(), "output_fit_percent": fit.tolist(),
+            metrics.update({"output_rmse_rad": rmse.tolist(), "in_sample_fit_percent": fit.tolist(),
                             "output_rms_rad": float(math.sqrt(np.mean(res**2)))})
         marg = _marginals(problem, cost, m)
         a_best, b_best = problem.decode(best["flat"])
         land = LandscapeSummary(
             gamma_grid=gammas[0] if np.allclose(gammas, gammas[0]) else gammas,
-            dead_time_grid=taus,
+            dead_time_grid=taus[0] if np.allclose(taus, taus[0]) else taus,
             marginal_min=marg,
             best_gamma=np.array([gammas[j, b_best[j]] for j in range(m)]),
-            best_dead_time=np.array([taus[a_best[j]] for j in range(m)]),
+            best_dead_time=np.array([taus[j, a_best[j]] for j in range(m)]),
             best_cost=float(best["cost"]),
-            n_points=int(cost.size),
+            n_points=int(search["points"]),
             seconds=float(grid_seconds),
         )
         boot: dict[str, Interval] = {}
@@ -618,10 +756,11 @@ class ArmIdentifier:
         self.intervals_ = intervals
         self.ratio_intervals_ = ratios
         self.bootstrap_intervals_ = boot
-        self.result_ = FitResult(
+        self.result_ = mism.mark_untrusted(FitResult(
             params=final, intervals=intervals, ratio_intervals=ratios, diagnostics=diag, metrics=metrics,
             settings=self._settings(gammas, taus), landscape=land, bootstrap_intervals=boot,
-        )
+            classic_intervals=classic_iv,
+        ))
 
     def _bootstrap(self, layout: Layout, prepared: Sequence[Prepared], final: ArmParams,
                    exps: list[Experiment]) -> dict[str, Interval]:
@@ -645,6 +784,15 @@ class ArmIdentifier:
 
 
 # --------------------------------------------------------------------------- helpers
+COORDINATE_SEARCH_POINTS = 50_000_000
+"""Most grid points ``dead_time_search="auto"`` spends on a coordinate search over per-actuator
+dead times: about 3 s at the grid's 57 ns per point (``benchmarks/fit.py``)."""
+
+_MAX_DEAD_TIME_SWEEPS = 4
+"""Most sweeps over the actuators of the dead-time coordinate search (it stops when none changes:
+on the synthetic arms of the tests after two)."""
+
+
 def _is_scale(name: str) -> bool:
     return name.split("[")[0] in ("stiffness", "damping", "gain", "mass")
 

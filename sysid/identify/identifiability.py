@@ -27,7 +27,7 @@ from typing import Any
 import numpy as np
 from scipy import stats
 
-from sysid.errors import NotIdentifiableError
+from sysid.errors import NotIdentifiableError, ShapeError
 from sysid.identify.experiment import Experiment
 from sysid.identify.results import Interval
 from sysid.model.params import ArmParams
@@ -244,11 +244,13 @@ def output_error_analysis(
     log_mask: Sequence[bool],
     level: float = 0.95,
     scale_fixed: bool = False,
+    covariance: np.ndarray | None = None,
 ) -> dict[str, Any]:
     """Covariance of an output-error (nonlinear least-squares) estimate.
 
     ``cov = sigma^2 (J^T J)^+`` with ``sigma^2`` the residual variance (dof-corrected), valid when
-    the output residuals are white measurement noise (check with :func:`sysid.identify.validation.whiteness`).
+    the output residuals are white measurement noise (check with :func:`sysid.identify.validation.whiteness`),
+    unless ``covariance`` gives another estimate (the sandwich of :mod:`sysid.identify.mismatch`).
 
     Parameters
     ----------
@@ -266,6 +268,9 @@ def output_error_analysis(
         Confidence level.
     scale_fixed
         A scale reference fixed one parameter (the common scale is then not a free direction).
+    covariance : (p, p), optional
+        Use this covariance of ``x`` instead of ``sigma^2 (J^T J)^+`` (the intervals, ratios and
+        the scale block follow it; ``sigma2`` stays the residual variance).
 
     Returns
     -------
@@ -277,6 +282,10 @@ def output_error_analysis(
     jac = np.asarray(jac, dtype=np.float64)
     resid = np.asarray(resid, dtype=np.float64)
     cov, sigma2, s, rank = _covariance(jac, resid)
+    if covariance is not None:
+        cov = np.asarray(covariance, dtype=np.float64)
+        if cov.shape != (x.size, x.size):
+            raise ShapeError(f"covariance: expected ({x.size}, {x.size}) for {x.size} parameters, got {cov.shape}")
     diag = {
         "output_error": {
             "singular_values": s.tolist(),
@@ -339,7 +348,9 @@ def interval_check(
 
     For each parameter ``k`` the estimate is moved to the end of its interval along the
     conditional direction ``delta = z Sigma e_k / sqrt(Sigma_kk)`` (where the other parameters move
-    with it as the covariance says).  A linear model predicts a cost increase of ``sigma^2 z^2``; the
+    with it as the covariance says).  A linear model predicts a cost increase of ``sigma^2 z^2``
+    (``delta^T J^T J delta`` when ``an`` carries ``gauss_newton = J^T J``, as a sandwich covariance
+    does, whose ends are not ``sigma^2 z^2`` away); the
     ratio of the actual to the predicted increase is reported for both ends.  A ratio well below 1
     means the valley is flatter than the linearisation thinks; well above 1 means the straight line
     leaves a curved (banana-shaped) valley.  Either way the Wald interval misdescribes the region
@@ -378,9 +389,11 @@ def interval_check(
     c0 = float(r0 @ r0)
     lo, hi = (np.full(x.size, -np.inf), np.full(x.size, np.inf)) if bounds is None else bounds
     log_mask = np.asarray(an.get("log_mask", [False] * x.size), dtype=bool)
+    hess = an.get("gauss_newton")
     ends: list[np.ndarray] = []
     which: list[str] = []
     undetermined: list[str] = []
+    predicted: list[float] = []
     for k, name in enumerate(an["names"]):
         sd = math.sqrt(max(cov[k, k], 0.0))
         if sd == 0 or not math.isfinite(sd):
@@ -391,9 +404,11 @@ def interval_check(
             continue
         ends += [np.clip(x - delta, lo, hi), np.clip(x + delta, lo, hi)]
         which.append(name)
+        pred = float(delta @ np.asarray(hess) @ delta) if hess is not None else sigma2 * z * z
+        predicted += [pred, pred]
     if ends:
         res = batch(np.array(ends)) if batch is not None else np.array([fun(e) for e in ends])
-        rise = (np.sum(res * res, axis=1) - c0) / (sigma2 * z * z)
+        rise = (np.sum(res * res, axis=1) - c0) / np.maximum(np.array(predicted), np.finfo(float).tiny)
     else:
         rise = np.zeros(0)
     ratios = {name: [float(rise[2 * i]), float(rise[2 * i + 1])] for i, name in enumerate(which)}

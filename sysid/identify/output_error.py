@@ -99,9 +99,14 @@ def make_layout(
     fit_dead_time: bool,
     scale_reference: ScaleReference | None,
     fixed_gamma: np.ndarray | None = None,
-    fixed_dead_time: float | None = None,
+    fixed_dead_time: Any = None,
 ) -> Layout:
-    """The output-error parameter layout of a fit (held, fixed and free parameters by name)."""
+    """The output-error parameter layout of a fit (held, fixed and free parameters by name).
+
+    ``fixed_gamma`` ``(m,)`` [s]: time constants held at known values (zero-width intervals);
+    ``fixed_dead_time`` (scalar or ``(m,)``) [s]: dead times held (not identified) when
+    ``fit_dead_time`` is False, one value for all actuators or one each.
+    """
     n, m = base.n_segments, base.n_actuators
     names: list[str] = []
     names += ["stiffness"] if share_stiffness else [f"stiffness[{i}]" for i in range(n)]
@@ -117,8 +122,9 @@ def make_layout(
     if fit_dead_time:
         names += ["dead_time"] if share_dead_time else [f"dead_time[{j}]" for j in range(m)]
     held: dict[str, float] = {}
-    if not fit_dead_time and fixed_dead_time is not None:  # the single value of the grid, not the guess's
-        held.update({f"dead_time[{j}]": float(fixed_dead_time) for j in range(m)})
+    if not fit_dead_time and fixed_dead_time is not None:  # the grid's single value(s), not the guess's
+        tau = np.broadcast_to(np.asarray(fixed_dead_time, dtype=np.float64), (m,))
+        held.update({f"dead_time[{j}]": float(tau[j]) for j in range(m)})
     if scale_reference is not None:
         fam = scale_reference.parameter
         shared = (fam == "stiffness" and share_stiffness) or (fam == "damping" and share_damping)

@@ -9,6 +9,7 @@ prepared experiments (:class:`Prepared`, :func:`prepare`), the filtered equation
 
 from __future__ import annotations
 
+import copy
 import itertools
 import math
 from collections.abc import Sequence
@@ -32,6 +33,7 @@ __all__ = [
     "ScaleReference",
     "build_regressor",
     "grid_costs",
+    "per_actuator_grid",
 ]
 
 _RANK_TOL = 1e-10  # squared sine of the angle below which a column counts as dependent
@@ -286,6 +288,27 @@ def prepare(experiments: Sequence[Experiment], smoother: SavitzkyGolay,
 
 
 # --------------------------------------------------------------------------- regressor
+def per_actuator_grid(name: str, values: Any, m: int) -> np.ndarray:
+    """A grid for all actuators ``(K,)`` or per actuator ``(m, K)`` as ``(m, K)`` [s].
+
+    Raises
+    ------
+    ParameterError
+        Another shape, no values, or a value that is negative or not finite.
+    """
+    v = np.asarray(values, dtype=np.float64)
+    if v.ndim == 0:
+        v = v[None]
+    if v.ndim == 1:
+        v = np.tile(v, (m, 1))
+    if v.ndim != 2 or v.shape[0] != m or v.shape[1] < 1:
+        raise ParameterError(f"{name}: expected (K,) values for all actuators or ({m}, K), one row per "
+                             f"actuator [s]; got shape {np.shape(values)}")
+    if not np.all(np.isfinite(v)) or np.any(v < 0):
+        raise ParameterError(f"{name}: expected finite values >= 0 [s]; remove the negative or missing ones")
+    return v
+
+
 @dataclass(frozen=True, eq=False)
 class Regressor:
     """The equation-error least-squares problem ``min ||F th_f + X(g, tau) th_a - y||``.
@@ -303,7 +326,9 @@ class Regressor:
     fixed_names : list[str]
         Names of the columns of ``F`` (``"stiffness"``, ``"stiffness[2]"``, ``"damping"``, ``"mass[0]"``).
     gammas : (m, G) [s]
-    dead_times : (T,) [s]
+    dead_times : (m, T) [s]
+        Candidate dead times per actuator (row ``j``: actuator ``j``'s; the same row for all
+        actuators unless each has its own, e.g. one known value each).
     """
 
     F: np.ndarray
@@ -360,8 +385,8 @@ def build_regressor(
         Smoothed experiments.
     gammas : (m, G) [s]
         Candidate time constants per actuator.
-    dead_times : (T,) [s]
-        Candidate dead times.
+    dead_times : (T,) or (m, T) [s]
+        Candidate dead times, for all actuators or per actuator (row ``j``: actuator ``j``'s).
     share_stiffness, share_damping
         One value for all segments, or one per segment.
     identify_masses
@@ -379,6 +404,7 @@ def build_regressor(
     filt = equation_filter if equation_filter is not None else EquationFilter()
     model = PlanarPCC(params)
     n, m = params.n_segments, params.n_actuators
+    dead_times = per_actuator_grid("dead_times", dead_times, m)
     eye = np.eye(n)
     unit_models = [PlanarPCC(params.replace(masses=eye[i])) for i in range(n)] if identify_masses else []
     f_blocks: list[np.ndarray] = []
@@ -428,11 +454,12 @@ def build_regressor(
             nm.pop(k)
         f_blocks.append(np.stack([c[r].ravel() for c in cols], axis=1) if cols else np.zeros((int(r.sum()) * n, 0)))
         y_blocks.append(y[r].ravel())
-        xs = np.empty((m, dead_times.size, gammas.shape[1], int(r.sum()) * n))
+        n_t = dead_times.shape[1]
+        xs = np.empty((m, n_t, gammas.shape[1], int(r.sum()) * n))
         for j in range(m):
-            bank = filter_bank(p.t_eq, p.t_u, p.u[:, j], gammas[j], dead_times)  # (T, G, M)
+            bank = filter_bank(p.t_eq, p.t_u, p.u[:, j], gammas[j], dead_times[j])  # (T, G, M)
             col = _lfilter(h, _actuator_columns(model, qs, j, bank), 2)  # (T, G, M, n)
-            xs[j] = -col[:, :, r].reshape(dead_times.size, gammas.shape[1], -1)
+            xs[j] = -col[:, :, r].reshape(n_t, gammas.shape[1], -1)
         x_blocks.append(xs)
         names = nm
     return Regressor(
@@ -550,9 +577,15 @@ class GridProblem:
     share_gamma
         One gamma for all actuators.
     share_dead_time
-        One dead time for all actuators.
+        One dead-time axis for all actuators (see ``dead_time_map``).
     gain_reference
         ``(actuator, value)`` of a known gain, or None.
+    dead_time_map : (m, S) int, optional
+        With ``share_dead_time``: index ``s`` of the one dead-time axis puts actuator ``j`` at its
+        dead-time index ``dead_time_map[j, s]``.  Default: ``s`` for every actuator (one common dead
+        time).  A map with actuator ``j``'s row ``0 .. T-1`` and the others constant is one step of
+        a coordinate search over per-actuator dead times (:meth:`with_dead_time_map`); ``(m, 1)``
+        holds each actuator at its own.
 
     Notes
     -----
@@ -567,6 +600,7 @@ class GridProblem:
         share_gamma: bool = False,
         share_dead_time: bool = True,
         gain_reference: tuple[int, float] | None = None,
+        dead_time_map: Any = None,
     ) -> None:
         self.reg = reg
         m, T, G, R = reg.X.shape
@@ -595,20 +629,42 @@ class GridProblem:
         self.c0 = float(yt @ yt)
         self.yy = float(reg.y @ reg.y)
         self.zero_col = nu <= 1e-12 * max(float(np.max(nu)), 1e-300)
-        # axes of the landscape
+        self._set_axes(dead_time_map)
+
+    def _set_axes(self, dead_time_map: Any) -> None:
+        """The dead-time map and the axes of the landscape."""
+        m, T, G = self.m, self.T, self.G
+        if dead_time_map is None:
+            dmap = np.tile(np.arange(T), (m, 1))
+        else:
+            if not self.share_dead_time:
+                raise ParameterError("dead_time_map: only with share_dead_time=True (one dead-time axis to map)")
+            dmap = np.asarray(dead_time_map)
+            if dmap.ndim != 2 or dmap.shape[0] != m or dmap.shape[1] < 1 or dmap.dtype.kind not in "iu" \
+                    or np.any(dmap < 0) or np.any(dmap >= T):
+                raise ParameterError(f"dead_time_map: expected ({m}, S) integer indices into the {T} dead "
+                                     f"times of the grid; got shape {dmap.shape}")
+        self.dead_time_map = dmap.astype(int)
         axes: list[tuple[str, int]] = []
-        if share_dead_time:
-            axes.append(("dead_time", T))
-        if share_gamma:
+        if self.share_dead_time:
+            axes.append(("dead_time", self.dead_time_map.shape[1]))
+        if self.share_gamma:
             axes.append(("gamma", G))
         for j in range(m):
-            if not share_dead_time:
+            if not self.share_dead_time:
                 axes.append((f"dead_time[{j}]", T))
-            if not share_gamma:
+            if not self.share_gamma:
                 axes.append((f"gamma[{j}]", G))
         self.axes = [a for a, _ in axes]
         self.shape = tuple(s for _, s in axes)
         self.size = int(np.prod(self.shape)) if self.shape else 1
+
+    def with_dead_time_map(self, dead_time_map: Any) -> GridProblem:
+        """The same problem (projections and Gram tables shared, not recomputed) with another
+        ``dead_time_map`` ``(m, S)``; needs ``share_dead_time``."""
+        out = copy.copy(self)
+        out._set_axes(np.asarray(dead_time_map))
+        return out
 
     # ------------------------------------------------------------------ indexing
     def col(self, j: int, a: int, b: int) -> int:
@@ -618,8 +674,8 @@ class GridProblem:
     def decode(self, flat: int) -> tuple[np.ndarray, np.ndarray]:
         """Grid point -> (dead-time indices ``(m,)``, gamma indices ``(m,)``)."""
         coords = dict(zip(self.axes, np.unravel_index(int(flat), self.shape))) if self.shape else {}
-        a = np.array([coords["dead_time"] if self.share_dead_time else coords[f"dead_time[{j}]"]
-                      for j in range(self.m)], dtype=int)
+        a = np.array([self.dead_time_map[j, coords["dead_time"]] if self.share_dead_time
+                      else coords[f"dead_time[{j}]"] for j in range(self.m)], dtype=int)
         b = np.array([coords["gamma"] if self.share_gamma else coords[f"gamma[{j}]"]
                       for j in range(self.m)], dtype=int)
         return a, b
@@ -629,7 +685,11 @@ class GridProblem:
         coords = []
         for name in self.axes:
             if name == "dead_time":
-                coords.append(a[0])
+                hit = np.flatnonzero(np.all(self.dead_time_map == np.asarray(a, dtype=int)[:, None], axis=0))
+                if hit.size == 0:
+                    raise ParameterError(f"encode: dead-time indices {list(a)} are not on this problem's "
+                                         "dead_time_map; pass indices from decode()")
+                coords.append(int(hit[0]))
             elif name == "gamma":
                 coords.append(b[0])
             else:
@@ -649,11 +709,12 @@ class GridProblem:
         m, T, G = self.m, self.T, self.G
         ref = self.gain_reference
         inner = [j for j in range(m) if ref is None or j != ref[0]]
+        dmap = self.dead_time_map
         own_t = 1 if self.share_dead_time else T
         own_g = 1 if self.share_gamma else G
         outer_dims: list[int] = []
         if self.share_dead_time:
-            outer_dims.append(T)
+            outer_dims.append(dmap.shape[1])
         if self.share_gamma:
             outer_dims.append(G)
         if ref is not None:
@@ -668,14 +729,14 @@ class GridProblem:
             sb = oc.pop(0) if self.share_gamma else None
             cols = []
             for _j in inner:
-                ta = [sa] if sa is not None else range(T)
+                ta = [dmap[_j, sa]] if sa is not None else range(T)
                 tb = [sb] if sb is not None else range(G)
                 cols.append([self.col(_j, a, b_) for a in ta for b_ in tb])
             allc = np.concatenate(cols) if cols else np.zeros(0, int)
             b = self.b0[allc].copy()
             c0 = self.c0
             if ref is not None:
-                ra = sa if sa is not None else oc[0]
+                ra = dmap[ref[0], sa] if sa is not None else oc[0]
                 rb = sb if sb is not None else oc[1]
                 rc = self.col(ref[0], ra, rb)
                 v = ref[1] * self.nu[rc]
@@ -740,12 +801,28 @@ def grid_costs(problem: GridProblem) -> np.ndarray:
 
 # --------------------------------------------------------------------------- constrained LS
 class PositiveLS:
-    """``min ||R th - z||^2  s.t.  th >= 0`` with cvxpy, built once (Parameters, CLARABEL)."""
+    """``min ||Phi th - y||^2  s.t.  th >= 0`` through the ``(p, p)`` triangle of a QR factorisation.
 
-    def __init__(self, p: int) -> None:
+    Parameters
+    ----------
+    p
+        Number of columns (parameters).
+    method
+        ``"cvxpy"`` (default): a conic program built once with Parameters and solved with CLARABEL
+        (SCS if it fails).  ``"nnls"``: :func:`scipy.optimize.nnls`, the active-set algorithm on the
+        same triangle: the same optimum (to CLARABEL's ~1e-8), without cvxpy's per-solve set-up
+        (tens of milliseconds): for the many solves of a dead-time coordinate search.
+    """
+
+    def __init__(self, p: int, method: Literal["cvxpy", "nnls"] = "cvxpy") -> None:
+        if method not in ("cvxpy", "nnls"):
+            raise ParameterError(f"method: expected 'cvxpy' or 'nnls', got {method!r}")
+        self.p = p
+        self.method = method
+        if method == "nnls":
+            return
         import cvxpy as cp
 
-        self.p = p
         self._R = cp.Parameter((p, p))
         self._z = cp.Parameter(p)
         self._th = cp.Variable(p)
@@ -757,6 +834,12 @@ class PositiveLS:
         scale = np.where(scale > 0, scale, 1.0)
         qm, rm = np.linalg.qr(phi / scale)
         z = qm.T @ y
+        if self.method == "nnls":
+            from scipy.optimize import nnls
+
+            th = nnls(rm, z)[0] / scale
+            r = phi @ th - y
+            return th, float(r @ r)
         self._R.value = rm
         self._z.value = z
         try:

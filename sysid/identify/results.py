@@ -18,9 +18,13 @@ tables that say where the numbers came from and how good they are:
 ``[ratio_intervals.<ratio>]``
     The same for ratios that the data determine sharply even when the absolute scale is weak
     (``stiffness_over_damping_per_s``, ``gain_over_stiffness_rad_per_unit``).
+``[classic_intervals.<family or ratio>]``
+    The same intervals from the classic covariance ``sigma^2 (J^T J)^+`` (white residuals
+    assumed), beside the reported sandwich (HAC) ones for comparison (:mod:`sysid.identify.mismatch`).
 ``[diagnostics]``
     Conditioning and identifiability figures (see :mod:`sysid.identify.identifiability`), including
-    ``scale_weakly_identified`` and ``scale_relative_singular_value``.
+    ``scale_weakly_identified`` and ``scale_relative_singular_value``; ``model_mismatch`` with its
+    ``model_mismatch_reasons`` and ``[diagnostics.mismatch]`` (:mod:`sysid.identify.mismatch`).
 
 No wall-clock durations are written (they differ from run to run): with the same inputs,
 settings and ``SOURCE_DATE_EPOCH`` the file is the same, byte for byte.
@@ -190,6 +194,9 @@ class FitResult:
     bootstrap_intervals : dict[str, Interval]
         Percentile intervals from refits on experiments resampled with replacement (empty unless
         requested).
+    classic_intervals : dict[str, Interval]
+        The intervals (families and ratios) from the classic covariance ``sigma^2 (J^T J)^+``, for
+        comparison with ``intervals`` when those come from a sandwich covariance (empty otherwise).
     """
 
     params: ArmParams
@@ -200,11 +207,13 @@ class FitResult:
     settings: Mapping[str, Any] = field(default_factory=dict)
     landscape: LandscapeSummary | None = None
     bootstrap_intervals: Mapping[str, Interval] = field(default_factory=dict)
+    classic_intervals: Mapping[str, Interval] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         if not isinstance(self.params, ArmParams):
             raise ParameterError(f"FitResult.params: expected ArmParams, got {type(self.params).__name__}")
-        for name in ("intervals", "ratio_intervals", "diagnostics", "metrics", "settings", "bootstrap_intervals"):
+        for name in ("intervals", "ratio_intervals", "diagnostics", "metrics", "settings", "bootstrap_intervals",
+                     "classic_intervals"):
             object.__setattr__(self, name, dict(getattr(self, name)))
 
     @property
@@ -219,6 +228,7 @@ class FitResult:
             "intervals": {k: v.to_dict() for k, v in self.intervals.items()},
             "ratio_intervals": {k: v.to_dict() for k, v in self.ratio_intervals.items()},
             "bootstrap_intervals": {k: v.to_dict() for k, v in self.bootstrap_intervals.items()},
+            "classic_intervals": {k: v.to_dict() for k, v in self.classic_intervals.items()},
             "diagnostics": toml_safe(self.diagnostics),
         }
         if self.landscape is not None:
@@ -346,7 +356,7 @@ def read_params_toml(path: str | Path) -> tuple[ArmParams, dict[str, Any]]:
         raise FileFormatError(f"{path}: not valid TOML ({err}); was it written by softarm?") from err
     params = ArmParams.from_toml_dict(doc, source=str(path))
     rest = {k: v for k, v in doc.items() if k not in ("format", "format_version", "arm")}
-    for key in ("intervals", "ratio_intervals", "bootstrap_intervals"):
+    for key in ("intervals", "ratio_intervals", "bootstrap_intervals", "classic_intervals"):
         if key in rest:
             try:
                 rest[key] = {k: Interval.from_dict(v) for k, v in rest[key].items()}

@@ -135,3 +135,38 @@ def test_fit_with_per_file_load_manifests_reports_splits_and_fixes_the_scale(fil
     pred = read_recording(val / "predicted" / "step.mcap")
     assert {"/predicted/q", "/measured/q"} <= set(pred.channels)
     assert (val / "predicted" / "step.csv").is_file()
+
+
+def test_loads_of_several_records_in_one_manifest_keyed_by_file(files, tmp_path, capsys):
+    from dataclasses import replace
+
+    from sensing.pipeline import load_experiments
+    from sysid.errors import DataError
+
+    r = files
+    # one manifest for every record: the step record and both loads, each load keyed to its file
+    # (the world-axes and the base-axes descriptions of the same 0.2 N tip load)
+    keyed = tuple(LoadRole(name=f"tip_{frame}", channel="/load/tip", fields=(0, 1, 2), segment=2, arc_length_m=0.063,
+                           frame=frame, file=f"load_{frame}.mcap") for frame in ("world", "base"))
+    one = replace(Manifest.from_toml(_manifest(None)), loads=keyed)
+    assert Manifest.from_toml(one.to_toml()) == one  # the file keys round-trip
+    (r / "all.toml").write_text(one.to_toml(), encoding="utf-8")
+    # QUICK with one refinement step: both fits are compared with each other, not with the truth
+    common = ["fit", str(r / "step.mcap"), "--settings", str(r / "fit.toml"), "--known-load", str(r / "load_world.mcap"),
+              "--known-load", str(r / "load_base.mcap"), *QUICK[:4], "--max-nfev", "1", *QUICK[6:]]
+    assert main([*common, "--manifest", str(r / "all.toml"), "--load-manifest", str(r / "all.toml"),
+                 "--out", str(tmp_path / "one")]) == 0
+    one_fit = json.loads(capsys.readouterr().out)
+    assert main([*common, "--manifest", str(r / "arm.toml"), "--load-manifest", str(r / "load_world.toml"),
+                 "--load-manifest", str(r / "load_base.toml"), "--out", str(tmp_path / "per_file")]) == 0
+    per_file = json.loads(capsys.readouterr().out)
+    # the same forces read from the same files give the same experiments, so the two fits agree to
+    # round-off (a load applied in the wrong axes would be 0.11 N off in x and move k by percent)
+    assert one_fit["scale_fixed_by_reference"] is True
+    for key in ("stiffness_Nm_per_rad", "damping_Nms_per_rad", "gain_per_unit"):
+        np.testing.assert_allclose(one_fit[key], per_file[key], rtol=1e-9)
+    # a key naming no recording given is refused in one line, before anything is read
+    (r / "typo.toml").write_text(replace(one, loads=(replace(keyed[0], file="load-world.mcap"),)).to_toml(),
+                                 encoding="utf-8")
+    with pytest.raises(DataError, match=r"\[load.tip_world\] file = 'load-world.mcap' names none of the recordings"):
+        load_experiments([r / "load_world.mcap"], r / "typo.toml", check_load_files=[r / "step.mcap"])

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from cli.main import main
-from sysid.errors import DataError, ParameterError
+from sysid.errors import ParameterError
 
 POSE = ("x", "y", "z", "qx", "qy", "qz", "qw")
 QUICK = ["--mass-kg", "0.034", "--gamma-grid", "0.04:0.4:3", "--n-refine", "1", "--max-nfev", "5",
@@ -103,13 +103,13 @@ def test_fit_on_plotjuggler_wide_csv_matches_the_mcap_path(wide, tmp_path, capsy
                  (p_csv.actuation.gain, p_mcap.actuation.gain), (p_csv.actuation.gamma, p_mcap.actuation.gamma)):
         np.testing.assert_allclose(a, b, rtol=1e-4)
     # the same records fitted alike (percent points)
-    assert summary["fit_records_fit_percent"] == pytest.approx(summary_mcap["fit_records_fit_percent"], abs=1e-3)
+    assert summary["in_sample_fit_percent"] == pytest.approx(summary_mcap["in_sample_fit_percent"], abs=1e-3)
     # the given noise variance is what the smoother used, and is recorded
     assert rest["settings"]["fit"]["measurement_var"] == pytest.approx(2.5e-5)
     assert rest["settings"]["estimation"]["measurement_var"] == pytest.approx([2.5e-5])
 
 
-def test_measurement_var_is_needed_and_used_on_irregular_stamps(wide):
+def test_measurement_var_is_estimated_or_used_on_irregular_stamps(wide):
     from sensing.io.recording import Channel, Recording
     from sensing.pipeline import load_experiments
     from sensing.pipeline.settings import FitSettings
@@ -121,8 +121,12 @@ def test_measurement_var_is_needed_and_used_on_irregular_stamps(wide):
                       source=c.source, fields=c.fields, kind=c.kind) if n.startswith("/tf/") else c
            for n, c in rec.channels.items()}
     irregular = Recording(jit, (), dict(rec.metadata))
-    with pytest.raises(DataError, match="measurement_var"):
-        load_experiments(irregular, d / "mcap.toml")
+    # the noise is estimated on the actual stamps (third divided differences).  Each estimate from
+    # ~300 frames has a relative spread of about sqrt(4.6 / 300) = 12 %, their ratio about 18 %:
+    # a factor 2 either way is ~4 of those, and still tells a noise estimate from a failed one
+    regular = load_experiments(d / "run.mcap", d / "mcap.toml").experiments[0].source["measurement_var"]
+    estimated = load_experiments(irregular, d / "mcap.toml").experiments[0].source["measurement_var"]
+    np.testing.assert_allclose(np.log(estimated), np.log(regular), atol=np.log(2.0))
     data = load_experiments(irregular, d / "mcap.toml", measurement_var=2.5e-5)
     assert data.experiments[0].source["measurement_var"] == pytest.approx([2.5e-5, 2.5e-5])
     # the setting: one variance or one per coordinate [rad^2], > 0

@@ -1,4 +1,4 @@
-"""``softarm fit --actuators FILE``: the time constants (and dead time) held from ``softarm fit-actuators``.
+"""``softarm fit --actuators FILE``: time constants and dead times held from ``softarm fit-actuators``.
 
 A two-segment arm whose actuators are known (gain, gamma, dead time) is recorded twice, the way a
 lab does it: a pressure log (commands and each chamber's pressure, no mocap) for
@@ -62,12 +62,12 @@ def pressure_log(seed: int = 3, duration: float = 10.0):
     })
 
 
-def step_log(amp: float, seed: int):
+def step_log(amp: float, seed: int, truth: ArmParams = TRUTH):
     """A 4-s step of ``amp`` ticks on both actuators, as TF frames (100 Hz, 0.3 mm / 0.3 deg noise)."""
     from sensing.mocap.synthetic import mocap_recording
 
     t_u, u = step_commands(amp, t_step=0.5, duration=4.0, rate_hz=66.7, m=2)
-    sim = simulate(TRUTH, t_u, u, 4.0, output_rate_hz=1000.0, rtol=1e-8, atol=1e-10)
+    sim = simulate(truth, t_u, u, 4.0, output_rate_hz=1000.0, rtol=1e-8, atol=1e-10)
     return mocap_recording(sim.t, sim.frames(), t_u, u, mocap_rate_hz=100.0, command_rate_hz=None,
                            pos_noise_m=3e-4, rot_noise_deg=0.3, drop_fraction=0.01, seed=seed, command_unit="tick")
 
@@ -124,15 +124,16 @@ def test_fit_holds_gamma_and_dead_time_from_fit_actuators(logs, tmp_path, capsys
     # held, not refitted: the same numbers through two TOML files (floats written with round-trip
     # precision), where the grid's nearest value is 0.04 or 0.22 s and 5 refinement steps would move it
     np.testing.assert_allclose(params.actuation.gamma, g_file, rtol=1e-12)
-    # the two chambers' dead times agree within 2 ms (measured: 0.06 ms): held as one, their mean
-    np.testing.assert_allclose(params.actuation.dead_time, tau_file.mean(), rtol=1e-12)
-    assert extra["settings"]["fit"]["dead_time_grid"] == pytest.approx([tau_file.mean()], rel=1e-12)
+    # each chamber's dead time held as the file gives it (here they agree to 0.06 ms), with its std
+    np.testing.assert_allclose(params.actuation.dead_time, tau_file, rtol=1e-12)
+    assert np.ravel(extra["settings"]["dead_time_grid"]) == pytest.approx(tau_file, rel=1e-12)
+    assert extra["intervals"]["dead_time_s"].method.startswith("held (given std)")
     src = extra["settings"]["actuators_from"]
     assert src["file"] == str(toml_path)
     assert src["sha256"] == hashlib.sha256(toml_path.read_bytes()).hexdigest()
     assert extra["settings"]["actuator_fit"]["source"] == "actuators file"
     iv = extra["intervals"]["gamma_s"]  # the held values keep the file's standard errors
-    assert iv.method == "held (given std)"
+    assert iv.method.startswith("held (given std)")  # (a mismatch note may follow)
     g_std = np.array([doc[str(j)]["gamma_std_s"] for j in range(2)])
     np.testing.assert_allclose(iv.std, g_std, rtol=1e-12)
     np.testing.assert_allclose((iv.high - iv.low) / 2, 1.96 * g_std, rtol=1e-4)  # 95 %: z = 1.95996
@@ -163,21 +164,39 @@ def test_fit_refuses_a_wrong_actuators_file(logs, tmp_path, capsys):
     assert not (tmp_path / "f2").exists()
 
 
-def test_dead_times_that_differ_are_not_held(logs):
-    """The arm fit holds one dead time for all actuators: models whose dead times differ keep only gamma."""
-    from sensing.pipeline import FitSettings, arm_guess, fit_arm, load_experiments
-    from sysid.identify.actuator import ActuatorFit
+def test_fit_holds_each_actuators_own_dead_time(logs, tmp_path, capsys):
+    """Chambers on lines of different length (10 and 60 ms): each dead time is held as the file gives it."""
+    from sensing.io.mcap_io import write_mcap
 
-    _, steps, _ = logs
-    data = load_experiments(steps)
-    two = lambda a, b: np.array([a, b])  # noqa: E731
-    given = ActuatorFit(gain=two(1.0, 1.0), gamma=GAMMA, dead_time=two(0.01, 0.05), offset=two(0.0, 0.0),
-                        rmse=two(0.0, 0.0), fit_percent=two(99.0, 99.0), cost_landscape=np.empty((2, 0, 0)),
-                        gamma_grid=GAMMA, dead_time_grid=two(0.01, 0.05))
-    quick = FitSettings(gamma_grid=(0.04, 0.22, 0.4), n_refine=1, max_nfev=5, swap_check=False)
-    fit = fit_arm(data, arm_guess(data, masses_kg=0.034), quick, actuators=given)
-    np.testing.assert_array_equal(fit.params.actuation.gamma, GAMMA)  # gamma held as given
-    # 40 ms apart: no single dead time stands for both; the settings' grid (0 s: none) is used, and said so
-    np.testing.assert_array_equal(fit.params.actuation.dead_time, 0.0)
-    assert any("dead times differ ([0.01, 0.05] s)" in w for w in fit.warnings), fit.warnings
-    assert fit.actuators_file is None and fit.settings.dead_time_grid == (0.0,)
+    _, _, man = logs
+    dead = np.array([0.01, 0.06])  # [s]
+    truth = TRUTH.replace(actuation_dead_time=dead)
+    d = tmp_path / "steps"
+    d.mkdir()
+    (d / "manifest.toml").write_text(man.read_text(encoding="utf-8"), encoding="utf-8")
+    steps = [write_mcap(step_log(a, 60 + k, truth), d / f"step_{a:.0f}.mcap") for k, a in enumerate((300.0, 900.0))]
+    act = tmp_path / "actuators.toml"  # what softarm fit-actuators writes for these chambers
+    act.write_text("".join(
+        f"[actuator.{j}]\ngain = {KPA_PER_TICK}\ngamma_s = {GAMMA[j]}\ndead_time_s = {dead[j]}\noffset = 101.3\n"
+        f"gain_std = 1e-5\ngamma_std_s = 1e-4\ndead_time_std_s = {1e-4 * (j + 1)}\n\n" for j in range(2)),
+        encoding="utf-8")
+    out = tmp_path / "fit"
+    code = main(["fit", *map(str, steps), "--actuators", str(act), *QUICK, "--dead-time-grid", "0:0.1:3",
+                 "--out", str(out)])
+    cap = capsys.readouterr()
+    assert code == 0, cap.err
+    params, extra = read_params_toml(out / "params.toml")
+    np.testing.assert_allclose(params.actuation.dead_time, dead, rtol=1e-12)  # held, each its own
+    assert "dead_time_grid ([0.0, 0.05, 0.1] s) is not searched" in cap.err  # the grid given is not used
+    iv = extra["intervals"]["dead_time_s"]
+    assert iv.method.startswith("held (given std)")
+    np.testing.assert_allclose(iv.std, [1e-4, 2e-4], rtol=1e-12)
+    assert "each actuator's dead time too: [0.01, 0.06] s" in cap.err and "dead times differ" not in cap.err
+    summary = (out / "report" / "summary.md").read_text(encoding="utf-8")
+    assert "| dead time [s][1] | 0.01 |" in summary and "| dead time [s][2] | 0.06 |" in summary
+    # with gamma and both dead times right, 5 refinement steps give alpha/k within 0.1 % and k/d
+    # within 1.6 % (measured; 0.3 mm / 0.3 deg mocap noise); holding their mean, 35 ms, instead puts
+    # k/d at +160 % and alpha/k 30 % off (measured).  3 % on k/d as the identification tests allow
+    ratio = params.actuation.gain / params.stiffness
+    np.testing.assert_allclose(ratio, TRUTH.actuation.gain / TRUTH.stiffness, rtol=0.02)
+    assert params.stiffness[0] / params.damping[0] == pytest.approx(0.56 / 0.1066, rel=0.03)

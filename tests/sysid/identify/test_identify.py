@@ -328,8 +328,9 @@ def test_dead_time_and_bootstrap():
     truth = arm_001().replace(actuation_dead_time=0.03)
     exps, cmds = steps_001(truth, seed=51, amps=(300.0, 900.0), duration=3.0)
     lines: list[str] = []
+    # one dead time for all five actuators (the truth's): the common grid, one refined dead time
     est = ArmIdentifier(truth, gamma_grid=np.linspace(0.02, 0.4, 12), dead_time_grid=[0.0, 0.02, 0.04, 0.06],
-                        n_refine=1, n_bootstrap=3, random_state=0, progress=lines.append,
+                        share_dead_time=True, n_refine=1, n_bootstrap=3, random_state=0, progress=lines.append,
                         progress_every_s=0.0).fit(exps, commands=cmds)
     p = est.params_
     # a 30 ms delay against gamma = 0.1 s and d/k = 0.19 s: resolved to a few ms by the refinement

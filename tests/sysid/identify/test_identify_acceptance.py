@@ -420,10 +420,13 @@ def test_recorded_pressures_give_gamma_and_sharp_per_segment_ratios(tmp_path):
     np.testing.assert_allclose(kd, kd_t, rtol=0.03)
     np.testing.assert_allclose(ak, ak_t, rtol=0.03)
     # no load: the absolute scale rests on the inertia alone, and the intervals say it is wider
-    # than the ratios (measured: +-5.1 % against k_i/d's +-1.2-3.3 %, median 1.5 %)
+    # than the ratios (measured with the sandwich intervals and step_300 held out: +-3.5 % against
+    # k_i/d's median +-1.4 %; the classic intervals, fitted to all three steps, gave +-5.1 % against
+    # 1.5 %: they miss that adjacent segments' q noise is anticorrelated, which the common scale
+    # averages away)
     res = fit.result
     kd_iv = res.ratio_intervals["stiffness_over_damping_per_s"]
-    assert res.diagnostics["scale_ci_relative_half_width"] > 2.5 * np.median(kd_iv.high / kd_iv.estimate - 1)
+    assert res.diagnostics["scale_ci_relative_half_width"] > 2.0 * np.median(kd_iv.high / kd_iv.estimate - 1)
     # the report says where gamma came from
     out = write_fit_outputs(tmp_path / "fit", fit, data)
     assert "actuators.png" in out.files
