@@ -143,7 +143,8 @@ def _check_options(fn: Callable[..., Any], options: dict[str, Any], fmt: str) ->
 
 
 def read_recording(
-    path: str | Path, *, manifest: Manifest | str | Path | None = None, **options: Any
+    path: str | Path, *, manifest: Manifest | str | Path | None = None, keep_unassigned: bool = False,
+    **options: Any
 ) -> Recording:
     """Read any supported recording (backend chosen by :func:`detect_format`).
 
@@ -154,7 +155,11 @@ def read_recording(
     manifest
         A :class:`~sensing.io.manifest.Manifest` (or the path of its TOML file): its ``[reader]``
         options are used (explicit ``options`` win) and :func:`~sensing.io.manifest.apply_manifest`
-        turns the channels into the canonical roles (``command/0``, ``frame/1``, ...).
+        turns the channels into the canonical roles (``command/0``, ``frame/1``, ...); a
+        ``[load.<name>]`` keyed to another ``file`` is left out.
+    keep_unassigned
+        With a manifest, also keep the channels it does not refer to, as recorded (see
+        :func:`~sensing.io.manifest.apply_manifest`).
     **options
         Passed to the backend (e.g. ``time_column=``, ``time_unit=`` for CSV, ``topics=`` for
         MCAP); an option the backend does not take raises :class:`ParameterError` listing the
@@ -183,7 +188,8 @@ def read_recording(
     if man is not None:
         from sensing.io.manifest_apply import apply_manifest
 
-        rec = apply_manifest(rec, man)
+        rec = apply_manifest(rec, man.for_files([path]),  # loads keyed to other files left out
+                             keep_unassigned=keep_unassigned)
     return rec
 
 

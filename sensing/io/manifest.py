@@ -28,6 +28,7 @@ Complete example::
 
     version = 1
     sensors = ["kirigami/raw"]                # soft-sensor channels, in order
+    sensor_clock_offset_s = 0.0               # optional: sensor stamp minus mocap stamp [s] (0: one clock)
 
     [arm]
     n_segments = 2
@@ -84,6 +85,9 @@ Complete example::
                                               # "base" ([frame.0]) or "message" (header.frame_id;
                                               # then segment/arc_length_m may be left out: the
                                               # force acts at that frame's origin)
+    file = "hold_tip.mcap"                    # optional: only in this recording (matched by the
+                                              # path's last parts), so that one manifest holds the
+                                              # loads of several records; without it: every one
 
 Unit and axis conversions
 -------------------------

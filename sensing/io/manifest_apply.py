@@ -93,7 +93,7 @@ def _frame_values(m: Manifest, ch: Channel, f: FrameRole, name: str, C: np.ndarr
     return v, pose
 
 
-def apply_manifest(recording: Recording, manifest: Manifest) -> Recording:
+def apply_manifest(recording: Recording, manifest: Manifest, *, keep_unassigned: bool = False) -> Recording:
     """The recording's channels renamed to canonical roles and converted (see :mod:`sensing.io.manifest`).
 
     Parameters
@@ -102,12 +102,18 @@ def apply_manifest(recording: Recording, manifest: Manifest) -> Recording:
         As read from the file.
     manifest
         The roles.
+    keep_unassigned
+        Also keep every channel the manifest does not refer to, under its own name and as
+        recorded (no unit or axis conversion), unless a canonical channel has that name: what a
+        sensor model may take as a target (a tip position, a force).
 
     Returns
     -------
     Recording
-        Only the canonical channels; ``metadata["manifest"]`` holds the manifest as a dict and
-        ``metadata["roles"]`` maps each canonical channel to its source channel.
+        Only the canonical channels (see ``keep_unassigned``); ``metadata["manifest"]`` holds the manifest as a dict and
+        ``metadata["roles"]`` maps each canonical channel to its source channel.  Every load of
+        ``manifest`` is applied: the readers, which know the file, first drop the loads keyed to
+        another file (:meth:`~sensing.io.manifest.Manifest.for_files`).
 
     Raises
     ------
@@ -202,6 +208,12 @@ def apply_manifest(recording: Recording, manifest: Manifest) -> Recording:
         gaps += [Gap(name, g.start_ns, g.end_ns, g.n_missing, g.reason) for g in src_gaps]
         roles[name] = src
     _check_lengths(m, positions)
+    if keep_unassigned:
+        used = set(m.channels())
+        for name, ch in recording.channels.items():
+            if name not in used and name not in out:
+                out[name] = ch
+                gaps += list(recording.gaps_of(name))
     meta = dict(recording.metadata)
     meta["manifest"] = m.to_dict()
     meta["roles"] = roles

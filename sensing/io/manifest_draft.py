@@ -37,10 +37,11 @@ def _frame_order(name: str) -> tuple[int, list[object]]:
 
 
 def _column_poses(rec: Recording, names: list[str]) -> dict[str, list[str]]:
-    """Table columns ``<name>_x ... <name>_qw`` (or ``x, y, z`` only) sharing stamps: prefix -> columns."""
+    """Table columns ``<name>_x ... <name>_qw`` (or ``x, y, z`` only; also ``<name>/x``, as PlotJuggler and
+    Foxglove name them) sharing stamps: prefix -> columns."""
     groups: dict[str, dict[str, str]] = {}
     for n in names:
-        m = re.fullmatch(r"(?P<p>.+?)[_.](?P<s>qx|qy|qz|qw|x|y|z)", n, flags=re.IGNORECASE)
+        m = re.fullmatch(r"(?P<p>.+?)[_./](?P<s>qx|qy|qz|qw|x|y|z)", n, flags=re.IGNORECASE)
         if m and rec.channels[n].width == 1:
             groups.setdefault(m.group("p"), {})[m.group("s").lower()] = n
     out = {}
@@ -75,7 +76,7 @@ def draft_manifest(recording_or_path: Recording | str | Path) -> str:
     kind ``command`` or named like ``cmd``, ``command``, ``u``, ``goal``, ``setpoint`` become
     commands (one per field); pressures, tendon forces and measured (present/actual) positions
     become actuator outputs; force/wrench channels loads; sensor-like names sensors.  One-field table
-    columns ``<name>_x ... <name>_qw`` (or ``_x, _y, _z``) become a frame each (``columns``);
+    columns ``<name>_x ... <name>_qw`` (or ``_x, _y, _z``; ``<name>/x ...`` too) become a frame each (``columns``);
     without pose channels, marker channels are grouped by label prefix (``seg1_a, seg1_b, seg1_c``
     or ``seg1:a`` -> cluster ``seg1``; 3 markers or more) into frames whose layout is estimated over
     ``[arm] straight_s``.  ``n_segments`` is the number of frames found less one.
@@ -199,7 +200,7 @@ def draft_manifest(recording_or_path: Recording | str | Path) -> str:
         if kind == "channel":
             lines += [f"[frame.{j}]", f"channel = {_q(key)}", ""]
         elif kind == "columns":
-            lines += [f"[frame.{j}]  # columns {key}_*", f"columns = [{', '.join(_q(c) for c in chans)}]", ""]
+            lines += [f"[frame.{j}]  # columns {key}{chans[0][len(key)]}*", f"columns = [{', '.join(_q(c) for c in chans)}]", ""]
         else:
             lines += [f"[frame.{j}]  # marker cluster {key!r}", f"markers = [{', '.join(_q(c) for c in chans)}]",
                       f"# marker_positions_m = [{', '.join('[0.0, 0.0, 0.0]' for _ in chans)}]  # each marker in "

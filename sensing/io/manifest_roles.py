@@ -10,8 +10,8 @@ from __future__ import annotations
 import math
 import re
 import tomllib
-from collections.abc import Mapping
-from dataclasses import dataclass, field
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -114,7 +114,9 @@ class LoadRole:
     mocap's world, the axes of the recorded poses), ``"base"`` (the arm's base frame,
     ``[frame.0]``) or ``"message"`` (the frame its messages name in ``header.frame_id``, which
     must be one of the manifest's frames; then ``segment`` and ``arc_length_m`` may be left out:
-    the force acts at that frame's origin, the end of its segment).
+    the force acts at that frame's origin, the end of its segment).  ``file`` keys the load to one
+    recording (:func:`file_key_matches`): the loads of several records in one manifest; ``None``
+    (no ``file``): the load is in every recording the manifest is applied to.
     """
 
     name: str
@@ -126,6 +128,16 @@ class LoadRole:
     scale: float = 1.0
     frame: str = "world"
     point_from_message: bool = False
+    file: str | None = None
+
+
+def file_key_matches(key: str, path: str | Path) -> bool:
+    """Whether a manifest's ``file`` key names the recording at ``path``: the path's last parts are the key's.
+
+    ``"hold.mcap"`` names ``runs/a/hold.mcap`` and ``runs/b/hold.mcap``; ``"a/hold.mcap"`` only the first.
+    """
+    kp, pp = Path(key).parts, Path(path).parts
+    return 0 < len(kp) <= len(pp) and tuple(pp[-len(kp):]) == tuple(kp)
 
 
 @dataclass(frozen=True)
@@ -220,7 +232,8 @@ def _reader_options(r: Mapping[str, Any]) -> ReaderOptions:
     )
 
 
-_TOP_KEYS = {"version", "sensors", "arm", "units", "reader", "command", "frame", "actuator_output", "load", "source"}
+_TOP_KEYS = {"version", "sensors", "sensor_clock_offset_s", "arm", "units", "reader", "command", "frame",
+             "actuator_output", "load", "source"}
 
 
 def _err(key: str, what: str, fix: str) -> ParameterError:
@@ -292,6 +305,8 @@ class Manifest:
     """Roles of a recording's channels plus units, axes and arm geometry (see :mod:`sensing.io.manifest`).
 
     Build with :meth:`load` (TOML file), :meth:`from_dict` or directly; :meth:`to_toml` writes it.
+    ``sensor_clock_offset_s`` declares ``sensor stamp - mocap stamp`` [s] of the sensor channels
+    (0 for one clock; ``None``: not declared, the sensor models estimate it).
     """
 
     commands: tuple[CommandRole, ...] = ()
@@ -304,6 +319,7 @@ class Manifest:
     reader: ReaderOptions = field(default_factory=ReaderOptions)
     version: int = MANIFEST_VERSION
     sources: tuple[SourceRole, ...] = ()
+    sensor_clock_offset_s: float | None = None
 
     def __post_init__(self) -> None:
         _validate(self)
@@ -404,7 +420,7 @@ class Manifest:
         loads = []
         for k, t in tables("load").items():
             where = f"[load.{k}]"
-            _keys(t, {"channel", "fields", "columns", "segment", "arc_length_m", "scale", "frame"}, where)
+            _keys(t, {"channel", "fields", "columns", "segment", "arc_length_m", "scale", "frame", "file"}, where)
             frame = t.get("frame", "world")
             if frame not in LOAD_FRAMES:
                 raise _err(f"{where} frame", f"{frame!r}", 'write frame = "world", "base" or "message"')
@@ -424,6 +440,7 @@ class Manifest:
                 arc_length_m=_num(t.get("arc_length_m", 0.0), f"{where} arc_length_m"),
                 scale=_num(t.get("scale", 1.0), f"{where} scale", nonzero=True),
                 frame=str(frame), point_from_message=at_message,
+                file=_str(t.get("file"), f"{where} file", optional=True),
             ))
         u = data.get("units", {})
         if not isinstance(u, Mapping):
@@ -477,6 +494,8 @@ class Manifest:
             frames=tuple(sorted(frames, key=lambda f: f.index)),
             sensors=tuple(sensors), actuator_outputs=tuple(sorted(outputs, key=lambda o: o.index)),
             loads=tuple(loads), units=units, arm=arm, reader=reader, version=version,
+            sensor_clock_offset_s=(_num(data["sensor_clock_offset_s"], "sensor_clock_offset_s")
+                                   if "sensor_clock_offset_s" in data else None),
         )
 
     # ---------------------------------------------------------------- output
@@ -485,6 +504,8 @@ class Manifest:
         d: dict[str, Any] = {"version": self.version}
         if self.sensors:
             d["sensors"] = list(self.sensors)
+        if self.sensor_clock_offset_s is not None:
+            d["sensor_clock_offset_s"] = self.sensor_clock_offset_s
         arm: dict[str, Any] = {}
         if self.arm.n_segments is not None:
             arm["n_segments"] = self.arm.n_segments
@@ -571,6 +592,8 @@ class Manifest:
                     t["fields"] = list(ld.fields)
                 if ld.scale != 1.0:
                     t["scale"] = ld.scale
+                if ld.file is not None:
+                    t["file"] = ld.file
                 d["load"][ld.name] = t
         return d
 
@@ -579,6 +602,13 @@ class Manifest:
         import tomli_w
 
         return tomli_w.dumps(self.to_dict())
+
+    def for_files(self, paths: Sequence[str | Path]) -> Manifest:
+        """The manifest as it applies to the recording read from ``paths`` (one file, or a session's
+        files): without the loads whose ``file`` names another recording."""
+        keep = tuple(ld for ld in self.loads
+                     if ld.file is None or any(file_key_matches(ld.file, p) for p in paths))
+        return self if len(keep) == len(self.loads) else replace(self, loads=keep)
 
     def reader_options(self) -> dict[str, Any]:
         """The ``[reader]`` options that are set, as keyword arguments for a reader."""
@@ -596,6 +626,8 @@ class Manifest:
 
 
 def _validate(m: Manifest) -> None:
+    if m.sensor_clock_offset_s is not None:
+        _num(m.sensor_clock_offset_s, "sensor_clock_offset_s")
     idx = [c.index for c in m.commands]
     if sorted(idx) != list(range(len(idx))):
         raise _err("[command.*]", f"indices {sorted(idx)} must be 0, 1, ... without holes or repeats",

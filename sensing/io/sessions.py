@@ -32,10 +32,14 @@ from sensing.io.manifest_roles import Manifest, SourceRole
 from sensing.io.recording import Channel, Gap, Recording
 from sysid.errors import DataError, FileFormatError
 
-__all__ = ["SESSION_SEPARATOR", "session_parts", "read_session"]
+__all__ = ["SESSION_SEPARATOR", "MANIFEST_BESIDE", "session_parts", "session_files", "read_session",
+           "read_recording_or_session", "manifest_for"]
 
 SESSION_SEPARATOR = "+"
 """Joins the files of one session in a recording argument: ``run1.c3d+run1.mcap``."""
+
+MANIFEST_BESIDE = "manifest.toml"
+"""The manifest looked up beside a session's first file when none is given."""
 
 
 def session_parts(path: str | Path) -> list[Path] | None:
@@ -98,6 +102,7 @@ def read_session(
     manifest: Manifest | str | Path | None = None,
     *,
     offsets_s: Mapping[str, float] | None = None,
+    keep_unassigned: bool = False,
 ) -> Recording:
     """Read the files of one session and merge them onto the first file's clock.
 
@@ -113,6 +118,9 @@ def read_session(
     offsets_s
         File name -> offset [s] (seconds from the first file's first sample to this file's first
         sample); wins over ``[[source]]``.
+    keep_unassigned
+        With a manifest, also keep the channels it does not refer to, as recorded (see
+        :func:`~sensing.io.manifest.apply_manifest`).
 
     Returns
     -------
@@ -200,5 +208,64 @@ def read_session(
         return merged
     from sensing.io.manifest_apply import apply_manifest
 
-    return apply_manifest(merged, man)
+    return apply_manifest(merged, man.for_files(files),  # loads keyed to other files left out
+                          keep_unassigned=keep_unassigned)
 
+
+def session_files(path: str | Path) -> list[Path]:
+    """The files a recording argument names: the parts of a session ``a.c3d+b.mcap``, else ``[path]``.
+
+    Used to protect every input from being overwritten (an output path is checked against each).
+    """
+    parts = session_parts(path)
+    return parts if parts is not None else [Path(path)]
+
+
+def read_recording_or_session(
+    path: str | Path, manifest: Manifest | str | Path | None = None, *, keep_unassigned: bool = False
+) -> Recording:
+    """One recording argument read as the commands read it: a file, or a session ``a.c3d+b.mcap``.
+
+    Parameters
+    ----------
+    path
+        A recording (any format :func:`~sensing.io.read_recording` reads) or the files of one
+        session joined by :data:`SESSION_SEPARATOR` (see :func:`session_parts`).
+    manifest
+        Applied to the recording (:func:`~sensing.io.manifest.apply_manifest`); for a session its
+        ``[[source]]`` tables also give each file's ``offset_s`` and ``channels``.  ``None``: a
+        single file is read raw; a session uses :data:`MANIFEST_BESIDE` beside its first file
+        when there is one (without a manifest no file after the first has a declared offset, and
+        :func:`read_session` refuses it, saying so).
+    keep_unassigned
+        With a manifest, also keep the channels it does not refer to, as recorded (see
+        :func:`~sensing.io.manifest.apply_manifest`).
+
+    Returns
+    -------
+    Recording
+
+    Raises
+    ------
+    DataError, FileFormatError
+        As :func:`read_session` and :func:`~sensing.io.read_recording`.
+    """
+    from sensing.io import read_recording
+
+    man = manifest_for(path, manifest)
+    parts = session_parts(path)
+    if parts is None:
+        return (read_recording(path, manifest=man, keep_unassigned=keep_unassigned) if man is not None
+                else read_recording(path))
+    return read_session(parts, man, keep_unassigned=keep_unassigned)
+
+
+def manifest_for(path: str | Path, manifest: Manifest | str | Path | None = None) -> Manifest | None:
+    """The manifest :func:`read_recording_or_session` applies to ``path``: ``manifest`` (loaded),
+    else for a session :data:`MANIFEST_BESIDE` beside its first file if there is one, else ``None``."""
+    if manifest is not None:
+        return manifest if isinstance(manifest, Manifest) else Manifest.load(manifest)
+    parts = session_parts(path)
+    if parts is not None and (parts[0].parent / MANIFEST_BESIDE).is_file():
+        return Manifest.load(parts[0].parent / MANIFEST_BESIDE)
+    return None

@@ -16,6 +16,14 @@ to refuse a ``q`` that cannot be right:
 * :func:`pcc_residual_failures`: per segment, the median and 95th percentile of the distance
   between each measured segment end and the one its measured start and recovered ``q`` predict,
   against the segment's length.
+* :func:`step_signs` / :func:`step_sign_failure`: with one actuator per segment and positive gains,
+  a positive command step bends its segment towards ``q > 0``; a segment whose settled ``q``
+  clearly moves against its own command's steps (:data:`STEP_SIGN_Z`, :data:`STEP_SIGN_AGREE`)
+  points at a flipped plane normal or up axis, reversed frames, or an actuator wired with the
+  opposite sign.  On the bundled 001 records the correct signs give ``z`` = 37-171 (one step per
+  record), 8-37 (12 s of random steps) and 5-17 (the contact run); negated commands give the
+  same with the sign flipped, so ``z <= -5`` keeps the correct records 9.8 or more in ``z`` from
+  the limit and refuses all but one segment (``z = -4.8``) of the negated ones.
 
 Thresholds (fractions of the segment length)
 --------------------------------------------
@@ -31,12 +39,18 @@ length; a swapped quaternion order: of the order of the length).
 
 from __future__ import annotations
 
+import math
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from sysid.checks import as_array, as_vector
 from sysid.errors import DataError, ParameterError
+
+if TYPE_CHECKING:  # pragma: no cover
+    from sensing.io.recording import Recording
 
 __all__ = [
     "TANGENT_AXES",
@@ -52,6 +66,12 @@ __all__ = [
     "check_position_units",
     "pcc_residual_failures",
     "plane_angle_deg",
+    "manifest_conventions",
+    "STEP_SIGN_Z",
+    "STEP_SIGN_AGREE",
+    "StepSign",
+    "step_signs",
+    "step_sign_failure",
 ]
 
 PCC_MEDIAN_LIMIT = 0.10
@@ -362,3 +382,196 @@ def check_position_units(positions: np.ndarray, lengths: np.ndarray, *, position
                         f"spacing is {r:.4f}x the segment lengths)")
     raise DataError(f"frame spacing is {r:.3g}x the declared segment lengths (expected 0.64-1 for a "
                     f"PCC arm); check lengths [m], position_unit ({declared!r}) and the frame order")
+
+
+def manifest_conventions(recording: Recording, frames: Sequence[str], *, planar: bool = True) -> dict[str, Any]:
+    """The mocap -> q options that the manifest applied to ``recording`` declares.
+
+    :func:`~sensing.io.manifest.apply_manifest` keeps the manifest in ``metadata["manifest"]``;
+    its ``[arm]`` table gives, for :func:`sensing.mocap.frames.configuration_from_recording`:
+    ``plane`` (planar only; absent: ``"base"``, ``"detect"``: ``"auto"``, a normal: that vector),
+    ``tangent_axis`` (absent: ``"detect"``), ``straight_s`` (seconds from the first sample of
+    ``frames``, turned to the recording's clock; a planar plane by the base's axes then becomes
+    ``"auto"``, since calibrating the bodies by the base's own axes would be circular) and
+    ``q_checks`` (absent: ``"error"``).  A recording without a manifest gets those defaults.
+
+    Parameters
+    ----------
+    recording
+        The recording whose frames are turned into ``q``.
+    frames
+        The pose channels used (base first, if any).
+    planar
+        Whether ``q`` is planar (001) and so takes a plane; ``False`` for the 3D model.
+
+    Returns
+    -------
+    dict
+        Keyword arguments: ``tangent_axis``, ``check``, and where they apply ``plane`` and ``straight``.
+
+    Raises
+    ------
+    ParameterError
+        A malformed ``straight_s`` (not ``0 <= t0 < t1``).
+    """
+    man = recording.metadata.get("manifest")
+    arm = man.get("arm") if isinstance(man, Mapping) else None
+    arm = arm if isinstance(arm, Mapping) else {}
+    out: dict[str, Any] = {"tangent_axis": arm.get("tangent_axis") or "detect",
+                           "check": arm.get("q_checks") or "error"}
+    if planar:
+        plane = arm.get("plane")
+        out["plane"] = "base" if plane is None else ("auto" if isinstance(plane, str)
+                                                     else tuple(float(x) for x in plane))
+    span = arm.get("straight_s")
+    if span is not None:
+        t0, t1 = (float(v) for v in span)
+        if not 0.0 <= t0 < t1:
+            raise ParameterError(f"[arm] straight_s: expected 0 <= t0 < t1 [s from the start], got {list(span)}; "
+                                 "e.g. [0.0, 0.5]")
+        first = min(int(recording[f].t_ns[0]) for f in frames if recording[f].t_ns.size) * 1e-9
+        out["straight"] = (first + t0, first + t1)
+        if planar and out["plane"] == "base":
+            out["plane"] = "auto"
+    return out
+
+
+# ============================================================ step-response signs
+STEP_SIGN_Z = 5.0
+"""A segment's pooled step-response slope counts as clearly negative at ``z <= -STEP_SIGN_Z``."""
+STEP_SIGN_AGREE = 0.75
+"""Share of the steps (weighted by their command change) that must move ``q`` against the command too."""
+_STEP_MIN_FRACTION = 0.01  # command changes below 1 % of the command's range are not steps
+_STEP_MERGE_S = 0.1  # changes closer together than this [s] are one step
+
+
+@dataclass(frozen=True)
+class StepSign:
+    """How one segment responded to its own actuator's command steps over a record.
+
+    Attributes
+    ----------
+    segment : int
+        1-based segment number; its actuator is command ``segment - 1``.
+    slope : float
+        Least-squares slope (through zero) of the settled change of ``q`` against the command change
+        over the steps [rad per command unit].
+    z : float
+        ``slope`` over its standard error: the noise of the settled levels plus the scatter of the
+        steps about the slope.
+    n_steps, n_opposite : int
+        Steps found, and those after which ``q`` moved against the command.
+    opposite_share : float
+        Share of the steps moving against the command, weighted by ``|command change|``.
+    example : (du, dq)
+        The largest step: its command change [command unit] and the change of ``q`` [rad].
+    """
+
+    segment: int
+    slope: float
+    z: float
+    n_steps: int
+    n_opposite: int
+    opposite_share: float
+    example: tuple[float, float]
+
+    @property
+    def opposite(self) -> bool:
+        """Clearly against the model's sign: ``z <= -STEP_SIGN_Z`` and most steps agree."""
+        return self.z <= -STEP_SIGN_Z and self.opposite_share >= STEP_SIGN_AGREE
+
+
+def _step_levels(t: np.ndarray, u: np.ndarray, q: np.ndarray, r: float) -> list[tuple[float, float, float]]:
+    """``(du, dq, var(dq))`` of every step of one command in one piece (settled levels, see :func:`step_signs`)."""
+    finite = np.isfinite(u)
+    span = float(np.ptp(u[finite])) if finite.any() else 0.0
+    if span <= 0.0:
+        return []
+    jump = np.flatnonzero(np.abs(np.diff(u)) > _STEP_MIN_FRACTION * span) + 1
+    if jump.size == 0:
+        return []
+    starts = [int(jump[0])]
+    for prev, k in zip(jump[:-1], jump[1:]):  # a change within 0.1 s of the previous one belongs to its step
+        if t[k] - t[prev] >= _STEP_MERGE_S:
+            starts.append(int(k))
+    bounds = [0, *starts, t.size]
+    levels = []
+    for a, b in zip(bounds[:-1], bounds[1:]):
+        tail = q[b - max(1, (b - a) // 4):b]
+        tail = tail[np.isfinite(tail)]
+        levels.append((float(u[b - 1]), float(tail.mean()) if tail.size else np.nan, r / max(tail.size, 1)))
+    return [(u1 - u0, q1 - q0, v0 + v1) for (u0, q0, v0), (u1, q1, v1) in zip(levels[:-1], levels[1:])
+            if np.isfinite(q0 - q1) and np.isfinite(u1 - u0) and u1 != u0]
+
+
+def step_signs(pieces: Sequence[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]]) -> list[StepSign]:
+    """Each segment's response to its own actuator's command steps, pooled over a record's pieces.
+
+    With one actuator per segment and positive gains, a positive command step bends its segment
+    positively (``q`` grows; the README's convention: ``q > 0`` bends towards the base's +y).  A
+    command's steps are its changes by more than 1 % of its range (changes within 0.1 s are one
+    step); the holds between them have a settled level of ``q``, the mean of its last quarter, and
+    each step gives the change of the command and of that level.  The slope of the level changes
+    against the command changes and its standard error (the levels' noise, ``r`` over the samples
+    averaged, plus the steps' scatter about the slope) give ``z``.  A record without steps of a
+    command says nothing about its segment.
+
+    Parameters
+    ----------
+    pieces : sequence of (t (N,) [s], u (N, m), q (N, n) [rad], r (n,) [rad^2])
+        The record's gap-free pieces: sample times, commands held at them, ``q`` measured at them
+        (NaN where not measured) and its measurement-noise variance.
+
+    Returns
+    -------
+    list of StepSign
+        One per segment with at least one step (empty unless every piece has ``m == n``).
+    """
+    per: dict[int, list[tuple[float, float, float]]] = {}
+    for t, u, q, r in pieces:
+        u, q = np.asarray(u, dtype=np.float64), np.asarray(q, dtype=np.float64)
+        if u.ndim != 2 or q.ndim != 2 or u.shape[1] != q.shape[1]:
+            return []
+        rv = np.broadcast_to(np.asarray(r, dtype=np.float64), (q.shape[1],))
+        for i in range(q.shape[1]):
+            per.setdefault(i, []).extend(_step_levels(np.asarray(t, dtype=np.float64), u[:, i], q[:, i],
+                                                      float(rv[i])))
+    out = []
+    for i, steps in sorted(per.items()):
+        if not steps:
+            continue
+        du, dq, var = (np.array(c) for c in zip(*steps))
+        suu = float(du @ du)
+        slope = float(du @ dq) / suu
+        se2 = float((du * du) @ var) / suu**2
+        if du.size > 1:
+            se2 += float((du * du) @ (dq - slope * du) ** 2) / suu**2 * du.size / (du.size - 1)
+        z = slope / math.sqrt(se2) if se2 > 0 else math.copysign(math.inf, slope) if slope else 0.0
+        against = np.sign(dq) == -np.sign(du)
+        k = int(np.argmax(np.abs(du)))
+        out.append(StepSign(i + 1, slope, z, int(du.size), int(against.sum()),
+                            float(np.abs(du[against]).sum() / np.abs(du).sum()), (float(du[k]), float(dq[k]))))
+    return out
+
+
+def step_sign_failure(signs: Sequence[StepSign], command_unit: str = "unit") -> str | None:
+    """What the step-response sign check finds (:func:`step_signs`): one line with the numbers
+    and the likely causes, or ``None`` when no segment clearly bends against its command."""
+    bad = [s for s in signs if s.opposite]
+    if not bad:
+        return None
+    unit = command_unit or "unit"
+    what = "; ".join(f"segment {s.segment}: a {s.example[0]:+.4g} {unit} step moved q{s.segment} by "
+                     f"{s.example[1]:+.4g} rad, slope {s.slope:.3g} rad/{unit} over {s.n_steps} step(s), "
+                     f"{s.n_opposite} against, z = {s.z:.1f}" for s in bad)
+    cmds = ", ".join(f"[command.{s.segment - 1}]" for s in bad)
+    if len(bad) == len(signs):
+        cause = ("every segment bends against its command, so the plane normal or the up axis is likely flipped "
+                 "(check [arm] plane and [units] up_axis), or the frames are listed in reverse (base -> tip), "
+                 f"or every actuator acts with the opposite sign (declare {cmds} scale = -1)")
+    else:
+        cause = (f"the actuator is likely wired with the opposite sign or has a negative gain (declare {cmds} "
+                 "scale = -1), or the frames are listed in the wrong order, or the plane normal / up axis is "
+                 "flipped (check [arm] plane and [units] up_axis)")
+    return (f"mocap -> q: the step responses have the wrong sign ({what}; a positive command must bend its segment "
+            f"towards q > 0): {cause}")

@@ -8,7 +8,8 @@ Estimators
   derivative, discretised exactly) and ``"constant_acceleration"`` (discrete white noise of
   variance ``s`` [unit^2/s^4] on the acceleration increments, filterpy's
   ``Q_discrete_white_noise(dim=3)``).  Samples may be unevenly spaced; missing samples (NaN) are
-  predicted through.  The measurement variance is estimated from third differences and the
+  predicted through.  The measurement variance is estimated from third divided differences (any
+  stamp spacing: jittered stamps, dropped samples) and the
   process intensity by maximising the innovation likelihood, unless given.  The implementation is
   vectorised over coordinates and checked against ``filterpy`` in the tests.
 * :func:`savgol_states` -- Savitzky-Golay smoothing and differentiation (uniform samples, no
@@ -101,41 +102,65 @@ def process_noise(dt: np.ndarray, model: Model = "white_jerk") -> np.ndarray:
     return q
 
 
-def measurement_variance(t_s: np.ndarray, q: np.ndarray) -> np.ndarray:
-    """Measurement-noise variance per column from third differences (outlier-trimmed).
+def measurement_variance(t_s: np.ndarray, q: np.ndarray, *, max_span: float = 6.0) -> np.ndarray:
+    """Measurement-noise variance per column from third divided differences (outlier-trimmed).
 
-    For white noise of variance ``r`` the third difference has variance ``20 r``; a smooth signal
-    sampled fast contributes little.  Only triples of consecutive, evenly spaced, valid samples
-    are used.
+    Every run of four consecutive valid samples of a column, at stamps ``t0 < t1 < t2 < t3`` however
+    spaced, gives ``e = sum_i w_i z_i / sqrt(sum_i w_i^2)`` with ``w_i = 1 / prod_{j != i}(t_i - t_j)``,
+    the weights of the third divided difference.  They cancel every quadratic in ``t``, so a smooth
+    signal sampled fast contributes little (``f'''(xi) / (6 |w|)``, ``f''' h^3 / sqrt(20)`` at spacing
+    ``h``), and for white noise of variance ``r`` the normalisation makes ``e`` have variance ``r`` exactly,
+    for any spacing: jittered stamps and dropped samples need no resampling.  On evenly spaced
+    samples the weights are proportional to ``(-1, 3, -3, 1)``, the classic third difference over
+    ``sqrt(20)``.  Runs spanning more than ``max_span`` median intervals (a long occlusion inside)
+    are not used.
 
     Parameters
     ----------
-    t_s : (N,)
+    t_s : (N,) [s]
+        Sample stamps, increasing (repeated stamps are skipped).
     q : (N, n)
+        Measurements (NaN where missing).
+    max_span
+        Longest run used, in median sample intervals (6: three samples dropped from a run).
 
     Returns
     -------
     numpy.ndarray
         ``(n,)`` variances [unit^2].
+
+    Raises
+    ------
+    DataError
+        A column with fewer than 10 usable runs.
     """
     t = np.asarray(t_s, dtype=np.float64)
     z = np.asarray(q, dtype=np.float64)
-    dt = np.diff(t)
-    med = np.median(dt)
-    even = np.abs(dt - med) < 0.1 * med
-    ok4 = even[:-2] & even[1:-1] & even[2:]
+    if z.ndim == 1:
+        z = z[:, None]
     out = np.empty(z.shape[1])
     for j in range(z.shape[1]):
-        d3 = np.diff(z[:, j], 3)[ok4]
-        d3 = d3[np.isfinite(d3)]
-        if d3.size < 10:
-            raise DataError("cannot estimate the measurement noise: fewer than 10 runs of 4 evenly "
-                            "spaced valid samples; give measurement_var explicitly")
+        ok = np.isfinite(z[:, j]) & np.isfinite(t)
+        tj, zj = t[ok], z[ok, j]
+        e = np.empty(0)
+        if tj.size >= 4:
+            h = float(np.median(np.diff(tj)))
+            run = np.lib.stride_tricks.sliding_window_view(np.arange(tj.size), 4)
+            tr = (tj[run] - tj[run[:, :1]]) / max(h, 1e-300)  # (K, 4) in median intervals
+            use = np.all(np.diff(tr, axis=1) > 1e-6, axis=1) & (tr[:, 3] <= max_span)
+            tr, zr = tr[use], zj[run[use]]
+            diff = tr[:, :, None] - tr[:, None, :]
+            diff[:, np.arange(4), np.arange(4)] = 1.0
+            w = 1.0 / np.prod(diff, axis=2)
+            e = np.sum(w * zr, axis=1) / np.sqrt(np.sum(w * w, axis=1))
+        if e.size < 10:
+            raise DataError(f"cannot estimate the measurement noise of column {j}: fewer than 10 runs of 4 valid "
+                            f"samples within {max_span:g} sample intervals; give measurement_var explicitly")
         # robust scale first (MAD), then the efficient mean square of the samples within 5 of it
         # (outliers such as marker swaps excluded)
-        mad = 1.4826 * np.median(np.abs(d3 - np.median(d3)))
-        inl = d3[np.abs(d3 - np.median(d3)) <= 5.0 * mad] if mad > 0 else d3
-        out[j] = np.mean(inl**2) / 20.0
+        mad = 1.4826 * np.median(np.abs(e - np.median(e)))
+        inl = e[np.abs(e - np.median(e)) <= 5.0 * mad] if mad > 0 else e
+        out[j] = np.mean(inl**2)
     return np.maximum(out, np.finfo(float).tiny)
 
 

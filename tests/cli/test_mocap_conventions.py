@@ -93,3 +93,37 @@ def test_straight_option_is_checked(tmp_path, capsys, text):
     path = DATASETS / "arm001-steps" / "step_300.mcap"  # refused before anything is read
     code = main(["fit", str(path), "--straight", text, "--out", str(tmp_path / "f")])
     assert code == 2 and "--straight" in capsys.readouterr().err
+
+
+def test_a_segment_bending_against_its_command_stops_softarm_fit(tmp_path, capsys):
+    src = DATASETS / "arm001-steps"
+    man = Manifest.load(src / "manifest.toml")
+    # actuator 2's command read with the opposite sign (as a wiring mistake would give)
+    cmds = tuple(replace(c, scale=-1.0) if c.index == 1 else c for c in man.commands)
+    bad = tmp_path / "negated.toml"
+    bad.write_text(replace(man, commands=cmds).to_toml())
+    code = main(["fit", str(src / "step_300.mcap"), "--manifest", str(bad), "--mass-kg", "0.034",
+                 "--out", str(tmp_path / "fit")])
+    err = [ln for ln in capsys.readouterr().err.splitlines() if ln.startswith("error:")]
+    # one line: the segment, the numbers measured (a -300 tick step moved q2 by about +0.13 rad)
+    # and the causes to check; refused before the fit, nothing written
+    assert code == 2 and len(err) == 1 and not (tmp_path / "fit").exists()
+    assert "segment 2: a -300 tick step moved q2 by +0.1" in err[0] and "segment 1:" not in err[0]
+    assert "[command.1] scale = -1" in err[0] and "q_checks" in err[0]
+
+
+def test_step_sign_check_passes_a_correct_record_and_only_warns_when_asked(tmp_path):
+    import warnings
+
+    src = DATASETS / "arm001-steps"
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        load_experiments([src / "step_300.mcap"], src / "manifest.toml")
+    assert not [w for w in caught if "wrong sign" in str(w.message)]
+    # the plane normal declared upside down flips every q; with q_checks = "warn" the fit goes on
+    man = Manifest.load(src / "manifest.toml")
+    flipped = tmp_path / "flipped.toml"
+    flipped.write_text(replace(man, arm=replace(man.arm, plane=(0.0, 0.0, -1.0), q_checks="warn")).to_toml())
+    with pytest.warns(UserWarning, match="wrong sign .*every segment bends against its command"):
+        data = load_experiments([src / "step_300.mcap"], flipped)
+    assert np.nanmax(data.measured_q[0][-50:]) < -0.05  # the q it goes on with is the flipped one

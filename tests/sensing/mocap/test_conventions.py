@@ -313,3 +313,52 @@ def test_straight_s_in_the_manifest_calibrates_arbitrary_bodies():
                                      q_st[:, i]) for i in range(3)], axis=1)
         assert np.sqrt(np.nanmean((meas - q_true) ** 2)) < Q_RMS_TOL
 
+
+
+# ----------------------------------------------------------------- step-response signs
+def _lagged_steps(gains, sigma=3e-3, seed=0):
+    """100 Hz samples of q_i = g_i * (u_i through a first-order lag, tau = 0.1 s), the exact
+    zero-order-hold recursion, plus white noise; two actuators stepped at different times."""
+    rng = np.random.default_rng(seed)
+    t = np.arange(400) * 0.01
+    u = np.zeros((t.size, 2))
+    u[t >= 0.5, 0], u[t >= 2.0, 0] = 300.0, 100.0
+    u[t >= 1.0, 1], u[t >= 3.0, 1] = 250.0, 500.0
+    a = np.exp(-0.01 / 0.1)
+    x = np.zeros_like(u)
+    for k in range(1, t.size):
+        x[k] = a * x[k - 1] + (1 - a) * u[k - 1]
+    return t, u, x * np.asarray(gains) + rng.normal(0, sigma, u.shape), np.full(2, sigma**2)
+
+
+def test_step_signs_recover_the_static_gain_and_flag_a_negated_segment():
+    from sensing.mocap.conventions import step_sign_failure, step_signs
+
+    gains = np.array([3e-4, -2e-4])  # rad/tick: actuator 2 acts against the model's sign
+    t, u, q, r = _lagged_steps(gains)
+    signs = step_signs([(t, u, q, r)])
+    assert [s.segment for s in signs] == [1, 2] and [s.n_steps for s in signs] == [2, 2]
+    # every hold lasts >= 1 s = 10 tau, so the settled levels are the static gain times the command
+    # (to e^-7.5 = 6e-4); each level is the mean of 25 noisy samples (0.6 mrad), a level change of
+    # 0.03-0.08 rad is then known to 1-3 %: 6 % is about 3 of those
+    np.testing.assert_allclose([s.slope for s in signs], gains, rtol=0.06)
+    assert signs[0].z > 20 and not signs[0].opposite
+    assert signs[1].z < -20 and signs[1].opposite and signs[1].n_opposite == 2
+    msg = step_sign_failure(signs, "tick")
+    assert msg is not None and "segment 2:" in msg and "segment 1:" not in msg
+    assert "[command.1] scale = -1" in msg and "+250 tick step moved q2 by -0.0" in msg  # about -0.05 rad
+    # the commands of both actuators negated: every segment bends against its command
+    both = step_sign_failure(step_signs([(t, -u, q * [1, -1], r)]), "tick")
+    assert both is not None and "every segment" in both and "[arm] plane" in both
+
+
+def test_step_signs_say_nothing_without_clear_excitation():
+    from sensing.mocap.conventions import step_sign_failure, step_signs
+
+    # a response of 0.1-0.3 mrad, below the 0.85 mrad noise of a level change: unclear, not refused
+    t, u, q, r = _lagged_steps([1e-6, -1e-6])
+    signs = step_signs([(t, u, q, r)])
+    assert all(abs(s.z) < 5 for s in signs) and step_sign_failure(signs) is None
+    # no command steps at all (a static hold), or one command for two segments: nothing to say
+    assert step_signs([(t, np.zeros_like(u), q, r)]) == []
+    assert step_signs([(t, u[:, :1], q, r)]) == []

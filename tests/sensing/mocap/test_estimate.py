@@ -123,6 +123,41 @@ def test_missing_samples_are_predicted_with_growing_variance():
     assert e2.mean() < 3.0
 
 
+def test_noise_variance_on_jittered_stamps_with_dropped_samples():
+    rng = np.random.default_rng(4)
+    n = 20000
+    # 100 Hz mocap stamped on receipt (+-4 ms jitter), 10 % of the frames never logged (a sparse
+    # CSV), and a 0.15 s occlusion (NaN) in the last column
+    t = np.arange(n) * 0.01 + rng.uniform(-4e-3, 4e-3, n)
+    t = t[rng.random(n) > 0.1]
+    sigma = np.array([2e-3, 3e-3, 5e-3])
+    f = 0.5 * np.sin(2 * np.pi * np.array([1.5, 0.7, 0.3]) * t[:, None])  # up to 4.7 rad/s
+    z = f + rng.normal(size=f.shape) * sigma
+    z[5000:5015, 2] = np.nan
+    r = E.measurement_variance(t, z)
+    # each of the ~18,000 overlapping runs gives e with E[e^2] = r; overlapping runs correlate
+    # (lags 1-3: -0.75, 0.3, -0.05 for even spacing), so the mean of e^2 has a relative spread of
+    # sqrt(2 (1 + 2 (0.75^2 + 0.3^2 + 0.05^2)) / N) = sqrt(4.6 / 18000) = 1.6 % (60 seeds of this
+    # set-up: 1.5-1.6 %); 8 % is 5 of those, and the signal's own share (f''' h^3 / sqrt(20)) is below 1 %
+    np.testing.assert_allclose(r, sigma**2, rtol=0.08)
+    # what the spacing is worth: third differences by index (as if evenly spaced) see the stamp
+    # errors and the dropped frames as noise, 3-26x too much on the moving columns
+    naive = np.array([np.mean(np.diff(z[np.isfinite(z[:, j]), j], 3) ** 2) / 20 for j in range(3)])
+    assert np.all(naive[:2] > 2.0 * sigma[:2] ** 2)
+
+
+def test_noise_variance_on_even_stamps_is_the_classic_third_difference():
+    rng = np.random.default_rng(5)
+    t = 3.0 + np.arange(500) * 0.01
+    z = np.sin(t)[:, None] + rng.normal(0, 1e-3, (500, 2))
+    # evenly spaced: the divided-difference weights are (-1, 3, -3, 1) / sqrt(20); no outliers here,
+    # so the trimmed mean is the plain one and the two agree to round-off
+    classic = np.mean(np.diff(z, 3, axis=0) ** 2, axis=0) / 20.0
+    np.testing.assert_allclose(E.measurement_variance(t, z), classic, rtol=1e-9)
+    with pytest.raises(DataError, match="measurement_var"):
+        E.measurement_variance(t[:12], z[:12])  # 9 runs of 4 samples
+
+
 def test_savgol_exact_for_cubics_and_its_variance_by_monte_carlo():
     t = np.arange(0, 2, 0.01)
     q = (0.5 - 0.3 * t + 0.2 * t**2 - 0.1 * t**3)[:, None]
