@@ -309,19 +309,12 @@ class McapRecordingWriter:
     def _encode(self, name: str, ch: Channel, layout: str) -> list[_Encoded]:
         t = ch.t_ns
         _check_stamps(name, t)
-        if layout == "PoseStamped":
-            _need_width(name, ch, 7, layout)
+        if layout in ("PoseStamped", "WrenchStamped"):
+            width, template = (7, template_pose) if layout == "PoseStamped" else (6, template_wrench)
+            _need_width(name, ch, width, layout)
             frame = self.frame_ids.get(name, self.frame_id)
-            proto = _proto_stamped(frame, 7)
-            tpl = template_pose(Cursor(proto, 0, len(proto)), name)
-            self._spec(name, ch, name, layout)
-            self.frame_ids[name] = frame
-            return [_Encoded(name, t, _fill(proto, tpl, t, [ch.values]))]
-        if layout == "WrenchStamped":
-            _need_width(name, ch, 6, layout)
-            frame = self.frame_ids.get(name, self.frame_id)
-            proto = _proto_stamped(frame, 6)
-            tpl = template_wrench(Cursor(proto, 0, len(proto)), name)
+            proto = _proto_stamped(frame, width)
+            tpl = template(Cursor(proto, 0, len(proto)), name)
             self._spec(name, ch, name, layout)
             self.frame_ids[name] = frame
             return [_Encoded(name, t, _fill(proto, tpl, t, [ch.values]))]
