@@ -17,18 +17,41 @@ Measured, all in this process:
 * agreement of the two at the sampled points (largest relative difference);
 * with ``--full``: the complete :class:`sysid.identify.arm.ArmIdentifier` fit (grid, selection,
   output-error refinement from 1 and from 5 starts, intervals) with 1 and 2 worker threads, and the
-  errors of its ratios against the truth.
+  errors of its ratios against the truth;
+* with ``--pipeline``: the end-to-end fits of issue 16 (what ``softarm demo`` / ``softarm fit`` run,
+  :func:`sensing.pipeline.fit.fit_arm`, swap check included), each timed with the refinement's
+  replayed-step Jacobians (``jacobian="replay"``, the default) and with the earlier path
+  (``"independent"``: one adaptive simulation per perturbed parameter at the tight tolerance, no
+  stopping rule, set through :data:`sysid.identify.arm.DEFAULT_JACOBIAN`), alternately in this
+  process, best of ``--pipeline-repeat``, then the new path with ``n_workers = 2`` (a Jacobian's
+  perturbed runs on both cores; the settings' default is 1); and the largest change of k, d, gains, gammas (and dead
+  times) between the two in units of the baseline's standard errors.  The fits:
 
-Targets on the 2-core machine: the whole grid <= 10 s; ratio >= 100x.  Nothing is asserted.
+  - **demo**: the bundled ``arm001-steps`` (three steps) and ``arm001-known-load`` records with the
+    demo's settings (20 gammas, 2 refinements of at most 60 iterations, nothing held out);
+  - **3 steps + 3 loads**: three 4-s steps of random amplitudes (300-900 ticks) and three 3-s static
+    records under random known forces (0.1-0.3 N, random direction within 30 degrees of +y, at a
+    random segment's end), simulated on 001's arm with 5 mrad noise (``--seed``), the default fit
+    settings with the held-out part kept (``holdout="auto"``).
 
-Run: ``python benchmarks/fit.py [--repeat 3] [--sample 400] [--full]``.
+  These fits are in-sample (their parameters are compared, not scored on held-out data).
+
+Targets on the 2-core machine: the whole grid <= 10 s; ratio >= 100x; the demo's fit <= 5 s and
+3 steps + 3 loads <= 10 s end to end.  Nothing is asserted.
+
+Run: ``python benchmarks/fit.py [--repeat 3] [--sample 400] [--full] [--pipeline] [--seed 16]``.
 """
 
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import time
+import warnings
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -60,7 +83,15 @@ def main() -> None:
     ap.add_argument("--repeat", type=int, default=3, help="timed repetitions of the grid evaluation")
     ap.add_argument("--sample", type=int, default=400, help="grid points timed for the lstsq baseline")
     ap.add_argument("--full", action="store_true", help="also time complete fits (output-error refinement)")
+    ap.add_argument("--pipeline", action="store_true",
+                    help="also time the end-to-end fits of issue 16 against the earlier refinement path")
+    ap.add_argument("--pipeline-only", action="store_true", help="only the --pipeline fits")
+    ap.add_argument("--pipeline-repeat", type=int, default=2, help="timed repetitions of each --pipeline fit")
+    ap.add_argument("--seed", type=int, default=16, help="seed of the synthetic 3 steps + 3 loads")
     args = ap.parse_args()
+    if args.pipeline_only:
+        pipeline_fits(args.pipeline_repeat, args.seed)
+        return
 
     truth = arm_001()
     exps, cmds = make_data()
@@ -114,6 +145,8 @@ def main() -> None:
           f"(truth {truth.actuation.gamma.tolist()})")
     if args.full:
         full_fits(truth, exps, cmds)
+    if args.pipeline:
+        pipeline_fits(args.pipeline_repeat, args.seed)
 
 
 def full_fits(truth, exps, cmds) -> None:
@@ -133,6 +166,120 @@ def full_fits(truth, exps, cmds) -> None:
               f"max alpha/k error {100 * ak:.2f} %, max gamma error {100 * g:.2f} %, "
               f"k error {100 * (p.stiffness[0] / truth.stiffness[0] - 1):+.1f} % "
               f"(scale weakly identified: {est.result_.diagnostics['scale_weakly_identified']})")
+
+
+
+# --------------------------------------------------------------------------- issue 16: end-to-end fits
+def demo_data() -> tuple[Any, Any, Any]:
+    """The demo's fit input: bundled steps + known load, its guess and settings."""
+    from cli.demo_cmd import GUESS_MASS_KG
+    from sensing.pipeline import FitSettings, arm_guess, load_experiments
+
+    root = Path(__file__).resolve().parents[1] / "datasets"
+    inputs = sorted((root / "arm001-steps").glob("*.mcap")) + sorted((root / "arm001-known-load").glob("*.mcap"))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        data = load_experiments(inputs)
+    settings = FitSettings(gamma_grid=tuple(np.linspace(0.02, 0.4, 20)), n_refine=2, max_nfev=60, holdout="none")
+    return data, arm_guess(data, masses_kg=GUESS_MASS_KG), settings
+
+
+def loads_data(seed: int) -> tuple[list[Experiment], list[Any], Any]:
+    """Three random steps and three random static known loads on 001's arm (5 mrad noise on q)."""
+    from sysid.identify.output_error import rest_state
+
+    truth = arm_001()
+    rng = np.random.default_rng(seed)
+    exps: list[Experiment] = []
+    cmds: list[Any] = []
+    for amp in np.sort(rng.uniform(300.0, 900.0, 3)):
+        t_u, u = step_commands(float(amp), t_step=float(rng.uniform(0.2, 0.5)), duration=4.0, rate_hz=66.7)
+        t = np.arange(0.0, 4.0 + 1e-9, 0.01)
+        q = simulate(truth, t_u, u, t_out=t).q + rng.normal(scale=0.005, size=(t.size, 5))
+        exps.append(Experiment(t=t, u=u[np.searchsorted(t_u, t, side="right") - 1], q=q, name=f"step_{amp:.0f}",
+                               command_unit="tick"))
+        cmds.append((t_u, u))
+    for k in range(3):
+        mag, ang = rng.uniform(0.1, 0.3), math.radians(90.0 + rng.uniform(-30.0, 30.0))
+        force = np.array([mag * math.cos(ang), mag * math.sin(ang)])
+        seg = int(rng.integers(2, 5))
+        point = (seg, float(truth.lengths[seg]))
+        t = np.arange(0.0, 3.0 + 1e-9, 0.01)
+        u = np.zeros((t.size, 5))
+        q_rest = rest_state(truth, u[0], force, point)
+        q = q_rest[None, :] + rng.normal(scale=0.005, size=(t.size, 5))
+        exps.append(Experiment(t=t, u=u, q=q, f_ext=np.tile(force, (t.size, 1)), f_ext_point=point,
+                               name=f"load_{k}", command_unit="tick", source={"initial_state": "rest"}))
+        cmds.append(None)
+    from sensing.pipeline import FitSettings
+
+    return exps, cmds, FitSettings()
+
+
+def _one_fit(case: str, data: Any, guess: Any, settings: Any, cmds: Any, mode: str) -> tuple[float, Any]:
+    import sysid.identify.arm as arm_mod
+    from sensing.pipeline import fit_arm
+
+    old = arm_mod.DEFAULT_JACOBIAN
+    arm_mod.DEFAULT_JACOBIAN = mode
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            a = time.perf_counter()
+            fit = fit_arm(data, guess, settings, commands=cmds)
+            return time.perf_counter() - a, fit
+    finally:
+        arm_mod.DEFAULT_JACOBIAN = old
+
+
+def _sigma_change(new: Any, ref: Any) -> tuple[float, str]:
+    """Largest |new - ref| / std(ref) over k, d, gains, gammas and dead times (reported intervals)."""
+    worst, where = 0.0, "-"
+    for key in ("stiffness_Nm_per_rad", "damping_Nms_per_rad", "gain_Nm_per_unit", "gamma_s", "dead_time_s"):
+        iv_r, iv_n = ref.result.intervals.get(key), new.result.intervals.get(key)
+        if iv_r is None or iv_n is None or iv_r.std is None:
+            continue
+        est_r, est_n = np.atleast_1d(iv_r.estimate), np.atleast_1d(iv_n.estimate)
+        sd = np.atleast_1d(iv_r.std)
+        if iv_r.log_scale:  # std of the log: compare logs
+            d = np.abs(np.log(est_n) - np.log(est_r)) / sd
+        else:
+            d = np.abs(est_n - est_r) / sd
+        d = np.where(np.isfinite(d) & (sd > 0), d, 0.0)
+        if d.size and float(np.max(d)) > worst:
+            worst, where = float(np.max(d)), f"{key}[{int(np.argmax(d))}]"
+    return worst, where
+
+
+def pipeline_fits(repeat: int, seed: int) -> None:
+    """The demo's fit and 3 steps + 3 loads, end to end, replayed-step Jacobians against the earlier path."""
+    print(f"machine: {os.cpu_count()} logical CPUs, load average {os.getloadavg()[0]:.1f} (shared: times under load)")
+    d_data, d_guess, d_settings = demo_data()
+    l_exps, l_cmds, l_settings = loads_data(seed)
+    cases = [("demo fit (3 steps + 1 load, bundled)", d_data, d_guess, d_settings, None, 5.0),
+             (f"3 steps + 3 loads (synthetic, seed {seed})", l_exps, arm_001().replace(name="guess"), l_settings,
+              l_cmds, 10.0)]
+    _one_fit("warm-up", l_exps[:1] + l_exps[3:4], arm_001(), l_settings.__class__(max_nfev=2, n_refine=1,
+             swap_check=False, holdout="none"), [l_cmds[0], None], "replay")  # compiled kernels loaded
+    for name, data, guess, settings, cmds, target in cases:
+        best = {"replay": math.inf, "independent": math.inf}
+        fits: dict[str, Any] = {}
+        for _ in range(max(1, repeat)):
+            for mode in ("independent", "replay"):
+                wall, fit = _one_fit(name, data, guess, settings, cmds, mode)
+                best[mode] = min(best[mode], wall)
+                fits[mode] = fit
+        two = replace(settings, n_workers=2)  # the perturbed runs of a Jacobian on both cores
+        wall2 = min(_one_fit(name, data, guess, two, cmds, "replay")[0] for _ in range(max(1, repeat)))
+        worst, where = _sigma_change(fits["replay"], fits["independent"])
+        sims = {m: sum(r.get("simulations", 0) for r in f.estimator.refinements_) for m, f in fits.items()}
+        print(f"{name}: {best['replay']:6.2f} s (target <= {target:g} s); earlier path {best['independent']:6.2f} s; "
+              f"ratio {best['independent'] / best['replay']:.2f}x; refinement simulations {sims['replay']} vs "
+              f"{sims['independent']} (kept estimator, swap check not counted); largest parameter change "
+              f"{worst:.4f} sigma ({where}); "
+              f"output RMS {1e3 * fits['replay'].result.metrics['output_rms_rad']:.4f} vs "
+              f"{1e3 * fits['independent'].result.metrics['output_rms_rad']:.4f} mrad (in-sample); "
+              f"with n_workers = 2: {wall2:6.2f} s")
 
 
 if __name__ == "__main__":

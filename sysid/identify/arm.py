@@ -73,7 +73,14 @@ from sysid.errors import NotIdentifiableError, ParameterError, ShapeError
 from sysid.identify import identifiability as ident
 from sysid.identify import mismatch as mism
 from sysid.identify.experiment import Experiment
-from sysid.identify.output_error import Layout, OutputErrorProblem, make_layout
+from sysid.identify.output_error import (
+    BROYDEN_MIN_NFEV,
+    BROYDEN_UPDATES,
+    STOP_SIGMA,
+    Layout,
+    OutputErrorProblem,
+    make_layout,
+)
 from sysid.identify.regression import (
     EquationFilter,
     GridProblem,
@@ -91,8 +98,14 @@ from sysid.model.params import ArmParams
 
 __all__ = [
     "COORDINATE_SEARCH_POINTS",
+    "DEFAULT_JACOBIAN",
     "ArmIdentifier",
 ]
+
+DEFAULT_JACOBIAN: Literal["replay", "independent"] = "replay"
+"""The refinement's Jacobians where :class:`ArmIdentifier` is not told (``jacobian=None``):
+``benchmarks/fit.py`` sets ``"independent"`` for its baseline, so that every fit a pipeline runs
+(the swap check's included) takes the earlier path."""
 
 
 # --------------------------------------------------------------------------- the estimator
@@ -186,6 +199,15 @@ class ArmIdentifier:
         ``progress_every_s`` seconds with the number of simulations run and the current output RMS.
     progress_every_s
         Minimum time between two progress lines within one refinement [s].
+    jacobian
+        How the refinement's Jacobians are simulated (None: :data:`DEFAULT_JACOBIAN`, read at
+        :meth:`fit`): ``"replay"`` replays each
+        evaluation's step sequence for the perturbed parameter sets (derivatives of the discrete
+        solution, at :data:`~sysid.identify.output_error.REPLAY_RTOL`) and stops a refinement once
+        the Gauss-Newton step left is below :data:`~sysid.identify.output_error.STOP_SIGMA`
+        standard errors; ``"independent"`` runs every perturbed set with its own step control at
+        :data:`~sysid.identify.output_error.SIM_RTOL` and stops on scipy's tests alone (the
+        earlier path: 3-7x slower end to end, ``benchmarks/fit.py --pipeline``).
 
     Attributes
     ----------
@@ -235,6 +257,7 @@ class ArmIdentifier:
         keep_landscape: bool = True,
         progress: Callable[[str], None] | None = None,
         progress_every_s: float = 5.0,
+        jacobian: Literal["replay", "independent"] | None = None,
     ) -> None:
         self.params_guess = params_guess
         self.gamma_grid = gamma_grid
@@ -264,6 +287,7 @@ class ArmIdentifier:
         self.keep_landscape = keep_landscape
         self.progress = progress
         self.progress_every_s = progress_every_s
+        self.jacobian = jacobian
 
     # ------------------------------------------------------------------ settings
     def get_params(self) -> dict[str, Any]:
@@ -272,8 +296,15 @@ class ArmIdentifier:
                 "share_dead_time", "dead_time_search", "dead_time_std",
                 "identify_masses", "fix_gamma", "gamma_std", "refine", "n_refine", "scale_reference", "initial_state", "smoother", "equation_filter",
                 "gamma_bounds", "dead_time_bounds", "max_nfev", "n_workers", "n_bootstrap", "level", "random_state",
-                "keep_landscape", "progress", "progress_every_s")
+                "keep_landscape", "progress", "progress_every_s", "jacobian")
         return {"params_guess": self.params_guess} | {k: getattr(self, k) for k in keys}
+
+    def _jacobian(self) -> str:
+        return DEFAULT_JACOBIAN if self.jacobian is None else self.jacobian
+
+    def _broyden_updates(self) -> int:
+        """Broyden updates between difference Jacobians: none under a small iteration budget."""
+        return BROYDEN_UPDATES if self.max_nfev is None or self.max_nfev >= BROYDEN_MIN_NFEV else 0
 
     def _say(self, msg: str) -> None:
         if self.progress is not None:
@@ -358,6 +389,8 @@ class ArmIdentifier:
             raise ParameterError(f"n_refine: expected an integer >= 1, got {self.n_refine!r}")
         if self.initial_state not in ("rest", "measured"):
             raise ParameterError(f"initial_state: expected 'rest' or 'measured', got {self.initial_state!r}")
+        if self._jacobian() not in ("replay", "independent"):
+            raise ParameterError(f"jacobian: expected 'replay', 'independent' or None, got {self.jacobian!r}")
         if isinstance(self.n_workers, bool) or not isinstance(self.n_workers, int) or self.n_workers < 1:
             raise ParameterError(f"n_workers: expected an integer >= 1, got {self.n_workers!r}")
         if not 0 < self.level < 1:
@@ -621,8 +654,11 @@ class ArmIdentifier:
                 lo.append(d_bounds[0])
                 hi.append(d_bounds[1])
         lo_a, hi_a = np.array(lo), np.array(hi)
-        oe = OutputErrorProblem(layout, prepared, self.initial_state, self.n_workers, lo_a, hi_a)
-        best: tuple[float, np.ndarray] | None = None
+        oe = OutputErrorProblem(layout, prepared, self.initial_state, self.n_workers, lo_a, hi_a,
+                                jacobian=self._jacobian())
+        oe.broyden_updates = self._broyden_updates()
+        best: tuple[float, np.ndarray, np.ndarray | None] | None = None
+        found: list[tuple[np.ndarray, np.ndarray]] = []  # converged optima and their standard errors
         for i, s in enumerate(starts, 1):
             a, b = problem.decode(s["flat"])
             p_start = self._params_from_theta(problem, s["theta"], a, b)
@@ -631,11 +667,17 @@ class ArmIdentifier:
             self._say(f"{label}: output error from the grid point of equation-error cost {s['cost']:.4g}, "
                       f"{len(layout.names)} parameters, at most {self.max_nfev} iterations")
             oe.monitor = self._monitor(oe, label)
+            oe.new_run()
+            n_before = oe.n_simulated
+            joined: list[bool] = []
             sol = least_squares(oe.fun, x0, jac=oe.jac, bounds=(lo_a, hi_a), method="trf",
-                                x_scale=_x_scale(layout, g_bounds), max_nfev=self.max_nfev, xtol=1e-10, ftol=1e-10)
+                                x_scale=_x_scale(layout, g_bounds), max_nfev=self.max_nfev, xtol=1e-10, ftol=1e-10,
+                                callback=_stop_rule(oe, found, joined))
             oe.monitor = None
             self._say(f"{label}: output RMS {1e3 * math.sqrt(2 * sol.cost / max(sol.fun.size, 1)):.4f} mrad after "
-                      f"{sol.nfev} iterations, {oe.n_simulated} simulations in all")
+                      f"{sol.nfev} iterations, {oe.n_simulated} simulations in all"
+                      + (f" (stopped: within {JOIN_SIGMA:g} standard errors of an earlier refinement's optimum)"
+                         if joined else ""))
             self.refinements_.append({
                 "start_grid_cost": float(s["cost"]),
                 "start": layout.unpack(x0).to_toml_dict()["arm"],
@@ -643,13 +685,22 @@ class ArmIdentifier:
                 "nfev": int(sol.nfev),
                 "njev": int(sol.njev) if sol.njev is not None else 0,
                 "status": int(sol.status),
+                "joined_earlier": bool(joined),
+                "simulations": int(oe.n_simulated - n_before),
             })
+            if not joined and oe.jacobian == "replay" and oe.has_jac(sol.x):
+                found.append((np.array(sol.x), _classic_std(oe.covariance_jac(sol.x), sol.fun)))
             if best is None or 2 * sol.cost < best[0]:
-                best = (2 * sol.cost, sol.x)
+                at_x = oe.covariance_jac(sol.x) if oe.jacobian == "replay" and oe.has_jac(sol.x) else None
+                best = (2 * sol.cost, sol.x, at_x)
         x = best[1] if best is not None else layout.pack(_floor_positive(self.equation_error_params_))
         r = oe.fun(x)
-        self._say(f"intervals: central-difference Jacobian ({2 * x.size} simulations)")
-        jac = oe.central_jac(x)
+        if best is not None and best[2] is not None:  # the refinement's own last Jacobian, at x
+            self._say("intervals: the refinement's last Jacobian (replayed steps)")
+            jac = best[2]
+        else:
+            self._say(f"intervals: central-difference Jacobian ({2 * x.size} simulations)")
+            jac = oe.central_jac(x)
         return layout.unpack(x), {"x": x, "residual": r, "jacobian": jac, "names": list(layout.names),
                                   "n_per_exp": [p.exp.q.size for p in prepared], "fun": oe.fun,
                                   "batch": oe.batch, "bounds": (lo_a, hi_a), "model": oe}
@@ -772,9 +823,11 @@ class ArmIdentifier:
         def refit(idx: np.ndarray) -> ArmParams:
             count[0] += 1
             self._say(f"bootstrap {count[0]}/{self.n_bootstrap}: refit on records {idx.tolist()}")
-            oe = OutputErrorProblem(layout, [prepared[i] for i in idx], self.initial_state, self.n_workers, lo, hi)
+            oe = OutputErrorProblem(layout, [prepared[i] for i in idx], self.initial_state, self.n_workers, lo, hi,
+                                    jacobian=self._jacobian())
+            oe.broyden_updates = self._broyden_updates()
             sol = least_squares(oe.fun, layout.pack(final), jac=oe.jac, bounds=(lo, hi), method="trf",
-                                max_nfev=self.max_nfev, xtol=1e-10, ftol=1e-10)
+                                max_nfev=self.max_nfev, xtol=1e-10, ftol=1e-10, callback=_stop_rule(oe, [], []))
             return layout.unpack(sol.x)
 
         fams = ["stiffness", "damping", "gain", "gamma"] + (["mass"] if self.identify_masses else []) + (
@@ -791,6 +844,39 @@ dead times: about 3 s at the grid's 57 ns per point (``benchmarks/fit.py``)."""
 _MAX_DEAD_TIME_SWEEPS = 4
 """Most sweeps over the actuators of the dead-time coordinate search (it stops when none changes:
 on the synthetic arms of the tests after two)."""
+
+
+JOIN_SIGMA = 2.0
+"""A refinement (``jacobian="replay"``) that comes within this many standard errors of an earlier
+one's optimum, in every coordinate, is stopped: it is in the same basin (the interval check tests
+that the cost is quadratic out to the 95 % ends, 1.96 standard errors) and would end there."""
+
+
+def _stop_rule(oe: OutputErrorProblem, found: list[tuple[np.ndarray, np.ndarray]],
+               joined: list[bool]) -> Callable[[Any], None] | None:
+    """least_squares callback: stop once the Gauss-Newton step left is below ``STOP_SIGMA`` standard
+    errors, or (``joined``) within ``JOIN_SIGMA`` of an earlier refinement's optimum ``(x, std)``."""
+    if oe.jacobian != "replay":
+        return None
+
+    def check(x: np.ndarray) -> None:  # called after each accepted step, with the new x
+        x = np.asarray(x)
+        if oe.gauss_newton_ratio(x) < STOP_SIGMA:
+            raise StopIteration
+        for xf, sd in found:
+            if np.all(np.abs(x - xf) <= JOIN_SIGMA * sd):
+                joined.append(True)
+                raise StopIteration
+
+    return check
+
+
+def _classic_std(jac: np.ndarray, r: np.ndarray) -> np.ndarray:
+    """Classic standard errors ``sqrt(s^2 diag (J^T J)^+)`` of the coordinates (inf where undefined)."""
+    n_res, p = jac.shape
+    s2 = float(r @ r) / max(n_res - p, 1)
+    var = s2 * np.diag(np.linalg.pinv(jac.T @ jac))
+    return np.where(var > 0, np.sqrt(np.abs(var)), np.inf)
 
 
 def _is_scale(name: str) -> bool:

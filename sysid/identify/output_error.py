@@ -4,7 +4,8 @@ Integration tolerances and step budgets (:data:`SIM_RTOL`, :data:`SIM_ATOL`,
 :data:`OE_MAX_STEPS`, :data:`OE_MAX_STEPS_PER_S`), the parameter layout (:class:`Layout`,
 :func:`make_layout`), the static equilibrium :func:`rest_state`, :func:`simulate_experiments` and
 the batched output-error residuals (:class:`OutputErrorProblem`) used by
-:class:`~sysid.identify.arm.ArmIdentifier`.
+:class:`~sysid.identify.arm.ArmIdentifier`, with Jacobians whose perturbed runs replay the recorded
+steps of the nominal one (:data:`REPLAY_RTOL`, :data:`STOP_SIGMA`, :data:`BROYDEN_UPDATES`).
 """
 
 from __future__ import annotations
@@ -25,8 +26,13 @@ from sysid.model.planar import PlanarPCC
 __all__ = [
     "OE_MAX_STEPS",
     "OE_MAX_STEPS_PER_S",
+    "REPLAY_ATOL",
+    "REPLAY_RTOL",
     "SIM_ATOL",
     "SIM_RTOL",
+    "BROYDEN_MIN_NFEV",
+    "BROYDEN_UPDATES",
+    "STOP_SIGMA",
     "rest_state",
     "simulate_experiments",
 ]
@@ -201,9 +207,6 @@ def rest_state(params: ArmParams, u0: np.ndarray, f0: np.ndarray | None = None,
     DataError
         When no equilibrium is found (e.g. a load larger than the arm can carry).
     """
-    from scipy.optimize import root
-
-    model = PlanarPCC(params)
     effort = params.actuation.gain * np.asarray(u0, dtype=np.float64)
     has_f = f0 is not None and np.any(np.asarray(f0) != 0)
     k = np.asarray(params.stiffness)
@@ -211,6 +214,39 @@ def rest_state(params: ArmParams, u0: np.ndarray, f0: np.ndarray | None = None,
         return effort / k  # exact: level plane, torques only
     if not np.any(effort) and not has_f and params.gravity is None:
         return np.zeros(params.n_segments)
+    q_start = np.zeros(params.n_segments) if q_guess is None else np.asarray(q_guess, dtype=np.float64)
+    q = _compiled_rest(params, effort, f0 if has_f else None, f_point, q_start)
+    if q is not None:
+        return q
+    return _scipy_rest(params, effort, f0 if has_f else None, f_point, q_start)
+
+
+def _compiled_rest(params: ArmParams, effort: np.ndarray, f0: Any, f_point: Any,
+                   q_start: np.ndarray) -> np.ndarray | None:
+    """Newton's method on the compiled model (:func:`sysid.simulate.kernels.static_equilibrium`); None if it fails."""
+    from sysid.simulate import kernels as kern
+    from sysid.simulate.integrator import pack_model
+
+    seg, act, glob = pack_model(params)
+    if f0 is None:
+        pulses, pon = np.zeros((0, 4)), np.zeros(0)
+    else:
+        f = np.asarray(f0, dtype=np.float64)
+        pulses, pon = np.array([[float(f_point[0]), float(f_point[1]), f[0], f[1]]]), np.ones(1)
+    q = np.array(q_start, dtype=np.float64)
+    res = np.full(1, np.nan)
+    kern.static_equilibrium(seg, act, glob, pulses, np.zeros((0, 8)), np.zeros((0, 3)), pon,
+                            np.ascontiguousarray(effort, dtype=np.float64), q, 1e-13, 50, res)
+    # [rad] equivalent: the acceptance of the scipy path below
+    return q if np.all(np.isfinite(q)) and res[0] <= 1e-9 else None
+
+
+def _scipy_rest(params: ArmParams, effort: np.ndarray, f0: Any, f_point: Any, q_start: np.ndarray) -> np.ndarray:
+    from scipy.optimize import root
+
+    model = PlanarPCC(params)
+    k = np.asarray(params.stiffness)
+    has_f = f0 is not None
 
     def resid(q: np.ndarray) -> np.ndarray:
         r = k * q + model.gravity(q) - model.actuation(q, effort)
@@ -218,7 +254,6 @@ def rest_state(params: ArmParams, u0: np.ndarray, f0: np.ndarray | None = None,
             r = r - model.external_torque(q, np.asarray(f0, dtype=np.float64), int(f_point[0]), float(f_point[1]))
         return r / k
 
-    q_start = np.zeros(params.n_segments) if q_guess is None else np.asarray(q_guess, dtype=np.float64)
     sol = root(resid, q_start, method="hybr", tol=1e-12)
     if not np.all(np.isfinite(sol.x)) or np.max(np.abs(resid(sol.x))) > 1e-9:  # [rad] equivalent
         raise DataError(
@@ -287,25 +322,60 @@ def simulate_experiments(
     return simulate_q(params, prepare(list(experiments), SavitzkyGolay(), commands), initial_state)
 
 
+#: Tolerances of the output-error simulations with replayed-step Jacobians (``jacobian="replay"``,
+#: the default): the differences of replayed runs are derivatives of the discrete solution, free of
+#: step-control noise, so the tolerance need not be tight for them; on 001's demo records the
+#: simulated q moves by at most 4e-7 rad against ``SIM_RTOL`` (noise 5 mrad), 70 steps instead of 210.
+REPLAY_RTOL = 1e-5
+REPLAY_ATOL = 1e-7
+#: A refinement stops once the Gauss-Newton step left is below this many (classic) standard
+#: errors in every coordinate (``jacobian="replay"``; ``"independent"`` runs scipy's own tests only).
+STOP_SIGMA = 0.01
+#: Most rank-one (Broyden) updates of a refinement's Jacobian between two difference Jacobians
+#: (``jacobian="replay"``): an update costs no simulation, a difference Jacobian one per parameter.
+BROYDEN_UPDATES = 3
+#: Iteration budgets (``max_nfev``) below this take difference Jacobians only: an update step gains
+#: less than a difference step, which costs accuracy when the steps are few (measured: with 5
+#: iterations a 2-segment fit's alpha/k came out 3.7 % off with updates, 0.07 % without).
+BROYDEN_MIN_NFEV = 20
+
+
 class OutputErrorProblem:
     """Output-error residuals ``q_sim(x) - q_meas`` of a set of experiments, batched over ``x``.
 
     Perturbed parameter sets (finite-difference Jacobians) are simulated together with
     :func:`sysid.simulate.integrator.simulate_batch`, on ``n_workers`` threads.
+
+    ``jacobian="replay"`` (default): simulations at :data:`REPLAY_RTOL`; every :meth:`fun`
+    evaluation records its step sequence per experiment and the perturbed runs of :meth:`jac` and
+    :meth:`central_jac` replay it (internal numerical differentiation: the differences are
+    derivatives of the discrete solution, smooth in the parameters), and :meth:`gauss_newton_ratio`
+    gives the stopping rule :data:`STOP_SIGMA`.  ``"independent"``: every run with its own step
+    control at :data:`SIM_RTOL` (the earlier path, kept as the reference of ``benchmarks/fit.py``).
     """
 
     _PENALTY = 1e3  # [rad] residual of a parameter set that cannot be simulated
 
     def __init__(self, layout: Layout, prepared: Sequence[Prepared], initial_state: str, n_workers: int,
-                 lo: np.ndarray, hi: np.ndarray, step: float = 1e-4) -> None:
+                 lo: np.ndarray, hi: np.ndarray, step: float = 1e-4,
+                 jacobian: Literal["replay", "independent"] = "replay") -> None:
+        if jacobian not in ("replay", "independent"):
+            raise ParameterError(f"jacobian: expected 'replay' or 'independent', got {jacobian!r}")
         self.layout = layout
         self.prepared = list(prepared)
         self.initial_state = initial_state
         self.n_workers = n_workers
         self.lo, self.hi = lo, hi
         self.step = step
+        self.jacobian = jacobian
+        #: most Broyden updates between difference Jacobians (see :data:`BROYDEN_MIN_NFEV`)
+        self.broyden_updates = BROYDEN_UPDATES
+        self.rtol, self.atol = (REPLAY_RTOL, REPLAY_ATOL) if jacobian == "replay" else (SIM_RTOL, SIM_ATOL)
         self.meas = np.concatenate([p.exp.q.ravel() for p in self.prepared])
-        self._cache: tuple[bytes, np.ndarray] | None = None
+        self._cache: tuple[bytes, np.ndarray, list[np.ndarray | None]] | None = None
+        self._gn: tuple[bytes, float] | None = None
+        self._last_jac: tuple[bytes, np.ndarray] | None = None
+        self._broyden: tuple[np.ndarray, np.ndarray, np.ndarray, int] | None = None
         #: parameter sets simulated so far, and the output RMS [rad] at the latest :meth:`fun` point
         self.n_simulated = 0
         self.last_rms = math.nan
@@ -314,10 +384,17 @@ class OutputErrorProblem:
 
     def batch(self, xs: np.ndarray) -> np.ndarray:
         """Residuals ``(B, N_res)`` for coordinate vectors ``xs`` ``(B, p)``."""
+        return self._batch(xs)[0]
+
+    def _batch(self, xs: np.ndarray, record: bool = False, replay: Sequence[np.ndarray | None] | None = None
+               ) -> tuple[np.ndarray, list[np.ndarray | None]]:
+        """Residuals ``(B, N_res)``; with ``record`` also each experiment's step times of the first
+        set, with ``replay`` (one step sequence or None per experiment) the runs replay them."""
         from sysid.simulate.integrator import simulate_batch
 
         xs = np.atleast_2d(xs)
         out = np.full((xs.shape[0], self.meas.size), self._PENALTY)
+        steps: list[np.ndarray | None] = []
         params: list[ArmParams | None] = []
         for x in xs:
             try:
@@ -325,7 +402,7 @@ class OutputErrorProblem:
             except ParameterError:
                 params.append(None)
         offset = 0
-        for pr in self.prepared:
+        for k_exp, pr in enumerate(self.prepared):
             e = pr.exp
             size = e.q.size
             ok, q0s, qd0s = [], [], []
@@ -340,9 +417,13 @@ class OutputErrorProblem:
                 ok.append(i)
                 q0s.append(q0)
                 qd0s.append(qd0)
+            rec = record and bool(ok) and ok[0] == 0
+            seq = None if replay is None else replay[k_exp]
+            got: np.ndarray | None = None
             if ok:
-                kw = {"t_out": e.t, "external": external_pulses(e), "rtol": SIM_RTOL, "atol": SIM_ATOL,
-                      "max_steps": int(OE_MAX_STEPS + OE_MAX_STEPS_PER_S * max(float(e.t[-1] - pr.t_u[0]), 0.0))}
+                kw = {"t_out": e.t, "external": external_pulses(e), "rtol": self.rtol, "atol": self.atol,
+                      "max_steps": int(OE_MAX_STEPS + OE_MAX_STEPS_PER_S * max(float(e.t[-1] - pr.t_u[0]), 0.0)),
+                      "derived": False, "record_steps": rec, "replay_steps": seq}
                 try:
                     res = simulate_batch([params[i] for i in ok], pr.t_u, pr.u, float(e.t[-1]), q0=np.array(q0s),
                                          qd0=np.array(qd0s), n_workers=self.n_workers, **kw)
@@ -357,40 +438,107 @@ class OutputErrorProblem:
                 for i, r in zip(ok, res):
                     if r is not None:
                         out[i, offset:offset + size] = np.asarray(r.q).ravel() - e.q.ravel()
+                if rec and res[0] is not None:
+                    got = np.asarray(res[0].stats["step_times"])
+            steps.append(got)
             offset += size
         self.n_simulated += xs.shape[0]
         if self.monitor is not None:
             self.monitor()
-        return np.where(np.isfinite(out), out, self._PENALTY)
+        return np.where(np.isfinite(out), out, self._PENALTY), steps
+
+    def _point(self, x: np.ndarray) -> tuple[np.ndarray, list[np.ndarray | None] | None]:
+        """Residual at ``x`` and (``"replay"``) its recorded step sequences, cached."""
+        key = np.asarray(x, dtype=np.float64).tobytes()
+        if self._cache is None or self._cache[0] != key:
+            r, steps = self._batch(x[None, :], record=self.jacobian == "replay")
+            r = r[0]
+            self._cache = (key, r, steps)
+            self.last_rms = float(math.sqrt(np.mean(r**2))) if r.size else math.nan
+        return self._cache[1], (self._cache[2] if self.jacobian == "replay" else None)
 
     def fun(self, x: np.ndarray) -> np.ndarray:
         """Residual at one ``x`` (cached for the Jacobian that follows)."""
-        key = np.asarray(x, dtype=np.float64).tobytes()
-        if self._cache is not None and self._cache[0] == key:
-            return self._cache[1]
-        r = self.batch(x[None, :])[0]
-        self._cache = (key, r)
-        self.last_rms = float(math.sqrt(np.mean(r**2))) if r.size else math.nan
-        return r
+        return self._point(x)[0]
 
     def jac(self, x: np.ndarray, *_: Any) -> np.ndarray:
-        """Forward differences (step ``step`` in each coordinate, backwards at an upper bound)."""
-        f0 = self.fun(x)
+        """Forward differences (step ``step`` in each coordinate, backwards at an upper bound).
+
+        ``"replay"``: between two difference Jacobians, at most :data:`BROYDEN_UPDATES` rank-one
+        (Broyden) updates along the steps taken, each while the previous step's actual cost
+        reduction was at least half the predicted one; a difference Jacobian whenever the update
+        predicts convergence (:data:`STOP_SIGMA`), so that the stopping rule and the covariance
+        rest on one.
+        """
+        f0, steps = self._point(x)
+        key = np.asarray(x, dtype=np.float64).tobytes()
+        if self.jacobian == "replay" and self._broyden is not None:
+            xp, rp, jp, age = self._broyden
+            dx = np.asarray(x, dtype=np.float64) - xp
+            pred = float(rp @ rp) - float(np.sum((rp + jp @ dx) ** 2))
+            actual = float(rp @ rp) - float(f0 @ f0)
+            if age < self.broyden_updates and float(dx @ dx) > 0 and pred > 0 and actual >= 0.5 * pred:
+                jb = jp + np.outer(f0 - rp - jp @ dx, dx / float(dx @ dx))
+                if self._step_ratio(x, jb, f0) >= STOP_SIGMA:
+                    self._broyden = (np.array(x, dtype=np.float64), f0, jb, age + 1)
+                    self._gn = None
+                    return jb
         h = np.where(x + self.step <= self.hi, self.step, -self.step)
         xs = x[None, :] + np.diag(h)
-        return ((self.batch(xs) - f0[None, :]) / h[:, None]).T
+        jac = ((self._batch(xs, replay=steps)[0] - f0[None, :]) / h[:, None]).T
+        if self.jacobian == "replay":
+            self._gn = (key, self._step_ratio(x, jac, f0))
+            self._last_jac = (key, jac)
+            self._broyden = (np.array(x, dtype=np.float64), f0, jac, 0)
+        return jac
+
+    def new_run(self) -> None:
+        """Forget the Broyden state (before a refinement from another start)."""
+        self._broyden = None
+
+    def _step_ratio(self, x: np.ndarray, jac: np.ndarray, r: np.ndarray) -> float:
+        """Largest ``|Gauss-Newton step| / standard error`` over the coordinates (bounds respected)."""
+        n_res, p = jac.shape
+        if n_res <= p or not np.all(np.isfinite(jac)) or np.any(np.abs(r) >= self._PENALTY):
+            return math.inf
+        step = np.linalg.lstsq(jac, -r, rcond=None)[0]
+        step = np.clip(x + step, self.lo, self.hi) - x
+        s2 = float(r @ r) / (n_res - p)
+        var = s2 * np.diag(np.linalg.pinv(jac.T @ jac))
+        sd = np.sqrt(np.where(var > 0, var, np.nan))
+        ratio = np.abs(step) / sd
+        return float(np.max(ratio)) if np.all(np.isfinite(ratio)) else math.inf
+
+    def gauss_newton_ratio(self, x: np.ndarray) -> float:
+        """The step ratio of the latest :meth:`jac`, if it was at ``x`` (else inf)."""
+        key = np.asarray(x, dtype=np.float64).tobytes()
+        return self._gn[1] if self._gn is not None and self._gn[0] == key else math.inf
+
+    def covariance_jac(self, x: np.ndarray) -> np.ndarray:
+        """The Jacobian for the covariance at ``x``: ``"replay"`` reuses the latest :meth:`jac` where it
+        was at ``x`` (replayed forward differences are derivatives of a smooth function: their
+        truncation error, ~1e-4 of the derivative with the 1e-4 step, is far below the intervals'
+        own uncertainty), else :meth:`central_jac`."""
+        key = np.asarray(x, dtype=np.float64).tobytes()
+        if self.jacobian == "replay" and self._last_jac is not None and self._last_jac[0] == key:
+            return self._last_jac[1]
+        return self.central_jac(x)
+
+    def has_jac(self, x: np.ndarray) -> bool:
+        """Whether the latest :meth:`jac` (``"replay"``) was at ``x``."""
+        return self._last_jac is not None and self._last_jac[0] == np.asarray(x, dtype=np.float64).tobytes()
 
     def central_jac(self, x: np.ndarray) -> np.ndarray:
         """Central differences (one-sided where a bound is in the way), for the covariance."""
+        steps = self._point(x)[1]
         xp = np.minimum(x + self.step, self.hi)
         xm = np.maximum(x - self.step, self.lo)
         p = x.size
         xs = np.concatenate([np.tile(x, (p, 1)), np.tile(x, (p, 1))])
         xs[np.arange(p), np.arange(p)] = xp
         xs[p + np.arange(p), np.arange(p)] = xm
-        r = self.batch(xs)
+        r = self._batch(xs, replay=steps)[0]
         den = xp - xm
         jac = (r[:p] - r[p:]) / np.where(den > 0, den, 1.0)[:, None]
         jac[den <= 0] = 0.0
         return jac.T
-

@@ -56,6 +56,7 @@ Method = Literal["auto", "rodas4", "radau"]
 
 _H_RESTART = 1e-3  # [s] largest first step after every break (the error control grows it from there)
 _MAX_STEPS = 2_000_000
+_MAX_RECORDED = 200_000  # most step end times a recording run keeps (1.6 MB)
 
 
 # ----------------------------------------------------------------------------- result
@@ -94,7 +95,9 @@ class SimResult:
     stats : Mapping[str, Any]
         ``method``, accepted ``steps``, ``rejected`` steps (-1 where the method does not report
         them), ``rhs_evaluations`` (accelerations, those of the difference Jacobians included),
-        ``jacobian_evaluations``, ``lu_decompositions``.
+        ``jacobian_evaluations``, ``lu_decompositions``; ``step_times`` ``(S,)`` [s] (the end of
+        every accepted step) where :func:`simulate_batch` was asked to record them, ``replayed``
+        where it replayed given ones.
     contact_labels : tuple[str, ...]
         What each ``contact_force`` column is.
     """
@@ -290,19 +293,35 @@ def _tolerances(params: ArmParams, rtol: float, atol: float) -> tuple[float, np.
 
 def _prepare(params: Any, t_u: Any, u: Any, t_end: float | None, output_rate_hz: float,
              t_out: Any, q0: Any, qd0: Any, external: Sequence[Any], rtol: float, atol: float,
-             method: str, max_steps: int, filter0: Any = None) -> _Problem:
+             method: str, max_steps: int, filter0: Any = None, memo: dict[Any, Any] | None = None) -> _Problem:
+    """Validate and pack one run; ``memo`` (a dict shared by the runs of one batch) keeps what
+    depends only on the shared inputs, the dead times and the geometry (commands, output times,
+    external models, break schedule) so that it is built once."""
     params = _check_params(params)
     n, m = params.n_segments, params.n_actuators
-    t_arr, u_arr = _commands(t_u, u, m)
+    memo = {} if memo is None else memo
+    key_u = ("commands", id(u))
+    if key_u not in memo:
+        memo[key_u] = (_commands(t_u, u, m), u)  # u kept: its id stays unique while memo lives
+    t_arr, u_arr = memo[key_u][0]
     t0 = float(t_arr[0])
     if t_end is None and t_arr.size < 2:
         raise ParameterError("t_end: give the end time [s]; one command sample does not define a duration")
     t_stop = float(t_arr[-1]) if t_end is None else float(t_end)
     if not math.isfinite(t_stop) or t_stop <= t0:
         raise ParameterError(f"t_end: must be a finite time after the first command ({t0} s), got {t_end!r}")
-    times = _output_times(t0, t_stop, output_rate_hz, t_out)
-    packed = pack_external(external, params)
-    brk, ucmd, pon = _schedule(params, t_arr, u_arr, t0, t_stop, packed)
+    key_t = ("times", id(u), t_stop)
+    if key_t not in memo:
+        memo[key_t] = _output_times(t0, t_stop, output_rate_hz, t_out)
+    times = memo[key_t]
+    key_p = ("external", params.lengths.tobytes(), params.n_segments)
+    if key_p not in memo:
+        memo[key_p] = pack_external(external, params)
+    packed = memo[key_p]
+    key_s = ("schedule", id(u), t_stop, key_p, np.asarray(params.actuation.dead_time, dtype=np.float64).tobytes())
+    if key_s not in memo:
+        memo[key_s] = _schedule(params, t_arr, u_arr, t0, t_stop, packed)
+    brk, ucmd, pon = memo[key_s]
     init = []
     for name, value in (("q0", q0), ("qd0", qd0)):
         v = np.zeros(n) if value is None else as_array(name, value, (n,))
@@ -372,12 +391,22 @@ def _callable_forces(pr: _Problem, t: float, y: np.ndarray) -> np.ndarray:
     return tau
 
 
-def _run_rodas(pr: _Problem) -> tuple[np.ndarray, dict[str, Any]]:
+def _run_rodas(pr: _Problem, record: bool = False, replay: np.ndarray | None = None
+               ) -> tuple[np.ndarray, dict[str, Any]]:
     ny = pr.y0.size
     y_out = np.zeros((pr.t_out.size, ny))
     stats = np.zeros(kern.N_STATS, dtype=np.int64)
+    if replay is not None:
+        mode, tsteps = kern.STEP_REPLAY, np.array(replay, dtype=np.float64)  # writable: one compiled signature
+        nsteps = np.array([tsteps.size], dtype=np.int64)
+    else:
+        mode = kern.STEP_RECORD if record else kern.STEP_ADAPTIVE
+        tsteps = np.empty(min(pr.max_steps, _MAX_RECORDED) if record else 0)
+        nsteps = np.zeros(1, dtype=np.int64)
     status = kern.solve(*pr.model, *pr.packed.arrays, pr.brk, pr.ucmd, pr.pon, pr.y0, pr.t_out, pr.rtol,
-                        pr.atol, _H_RESTART, pr.max_steps, y_out, stats)
+                        pr.atol, _H_RESTART, pr.max_steps, y_out, stats, mode, tsteps, nsteps)
+    if record and nsteps[0] > tsteps.size:
+        raise ParameterError(f"simulate: more than {tsteps.size} steps to record; lower max_steps or do not record")
     if status != kern.OK:
         raise ParameterError(
             f"simulate: integration failed ({_STATUS.get(status, status)}); check the parameters "
@@ -390,6 +419,8 @@ def _run_rodas(pr: _Problem) -> tuple[np.ndarray, dict[str, Any]]:
         "rhs_evaluations": int(stats[kern.ST_RHS]),
         "jacobian_evaluations": int(stats[kern.ST_JAC]),
         "lu_decompositions": int(stats[kern.ST_LU]),
+        **({"step_times": _frozen(tsteps[:int(nsteps[0])].copy())} if record else {}),
+        **({"replayed": True} if replay is not None else {}),
     }
 
 
@@ -492,8 +523,11 @@ def _finish(pr: _Problem, y_out: np.ndarray, stats: dict[str, Any], derived: boo
     )
 
 
-def _run(pr: _Problem, derived: bool = True) -> SimResult:
-    y_out, stats = _run_rodas(pr) if pr.method == "rodas4" else _run_radau(pr)
+def _run(pr: _Problem, derived: bool = True, record: bool = False, replay: np.ndarray | None = None) -> SimResult:
+    if (record or replay is not None) and pr.method != "rodas4":
+        raise ParameterError("record_steps/replay_steps: only the compiled Rodas4 path records or replays steps; "
+                             "use method='rodas4' (no Python callables among the external models)")
+    y_out, stats = _run_rodas(pr, record, replay) if pr.method == "rodas4" else _run_radau(pr)
     return _finish(pr, y_out, stats, derived)
 
 
@@ -586,6 +620,8 @@ def simulate_batch(
     filter0: Any = None,
     n_workers: int = 1,
     derived: bool = True,
+    record_steps: bool = False,
+    replay_steps: Any = None,
 ) -> list[SimResult]:
     """Simulate many parameter sets on the same command times (threads; the kernels drop the GIL).
 
@@ -605,6 +641,15 @@ def simulate_batch(
         Threads running the compiled integrator in parallel (1 = in the calling thread).
     derived
         As for :func:`simulate`.
+    record_steps
+        Keep the end time of every accepted step in ``stats["step_times"]`` ``(S,)`` [s] (Rodas4).
+    replay_steps : (S,) [s], optional
+        Take exactly these steps (a recorded ``stats["step_times"]``; besides landing on each run's
+        own breaks) and accept every one, without error control (Rodas4).  Runs that replay one
+        step sequence are smooth functions of their parameters: differences of them are
+        derivatives of the discrete solution (internal numerical differentiation), free of the
+        jumps of the step-size control; they are as accurate as the recorded run where the
+        parameters are close to its own.
     t_end, output_rate_hz, t_out, external, rtol, atol, method, max_steps
         As for :func:`simulate`.
 
@@ -645,16 +690,25 @@ def simulate_batch(
     filt0s = per_run(filter0, "filter0", (m, 2))
     if not isinstance(n_workers, (int, np.integer)) or isinstance(n_workers, bool) or n_workers < 1:
         raise ParameterError(f"n_workers: expected an integer >= 1, got {n_workers!r}")
+    memo: dict[Any, Any] = {}
     problems = [
         _prepare(p, t_u, u_arr[i] if per_run_u else u_arr, t_end, output_rate_hz, t_out, q0s[i], qd0s[i],
-                 external, rtol, atol, method, max_steps, filt0s[i])
+                 external, rtol, atol, method, max_steps, filt0s[i], memo)
         for i, p in enumerate(plist)
     ]
-    derived = bool(derived)
+    derived, record = bool(derived), bool(record_steps)
+    replay = None
+    if replay_steps is not None:
+        replay = np.ravel(as_array("replay_steps", replay_steps))
+        if record:
+            raise ParameterError("record_steps, replay_steps: a run records its steps or replays given ones, not both")
+        if not np.all(np.isfinite(replay)) or np.any(np.diff(replay) <= 0):
+            raise DataError("replay_steps: step end times must be finite and increasing [s]; pass a recorded "
+                            "stats['step_times']")
     if n_workers == 1 or n_b == 1:
-        return [_run(pr, derived) for pr in problems]
+        return [_run(pr, derived, record, replay) for pr in problems]
     with ThreadPoolExecutor(max_workers=int(n_workers)) as pool:
-        return list(pool.map(lambda pr: _run(pr, derived), problems))
+        return list(pool.map(lambda pr: _run(pr, derived, record, replay), problems))
 
 
 # ----------------------------------------------------------------------------- command helpers

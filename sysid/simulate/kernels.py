@@ -82,6 +82,9 @@ _SAFE, _FAC_SHRINK, _FAC_GROW = 0.9, 5.0, 1.0 / 6.0
 # solver status codes
 OK, TOO_MANY_STEPS, STEP_UNDERFLOW, NOT_FINITE = 0, 1, 2, 3
 
+# step modes of :func:`solve`
+STEP_ADAPTIVE, STEP_RECORD, STEP_REPLAY = 0, 1, 2
+
 # stats slots
 ST_STEPS, ST_REJECTED, ST_RHS, ST_JAC, ST_LU = 0, 1, 2, 3, 4
 N_STATS = 5
@@ -593,8 +596,17 @@ def stage_solve(c, sm, piv, aq, av, ax, act, r, z1, out) -> None:
 # ----------------------------------------------------------------------------- integrator
 @njit(**_JIT)
 def solve(seg, act, glob, pulses, walls, contacts, brk, ucmd, pon_all, y0, t_out, rtol, atol, h_restart,
-          max_steps, y_out, stats) -> int:
+          max_steps, y_out, stats, mode, tsteps, nsteps) -> int:
     """Integrate from ``brk[0]`` to ``brk[-1]`` and fill ``y_out (N, ny)`` at the times ``t_out``.
+
+    ``mode`` ``STEP_ADAPTIVE`` controls the step size by the error estimate; ``STEP_RECORD`` does
+    the same and writes the end time of every accepted step into ``tsteps`` (their count into
+    ``nsteps[0]``; past ``tsteps.size`` they are not recorded and ``nsteps[0]`` says
+    ``tsteps.size + 1``); ``STEP_REPLAY`` takes exactly the steps of such a record (the first
+    ``nsteps[0]`` entries of ``tsteps``), besides landing on its own breaks, and accepts every
+    one.  A replayed run is a smooth function of the arm's parameters, so differences of replayed
+    runs with perturbed parameters are derivatives of the discrete solution (internal numerical
+    differentiation), free of the step-size control's jumps.
 
     Parameters
     ----------
@@ -618,6 +630,12 @@ def solve(seg, act, glob, pulses, walls, contacts, brk, ucmd, pon_all, y0, t_out
     stats : (5,) int64
         Incremented: accepted steps, rejected steps, right-hand sides (accelerations), Jacobians,
         LU factorisations.
+    mode : int
+        ``STEP_ADAPTIVE``, ``STEP_RECORD`` or ``STEP_REPLAY`` (above).
+    tsteps : (S,) [s]
+        Step end times, written (record) or read (replay); unused otherwise (may be empty).
+    nsteps : (1,) int64
+        Number of entries of ``tsteps`` written (record) or to read (replay).
 
     Returns
     -------
@@ -652,6 +670,12 @@ def solve(seg, act, glob, pulses, walls, contacts, brk, ucmd, pon_all, y0, t_out
     io = 0
     hnext = h_restart
     n_try = 0
+    replay = mode == STEP_REPLAY
+    record = mode == STEP_RECORD
+    n_fixed = min(nsteps[0], tsteps.shape[0]) if replay else 0
+    ks = 0  # replay: index of the next recorded step end
+    if record:
+        nsteps[0] = 0
     for b in range(n_br):
         ta = brk[b]
         tb = brk[b + 1]
@@ -679,6 +703,10 @@ def solve(seg, act, glob, pulses, walls, contacts, brk, ucmd, pon_all, y0, t_out
             if n_try > max_steps:
                 return TOO_MANY_STEPS
             landing = False
+            if replay:
+                while ks < n_fixed and tsteps[ks] <= t + 1e-12 * max(abs(t), 1.0):
+                    ks += 1
+                h = tsteps[ks] - t if ks < n_fixed else tb - t
             if t + h >= tb or tb - (t + h) <= 1e-12 * max(abs(tb), 1.0):
                 h = tb - t
                 landing = True
@@ -744,6 +772,10 @@ def solve(seg, act, glob, pulses, walls, contacts, brk, ucmd, pon_all, y0, t_out
                 err = math.sqrt(err / ny)
                 if not err < 1e300:  # NaN or inf: a failed step
                     err = 1e300
+            if replay:
+                if not good or err >= 1e300:  # a replayed step cannot be shortened
+                    return NOT_FINITE
+                err = min(err, 1.0)
             fac = max(_FAC_GROW, min(_FAC_SHRINK, err ** 0.25 / _SAFE))
             hnew = h / fac
             if err <= 1.0:
@@ -773,6 +805,10 @@ def solve(seg, act, glob, pulses, walls, contacts, brk, ucmd, pon_all, y0, t_out
                     hnew = min(hnew, h)
                 reject = False
                 stats[ST_STEPS] += 1
+                if record:
+                    if nsteps[0] < tsteps.shape[0]:
+                        tsteps[nsteps[0]] = tnew
+                    nsteps[0] = min(nsteps[0] + 1, tsteps.shape[0] + 1)
                 for i in range(ny):
                     y[i] = ynew[i]
                 t = tnew
@@ -831,6 +867,84 @@ def outputs(seg, act, glob, pulses, walls, contacts, brk, pon_all, t_out, y_out,
             external_forces(q, qd, seg, pulses, walls, contacts, pon_all[b], wv, jc, cf_out[o], tau)
         for i in range(n):
             tau_ext[o, i] = tau[i]
+
+
+# ----------------------------------------------------------------------------- static equilibrium
+@njit(**_JIT)
+def static_residual(q, seg, act, glob, pulses, walls, contacts, pon, wv, jc, cf, out) -> None:
+    """``out = -F(q, 0) / k = (K q + G - tau_act - tau_ext) / k`` at rest, efforts in ``wv[R_E]``."""
+    n = seg.shape[0]
+    zeros = np.zeros(n)
+    kinematics(q, seg, wv, jc)
+    forces(q, zeros, seg, act, glob, pulses, walls, contacts, pon, zeros, wv, jc, cf)
+    for i in range(n):
+        out[i] = -wv[R_F, i] / seg[i, 2]
+
+
+@njit(**_JIT)
+def static_equilibrium(seg, act, glob, pulses, walls, contacts, pon, effort, q, tol, max_iter, res) -> None:
+    """Newton's method for the rest state ``K q + G(q) = tau_act(q, e) + tau_ext(q)``, in place on ``q (n,)``.
+
+    Central-difference Jacobian of :func:`static_residual`, one LU per iteration, steps halved
+    until the largest residual falls.  Stops at ``max |residual| <= tol`` [rad], after ``max_iter``
+    iterations or when no step lowers it; ``res[0]`` is the largest residual [rad] at the
+    returned ``q`` (NaN when it could not be evaluated).
+    """
+    n = seg.shape[0]
+    m = act.shape[0]
+    wv, jc, bm = workspace(n, m)
+    cf = np.zeros((pulses.shape[0] + contacts.shape[0], 2))
+    for j in range(m):
+        wv[R_E, j] = effort[j]
+    r = np.empty(n)
+    rp = np.empty(n)
+    rm = np.empty(n)
+    dq = np.empty(n)
+    qt = np.empty(n)
+    jm = np.empty((n, n))
+    piv = np.zeros(n, dtype=np.int64)
+    static_residual(q, seg, act, glob, pulses, walls, contacts, pon, wv, jc, cf, r)
+    nr = 0.0
+    for i in range(n):
+        nr = max(nr, abs(r[i]))
+    for _ in range(max_iter):
+        if not nr > tol:  # converged (or NaN: reported as such)
+            break
+        for k in range(n):
+            qk = q[k]
+            h = _FD_CENTRAL * max(abs(qk), 1.0)
+            q[k] = qk + h
+            static_residual(q, seg, act, glob, pulses, walls, contacts, pon, wv, jc, cf, rp)
+            q[k] = qk - h
+            static_residual(q, seg, act, glob, pulses, walls, contacts, pon, wv, jc, cf, rm)
+            q[k] = qk
+            for i in range(n):
+                jm[i, k] = (rp[i] - rm[i]) / (2.0 * h)
+        if not lu_factor(jm, piv):
+            break
+        for i in range(n):
+            dq[i] = -r[i]
+        lu_solve(jm, piv, dq)
+        lam = 1.0
+        moved = False
+        while lam > 1e-4:
+            for i in range(n):
+                qt[i] = q[i] + lam * dq[i]
+            static_residual(qt, seg, act, glob, pulses, walls, contacts, pon, wv, jc, cf, rp)
+            nt = 0.0
+            for i in range(n):
+                nt = max(nt, abs(rp[i]))
+            if nt < nr:
+                for i in range(n):
+                    q[i] = qt[i]
+                    r[i] = rp[i]
+                nr = nt
+                moved = True
+                break
+            lam *= 0.5
+        if not moved:
+            break
+    res[0] = nr if nr == nr else math.nan
 
 
 # ----------------------------------------------------------------------------- single evaluations
