@@ -11,7 +11,19 @@ the last git revision that still had it; their ratio, and the largest difference
 estimates in units of the fit's own standard errors.  With ``--profile`` the new fit runs under
 cProfile and its top entries are printed.  Target on the 2-core machine: <= 2 s.  Nothing is asserted.
 
-Run: ``python benchmarks/actuators.py [--repeat 3] [--profile] [--no-baseline]``.
+Candidates (:mod:`sysid.identify.actuator_models`), in the same process: every candidate fitted on
+the first 70 % of the same record and scored on the last 30 %, with its fit time summed over the
+six channels and its ratio to the linear model's (target: a few seconds for all).  Then a second
+record drawn under the seed with what real valves and servos vary: per channel, fill and vent
+constants 1-5x apart, a slew limit, a falling pressure gain (Hammerstein) or none of them, each
+with 1 % noise; its table gives each candidate's in-sample and held-out fit % and the chosen one.
+
+Real servos (``--hsa FOLDER``, the TU Delft HSA experiments folder): goal -> measured position of
+four Dynamixel servos, each candidate's held-out fit on the last 30 % of one run, and carried to
+the whole of another run (held out entire) with a shared offset and with increments from each
+run's first output.
+
+Run: ``python benchmarks/actuators.py [--repeat 3] [--profile] [--no-baseline] [--no-candidates] [--hsa DIR]``.
 """
 
 from __future__ import annotations
@@ -90,11 +102,102 @@ def run(fit_fn, rec) -> tuple[float, object]:
     return time.perf_counter() - t0, fit
 
 
+def nonlinear_record(seed: int = 1, duration: float = 81.0, m: int = 6
+                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, list[str]]:
+    """``(t, y, t_u, u, effects)``: per channel, one effect drawn at random, simulated exactly, 1 % noise."""
+    from sysid.identify.actuator_models import simulate_actuator
+
+    rng = np.random.default_rng(seed)
+    t_u = np.arange(0.0, duration, 0.02)
+    t = np.arange(0.0, duration, 0.01)
+    u = np.empty((t_u.size, m))
+    y = np.empty((t.size, m))
+    effects = []
+    for j in range(m):
+        edges = np.cumsum(rng.uniform(0.2, 1.5, 200))
+        u[:, j] = rng.uniform(0.0, 900.0, edges.size + 1)[np.searchsorted(edges, t_u)]
+        g, dead = rng.uniform(0.05, 0.2), rng.uniform(0.02, 0.4)
+        kind = ("none", "asymmetric", "slew", "hammerstein")[j % 4]
+        kw = {"gamma_rise": g, "dead_time": dead}
+        v = u[:, j]
+        if kind == "asymmetric":
+            kw["gamma_fall"] = g * rng.uniform(1.0, 5.0)
+        elif kind == "slew":
+            kw["rate"] = rng.uniform(300.0, 1500.0)
+        elif kind == "hammerstein":
+            v = 900.0 * (1.0 - np.exp(-v / rng.uniform(300.0, 900.0)))
+        x = simulate_actuator(t, t_u, v, **kw)
+        y[:, j] = rng.uniform(0.8, 1.2) * x + rng.uniform(-5, 5)
+        y[:, j] += rng.normal(size=t.size) * 0.01 * np.std(y[:, j])
+        effects.append(kind + "".join(f" {k}={v:.3g}" for k, v in kw.items()))
+    return t, y, t_u, u, effects
+
+
+def candidates(rec, label: str) -> None:
+    """Fit every candidate on the first 70 %, score on the last 30 %; print times, ratios and fits."""
+    from sysid.identify.actuator_models import MODEL_KINDS, fit_actuator_models
+
+    t, y, t_u, u = rec[:4]
+    split = float(t[0] + 0.7 * (t[-1] - t[0]))
+    t0 = time.perf_counter()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        res = fit_actuator_models([(t, y, t_u, u)], splits=[split])
+    total = time.perf_counter() - t0
+    secs = {k: sum(c[k].seconds for c in res.candidates) for k in MODEL_KINDS}
+    print(f"{label}: all candidates {total:.2f} s in all; per candidate (6 channels):")
+    for k in MODEL_KINDS:
+        print(f"  {k:12s} {secs[k]:.2f} s, ratio to linear {secs[k] / secs['linear']:.2f}")
+    print("  fit % per channel, in-sample / held-out (last 30 %):")
+    for j, c in enumerate(res.candidates):
+        row = ", ".join(f"{k} {c[k].in_sample_fit_percent:.2f}/{c[k].held_out_fit_percent:.2f}" for k in MODEL_KINDS)
+        print(f"  channel {j}: {row}; chosen {res.chosen[j]}")
+
+
+def hsa(folder: Path) -> None:
+    """Real servos: held-out fit of every candidate within a run and carried to another run."""
+    from sensing.io.hsa import read_hsa
+    from sysid.identify.actuator_models import MODEL_KINDS, fit_actuator_models
+
+    def load(name: str):
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            rec = read_hsa(folder / name)
+        g, p = rec["servo/goal_position"], rec["servo/present_position"]
+        t = (g.t_ns - g.t_ns[0]) * 1e-9
+        return t, p.values, t, g.values
+
+    kw = {"gamma_grid": np.linspace(0.0, 0.3, 16), "dead_time_grid": np.arange(0.0, 0.8, 0.04)}
+    cases = [("20221012_103309 (twisting), last 30 % held out", ["20221012_103309"], None),
+             ("20221011_174514 -> all of 20221012_101903 held out", ["20221011_174514", "20221012_101903"],
+              [np.inf, -np.inf]),
+             ("20221012_101903 -> all of 20221012_153814 held out", ["20221012_101903", "20221012_153814"],
+              [np.inf, -np.inf])]
+    for label, names, splits in cases:
+        recs = [load(n) for n in names]
+        sp = splits or [float(0.7 * recs[0][0][-1])]
+        for inc in (False, True):
+            t0 = time.perf_counter()
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                res = fit_actuator_models(recs, splits=sp, increments=inc, initial="output" if inc else "command", **kw)
+            mode = "increments, at rest at the first output" if inc else "shared offset"
+            print(f"HSA servos, {label}, {mode} ({time.perf_counter() - t0:.1f} s): held-out fit % per motor")
+            for k in MODEL_KINDS:
+                ho = [c[k].held_out_fit_percent for c in res.candidates]
+                ins = [c[k].in_sample_fit_percent for c in res.candidates]
+                print(f"  {k:12s} held-out {np.round(ho, 2).tolist()}  (in-sample {np.round(ins, 2).tolist()})")
+            print(f"  chosen {list(res.chosen)}; saturating rate "
+                  f"{[round(c['saturating'].model.rate, 1) for c in res.candidates]} tick/s")
+
+
 def main(argv: list[str]) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--profile", action="store_true")
     ap.add_argument("--no-baseline", action="store_true")
+    ap.add_argument("--no-candidates", action="store_true")
+    ap.add_argument("--hsa", type=Path, default=None, help="TU Delft HSA experiments folder (real servos)")
     args = ap.parse_args(argv)
     rec = synthetic_record()
     truth = rec[4]
@@ -111,6 +214,13 @@ def main(argv: list[str]) -> int:
         z = (getattr(fit, key) - truth[key]) / getattr(fit, f"{key}_std")
         print(f"  {key}: |estimate - truth| / std = {np.round(np.abs(z), 2).tolist()}")
     print(f"  in-sample fit % = {np.round(fit.fit_percent, 2).tolist()}")
+    if not args.no_candidates:
+        candidates(rec, "candidates on the same record (linear truth)")
+        nl = nonlinear_record()
+        print("nonlinear record (seed 1): " + "; ".join(f"{j}: {e}" for j, e in enumerate(nl[4])))
+        candidates(nl, "candidates on the nonlinear record")
+    if args.hsa is not None:
+        hsa(args.hsa)
     if args.no_baseline:
         return 0
     old = baseline_module()

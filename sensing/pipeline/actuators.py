@@ -13,6 +13,17 @@ Held-out split: in each record the output samples before ``t0 + (1 - holdout_fra
 fitted (in-sample); the model is then simulated over the whole record (the filter state at the
 split comes from the command history, as it would on the robot) and compared with the samples
 after it (held-out).
+
+Nonlinear candidates (``models=``, :mod:`sysid.identify.actuator_models`: separate rise/fall
+time constants, rate and range saturation, a Hammerstein input map, offsets per record for a
+multi-turn servo) are fitted on the same part and scored on the same held-out samples; the best
+held-out one is chosen per actuator.  ``actuators.toml`` keeps the linear fit in each
+``[actuator.<j>]`` table's top-level keys (``gain``, ``gamma_s``, ``dead_time_s``, ``offset``):
+the arm fit models its actuators as ``alpha/(gamma s + 1)^2``, and the linear candidate is the
+least-squares best model of that form on the recorded outputs, so ``softarm fit --actuators``
+holds its ``gamma_s`` and ``dead_time_s`` whichever candidate is chosen.  ``chosen_model`` names
+the chosen candidate, and ``[actuator.<j>.models.<kind>]`` holds every candidate's parameters
+and its labelled in-sample and held-out fit (:func:`read_actuator_models` reads them back).
 """
 
 from __future__ import annotations
@@ -27,6 +38,7 @@ import numpy as np
 
 from sysid.errors import DataError, FileFormatError, ParameterError
 from sysid.identify.actuator import ActuatorFit, filter_commands, fit_actuator_records
+from sysid.identify.actuator_models import ActuatorModel, ActuatorModelSet, fit_actuator_models
 
 __all__ = [
     "ActuatorData",
@@ -34,6 +46,7 @@ __all__ = [
     "fit_actuators_held_out",
     "HeldActuators",
     "load_actuator_data",
+    "read_actuator_models",
     "read_actuators_toml",
     "write_actuator_outputs",
 ]
@@ -188,10 +201,12 @@ class ActuatorHeldOutFit:
     splits: tuple[float, ...]
     holdout_fraction: float
     predictions: tuple[np.ndarray, ...]
+    models: ActuatorModelSet | None = None
 
 
 def fit_actuators_held_out(data: ActuatorData, *, holdout_fraction: float = 0.3,
-                           dead_time_grid: Any = None, gamma_grid: Any = None) -> ActuatorHeldOutFit:
+                           dead_time_grid: Any = None, gamma_grid: Any = None, models: Sequence[str] | None = None,
+                           increments: bool = False, initial: str = "command") -> ActuatorHeldOutFit:
     """Fit every actuator with a recorded output on the first ``1 - holdout_fraction`` of each record.
 
     Parameters
@@ -202,6 +217,12 @@ def fit_actuators_held_out(data: ActuatorData, *, holdout_fraction: float = 0.3,
         Fraction of each record's duration held out for validation, in ``[0, 0.9]``.
     dead_time_grid, gamma_grid : (T,), (G,) [s]
         As for :func:`~sysid.identify.actuator.fit_actuator_records` (default 0-1 s, 0-0.5 s).
+    models
+        Candidate kinds (:data:`~sysid.identify.actuator_models.MODEL_KINDS`) to fit beside the
+        linear one and choose between by held-out fit; None: the linear fit alone.
+    increments, initial
+        Offsets per record (a change from each record's first output) and where each record
+        starts at rest, for the candidates (:func:`~sysid.identify.actuator_models.fit_actuator_models`).
 
     Returns
     -------
@@ -237,8 +258,14 @@ def fit_actuators_held_out(data: ActuatorData, *, holdout_fraction: float = 0.3,
             ho_rmse[c] = float(np.sqrt(np.mean(r_all[ok, c] ** 2)))
             if denom > 0:
                 ho_fit[c] = float(100.0 * (1.0 - np.linalg.norm(r_all[ok, c]) / denom))
+    mset = None
+    if models is not None:
+        recs = [(t, y[:, have], t_u, u[:, have]) for t, y, t_u, u in data.records]
+        sp = splits if holdout_fraction > 0 else [float("inf")] * len(splits)
+        mset = fit_actuator_models(recs, models=list(models), splits=sp, increments=increments, initial=initial,
+                                   gamma_grid=gamma_grid, dead_time_grid=dead_time_grid, linear=fit)
     return ActuatorHeldOutFit(fit, tuple(have), ho_fit, ho_rmse, tuple(splits), float(holdout_fraction),
-                              tuple(preds))
+                              tuple(preds), mset)
 
 
 def actuators_toml_dict(res: ActuatorHeldOutFit, data: ActuatorData) -> dict[str, Any]:
@@ -254,11 +281,23 @@ def actuators_toml_dict(res: ActuatorHeldOutFit, data: ActuatorData) -> dict[str
             "offset": d["offset"][c], "gain_std": d["gain_std"][c], "gamma_std_s": d["gamma_std_s"][c],
             "dead_time_std_s": d["dead_time_std_s"][c],
             "in_sample_fit_percent": d["fit_percent"][c],
-            "held_out_fit_percent": float(res.held_out_fit_percent[c]),
-            "held_out_rmse": float(res.held_out_rmse[c]),
+            # no held-out part (holdout_fraction = 0): no held-out score, left out (JSON has no NaN)
+            "held_out_fit_percent": float(res.held_out_fit_percent[c]) if np.isfinite(res.held_out_fit_percent[c])
+            else None,
+            "held_out_rmse": float(res.held_out_rmse[c]) if np.isfinite(res.held_out_rmse[c]) else None,
             "command_unit": data.command_units[j], "output_unit": data.output_units[j],
             "quantity": data.quantities[j],
         })
+        if res.models is not None:
+            doc["actuator"][str(j)]["chosen_model"] = res.models.chosen[c]
+            doc["actuator"][str(j)]["models"] = {k: toml_safe(cand.to_dict())
+                                                 for k, cand in res.models.candidates[c].items()}
+    if res.models is not None:
+        doc["model_selection"] = (
+            "chosen_model: the candidate with the best held-out fit (a nonlinear one only "
+            f"{res.models.min_improvement:g} percentage points above the linear one); its parameters are in "
+            "[actuator.<j>.models.<kind>]. The top-level gain, gamma_s, dead_time_s and offset are the linear "
+            "alpha/(gamma s + 1)^2 fit, which softarm fit --actuators holds.")
     return doc
 
 
@@ -332,6 +371,16 @@ def write_actuator_outputs(out_dir: str | Path, res: ActuatorHeldOutFit, data: A
         rep.section("Parameters").table(
             ["actuator", "gain", "gamma [s]", "dead time [s]", "offset", "in-sample fit [%]", "held-out fit [%]"],
             rows, caption="± : 95 % interval (1.96 standard errors, white noise assumed).")
+        if res.models is not None:
+            crow = [[j, kind + (" (chosen)" if kind == res.models.chosen[c] else ""), cand.model.n_parameters,
+                     f"{cand.model.gamma_rise:.4f}", f"{cand.model.gamma_fall:.4f}", f"{cand.model.dead_time:.4f}",
+                     f"{cand.model.rate:.4g}", f"{cand.in_sample_fit_percent:.2f}", f"{cand.held_out_fit_percent:.2f}",
+                     f"{cand.seconds:.3f}"]
+                    for c, j in enumerate(res.actuators) for kind, cand in res.models.candidates[c].items()]
+            rep.section("Candidate models").table(
+                ["actuator", "model", "parameters", "gamma rise [s]", "gamma fall [s]", "dead time [s]",
+                 "rate [unit/s]", "in-sample fit [%]", "held-out fit [%]", "fit time [s]"],
+                crow, caption="Chosen by held-out fit; the arm fit holds the linear model's gamma and dead time.")
         if figures:
             png = figure_png(_plot(res, data))
             (rep_dir / "measured_vs_model.png").write_bytes(png)
@@ -444,3 +493,38 @@ def read_actuators_toml(path: str | Path, n_actuators: int | None = None) -> Hel
         gain_std=col("gain_std", False), gamma_std=col("gamma_std_s", False), dead_time_std=col("dead_time_std_s", False),
     )
     return HeldActuators(fit=fit, path=p, sha256=sha256_file(p))
+
+
+def read_actuator_models(path: str | Path) -> tuple[dict[int, dict[str, ActuatorModel]], dict[int, str]]:
+    """The candidate models of an ``actuators.toml`` written with ``models`` (``softarm fit-actuators --models``).
+
+    Returns
+    -------
+    models : dict actuator -> dict kind -> ActuatorModel
+    chosen : dict actuator -> kind
+        Empty for a file written with the linear model alone.
+
+    Raises
+    ------
+    FileFormatError
+        Not an actuators file, or a candidate table that is not a model.
+    """
+    import tomllib
+
+    from sysid.errors import SoftarmError
+
+    p = Path(path)
+    read_actuators_toml(p)  # the same checks as for the arm fit
+    doc = tomllib.loads(p.read_text(encoding="utf-8"))
+    out: dict[int, dict[str, ActuatorModel]] = {}
+    chosen: dict[int, str] = {}
+    for key, table in doc["actuator"].items():
+        if "models" not in table:
+            continue
+        try:
+            out[int(key)] = {k: ActuatorModel.from_dict(v) for k, v in table["models"].items()}
+        except (SoftarmError, AttributeError) as err:
+            raise FileFormatError(f"actuators file {p}: [actuator.{key}.models] is not a set of models ({err}); "
+                                  "write it with softarm fit-actuators --models") from err
+        chosen[int(key)] = str(table.get("chosen_model", "linear"))
+    return out, chosen
