@@ -31,6 +31,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "cli.observe_cmd",
     "cli.fit_cmd",
     "cli.fit_actuators_cmd",
+    "cli.frf_cmd",
     "cli.validate_cmd",
 )
 
