@@ -14,7 +14,8 @@ The library side of ``softarm fit`` and ``softarm validate`` (and of the fit sta
 ``fit`` identifies the arm (:func:`fit_arm`), keeping out the part ``holdout`` chooses and scoring
 the model there; ``validation`` compares it with held-out records;
 ``outputs`` writes the fit's and the validation's folders; ``report`` writes the HTML reports;
-``datasets`` makes and checks the bundled datasets.
+``datasets`` makes and checks the bundled datasets; ``rod_records`` records a simulated elastic
+rod as a lab would (the mismatch benchmark's plant).
 """
 
 from __future__ import annotations
@@ -23,6 +24,8 @@ from sysid.lazy import lazy_attributes
 
 _WHERE = {
     "DatasetInfo": "sensing.pipeline.datasets",
+    "RodRecord": "sensing.pipeline.rod_records",
+    "write_rod_session": "sensing.pipeline.rod_records",
     "GeneratedDataset": "sensing.pipeline.datasets",
     "DATASETS": "sensing.pipeline.datasets",
     "dataset_names": "sensing.pipeline.datasets",
