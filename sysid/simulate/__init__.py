@@ -2,7 +2,9 @@
 
 ``integrator`` runs single and batch simulations (:func:`simulate`, :func:`simulate_batch`)
 and makes command signals; ``kernels`` holds the numba-compiled right-hand sides and the
-Rodas4 stepper; ``contact`` the wall and force-pulse models.  Names load on first use, so
+Rodas4 stepper; ``contact`` the wall and force-pulse models; ``rod`` a discretised elastic rod
+(a plant outside the PCC model's assumptions, for mismatch benchmarks); ``spatial`` and
+``spatial_kernels`` the simulator of spatial (3D) arms in ``(dx, dy, dL)``.  Names load on first use, so
 that importing the package does not compile anything.
 """
 
@@ -17,12 +19,20 @@ _WHERE = {
     "PointForcePulse": "sysid.simulate.contact",
     "Wall": "sysid.simulate.contact",
     "pack_external": "sysid.simulate.contact",
+    "RodArm": "sysid.simulate.rod",
+    "RodResult": "sysid.simulate.rod",
+    "simulate_rod": "sysid.simulate.rod",
     "SimResult": "sysid.simulate.integrator",
     "pack_model": "sysid.simulate.integrator",
     "random_steps": "sysid.simulate.integrator",
     "simulate": "sysid.simulate.integrator",
     "simulate_batch": "sysid.simulate.integrator",
     "step_commands": "sysid.simulate.integrator",
+    "KnownLoad": "sysid.simulate.spatial",
+    "SpatialSimResult": "sysid.simulate.spatial",
+    "pack_spatial": "sysid.simulate.spatial",
+    "simulate_spatial": "sysid.simulate.spatial",
+    "spatial_accelerations": "sysid.simulate.spatial",
 }
 """Public name -> the module that defines it (imported on first use)."""
 

@@ -1,0 +1,349 @@
+"""Simulator of spatial PCC arms (000's ``(dx, dy, dL)``): compiled Rodas4, actuator filters, known loads.
+
+:func:`simulate_spatial` integrates ``B q'' + (C + D) q' + G + K q = A(q, e) + sum J^T f`` of
+:class:`sysid.model.spatial.SpatialPCC` with the efforts ``e = gain * x2`` of the double-pole filters
+``gain / (gamma s + 1)^2`` driven by zero-order-held commands delayed by each actuator's dead time
+(a ``gamma`` of 0 passes the command through), and known point loads (:class:`KnownLoad`: a force at a backbone point, zero-order held
+over its own time samples).  The kernels are in :mod:`sysid.simulate.spatial_kernels` (a second,
+scalar implementation of the model; the tests compare the two) and the integrator is Rodas4
+(Hairer & Wanner, IV.7) with exact landing on every command and load change.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from types import MappingProxyType
+from typing import Any
+
+import numpy as np
+
+from sysid.checks import as_array
+from sysid.errors import DataError, ParameterError
+from sysid.model.spatial import SpatialPCC
+from sysid.model.spatial_params import SpatialArmParams
+from sysid.simulate import spatial_kernels as kern
+
+__all__ = ["KnownLoad", "SpatialSimResult", "pack_spatial", "simulate_spatial", "spatial_accelerations"]
+
+_MAX_STEPS = 2_000_000
+_STATUS = {
+    kern.TOO_MANY_STEPS: "too many steps; raise max_steps or loosen rtol",
+    kern.STEP_UNDERFLOW: "the step size underflowed (a discontinuity or an unstable arm); check the parameters",
+    kern.NOT_FINITE: "the state became non-finite or B(q) lost positive definiteness; check masses and stiffness",
+}
+
+
+@dataclass(frozen=True, eq=False)
+class KnownLoad:
+    """A known force at a backbone point, zero-order held between its samples.
+
+    Parameters
+    ----------
+    segment : int
+        0-based segment index.
+    s : float
+        Arc fraction in ``[0, 1]``.
+    t : (K,) [s]
+        Sample times, strictly increasing; before ``t[0]`` the force is zero.
+    force : (K, 3) [N]
+        Force in the base frame from each sample on.
+    """
+
+    segment: int
+    s: float
+    t: np.ndarray
+    force: np.ndarray
+
+    def __post_init__(self) -> None:
+        t = np.atleast_1d(np.asarray(self.t, dtype=np.float64))
+        f = as_array("load.force", self.force, (3,), hint="pass (K, 3) forces [N] in the base frame")
+        f = np.atleast_2d(f)
+        if t.ndim != 1 or f.shape != (t.size, 3) or not np.all(np.isfinite(t)) or not np.all(np.isfinite(f)):
+            raise ParameterError(f"load: expected finite t (K,) and force (K, 3), got {t.shape} and {f.shape}")
+        if t.size > 1 and not np.all(np.diff(t) > 0):
+            raise ParameterError("load.t: sample times must be strictly increasing")
+        if not 0.0 <= float(self.s) <= 1.0:
+            raise ParameterError(f"load.s: expected an arc fraction in [0, 1], got {self.s!r}")
+        object.__setattr__(self, "t", t)
+        object.__setattr__(self, "force", f)
+        object.__setattr__(self, "s", float(self.s))
+
+
+@dataclass(frozen=True, eq=False)
+class SpatialSimResult:
+    """Sampled outputs of one spatial simulation.
+
+    Attributes
+    ----------
+    t : (N,) [s]
+        Output times.
+    u : (N, m) [command unit]
+        Commands as issued, zero-order held at ``t`` (before any dead time).
+    q, qd : (N, 3n) [m], [m/s]
+        ``(dx, dy, dL)`` per segment and their rates.
+    effort : (N, m) [Pa, N or N m]
+        ``gain * x2`` (tendons clipped at 0).
+    filter_state : (N, m, 2) [command unit]
+        The double-pole states ``(x1, x2)``.
+    params : SpatialArmParams
+        The arm simulated.
+    stats : Mapping[str, int]
+        Accepted ``steps``, ``rejected`` steps, ``rhs_evaluations``, ``jacobian_evaluations``,
+        ``lu_decompositions``.
+    """
+
+    t: np.ndarray
+    u: np.ndarray
+    q: np.ndarray
+    qd: np.ndarray
+    effort: np.ndarray
+    filter_state: np.ndarray
+    params: SpatialArmParams
+    stats: Mapping[str, int]
+
+    def frames(self) -> np.ndarray:
+        """``(N, n + 1, 4, 4)`` base and segment-end frames over time."""
+        return SpatialPCC(self.params).frames(self.q)
+
+    def point(self, segment: int, s: float) -> np.ndarray:
+        """``(N, 3)`` [m] position of the backbone point ``(segment, s)`` over time."""
+        return SpatialPCC(self.params).point(self.q, segment, s)
+
+
+def pack_spatial(params: SpatialArmParams) -> dict[str, np.ndarray]:
+    """The arm as the arrays the compiled kernels read (layout in :mod:`sysid.simulate.spatial_kernels`).
+
+    Returns
+    -------
+    dict
+        ``geo (n, 2)`` = ``(d, L0)``; ``kd (3n, 2)`` = stiffness and damping diagonals; ``glob (4,)`` =
+        gravity and the kind (0 constant actuation matrix, 1 tendons); ``pts (P, 2)``, ``wmat (E, P)``,
+        ``mu (E,)`` the mass points and elements; ``amat (3n, m)``; ``rho (m, 3)``, ``route (n, m)``
+        (tendons); ``act (m, 2)`` = gain, gamma.
+    """
+    if not isinstance(params, SpatialArmParams):
+        raise ParameterError(f"params: expected a SpatialArmParams, got {type(params).__name__}")
+    arm = SpatialPCC(params)
+    a = params.actuation
+    m = a.n_actuators
+    n = params.n_segments
+    tendon = a.kind == "tendon"
+    if tendon:
+        ca, sa = np.cos(a.angle_rad), np.sin(a.angle_rad)
+        rho = np.stack([np.zeros(m), a.radius_m * ca, a.radius_m * sa], axis=-1)
+        route = (np.arange(n)[:, None] <= (np.asarray(a.segment) - 1)[None, :]).astype(np.float64)
+        amat = np.zeros((3 * n, m))
+    else:
+        rho, route = np.zeros((m, 3)), np.zeros((n, m))
+        amat = arm.actuation_matrix(np.zeros(3 * n))
+    return {
+        "geo": np.ascontiguousarray(np.stack([params.chamber_distance, params.lengths], axis=-1)),
+        "kd": np.ascontiguousarray(np.stack([params.stiffness_diagonal(), params.damping_diagonal()], axis=-1)),
+        "glob": np.concatenate([params.gravity_vector, [1.0 if tendon else 0.0]]),
+        "pts": _points(arm),
+        "wmat": np.ascontiguousarray(_weights(arm)),
+        "mu": arm.mass_elements,
+        "amat": np.ascontiguousarray(amat),
+        "rho": np.ascontiguousarray(rho),
+        "route": np.ascontiguousarray(route),
+        "act": np.ascontiguousarray(np.stack([a.gain, a.gamma], axis=-1)),
+    }
+
+
+def _points(arm: SpatialPCC) -> np.ndarray:
+    seg, s, _ = arm.mass_points()
+    return np.ascontiguousarray(np.stack([seg.astype(np.float64), s], axis=-1))
+
+
+def _weights(arm: SpatialPCC) -> np.ndarray:
+    return arm.mass_points()[2]
+
+
+_KERNEL_ORDER = ("geo", "kd", "glob", "pts", "wmat", "mu", "amat", "rho", "route")
+
+
+def spatial_accelerations(params: SpatialArmParams, q: np.ndarray, qd: np.ndarray, effort: np.ndarray,
+                          load: tuple[int, float, np.ndarray] | None = None) -> np.ndarray:
+    """``q''`` ``(3n,)`` from the compiled kernels (for checks against :class:`SpatialPCC`).
+
+    Parameters
+    ----------
+    params
+        The arm.
+    q, qd : (3n,) [m], [m/s]
+        State.
+    effort : (m,)
+        Efforts (tendon tensions are clipped at 0 as in the simulation).
+    load : (segment, s, force (3,)), optional
+        One point force [N].
+    """
+    pk = pack_spatial(params)
+    nq = 3 * params.n_segments
+    q = np.ascontiguousarray(as_array("q", q, (nq,)), dtype=np.float64)
+    qd = np.ascontiguousarray(as_array("qd", qd, (nq,)), dtype=np.float64)
+    e = np.asarray(as_array("effort", effort, (params.n_actuators,)), dtype=np.float64).copy()
+    if pk["glob"][3] != 0.0:
+        e = np.maximum(e, 0.0)
+    if load is None:
+        lpts, fl = np.zeros((0, 2)), np.zeros((0, 3))
+    else:
+        lpts = np.array([[float(load[0]), float(load[1])]])
+        fl = np.asarray(load[2], dtype=np.float64).reshape(1, 3)
+    out = np.zeros(nq)
+    ok = kern.accelerations(q, qd, e, fl, *(pk[k] for k in _KERNEL_ORDER), lpts, out)
+    if not ok:
+        raise ParameterError("masses: B(q) is not positive definite; give every segment a positive mass")
+    return out
+
+
+def _schedule(t_u: np.ndarray, u: np.ndarray, dead: np.ndarray, loads: Sequence[KnownLoad], t_end: float
+              ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Breaks, the held (delayed) command and the held load forces of every interval.
+
+    A break is placed where a command changes (after its actuator's dead time) and where a load
+    changes; before ``t_u[0] + dead_time`` an actuator holds ``u[0]``.
+    """
+    t0 = float(t_u[0])
+    parts = [np.array([t0, t_end])]
+    for j in range(u.shape[1]):
+        k = np.flatnonzero(np.diff(u[:, j]) != 0.0) + 1
+        parts.append(t_u[k] + dead[j])
+    for ld in loads:
+        parts.append(ld.t)
+    cand = np.concatenate(parts)
+    brk = np.unique(cand[np.isfinite(cand) & (cand >= t0) & (cand <= t_end)])
+    starts = brk[:-1]
+    ucmd = np.empty((starts.size, u.shape[1]))
+    for j in range(u.shape[1]):
+        idx = np.searchsorted(t_u + dead[j], starts, side="right") - 1
+        ucmd[:, j] = u[np.maximum(idx, 0), j]
+    fl = np.zeros((starts.size, max(len(loads), 1), 3))
+    for k, ld in enumerate(loads):
+        j = np.searchsorted(ld.t, starts, side="right") - 1
+        fl[:, k, :] = np.where((j >= 0)[:, None], ld.force[np.maximum(j, 0)], 0.0)
+    return np.ascontiguousarray(brk), np.ascontiguousarray(ucmd), fl
+
+
+def simulate_spatial(
+    params: SpatialArmParams,
+    t_u: Any,
+    u: Any,
+    t_end: float | None = None,
+    *,
+    output_rate_hz: float = 100.0,
+    t_out: Any = None,
+    q0: Any = None,
+    qd0: Any = None,
+    loads: Sequence[KnownLoad] = (),
+    filter0: Any = None,
+    rtol: float = 1e-6,
+    atol: float = 1e-8,
+    max_steps: int = _MAX_STEPS,
+) -> SpatialSimResult:
+    """Simulate a spatial arm from rest (or ``q0, qd0``) under held commands and known loads.
+
+    Parameters
+    ----------
+    params
+        The arm; every mass must be > 0.
+    t_u : (N_u,) [s]
+        Command sample times, strictly increasing; the simulation starts at ``t_u[0]``.
+    u : (N_u, m) [command unit]
+        Commands, zero-order held.
+    t_end : [s]
+        End time; default ``t_u[-1]``.
+    output_rate_hz : [Hz]
+        Output rate from ``t_u[0]`` (ignored when ``t_out`` is given).
+    t_out : (N,) [s]
+        Explicit output times inside ``[t_u[0], t_end]``.
+    q0, qd0 : (3n,) [m], [m/s]
+        Initial state; default zeros (straight, at rest).
+    loads
+        :class:`KnownLoad` point forces.
+    filter0 : (m, 2) [command unit]
+        Initial filter states; default at rest at ``u[0]``.
+    rtol, atol
+        Step-size control: relative, and absolute on ``q`` [m] and ``q'`` [m/s]; the filter states
+        use ``rtol`` times the largest command as their absolute tolerance.
+    max_steps
+        Limit of attempted steps.
+
+    Returns
+    -------
+    SpatialSimResult
+    """
+    if not isinstance(params, SpatialArmParams):
+        raise ParameterError(f"params: expected a SpatialArmParams, got {type(params).__name__}")
+    m = params.n_actuators
+    nq = params.n_q
+    tu = np.atleast_1d(np.asarray(t_u, dtype=np.float64))
+    ua = np.asarray(u, dtype=np.float64)
+    if ua.ndim == 1 and m == 1:
+        ua = ua[:, None]
+    if tu.ndim != 1 or tu.size == 0 or ua.shape != (tu.size, m):
+        raise DataError(f"u: expected shape ({tu.size}, {m}) matching t_u ({tu.size},), got {ua.shape}")
+    if not (np.all(np.isfinite(tu)) and np.all(np.isfinite(ua))):
+        raise DataError("t_u, u: commands and their times must be finite")
+    if tu.size > 1 and not np.all(np.diff(tu) > 0):
+        raise DataError("t_u: command times must be strictly increasing")
+    t_stop = float(tu[-1] if t_end is None else t_end)
+    if not t_stop > tu[0]:
+        raise DataError(f"t_end: expected a time after t_u[0] = {tu[0]}, got {t_stop}")
+    if not (math.isfinite(rtol) and 1e-13 <= rtol < 1 and math.isfinite(atol) and atol > 0):
+        raise ParameterError(f"rtol, atol: expected 1e-13 <= rtol < 1 and atol > 0, got {rtol!r}, {atol!r}")
+    if t_out is None:
+        if not (math.isfinite(output_rate_hz) and output_rate_hz > 0):
+            raise ParameterError(f"output_rate_hz: expected a rate > 0 [Hz], got {output_rate_hz!r}")
+        n_out = int(math.floor((t_stop - tu[0]) * output_rate_hz + 1e-9)) + 1
+        tout = tu[0] + np.arange(n_out) / output_rate_hz
+    else:
+        tout = np.atleast_1d(np.asarray(t_out, dtype=np.float64))
+        if tout.ndim != 1 or np.any(np.diff(tout) <= 0) or tout[0] < tu[0] or tout[-1] > t_stop:
+            raise DataError(f"t_out: expected increasing times inside [{tu[0]}, {t_stop}] s")
+    for ld in loads:
+        if not isinstance(ld, KnownLoad):
+            raise ParameterError(f"loads: expected KnownLoad objects, got {type(ld).__name__}")
+        if not 0 <= ld.segment < params.n_segments:
+            raise ParameterError(f"load.segment: expected 0..{params.n_segments - 1}, got {ld.segment}")
+    y0 = np.zeros(2 * nq + 2 * m)
+    if q0 is not None:
+        y0[:nq] = as_array("q0", q0, (nq,))
+    if qd0 is not None:
+        y0[nq:2 * nq] = as_array("qd0", qd0, (nq,))
+    if filter0 is None:
+        y0[2 * nq:2 * nq + m] = ua[0]
+        y0[2 * nq + m:] = ua[0]
+    else:
+        f0 = as_array("filter0", filter0, (m, 2))
+        y0[2 * nq:2 * nq + m] = f0[:, 0]
+        y0[2 * nq + m:] = f0[:, 1]
+    brk, ucmd, fl = _schedule(tu, ua, params.actuation.dead_time, list(loads), t_stop)
+    lpts = np.array([[float(ld.segment), ld.s] for ld in loads]) if loads else np.zeros((1, 2))
+    pk = pack_spatial(params)
+    at = np.concatenate([np.full(2 * nq, float(atol)),
+                         np.full(2 * m, max(float(rtol) * float(np.abs(ua).max(initial=0.0)), 1e-300))])
+    y_out = np.zeros((tout.size, y0.size))
+    stats = np.zeros(5, dtype=np.int64)
+    h0 = min(0.01, 0.1 * (t_stop - tu[0]))
+    status = kern.solve(*(pk[k] for k in _KERNEL_ORDER), lpts, pk["act"], brk, ucmd, fl, y0, tout, float(rtol),
+                        at, h0, int(max_steps), y_out, stats)
+    if status != kern.OK:
+        raise DataError(f"simulate_spatial: {_STATUS[status]}")
+    idx = np.searchsorted(tu, tout, side="right") - 1
+    u_out = ua[np.maximum(idx, 0)]
+    dead = params.actuation.dead_time
+    u_held = np.stack([ua[np.maximum(np.searchsorted(tu + dead[j], tout, side="right") - 1, 0), j]
+                       for j in range(m)], axis=-1)
+    x1, x2 = y_out[:, 2 * nq:2 * nq + m], y_out[:, 2 * nq + m:]
+    passthrough = params.actuation.gamma <= kern.GAMMA_ZERO
+    effort = params.actuation.gain * np.where(passthrough, u_held, x2)
+    if params.actuation.kind == "tendon":
+        effort = np.maximum(effort, 0.0)
+    names = ("steps", "rejected", "rhs_evaluations", "jacobian_evaluations", "lu_decompositions")
+    return SpatialSimResult(
+        t=tout, u=u_out, q=np.ascontiguousarray(y_out[:, :nq]), qd=np.ascontiguousarray(y_out[:, nq:2 * nq]),
+        effort=effort, filter_state=np.stack([x1, x2], axis=-1), params=params,
+        stats=MappingProxyType({k: int(v) for k, v in zip(names, stats)}),
+    )
