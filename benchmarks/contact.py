@@ -34,7 +34,17 @@ compared in the directions the estimate reports observable; the online update ti
 :class:`sensing.contact.online.ContactDetector` (compiled) against a numpy implementation of the same
 update, run in the same process.
 
-Run: ``python benchmarks/contact.py [--arms 10] [--setups 5] [--cache DIR]``; prints, asserts nothing.
+By default the causal pipeline reports each event's plateau and peak force as re-estimated after the
+event from the offline state estimate (:mod:`sensing.contact.refine`); ``kalman-online`` keeps the
+online forces, ``dob-kf`` runs the disturbance-observer Kalman filter, ``--true-params`` observes
+with the true parameters (how much of the error the fit explains).  The decision-margin table
+(how many events are decidable at each margin and how many of those are right) is in-sample; the
+default margin (3) was chosen on set-up 0 of each arm at ``--seed 0``, so ``--seed 1`` is the wholly
+held-out run (the README's figures).
+
+Run: ``python benchmarks/contact.py [--arms 10] [--setups 5] [--cache DIR] [--quick]
+[--smoothers kalman,kalman-online,dob-kf] [--true-params] [--first-arm K --save PART] [--merge PART ...]``;
+prints, asserts nothing.
 """
 
 from __future__ import annotations
@@ -310,6 +320,10 @@ def score_setup(run: Any, report: Any, cal: tuple[float, float], window_s: float
             "plateau_err": float(np.linalg.norm(np.subtract(e.mean_force_N, pt)) / max(np.linalg.norm(pt), 1e-12)),
             "peak_err": float(np.linalg.norm(np.subtract(e.peak_force_N, pk)) / max(np.linalg.norm(pk), 1e-12)),
             "plateau_true_N": float(np.linalg.norm(pt)), "condition": e.condition, "n_dirs": len(dirs),
+            "plateau_err_online": float(np.linalg.norm(np.subtract(e.extra.get("online_mean_force_N", e.mean_force_N),
+                                                                   pt)) / max(np.linalg.norm(pt), 1e-12)),
+            "peak_err_online": float(np.linalg.norm(np.subtract(e.extra.get("online_peak_force_N", e.peak_force_N),
+                                                                pk)) / max(np.linalg.norm(pk), 1e-12)),
             "second": e.second_segment,
         })
     # free motion: after the calibration window, away from every true contact (its decay included)
@@ -473,11 +487,33 @@ def summarise(label: str, rows: list[dict[str, Any]], false: int, extra: int, fr
           f"within 10 %: {sum(p <= 10 for p in plat)}/{len(plat)} (target <= 10 %)")
     print(f"peak force error                       : median {_pct(peak, 50):.1f} %, p95 {_pct(peak, 95):.1f} %, "
           f"within 20 %: {sum(p <= 20 for p in peak)}/{len(peak)} (target <= 20 %)")
+    po = [100 * r["plateau_err_online"] for r in found]
+    ko = [100 * r["peak_err_online"] for r in found]
+    print(f"   the same events' forces as output online: plateau median {_pct(po, 50):.1f} %, peak median "
+          f"{_pct(ko, 50):.1f} %")
     good = [r for r in found if r["isolation"] == "decided" and r["est_segment"] == r["segment"]]
     gp = [100 * r["plateau_err"] for r in good]
     gk = [100 * r["peak_err"] for r in good]
     print(f"   force errors where the segment was decided right ({len(good)}): plateau median "
           f"{_pct(gp, 50):.1f} %, p95 {_pct(gp, 95):.1f} %; peak median {_pct(gk, 50):.1f} %, p95 {_pct(gk, 95):.1f} %")
+    print("decision margin (in-sample): threshold -> decidable events, % right among them")
+    for thr in (0.0, 1.0, 2.0, 3.0, 5.0, 10.0, 20.0):
+        dec = [r for r in found if r["margin"] >= thr and r["isolation"] != "two contacts"]
+        ok = sum(r["est_segment"] == r["segment"] for r in dec)
+        print(f"   margin >= {thr:4.1f}: {len(dec):3d} decidable, {100 * ok / max(len(dec), 1):5.1f} % right")
+    conds = np.array([r["condition"] for r in found], dtype=float)
+    for nd in (1, 2):
+        sub = [r for r in found if r["n_dirs"] == nd]
+        if sub:
+            print(f"   {nd} observable force direction(s): {len(sub)} events, cond(J_c) median "
+                  f"{_pct([r['condition'] for r in sub], 50):.1f}; plateau error median "
+                  f"{_pct([100 * r['plateau_err'] for r in sub], 50):.1f} %, peak {_pct([100 * r['peak_err'] for r in sub], 50):.1f} %")
+    if conds.size:
+        print(f"   cond(J_c) over all events: median {np.median(conds):.1f}, p95 {np.percentile(conds, 95):.1f}")
+    right_seg = [r for r in found if r["est_segment"] == r["segment"]]
+    print(f"   force errors where the segment is right ({len(right_seg)}, decided or not): plateau median "
+          f"{_pct([100 * r['plateau_err'] for r in right_seg], 50):.1f} %, peak median "
+          f"{_pct([100 * r['peak_err'] for r in right_seg], 50):.1f} %")
     return {"false_per_min": 60 * false / max(free_s, 1e-9), "found": len(found), "n": len(rows),
             "right_pct": 100 * len(right) / max(len(decidable), 1), "undecidable": len(undec),
             "delay_median_ms": _pct(delays, 50), "delay_p95_ms": _pct(delays, 95),
@@ -490,9 +526,21 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     ap.add_argument("--setups", type=int, default=5, help="set-ups per arm")
     ap.add_argument("--seed", type=int, default=0, help="seed of the set-ups")
     ap.add_argument("--cache", type=Path, default=None, help="folder to keep fitted arms in between runs")
-    ap.add_argument("--smoothers", default="kalman,rts",
-                    help="state estimators to observe with: kalman (causal, online) and/or rts (offline)")
+    ap.add_argument("--smoothers", default="kalman",
+                    help="pipelines, comma-separated: kalman (momentum observer on the causal state estimate, "
+                         "forces re-estimated offline after each event), kalman-online (the same, forces as "
+                         "output online), rts (offline state estimate), dob-kf (disturbance-observer Kalman filter)")
+    ap.add_argument("--true-params", action="store_true",
+                    help="observe with the true parameters instead of softarm's fit (isolates the fit's share of the errors)")
+    ap.add_argument("--quick", action="store_true", help="3 arms x 2 set-ups (while iterating)")
+    ap.add_argument("--first-arm", type=int, default=0, help="start at this arm (to split a run over processes)")
+    ap.add_argument("--save", type=Path, default=None, help="also pickle the scored rows here (for --merge)")
+    ap.add_argument("--merge", type=Path, nargs="*", default=None, help="summarise rows saved by earlier --save runs")
     args = ap.parse_args(argv)
+    if args.merge:
+        return merge(args.merge)
+    if args.quick:
+        args.arms, args.setups = 3, 2
     from scipy.spatial.transform import Rotation
 
     smoothers = [x.strip() for x in args.smoothers.split(",") if x.strip()]
@@ -500,7 +548,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     fit_s = []
     timing = None
     t_start = time.perf_counter()
-    for arm in range(args.arms):
+    for arm in range(args.first_arm, args.first_arm + args.arms):
         truth, params, sec = _fitted(arm, args.cache)
         fit_s.append(sec)
         k_err = np.abs(params.stiffness / truth.stiffness - 1).max()
@@ -518,7 +566,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                 warnings.simplefilter("ignore")
                 rec = apply_manifest(rec, Manifest.from_toml(scenario_manifest(truth)))
                 for sm in smoothers:
-                    report = observe_recording(params, rec, gain=GAIN, smoother=sm, calibration=cal)
+                    report = observe_recording(truth if args.true_params else params, rec, gain=GAIN,
+                                               calibration=cal, **PIPELINES[sm])
                     sc_out = score_setup(run, report, cal)
                     for r in sc_out["rows"]:
                         r["window_s"] = cal[1] - cal[0]
@@ -536,8 +585,17 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     n_setups = args.arms * args.setups
     print(f"\n{n_setups} set-ups ({args.arms} random arms fitted by softarm, {args.setups} set-ups each), "
           f"{len(acc[smoothers[0]]['rows'])} true contacts, {time.perf_counter() - t_start:.0f} s")
-    names = {"kalman": "causal state estimate (Kalman filter): what an online observer has",
-             "rts": "offline state estimate (RTS smoother, softarm observe --smoother rts): delays may be negative"}
+    names = {"kalman": "causal state estimate (Kalman filter): online detection and isolation, forces re-estimated "
+                       "offline over each event (the default of softarm observe)",
+             "kalman-online": "causal state estimate (Kalman filter), forces as the online detector outputs them",
+             "rts": "offline state estimate (RTS smoother, softarm observe --smoother rts): delays may be negative",
+             "dob-kf": "disturbance-observer Kalman filter (softarm observe --observer dob-kf)"}
+    held = ("held-out: every figure (the default decision margin was chosen on set-up 0 of each arm at "
+            "--seed 0; no setting was tuned on this seed)" if args.seed != 0 else
+            "partly in-sample: the default decision margin was chosen on set-up 0 of each arm at this seed "
+            "(--seed 0); the other figures are held-out (use --seed 1 for a wholly held-out run)")
+    print(held + "; the decision-margin table below is in-sample by construction"
+          + ("; TRUE parameters (diagnosis)" if args.true_params else "; parameters fitted by softarm"))
     figures = {sm: summarise(names.get(sm, sm), **acc[sm]) for sm in smoothers}
     if timing is not None:
         print("\n--- online update (the causal pipeline's first set-up)")
@@ -548,7 +606,67 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
               f"{timing['us_event'] / timing['us_numpy']:.4f}; the momentum observer's own step "
               f"{timing['us_observer']:.1f} us")
     print(f"fits: {np.mean(fit_s):.0f} s per arm (gamma grid of {len(GAMMA_GRID)} points)")
+    if args.save is not None:
+        with open(args.save, "wb") as fh:
+            pickle.dump({"acc": acc, "names": {sm: names.get(sm, sm) for sm in smoothers}, "timing": timing,
+                         "setups": n_setups, "true_params": bool(args.true_params)}, fh)
+    first = figures[smoothers[0]]
+    if timing is not None:
+        first["us_event"] = timing["us_event"]
+        first["us_all"] = timing["us_all"]
+    acceptance(names.get(smoothers[0], smoothers[0]), first)
     return {"figures": figures, "timing": timing, "acc": acc}
+
+
+PIPELINES: dict[str, dict[str, Any]] = {
+    "kalman": {"smoother": "kalman"},
+    "kalman-online": {"smoother": "kalman", "refine_force": False},
+    "rts": {"smoother": "rts"},
+    "dob-kf": {"observer": "dob-kf"},
+}
+"""Benchmark pipeline name -> :func:`sensing.contact.detect.observe_recording` options."""
+
+
+def merge(paths: list[Path]) -> dict[str, Any]:
+    """Summarise the rows of several ``--save`` runs as one (the timing of the first)."""
+    parts = []
+    for path in paths:
+        with open(path, "rb") as fh:
+            parts.append(pickle.load(fh))
+    names = parts[0]["names"]
+    timing = next((p["timing"] for p in parts if p["timing"] is not None), None)
+    acc = {sm: {"rows": [r for p in parts for r in p["acc"][sm]["rows"]],
+                **{k: sum(p["acc"][sm][k] for p in parts) for k in ("false", "extra", "free_s")}} for sm in names}
+    n = sum(p["setups"] for p in parts)
+    print(f"{n} set-ups merged from {len(parts)} runs, {len(acc[next(iter(names))]['rows'])} true contacts; "
+          f"{'TRUE' if parts[0]['true_params'] else 'fitted'} parameters")
+    figures = {sm: summarise(names[sm], **acc[sm]) for sm in names}
+    first = figures[next(iter(names))]
+    if timing is not None:
+        first["us_event"], first["us_all"] = timing["us_event"], timing["us_all"]
+        print(f"\nonline update: {timing['us_all']:.1f} us per sample over a record, {timing['us_event']:.1f} us in an "
+              f"event; numpy baseline {timing['us_numpy']:.0f} us (ratio {timing['us_event'] / timing['us_numpy']:.4f})")
+    acceptance(names[next(iter(names))], first)
+    return {"figures": figures, "timing": timing, "acc": acc}
+
+
+def acceptance(label: str, fig: dict[str, float]) -> None:
+    """Print the issue's acceptance figures for one pipeline with met / not met."""
+    def mark(ok: bool) -> str:
+        return "met" if ok else "NOT met"
+
+    print(f"\n=== acceptance ({label})")
+    print(f"0 false events per minute            : {fig['false_per_min']:.3f}/min  {mark(fig['false_per_min'] == 0)}")
+    print(f"segment right >= 90 % where decidable : {fig['right_pct']:.1f} % ({fig['undecidable']} undecidable "
+          f"reported as such)  {mark(fig['right_pct'] >= 90)}")
+    print(f"median delay <= 50 ms                 : {fig['delay_median_ms']:.0f} ms  {mark(fig['delay_median_ms'] <= 50)}")
+    print(f"p95 delay <= 100 ms                   : {fig['delay_p95_ms']:.0f} ms  {mark(fig['delay_p95_ms'] <= 100)}")
+    print(f"plateau force error <= 10 % (median)  : {fig['plateau_median_pct']:.1f} %  "
+          f"{mark(fig['plateau_median_pct'] <= 10)}")
+    print(f"peak force within 20 % (median)       : {fig['peak_median_pct']:.1f} %  {mark(fig['peak_median_pct'] <= 20)}")
+    if "us_event" in fig:
+        worst = max(fig["us_event"], fig["us_all"])
+        print(f"online update <= 50 us                : {worst:.1f} us (under load)  {mark(worst <= 50)}")
 
 
 if __name__ == "__main__":

@@ -61,7 +61,9 @@ def observe(
         "--out", help="Output folder (default: <recording stem>.observe in the current folder).")] = None,
     force: Annotated[bool, typer.Option("--force", help="Replace an existing output folder.")] = False,
     observer: Annotated[str, typer.Option(
-        "--observer", help="momentum (generalised momentum, 003) or quasi-static (000).")] = "momentum",
+        "--observer", help="momentum (generalised momentum, 003), quasi-static (000) or dob-kf (a Kalman "
+                           "filter with the arm as its model and the external torque as a state; "
+                           "reads the frames directly, ignores --gain and --smoother).")] = "momentum",
     gain: Annotated[float, typer.Option("--gain", help="Observer gain K_O [1/s] (time constant 1/K_O).")] = 30.0,
     free: Annotated[str | None, typer.Option(
         "--free", help="Contact-free window START:END [s from the start] to calibrate thresholds on "
@@ -80,7 +82,8 @@ def observe(
                          "giving it without --method selects max).")] = None,
     smoother: Annotated[str, typer.Option(
         "--smoother", help="State estimator: kalman (causal, the default: what the chi-square detector "
-                           "is calibrated for), rts (offline) or savgol.")] = "kalman",
+                           "is calibrated for; each event's plateau and peak force are then re-estimated "
+                           "offline once it has ended), rts (offline) or savgol.")] = "kalman",
     configuration: Annotated[str | None, typer.Option(
         "--configuration", help="Use this channel as q [rad] instead of the frames.")] = None,
 ) -> None:

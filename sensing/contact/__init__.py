@@ -3,8 +3,10 @@
 ``observer`` estimates the external generalised torque from q, q-dot and u; ``noise`` models its
 free-motion noise and sets thresholds; ``isolation`` finds the contact point and force;
 ``online`` detects events sample by sample; ``records`` holds events and reports; ``detect`` runs
-the whole path on a recording (and keeps the per-segment threshold rule); ``scenario`` simulates
-walls and force pulses with known truth.
+the whole path on a recording (and keeps the per-segment threshold rule); ``refine`` re-estimates an
+event's plateau and peak force once it has ended; ``dobkf`` is the disturbance-observer Kalman
+filter (state and external torque from one model-based filter); ``scenario`` simulates walls and
+force pulses with known truth.
 """
 
 from __future__ import annotations
@@ -41,6 +43,11 @@ _WHERE = {
     "actuator_efforts": "sensing.contact.observer",
     "load_params": "sensing.contact.observer",
     "model_terms": "sensing.contact.observer",
+    "refine_forces": "sensing.contact.refine",
+    "DobResult": "sensing.contact.dobkf",
+    "dob_filter": "sensing.contact.dobkf",
+    "dob_smooth": "sensing.contact.dobkf",
+    "measurement_covariance": "sensing.contact.dobkf",
     "ContactScenario": "sensing.contact.scenario",
     "TrueContact": "sensing.contact.scenario",
     "ScenarioRun": "sensing.contact.scenario",

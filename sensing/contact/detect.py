@@ -481,12 +481,70 @@ def _observer(params: ArmParams, kind: str, gain: Any) -> Any:
         return MomentumObserver(params, gain)
     if kind in ("quasi-static", "quasi_static", "quasistatic"):
         return QuasiStaticObserver(params, gain)
-    raise ParameterError(f"observer: expected 'momentum' or 'quasi-static', got {kind!r}")
+    raise ParameterError(f"observer: expected 'momentum', 'quasi-static' or 'dob-kf', got {kind!r}")
+
+
+def _dob_residuals(recording: Any, params: ArmParams, *, commands: Sequence[str] | None,
+                   frames: Sequence[str] | None, configuration: str | None, **dob: Any) -> dict[str, Any]:
+    """Residuals of the disturbance-observer Kalman filter (:mod:`sensing.contact.dobkf`): one stretch,
+    the measured configuration on an even grid (dropped frames: predictions only)."""
+    from sensing.contact.dobkf import dob_filter
+    from sensing.contact.observer import actuator_efforts
+
+    n, m = params.n_segments, params.n_actuators
+    cmd = list(commands) if commands is not None else _numbered(recording, "command/")
+    if not cmd:
+        raise DataError(
+            "the recording has no actuator commands (no command/<i> channels); the observer needs them: "
+            "give a manifest with [command.<i>] roles (--manifest) or name the channels (commands=[...])"
+        )
+    t_u_ns, u, _ = _command_arrays(recording, cmd)
+    if u.shape[1] != m:
+        raise ShapeError(
+            f"the recording has {u.shape[1]} command columns but the params describe {m} actuators; "
+            "use the params identified for this arm (or fix the manifest's [command.<i>] roles)"
+        )
+    if configuration is None:
+        fr = list(frames) if frames is not None else _numbered(recording, "frame/")
+        if len(fr) not in (n, n + 1):
+            raise ShapeError(
+                f"the recording has {len(fr)} frames (base and segment ends) but the params describe "
+                f"{n} segments ({n + 1} frames); use the params identified for this arm"
+            )
+        from sensing.mocap.conventions import manifest_conventions
+        from sensing.mocap.frames import configuration_from_recording
+
+        conf = configuration_from_recording(recording, fr, params.lengths, name=_FRAMES_Q,
+                                            **manifest_conventions(recording, fr))
+        recording = recording.with_channels(conf.channels(), conf.gaps)
+        configuration = _FRAMES_Q
+    ch = recording[configuration]
+    if ch.width != n:
+        raise ShapeError(f"configuration channel {configuration!r} has {ch.width} columns but the params describe "
+                         f"{n} segments; use the params identified for this arm")
+    t_ns = np.asarray(ch.t_ns, dtype=np.int64)
+    z = np.asarray(ch.values, dtype=np.float64).reshape(t_ns.size, n)
+    good = np.all(np.isfinite(z), axis=1)
+    if good.sum() < 10:
+        raise DataError(f"configuration {configuration!r}: {int(good.sum())} complete samples; need 10 or more")
+    t_ns, z = t_ns[good], z[good]
+    h_ns = int(np.median(np.diff(t_ns)))
+    k = np.round((t_ns - t_ns[0]) / h_ns).astype(np.int64)
+    grid_ns = t_ns[0] + np.arange(int(k[-1]) + 1, dtype=np.int64) * h_ns
+    zg = np.full((grid_ns.size, n), np.nan)
+    zg[k] = z
+    t_s = (grid_ns - grid_ns[0]).astype(np.float64) * 1e-9
+    effort = actuator_efforts(params, t_s, (t_u_ns - grid_ns[0]).astype(np.float64) * 1e-9, u)
+    res = dob_filter(params, t_s, zg, effort, **dob)
+    return {"t_ns": grid_ns, "q": res.q, "qd": res.qd, "tau": res.tau_ext, "effort": effort,
+            "stretches": ((0, grid_ns.size),), "commands": cmd, "gain": np.full(n, np.nan), "dob": res}
 
 
 def _residuals(recording: Any, params: ArmParams, *, observer: str, gain: Any, smoother: str,
                commands: Sequence[str] | None, frames: Sequence[str] | None, configuration: str | None,
                min_duration_s: float) -> dict[str, Any]:
+    if observer in ("dob-kf", "dob_kf"):
+        return _dob_residuals(recording, params, commands=commands, frames=frames, configuration=configuration)
     exps, t_u_ns, u, cmd = _states(recording, params, smoother=smoother, commands=commands, frames=frames,
                                    configuration=configuration, min_duration_s=min_duration_s)
     obs = _observer(params, observer, gain)
@@ -528,6 +586,7 @@ def observe_recording(
     frames: Sequence[str] | None = None,
     configuration: str | None = None,
     min_duration_s: float = 1.0,
+    refine_force: bool = True,
     **detect_options: Any,
 ) -> ContactReport:
     """Residuals, force estimates and contact events of a recording.
@@ -545,7 +604,10 @@ def observe_recording(
     recording
         A :class:`~sensing.io.recording.Recording` with canonical roles (see :mod:`sensing.io.manifest`).
     observer
-        ``"momentum"`` (003) or ``"quasi-static"`` (000).
+        ``"momentum"`` (003), ``"quasi-static"`` (000) or ``"dob-kf"``: the disturbance-observer
+        Kalman filter of :mod:`sensing.contact.dobkf`, which reads the configuration from the frames
+        on an even grid (dropped frames predicted) and replaces both the state estimator and the
+        observer (``gain`` and ``smoother`` are then not used; one stretch however long the gaps).
     gain
         Observer gain [1/s] (one or ``(n,)``).
     thresholds
@@ -568,6 +630,11 @@ def observe_recording(
         Channel names overriding the canonical ones.
     min_duration_s
         Shortest gap-free stretch observed [s].
+    refine_force
+        With the chi-square detector and a causal state estimate: once the record is observed,
+        re-estimate each event's plateau and peak force from the residual of the offline state
+        estimate (``"rts"``) over the event window (:mod:`sensing.contact.refine`); the events'
+        times, segments and isolation stay causal, the online forces stay in ``extra``.
     **detect_options
         Passed to :func:`detect_events` (``"chi2"``: to :class:`~sensing.contact.online.ContactDetector`).
 
@@ -641,8 +708,11 @@ def observe_recording(
 
     model = PlanarPCC(p)
     if thr.method == "chi2":
-        return _observe_chi2(p, r, t_ref, t_s, thr, calib_desc, detect_options,
-                             {"observer": observer, "smoother": smoother})
+        rep = _observe_chi2(p, r, t_ref, t_s, thr, calib_desc, detect_options,
+                            {"observer": observer, "smoother": smoother})
+        if refine_force and rep.events and smoother != "rts" and observer in ("momentum", "quasi-static"):
+            rep = _refined(rep, p, _residuals(recording, p, **{**kw, "smoother": "rts"}), t_ref)
+        return rep
     for a, b in r["stretches"]:
         sl = slice(a, b)
         evs = detect_events(t_s[sl], r["q"][sl], r["tau"][sl], thr, p, **detect_options)
@@ -700,3 +770,23 @@ def _observe_chi2(p: ArmParams, r: dict[str, Any], t_ref: int, t_s: np.ndarray, 
                          effort=r["effort"], ratio=ratio, active=active, segment=segment, force=force,
                          thresholds=final, events=tuple(events), stretches=r["stretches"], settings=settings,
                          statistic=stat, initial_thresholds=thr)
+
+
+def _refined(rep: ContactReport, p: ArmParams, r: dict[str, Any], t_ref: int) -> ContactReport:
+    """``rep`` with its events' forces re-estimated from the offline residual ``r`` (module
+    :mod:`sensing.contact.refine`); the observer's start-up after each restart is left out."""
+    import dataclasses
+
+    from sensing.contact.refine import refine_forces
+
+    t2 = (r["t_ns"] - t_ref).astype(np.float64) * 1e-9
+    tau2 = np.array(r["tau"], dtype=np.float64)
+    for a, _ in r["stretches"]:
+        tau2[(t2 >= t2[a]) & (t2 < t2[a] + 0.2)] = np.nan
+    try:
+        evs = refine_forces(p, rep.events, t2, r["q"], tau2, peak_window_s=rep.settings["detect"]["peak_window_s"],
+                            rcond=rep.settings["detect"]["rcond"], source="offline state estimate (rts)")
+    except DataError as err:  # too little free motion around the events: the online forces stay
+        return dataclasses.replace(rep, settings={**rep.settings, "force_refined": f"no ({err})"})
+    settings = {**rep.settings, "force_refined": "plateau and peak from the offline (rts) residual"}
+    return dataclasses.replace(rep, events=tuple(evs), settings=settings)

@@ -28,8 +28,9 @@ Jacobian has rank 1, ``N_b`` blocks): the segment is that of the best ``S``;
 the *runner-up* is the best candidate on another segment and the *margin* ``S_runner - S_best``
 (``2 log`` of the likelihood ratio), divided by the dispersion ``max(1, D_best / ((n - r) N_b))``
 where the best contact leaves more misfit than the noise explains (quasi-likelihood: model error or
-a force that changes within a block must not pass for evidence).  A margin below ``decision_margin`` (default 10: a ratio of
-about 150) is reported as **undecidable**: the data cannot tell the two segments apart (a contact
+a force that changes within a block must not pass for evidence).  A margin below ``decision_margin`` (default 3: a ratio of
+about 4.5, after the dispersion; chosen on 10 random set-ups of ``benchmarks/contact.py``, the
+lowest margin whose decided events were right >= 90 %, and checked on other seeds) is reported as **undecidable**: the data cannot tell the two segments apart (a contact
 near the joint of two segments, or too weak a component on the deeper one).  The arc range lists
 the arcs of the chosen segment within the same margin.
 
@@ -93,7 +94,7 @@ __all__ = [
 ARCS_PER_SEGMENT = 8
 """Default candidate points per segment."""
 
-DECISION_MARGIN = 10.0
+DECISION_MARGIN = 3.0
 """Default ``2 log`` likelihood ratio below which two segments count as undecidable."""
 
 PAIR_MARGIN = 20.0

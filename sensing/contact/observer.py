@@ -84,6 +84,7 @@ __all__ = [
     "actuator_efforts",
     "load_params",
     "model_terms",
+    "terms_one",
 ]
 
 _JIT = {"cache": True, "nogil": True}
@@ -203,6 +204,11 @@ def _terms_one(q, qd, e, seg, act, glob, quasi, y, b, wk) -> None:  # pragma: no
             r = act[j, 2]
             for i in range(int(act[j, 3])):
                 b[i] += r * wk[6, i] * ej - wk[1, i] * ae
+
+
+terms_one = _terms_one
+"""The compiled observer terms at one sample (``y, b`` above), for filters built on the same model
+(:mod:`sensing.contact.dobkf`)."""
 
 
 @njit(**_JIT)

@@ -53,6 +53,7 @@ from sensing.contact.isolation import (
 )
 from sensing.contact.noise import ResidualNoise, Thresholds
 from sensing.contact.records import ContactEvent
+from sensing.contact.refine import peak_window
 from sysid.checks import as_array
 from sysid.errors import DataError, ParameterError, ShapeError
 from sysid.model.params import ArmParams
@@ -538,10 +539,7 @@ def event_from_samples(params: ArmParams, thresholds: Thresholds, candidates: np
     # mean of |f| would rise with the noise across that direction)
     f_dir = f.mean(axis=0)
     u = f_dir / max(float(np.hypot(*f_dir)), 1e-300)
-    mag = np.convolve(f @ u, kernel, mode="same")
-    kp = int(np.argmax(mag))
-    win = slice(max(0, kp - w // 2), min(n_s, max(0, kp - w // 2) + w))
-    f_peak = f[win].mean(axis=0)
+    f_peak, kp = peak_window(f, u, w)  # located on a 3x longer mean: the largest noisy window is biased
     f_mean = f.mean(axis=0)
     keep = ft.observable[kp]
     dirs = tuple((float(ft.directions[kp, i, 0]), float(ft.directions[kp, i, 1])) for i in range(2) if keep[i])
