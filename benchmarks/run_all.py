@@ -13,7 +13,7 @@ import time
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
-ORDER = ("simulate", "fit", "actuators", "ingest", "observer", "contact", "sensor", "sensor_sessions")
+ORDER = ("simulate", "fit", "actuators", "ingest", "observer", "contact", "sensor", "sensor_sessions", "mismatch", "sensor_clock")
 
 
 def main(argv: list[str]) -> int:

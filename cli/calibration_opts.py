@@ -5,7 +5,10 @@ A model trained with ``softarm train-sensor --session-calibration`` takes calibr
 
 * ``--calibrate REC[:T0:T1]``: a recording of the same session with mocap (it may be the recording
   being estimated), optionally only its stretch ``T0..T1`` [s from its first sample]; about 10 s
-  in which every segment bends in a few directions gives offsets, gains and their signs;
+  in which every segment bends in a few directions gives offsets, gains and their signs, and the
+  sensor clock's offset from the mocap clock (by cross-correlation, so it includes the sensors'
+  own delay: :func:`sensing.sensors.clock.estimate_clock_offset`), which stamps the session's
+  estimates unless an offset is declared;
 * ``--calibrate FILE.json``: a calibration written earlier by ``--save-calibration`` (the same
   sensor mounting: other recordings of that session);
 * ``--calibrate-rest T0:T1``: a straight pose held still in the recording being estimated
@@ -91,7 +94,7 @@ def session_map(card: Any, recording: Any, *, calibrate: str | None, calibrate_r
     mp = calibration_from_recording(card, rec, span=span, sensor_channels=sensor_channels, name=path.name)
     q = mp.quality
     where = f" {span[0]:g}-{span[1]:g} s" if span else ""
-    err_console.print(f"calibrated on {path.name}{where} with mocap ({q.get('duration_s', 0.0):.1f} s, clock offset "
+    err_console.print(f"calibrated on {path.name}{where} with mocap ({q.get('duration_s', 0.0):.1f} s, sensor clock offset "
                       f"{1e3 * q.get('clock_offset_s', 0.0):+.1f} ms, lowest channel correlation "
                       f"{min(abs(c) for c in q['correlation']):.3f})", markup=False, soft_wrap=True)
     return mp

@@ -12,9 +12,11 @@ on the session's clock (the first file's).  Existing outputs are replaced only w
 never an input; the two paths are printed on stdout.
 
 The estimates are stamped on the mocap clock (sensor stamp minus the clock offset) when the
-offset is known: ``--clock-offset`` (declared), else the manifest's ``sensor_clock_offset_s``,
-else the model card's (the training recordings' offset, when they agreed); otherwise they stay
-on the sensor clock, next to the raw topics.  The clock used is printed on stderr.
+offset is known: ``--clock-offset`` (declared; 0 for one clock), else the manifest's
+``sensor_clock_offset_s``, else the offset estimated on the session's calibration stretch
+(``--calibrate REC[:T0:T1]``, or the one recorded in ``--calibrate FILE.json``), else the model
+card's (the training recordings' offset, when they agreed); otherwise they stay on the sensor
+clock, next to the raw topics.  The clock used is printed on stderr.
 
 Sensor inputs far from the model's training inputs (another unit, another channel order, a
 recalibrated sensor; see :func:`sensing.sensors.export.check_inputs`) give one warning naming the
@@ -124,8 +126,13 @@ def estimate(
         from sysid.errors import ParameterError
 
         raise ParameterError(f"--clock-offset: expected a finite number of seconds, got {clock_offset}")
+    from sensing.sensors.clock import output_clock_offset
+
+    quality = getattr(calibration, "quality", None) or {}
+    offset, offset_from = output_clock_offset(loaded.card, rec, clock_offset, calibrated=quality.get("clock_offset_s"))
     result = estimate_recording(loaded, rec, sensor_channels=channels, name=name, strict=strict,
-                                calibration=calibration, clock_offset_s=clock_offset)
+                                calibration=calibration, clock_offset_s=offset)
+    result.metadata["estimate"]["clock_offset_from"] = offset_from if offset is not None else None
     existed = csv_out.exists()
     write_csv(result, csv_out, force=force)
     try:

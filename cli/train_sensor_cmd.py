@@ -120,8 +120,8 @@ def train_sensor(
     out: Annotated[Path, typer.Option("--out", help="Model folder to create.")],
     manifest: Annotated[Path | None, typer.Option("--manifest", help="Manifest TOML naming the roles.")] = None,
     model: Annotated[str, typer.Option(
-        "--model", help="temporal (causal TCN), mlp (static), ridge or lagged-ridge (ridge over past samples "
-                        "and their squares).")] = "temporal",
+        "--model", help="temporal (lagged inputs: a linear base plus a learned correction), mlp (static), "
+                        "ridge or lagged-ridge (ridge over past samples and their squares).")] = "temporal",
     force: Annotated[bool, typer.Option("--force", help="Replace an existing model folder.")] = False,
     sensor_topic: Annotated[list[str] | None, typer.Option(
         "--sensor-topic", help="Raw sensor channel (repeatable; default sensor/<k> or /sensors/raw).")] = None,
@@ -227,6 +227,10 @@ def train_sensor(
                                 calibration_s=float(calibration_s), **options)
     for name, off in result.dataset.clock_offsets.items():
         how = f"score {off.score:.3f}" if off.source == "estimated" else off.source
+        if off.method == "lag model":  # the sensors' own delay, told apart from the clock offset
+            how += f"; lag model, sensor lag {1e3 * off.sensor_lag_s:+.1f} ms taken out"
+        elif off.method == "cross-correlation":
+            how += "; cross-correlation: includes the sensors' own delay"
         err_console.print(f"clock offset {name}: {1e3 * off.offset_s:+.2f} ms ({how})", markup=False)
     new_off = result.dataset.clock_offset_s
     err_console.print("clock offset for new sessions (estimate): " + (

@@ -1,7 +1,10 @@
-"""The clock offset between a sensor logger and the motion capture, by cross-correlation.
+"""The clock offset between a sensor logger and the motion capture, separated from the sensors' lag.
 
 :func:`estimate_clock_offset` finds ``sensor stamp - reference stamp`` of one instant from the
-two streams alone (optionally only inside given spans, e.g. a recording's training blocks);
+two streams alone (optionally only inside given spans, e.g. a recording's training blocks): a
+cross-correlation (which puts the sensors' own delay into the offset), and with
+``separate_lag=True`` then a lag model fitted jointly with the offset (:func:`fit_lag_and_offset`)
+that takes that delay out where the motion allows it;
 :class:`ClockOffset` records it, or an offset declared or taken from other recordings
 (:func:`sensing.sensors.dataset.build_dataset`); :func:`output_clock_offset` is the offset that
 puts a model's estimates on the mocap clock.
@@ -9,8 +12,9 @@ puts a model's estimates on the mocap clock.
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -19,7 +23,7 @@ from sensing.io.recording import Recording
 from sysid.errors import DataError, NotIdentifiableError, ParameterError
 
 __all__ = ["ClockOffset", "estimate_clock_offset", "output_clock_offset", "CLOCK_AGREEMENT_SAMPLES",
-           "uniform_grid", "true_runs"]
+           "uniform_grid", "true_runs", "fit_lag_and_offset", "LagFit", "LAG_TAUS_S", "ClockLagWarning"]
 
 CLOCK_AGREEMENT_SAMPLES = 2.0
 """Sensor samples within which the training recordings' clock offsets must agree for their median
@@ -46,9 +50,18 @@ class ClockOffset:
     searched_s
         ``(low, high)`` range searched [s] (``(offset_s, offset_s)`` when not searched).
     source
-        ``"estimated"`` (cross-correlation, on the recording's training blocks when built by
+        ``"estimated"`` (on the recording's training blocks when built by
         :func:`~sensing.sensors.dataset.build_dataset`), ``"declared"`` (given) or ``"training"`` (the training
         recordings' median: a held-out recording, or one without a training block).
+    method
+        How an estimated offset was found: ``"lag model"`` (the offset fitted jointly with each
+        channel's relaxation, :func:`fit_lag_and_offset`) or ``"cross-correlation"`` (the lag could
+        not be separated: the offset includes the sensors' own delay); ``""`` when not estimated.
+    sensor_lag_s
+        The cross-correlation alignment minus ``offset_s`` [s]: the sensors' own low-frequency
+        delay that the lag model took out of the offset (NaN when not separated).
+    note
+        Why the lag was not separated (empty otherwise).
     """
 
     offset_s: float
@@ -56,11 +69,16 @@ class ClockOffset:
     resolution_s: float
     searched_s: tuple[float, float]
     source: str = "estimated"
+    method: str = ""
+    sensor_lag_s: float = float("nan")
+    note: str = ""
 
     def to_dict(self) -> dict[str, Any]:
-        """JSON-ready form (``score`` None when not estimated)."""
+        """JSON-ready form (``score`` and ``sensor_lag_s`` None when not estimated)."""
         return {"offset_s": self.offset_s, "score": self.score if np.isfinite(self.score) else None,
-                "resolution_s": self.resolution_s, "searched_s": list(self.searched_s), "source": self.source}
+                "resolution_s": self.resolution_s, "searched_s": list(self.searched_s), "source": self.source,
+                "method": self.method,
+                "sensor_lag_s": self.sensor_lag_s if np.isfinite(self.sensor_lag_s) else None, "note": self.note}
 
 
 def uniform_grid(t_ns: np.ndarray, rate_hz: float) -> np.ndarray:
@@ -204,10 +222,289 @@ def _peak(score: np.ndarray) -> tuple[int, float]:
     return k, float(np.clip(frac, -0.5, 0.5))
 
 
+class ClockLagWarning(UserWarning):
+    """The sensors' own lag could not be separated from the clock offset (the offset includes it)."""
+
+
+LAG_TAUS_S: tuple[float, ...] = (0.1, 0.14, 0.2, 0.28, 0.4, 0.57)
+"""Relaxation time constants [s] of the lag model of :func:`fit_lag_and_offset`.  Each channel's
+response is an instantaneous part plus a non-negative mixture of first-order relaxations with
+these time constants, so it can be slow but never early.  A delay shorter than the shortest one
+(a filter in the electronics, a transport delay) looks like a clock offset on arm motion of a few
+hertz (a first-order lag of 25 ms and a 25-ms shift differ by under 1 % below 2 Hz) and stays in
+the offset: that is the assumption."""
+
+_EDGE_S = 0.5
+"""Start of every fitted stretch left out of the lag fit [s] (the relaxations' start-up)."""
+
+_SEARCH_S = (-0.1, 0.02)
+"""Offsets searched by the lag fit around the cross-correlation's alignment [s]: a sensor delay
+makes that alignment late (up to 100 ms is taken out), never early (20 ms of slack)."""
+
+
+@dataclass(frozen=True, eq=False)
+class LagFit:
+    """The clock offset fitted jointly with a lag model of every sensor channel.
+
+    Attributes
+    ----------
+    offset_s
+        ``sensor stamp - reference stamp`` [s] at the best fit.
+    candidates_s, unexplained
+        ``(K,)`` offsets tried [s] and the share of the sensors' (smoothed, detrended) variance
+        the lag model leaves unexplained at each, averaged over channels [1].
+    instantaneous
+        ``(C,)`` share [0, 1] of each channel's response that is instantaneous at the best fit
+        (1: no lag; 0: a pure relaxation, which is what a delay would look like).
+    taus_s
+        The relaxation time constants [s].
+    weights
+        ``(C, 1 + len(taus_s))`` the non-negative weights (summing to 1) of the instantaneous part
+        and of each relaxation, per channel.
+    on_edge
+        The best fit lies on the edge of the offsets tried.
+    """
+
+    offset_s: float
+    candidates_s: np.ndarray
+    unexplained: np.ndarray
+    instantaneous: np.ndarray
+    taus_s: tuple[float, ...]
+    weights: np.ndarray
+    on_edge: bool
+
+    def separated(self) -> tuple[bool, str]:
+        """``(ok, why not)``: whether the lag was told apart from the offset."""
+        if self.on_edge:
+            return False, ("the lag model's best fit lies on the edge of the offsets tried "
+                           f"({1e3 * self.candidates_s[0]:+.0f}..{1e3 * self.candidates_s[-1]:+.0f} ms)")
+        if float(np.median(self.instantaneous)) < 0.05:
+            return False, ("the channels' responses fit as pure relaxations, which a clock offset and a "
+                           "sensor delay shorter than the motion's time scale both give")
+        return True, ""
+
+
+def _zoh_lowpass(u: np.ndarray, tau_s: float, h: float) -> np.ndarray:
+    """Exact zero-order-hold step of ``τ ẋ = u - x`` along axis 0, at rest at the first sample.
+
+    ``x[0] = u[0]``, ``x[i] = d x[i-1] + (1 - d) u[i-1]`` with ``d = exp(-h/τ)``.
+    """
+    from scipy.signal import lfilter
+
+    d = float(np.exp(-h / tau_s))
+    out, _ = lfilter([0.0, 1.0 - d], [1.0, -d], u, axis=0, zi=u[:1].copy())
+    return out
+
+
+def _nnls_gram(G: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``argmin_{w >= 0} wᵀ G w - 2 bᵀ w`` for a small symmetric positive (semi)definite ``G``."""
+    from scipy.optimize import nnls
+
+    k = G.shape[0]
+    R = np.linalg.cholesky(G + (1e-10 * np.trace(G) / k + 1e-300) * np.eye(k)).T
+    w, _ = nnls(R, np.linalg.solve(R.T, b))
+    return w
+
+
+def _lag_pieces(gs: np.ndarray, xg: np.ndarray, tt: np.ndarray, ty: np.ndarray, rate_hz: float,
+                fc: float, lo_s: float, hi_s: float) -> list[tuple[np.ndarray, Any, np.ndarray, int]]:
+    """Stretches of the sensor grid whose reference instants have targets at every offset tried.
+
+    Returns ``(sensor-grid times [s from tt[0]], target spline, smoothed sensors, index of the
+    first fitted row)`` per stretch.  Both streams are smoothed by the same zero-phase filter
+    (it moves no alignment, and it keeps the mocap noise out of the relaxations, which would
+    otherwise be preferred for being smoother); the targets are interpolated by a cubic spline
+    through their own samples (a run is split where a sample is missing).
+    """
+    from scipy.interpolate import make_interp_spline
+    from scipy.signal import butter, sosfiltfilt
+
+    ts = (gs - tt[0]).astype(np.float64) * 1e-9
+    tm = (tt - tt[0]).astype(np.float64) * 1e-9
+    use_x = np.all(np.isfinite(xg), axis=1)
+    step = float(np.median(np.diff(tm))) if tm.size > 1 else 0.0
+    use_y = np.all(np.isfinite(ty), axis=1)
+    if step <= 0 or not use_y.any():
+        return []
+    sos_y = butter(2, min(fc, 0.2 / step), fs=1.0 / step, output="sos")
+    edge = int(round(_EDGE_S * rate_hz))
+    xs = np.full_like(xg, np.nan)  # the sensors smoothed over their own runs, each on its own
+    sos_x = butter(2, fc, fs=float(rate_hz), output="sos")
+    for a, b in true_runs(use_x):
+        if b - a >= _MIN_RUN:
+            xs[a:b] = sosfiltfilt(sos_x, xg[a:b], axis=0)
+    use_x = np.all(np.isfinite(xs), axis=1)
+    out = []
+    for a0, b0 in true_runs(use_y):
+        cuts = np.flatnonzero(np.diff(tm[a0:b0]) > 1.5 * step) + 1  # a missing frame splits the run
+        for a, b in zip(np.r_[a0, a0 + cuts], np.r_[a0 + cuts, b0]):
+            if b - a < max(_MIN_RUN, int(2 * _EDGE_S / step)):
+                continue
+            spline = make_interp_spline(tm[a:b], sosfiltfilt(sos_y, ty[a:b], axis=0), k=3)
+            # sensor samples whose reference instant lies in the run at every offset tried
+            inside = use_x & (ts - hi_s >= tm[a]) & (ts - lo_s <= tm[b - 1])
+            for c, d in true_runs(inside):
+                if d - c >= edge + max(_MIN_RUN, edge):
+                    out.append((ts[c:d], spline, xs[c:d], edge))
+    return out
+
+
+def fit_lag_and_offset(sensor_t_ns: np.ndarray, sensor_x: np.ndarray, target_t_ns: np.ndarray,
+                       target_y: np.ndarray, *, rate_hz: float, center_s: float,
+                       search_s: tuple[float, float] = _SEARCH_S, taus_s: Sequence[float] = LAG_TAUS_S,
+                       smooth_hz: float = 5.0, iterations: int = 2) -> LagFit:
+    """The clock offset fitted jointly with a causal lag model of every sensor channel.
+
+    Each channel ``x_c`` (smoothed, with a constant and a linear drift per stretch removed) is
+    modelled as a linear map of the targets seen through its own lag,
+
+        x_c(t) ≈ Σ_k w_ck [L_k y](t - δ) · a_c,   w_ck ≥ 0,  Σ_k w_ck = 1,
+
+    with ``L_0`` the identity (the instantaneous part) and ``L_k`` first-order relaxations with
+    the time constants ``taus_s`` (exact zero-order-hold steps).  The weights are non-negative:
+    the modelled sensor can be slow, never early, so the part of the alignment that a
+    cross-correlation puts into the offset because the sensor is slow is taken out here.  For
+    each offset ``δ`` tried, ``a_c`` (least squares) and ``w_c`` (non-negative least squares)
+    are fitted alternately; the offset is where the share of the sensors' variance left
+    unexplained is least (a 5-ms grid, then a 1-ms grid and a parabola).
+
+    What it rests on: the motion must hold enough of its energy near and above ``1/(2π τ)``
+    of the relaxations for an instantaneous response to be told from a relaxing one (steps,
+    taps, set-point changes do); a delay shorter than ``min(taus_s)`` stays in the offset
+    (:data:`LAG_TAUS_S`); the sensor's response is close to linear in the targets (its own
+    static nonlinearity and rate-independent hysteresis are left to the residual).  Noise in
+    the targets (mocap) makes the smoother relaxations look better than they are and the offset
+    early: the smoothing (5 Hz by default, below the 10 Hz of the cross-correlation) keeps that
+    small; on linear relaxing sensors with noiseless targets the offset is within 0.5 ms, on the
+    synthetic sessions of :mod:`sensing.sensors.synthetic_sessions` with frames from the mocap
+    it is 0 to 10 ms early (``benchmarks/sensor_clock.py``), against 12 to 28 ms late for the
+    cross-correlation alone.
+
+    Parameters
+    ----------
+    sensor_t_ns : (Ns,) int64 [ns]
+    sensor_x : (Ns, C)
+        Raw sensors on their own clock.
+    target_t_ns : (Nm,) int64 [ns]
+    target_y : (Nm, T)
+        Targets on the reference clock (NaN where not to be used).
+    rate_hz
+        Sensor rate [Hz] (the grid of both streams).
+    center_s
+        Alignment to search around [s] (the cross-correlation's).
+    search_s
+        ``(low, high)`` offsets tried relative to ``center_s`` [s].
+    taus_s
+        Relaxation time constants [s].
+    smooth_hz
+        Zero-phase smoothing of both streams [Hz] (capped at 0.2 × ``rate_hz``; see above).
+    iterations
+        Alternations of the gain and lag fits per offset tried (each starts from the last).
+
+    Returns
+    -------
+    LagFit
+
+    Raises
+    ------
+    NotIdentifiableError
+        If fewer than ``2 × 0.5 s`` of samples have targets at every offset tried.
+    """
+    sx = np.asarray(sensor_x, dtype=np.float64)
+    ty = np.asarray(target_y, dtype=np.float64)
+    sx = sx[:, None] if sx.ndim == 1 else sx
+    ty = ty[:, None] if ty.ndim == 1 else ty
+    st = np.asarray(sensor_t_ns, dtype=np.int64)
+    tt = np.asarray(target_t_ns, dtype=np.int64)
+    taus = tuple(float(t) for t in taus_s)
+    if not taus or any(not np.isfinite(t) or t <= 0 for t in taus):
+        raise ParameterError(f"taus_s: expected positive time constants [s], got {taus_s!r}")
+    lo_s, hi_s = float(center_s) + float(search_s[0]), float(center_s) + float(search_s[1])
+    h = 1.0 / float(rate_hz)
+    gs = uniform_grid(st, rate_hz)
+    xg = _grid_values(st, sx, gs)
+    fc = min(float(smooth_hz), 0.2 * float(rate_hz))
+    pieces = _lag_pieces(gs, xg, tt, ty, rate_hz, fc, lo_s, hi_s)
+    n_fit = sum(len(t) - e for t, _, _, e in pieces)
+    if n_fit < int(2 * _EDGE_S * rate_hz):
+        raise NotIdentifiableError(
+            f"lag model: fewer than {2 * _EDGE_S:g} s of sensor samples have targets at every offset tried "
+            f"({1e3 * lo_s:+.0f}..{1e3 * hi_s:+.0f} ms); record a longer stretch")
+    # nuisance per piece: a constant and a linear drift, projected out of every column
+    sizes = [len(t) - e for t, _, _, e in pieces]
+    nuis = np.zeros((n_fit, 2 * len(pieces)))
+    row = 0
+    for i, n in enumerate(sizes):
+        nuis[row:row + n, 2 * i] = 1.0
+        nuis[row:row + n, 2 * i + 1] = np.linspace(-1.0, 1.0, n)
+        row += n
+    Q, _ = np.linalg.qr(nuis)
+
+    def project(a: np.ndarray) -> np.ndarray:
+        return a - Q @ (Q.T @ a)
+
+    Z = project(np.concatenate([x[e:] for _, _, x, e in pieces]))
+    zn = np.linalg.norm(Z, axis=0)
+    if np.any(zn <= 0):
+        raise NotIdentifiableError("lag model: a sensor channel does not vary over the fitted stretches")
+    Z = Z / zn
+    C, K1 = Z.shape[1], 1 + len(taus)
+    W = np.zeros((C, K1))
+    W[:, 0] = 1.0  # each channel's weights of its instantaneous part and its relaxations (warm-started)
+
+    def unexplained(delta: float) -> tuple[float, np.ndarray]:
+        nonlocal W
+        parts = []
+        for t, spline, _, e in pieces:
+            yd = spline(t - delta)  # the relaxations run from the stretch's start; the fit begins _EDGE_S later
+            parts.append(np.stack([yd] + [_zoh_lowpass(yd, tau, h) for tau in taus])[:, e:])
+        L = np.concatenate(parts, axis=1)  # (K1, N, T)
+        L = L - np.einsum("nm,kmt->knt", Q, np.einsum("nm,knt->kmt", Q, L, optimize=True), optimize=True)
+        K1_, N, T = L.shape
+        res = np.ones(C)
+        for _ in range(max(int(iterations), 1)):
+            B = (W @ L.reshape(K1_, N * T)).reshape(C, N, T)  # the targets through each channel's lag
+            G = np.matmul(B.transpose(0, 2, 1), B)
+            g = np.matmul(B.transpose(0, 2, 1), Z.T[:, :, None])
+            scale = np.maximum(np.trace(G, axis1=1, axis2=2), 1e-300)[:, None, None] / T
+            a = np.linalg.solve(G + 1e-10 * scale * np.eye(T), g)[:, :, 0]  # (C, T) gains
+            A = np.tensordot(L, a.T, axes=(2, 0)).transpose(2, 0, 1)  # (C, K1, N)
+            GA = np.matmul(A, A.transpose(0, 2, 1))
+            bA = np.matmul(A, Z.T[:, :, None])[:, :, 0]
+            for c in range(C):
+                w = _nnls_gram(GA[c], bA[c])
+                res[c] = max(1.0 - 2.0 * w @ bA[c] + w @ GA[c] @ w, 0.0)
+                if w.sum() > 0:
+                    W[c] = w / w.sum()
+        return float(res.mean()), W.copy()
+
+    coarse = np.arange(lo_s, hi_s + 1e-12, 5e-3)
+    prof = [unexplained(d) for d in coarse]
+    vals = np.array([p[0] for p in prof])
+    k = int(np.argmin(vals))
+    on_edge = k == 0 or k == coarse.size - 1
+    fine = coarse[k] + np.arange(-3, 4) * 1e-3
+    prof_f = [unexplained(d) for d in fine]
+    vf = np.array([p[0] for p in prof_f])
+    j = int(np.argmin(vf))
+    frac = 0.0
+    if 0 < j < fine.size - 1:
+        a_, b_, c_ = vf[j - 1], vf[j], vf[j + 1]
+        den = a_ - 2 * b_ + c_
+        frac = float(np.clip(0.5 * (a_ - c_) / den, -0.5, 0.5)) * 1e-3 if den > 0 else 0.0
+    best = float(fine[j] + frac)
+    weights = prof_f[j][1]
+    cand = np.concatenate([coarse, fine])
+    order = np.argsort(cand)
+    return LagFit(offset_s=best, candidates_s=cand[order], unexplained=np.concatenate([vals, vf])[order],
+                  instantaneous=weights[:, 0].copy(), taus_s=taus, weights=weights, on_edge=bool(on_edge))
+
+
 def estimate_clock_offset(sensor_t_ns: np.ndarray, sensor_x: np.ndarray, target_t_ns: np.ndarray,
                           target_y: np.ndarray, *, rate_hz: float, max_offset_s: float = 0.5,
                           smooth_hz: float = 10.0, min_score: float = 0.2,
-                          within_ns: Sequence[tuple[int, int]] | None = None) -> ClockOffset:
+                          within_ns: Sequence[tuple[int, int]] | None = None,
+                          separate_lag: bool = False) -> ClockOffset:
     """Offset of the sensor clock from the targets' clock, by multichannel cross-correlation.
 
     Both streams are put on uniform grids at ``rate_hz`` on their own clocks, smoothed by the
@@ -220,14 +517,17 @@ def estimate_clock_offset(sensor_t_ns: np.ndarray, sensor_x: np.ndarray, target_
     (correlations by FFT, sums by cumulative sums).  A parabola through the peak and its
     neighbours gives the sub-sample offset.
 
-    What this measures is the clock offset plus the sensors' own low-frequency response delay
-    (a viscoelastic sensor's relaxation makes its signal late as a whole): no method that sees
-    only these two streams can tell the two apart, since a clock offset and a pure sensor delay
-    change the data in the same way.  The estimate is therefore the alignment at which the
-    sensors best explain the targets instantaneously; what a model still lags behind it is what
-    :func:`sensing.sensors.metrics.prediction_lag` reports.  For one sensor set the delay part
-    is the same in every session, so the offsets of different sessions agree within a few
-    milliseconds (``benchmarks/sensor.py`` reports the figures on the synthetic arm).
+    That alignment is the clock offset plus the sensors' own low-frequency delay (a
+    viscoelastic sensor's relaxation makes its signal late as a whole: 11 to 26 ms on the
+    synthetic sessions).  With ``separate_lag`` the offset is then fitted jointly with a causal
+    lag model of every channel (:func:`fit_lag_and_offset`): an instantaneous part plus
+    relaxations of at least :data:`LAG_TAUS_S` ``[0]``, which can make a sensor slow but never
+    early, so the relaxation's share of the delay is taken out of the offset
+    (``benchmarks/sensor_clock.py`` prints the figures).  A pure delay of the sensor (shorter
+    than that) and a clock offset change the data in the same way and stay together.  Where
+    the lag cannot be separated (the fit prefers a pure relaxation, or its best offset lies on
+    the edge of the search) a :class:`ClockLagWarning` says so, and the cross-correlation's
+    alignment is returned (``method="cross-correlation"``).
 
     Parameters
     ----------
@@ -252,11 +552,19 @@ def estimate_clock_offset(sensor_t_ns: np.ndarray, sensor_x: np.ndarray, target_
         filtered on its own and the first and last ``1 / smooth_hz`` of it dropped (the filter's
         start-up).  The sensors, which are no targets, are used throughout.  Default: every
         sample.
+    separate_lag
+        Fit the lag model jointly with the offset; False (the default, for now: see
+        :func:`fit_lag_and_offset` for what it leaves): the cross-correlation's alignment alone.
 
     Returns
     -------
     ClockOffset
         ``offset_s`` such that ``sensor stamp = reference stamp + offset_s`` for one instant.
+
+    Warns
+    -----
+    ClockLagWarning
+        The lag could not be separated: the offset includes the sensors' own delay.
 
     Raises
     ------
@@ -331,12 +639,36 @@ def estimate_clock_offset(sensor_t_ns: np.ndarray, sensor_x: np.ndarray, target_
             f"clock offset: the correlation peak lies on the edge of the searched range "
             f"{searched[0]:+.3f}..{searched[1]:+.3f} s; widen max_offset_s or declare the offset (--clock-offset)"
         )
-    return ClockOffset(offset_s=float(base + (lags[k] + frac) * h), score=float(score[k]), resolution_s=h,
-                       searched_s=searched)
+    aligned = float(base + (lags[k] + frac) * h)
+    xcorr = ClockOffset(offset_s=aligned, score=float(score[k]), resolution_s=h, searched_s=searched,
+                        method="cross-correlation")
+    if not separate_lag:
+        return xcorr
+    lo_s = max(_SEARCH_S[0], -max_offset_s - aligned)
+    hi_s = min(_SEARCH_S[1], max_offset_s - aligned)
+    why = ""
+    if hi_s - lo_s < 0.02:
+        why = f"the search range ±{max_offset_s:g} s leaves no room around the alignment {1e3 * aligned:+.1f} ms"
+    else:
+        try:
+            fit = fit_lag_and_offset(st, sx, tt, ty, rate_hz=rate_hz, center_s=aligned, search_s=(lo_s, hi_s),
+                                     smooth_hz=min(float(smooth_hz), 5.0))
+        except NotIdentifiableError as err:
+            why = str(err)
+        else:
+            ok, why = fit.separated()
+            if ok:
+                return replace(xcorr, offset_s=fit.offset_s, method="lag model", sensor_lag_s=aligned - fit.offset_s)
+    warnings.warn(
+        f"clock offset: the sensors' lag could not be told from the clock offset ({why}); the offset "
+        f"{1e3 * aligned:+.1f} ms is the cross-correlation's and includes the sensors' own delay, so estimates "
+        "stamped with it are late by that delay; record a tap or a step from rest with both streams running, "
+        "or declare the offset (--clock-offset)", ClockLagWarning, stacklevel=2)
+    return replace(xcorr, note=why)
 
 
-def output_clock_offset(card: Mapping[str, Any], recording: Recording,
-                        declared: float | None = None) -> tuple[float | None, str | None]:
+def output_clock_offset(card: Mapping[str, Any], recording: Recording, declared: float | None = None, *,
+                        calibrated: float | None = None) -> tuple[float | None, str | None]:
     """The clock offset that puts a recording's estimates on the reference (mocap) clock.
 
     Parameters
@@ -348,17 +680,23 @@ def output_clock_offset(card: Mapping[str, Any], recording: Recording,
         Its manifest's ``sensor_clock_offset_s`` (``metadata["manifest"]``), if any.
     declared
         ``sensor stamp - reference stamp`` [s] given for this recording.
+    calibrated
+        The offset [s] estimated on this session's calibration stretch with mocap (its
+        :class:`~sensing.sensors.calibration.ChannelMap` ``quality["clock_offset_s"]``): it holds
+        for every recording of the session logged on the same two clocks.
 
     Returns
     -------
     offset_s : float or None
         [s]; None when none is known (the estimates stay on the sensor clock).
     source : str or None
-        ``"declared"``, ``"manifest"`` or ``"model card"``.
+        ``"declared"``, ``"manifest"``, ``"calibration stretch"`` or ``"model card"``, the first
+        known in that order.
     """
     man = recording.metadata.get("manifest")
     for value, source in ((declared, "declared"),
                           (man.get("sensor_clock_offset_s") if isinstance(man, Mapping) else None, "manifest"),
+                          (calibrated, "calibration stretch"),
                           (card.get("inputs", {}).get("clock_offset_s"), "model card")):
         if value is not None:
             if isinstance(value, bool) or not np.isfinite(float(value)):
