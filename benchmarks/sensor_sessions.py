@@ -24,8 +24,17 @@ calibration is scored on the rest of the session (the same samples for all).  Ca
 
 Also: the channels the shift check names in each case (and, for ``rest``, the channels whose
 gain is really off: by more than 25 % against the oracle map, or reversed), and the temporal
-model against the simulator's noiseless truth at the true sensor times.  Nothing is asserted.
-Run: ``python benchmarks/sensor_sessions.py [--threads 1] [--quick]``.
+model against the simulator's noiseless truth at the true sensor times.  Then, all held out:
+
+* an error budget: the mocap targets against the noiseless truth (a floor of every score), and
+  per model the oracle against the 10-s map and how far apart the two maps' estimates are (what
+  the short calibration alone costs);
+* the temporal model's error for ``--seeds`` training seeds (mean, spread);
+* ridge, lagged ridge and temporal model retrained with every session's true clock offset
+  declared, against the noiseless truth: the models' own lag, without the clock estimate's;
+* batch-1 inference of the exported (TorchScript) temporal model and lagged ridge.
+
+Nothing is asserted.  Run: ``python benchmarks/sensor_sessions.py [--threads 1] [--quick]``.
 """
 
 from __future__ import annotations
@@ -53,6 +62,8 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0, help="seed of the session set")
     ap.add_argument("--calibration-s", type=float, default=10.0, help="calibration stretch with mocap [s]")
     ap.add_argument("--rest-s", type=float, default=3.0, help="the straight pose at the start [s]")
+    ap.add_argument("--seeds", type=int, default=5, help="training seeds of the temporal model (spread)")
+    ap.add_argument("--repeat", type=int, default=2000, help="calls per latency measurement")
     args = ap.parse_args()
 
     import torch
@@ -146,7 +157,7 @@ def main() -> None:
           "calibration stretch):")
     print(f"{'model':13s} {'train s':>8s} {'cpu s':>7s} " + " ".join(f"{c:>8s}" for c in cases)
           + f" {'lag ms':>7s}")
-    preds = {}
+    preds, preds_oracle, models = {}, {}, {}
     for kind, params in kinds.items():
         row: dict[str, float] = {}
         times = []
@@ -167,6 +178,9 @@ def main() -> None:
                 if c == "mocap":
                     row["lag"] = met.lag_s
                     preds[kind] = pred
+                    models[kind] = m
+                if c == "oracle":
+                    preds_oracle[kind] = pred
         res[kind] = row
         tr = times[1]
         print(f"{kind:13s} {tr[0]:8.1f} {tr[1]:7.1f} " + " ".join(f"{row[c]:8.4f}" for c in cases)
@@ -174,8 +188,10 @@ def main() -> None:
     t, r, lr = res["temporal"], res["ridge"], res["lagged-ridge"]
     print(f"\nwith the {args.calibration_s:g}-s mocap calibration: temporal {t['mocap']:.4f} (target <= 0.15), "
           f"temporal/ridge {t['mocap'] / r['mocap']:.3f} (target <= 0.5), temporal/lagged-ridge "
-          f"{t['mocap'] / lr['mocap']:.3f}; straight pose only: temporal {t['rest']:.4f}, ridge {r['rest']:.4f}; "
-          f"no calibration: temporal {t['none']:.4f} (raw-trained {t['raw']:.4f})")
+          f"{t['mocap'] / lr['mocap']:.3f} (target < 1), lagged-ridge/ridge {lr['mocap'] / r['mocap']:.3f}, "
+          f"lagged-ridge/mlp {lr['mocap'] / res['mlp']['mocap']:.3f} (targets < 1); straight pose only: temporal "
+          f"{t['rest']:.4f}, ridge {r['rest']:.4f}; no calibration: temporal {t['none']:.4f} (raw-trained "
+          f"{t['raw']:.4f})")
     truth = []
     for b in test:
         rec = sets.test[b.recording]
@@ -184,6 +200,75 @@ def main() -> None:
     print(f"temporal (mocap calibration) against the noiseless truth at the true sensor times: nRMSE "
           f"{tru.overall_nrmse:.4f}, lag {1e3 * tru.lag_s:+.1f} ms")
 
+    # ------------------------------------------------------------------ where the error comes from
+    def nr(pred: list[np.ndarray], ref: list[np.ndarray] = y_test) -> float:
+        return evaluate(ref, pred, rate_hz=cds.rate_hz, skip=skip).overall_nrmse
+
+    floor = nr(y_test, truth)
+    print(f"\nerror budget (held out, nRMSE against the mocap targets unless said): mocap targets against the "
+          f"noiseless truth {floor:.4f} (camera noise plus the clock alignment: a floor of every score)")
+    for kind in ("ridge", "lagged-ridge", "temporal"):
+        d_cal = nr([a - b + y for a, b, y in zip(preds[kind], preds_oracle[kind], y_test)])
+        print(f"  {kind:13s} oracle map {res[kind]['oracle']:.4f} -> {args.calibration_s:g}-s map "
+              f"{res[kind]['mocap']:.4f}; the two maps' estimates differ by {d_cal:.4f} "
+              f"(sqrt(oracle^2 + diff^2) = {np.hypot(res[kind]['oracle'], d_cal):.4f})")
+    print(f"  0.5 x ridge = {0.5 * r['mocap']:.4f}: below what the {args.calibration_s:g}-s calibration alone "
+          f"costs the temporal model, whatever the model, if that difference stays")
+
+    # ------------------------------------------------------------------ seeds
+    seeds = [0] + list(range(1, args.seeds))
+    scores = [t["mocap"]]
+    p = dict(kinds["temporal"], **AUGMENT_DEFAULTS)
+    xs, ys = cds.xy("train")
+    for sd in seeds[1:]:
+        m = make_regressor("temporal", **p, seed=sd).fit(xs, ys, validation=cds.xy("validation"))
+        scores.append(evaluate(y_test, m.predict(inputs["mocap"]), rate_hz=cds.rate_hz, skip=skip).overall_nrmse)
+    sc = np.array(scores)
+    print(f"\ntemporal, mocap calibration, {sc.size} training seeds: " + ", ".join(f"{v:.4f}" for v in sc)
+          + f"; mean {sc.mean():.4f}, spread (max - min) {100 * np.ptp(sc) / sc.mean():.1f} % of the mean "
+          f"(target <= 10 %), std {100 * sc.std() / sc.mean():.1f} %")
+
+    # ------------------------------------------------------------------ the model's own lag, clock known
+    true_off = {k: r_.metadata["truth"]["clock_offset_s"] for k, r_ in {**sets.train, **sets.test}.items()}
+    ds_t = build_dataset(sets.train, holdout=sets.test, fractions=(0.8, 0.2, 0.0), clock_offset_s=true_off)
+    cds_t, _ = calibrate_dataset(ds_t, calibration_s=args.calibration_s)
+    test_t = cds_t.blocks_of("test")
+    truth_t = []
+    for b in test_t:
+        rec = sets.test[b.recording]
+        truth_t.append(rec["/truth/q"].resample(b.t_ns - round(true_off[b.recording] * 1e9)))
+    parts = []
+    for kind in ("ridge", "lagged-ridge", "temporal"):
+        p = dict(kinds[kind], **(AUGMENT_DEFAULTS if kind == "temporal" else {}))
+        m = make_regressor(kind, **p).fit(*cds_t.xy("train"), validation=cds_t.xy("validation"))
+        met = evaluate(truth_t, m.predict([b.x for b in test_t]), rate_hz=cds.rate_hz, skip=skip)
+        parts.append(f"{kind} {met.overall_nrmse:.4f} / {1e3 * met.lag_s:+.1f} ms")
+    print("with every session's true clock offset declared (training and held out), against the noiseless truth "
+          "(nRMSE / lag; the lag target is <= 10 ms): " + "; ".join(parts))
+
+    # ------------------------------------------------------------------ inference at batch 1
+    from sensing.sensors.export import sliding_windows
+
+    torch.set_num_threads(1)
+    lat = {}
+    for kind in ("lagged-ridge", "temporal"):
+        mod = models[kind].export_module()
+        win = torch.as_tensor(sliding_windows(inputs["mocap"][0][:models[kind].window_], models[kind].window_))
+        with torch.no_grad():
+            ts = torch.jit.trace(mod, win)
+            for _ in range(200):
+                ts(win)
+            dt = []
+            c0 = time.process_time()
+            for _ in range(args.repeat):
+                t0 = time.perf_counter()
+                ts(win)
+                dt.append(time.perf_counter() - t0)
+        lat[kind] = (float(np.median(dt)), (time.process_time() - c0) / args.repeat)
+    (tw, tc), (lw, lc) = lat["temporal"], lat["lagged-ridge"]
+    print(f"inference at batch 1 (TorchScript, 1 thread, {args.repeat} calls; wall median / process CPU per call; "
+          f"on a shared machine the wall time is an upper bound): temporal {1e6 * tw:.1f} / {1e6 * tc:.1f} us per "
+          f"sample (target <= 100 us), lagged ridge {1e6 * lw:.1f} / {1e6 * lc:.1f} us (ratio {tw / lw:.2f})")
 
 if __name__ == "__main__":
     main()

@@ -265,7 +265,7 @@ def _stage_sensor(root: Path, out: Path, report: Any, quick: bool, say: _Progres
                       "(viscoelasticity), which the correlation cannot tell from a clock offset.")
     rows = [[nm, unit, _fmt(1e3 * r, 3), _fmt(1e3 * rb, 3)]
             for nm, unit, r, rb in zip(m.names, m.units, m.rmse, b.rmse)]
-    sec.table(["target", "unit", "RMSE TCN [1e-3 unit]", "RMSE ridge [1e-3 unit]"], rows,
+    sec.table(["target", "unit", "RMSE temporal [1e-3 unit]", "RMSE ridge [1e-3 unit]"], rows,
               caption=f"Held-out RMSE per target; overall normalised RMSE {m.overall_nrmse:.3f} for the network and "
                       f"{b.overall_nrmse:.3f} for the ridge baseline (RMSE / standard deviation of the target, "
                       f"averaged); prediction lag {1e3 * m.lag_s:+.1f} ms.")

@@ -1,19 +1,20 @@
 """Learned maps from raw sensor samples to the configuration (or any recorded target).
 
-Three estimators with scikit-learn conventions (hyperparameters stored untouched in
+Four estimators with scikit-learn conventions (hyperparameters stored untouched in
 ``__init__``, validated in :meth:`fit`, learned values in attributes ending in ``_``, ``fit``
 returns ``self``):
 
 * :class:`RidgeRegressor`: closed-form ridge regression on the current sample (the baseline);
 * :class:`MLPRegressor`: a static multilayer perceptron on the current sample;
-* :class:`TemporalRegressor`: a causal temporal convolutional network (TCN: dilated 1-D
-  convolutions with residual connections) over a window of past samples, which can undo the
-  sensors' viscoelastic lag and hysteresis;
+* :class:`TemporalRegressor`: over a window of past samples, a linear base (lagged samples and
+  their squares, ridge with a calibration-error penalty) plus a small ensemble of MLP
+  corrections weighted on validation (:mod:`sensing.sensors.features`), which undoes the
+  sensors' lag and anticipates it;
 * :class:`LaggedRidgeRegressor`: closed-form ridge over the current sample, a few past samples
   and their squares (the strong linear baseline for the temporal model), its penalty chosen on
   the last 20 % of the training data.
 
-The MLP and the TCN can be trained with random per-channel gains, offsets and drifts added to
+The MLP and the temporal model can be trained with random per-channel gains, offsets and drifts added to
 their inputs (``augment_gain``, ``augment_offset``, ``augment_drift``; off by default), so that
 they do not rely on a perfect per-session calibration (:mod:`sensing.sensors.calibration`).
 
@@ -40,6 +41,13 @@ from typing import Any
 
 import numpy as np
 
+from sensing.sensors.features import (
+    DRIFT_CROP,
+    calibration_penalty,
+    lagged_features,
+    penalised_ridge,
+    temporal_modules,
+)
 from sysid.errors import DataError, NotIdentifiableError, ParameterError, ShapeError
 
 __all__ = ["RidgeRegressor", "LaggedRidgeRegressor", "MLPRegressor", "TemporalRegressor", "make_regressor",
@@ -502,31 +510,6 @@ def _torch_modules() -> Any:
             out = self.head(self.body(zg)) + self.skip(zg)
             return out.reshape(z.shape[0], -1)
 
-    class TCN(nn.Module):
-        """Causal dilated convolutions plus a linear FIR path: ``(B, C, L) -> (B, T, L - window + 1)``."""
-
-        def __init__(self, n_in: int, n_out: int, channels: int, kernel_size: int, levels: int,
-                     groups: int = 1) -> None:
-            super().__init__()
-            w = channels * groups
-            self.inp = nn.Conv1d(n_in, w, 1, groups=groups)
-            self.convs = nn.ModuleList(
-                nn.Conv1d(w, w, kernel_size, dilation=2 ** i, groups=groups) for i in range(levels)
-            )
-            self.mix = nn.ModuleList(nn.Conv1d(w, w, 1, groups=groups) for _ in range(levels))
-            self.act = nn.GELU()
-            self.head = nn.Conv1d(w, n_out, 1, groups=groups)
-            self.crops = [(kernel_size - 1) * 2 ** i for i in range(levels)]
-            self.window = 1 + sum(self.crops)
-            # a linear causal filter over the whole window (delays, linear relaxation inverse)
-            self.skip = nn.Conv1d(n_in, n_out, self.window, groups=groups)
-
-        def forward(self, z: torch.Tensor) -> torch.Tensor:
-            h = self.act(self.inp(z))
-            for conv, mix, crop in zip(self.convs, self.mix, self.crops):
-                h = h[:, :, crop:] + mix(self.act(conv(h)))
-            return self.head(h) + self.skip(z)
-
     class LastSample(nn.Module):
         """Apply a per-sample map to the last sample of a ``(B, C, W)`` window."""
 
@@ -572,7 +555,7 @@ def _torch_modules() -> Any:
             out = self.net(z)[:, :, -1]
             return out * self.y_scale + self.y_mean
 
-    _TORCH_CACHE = {"MLP": MLP, "TCN": TCN, "LastSample": LastSample, "LaggedFeatures": LaggedFeatures,
+    _TORCH_CACHE = {"MLP": MLP, "LastSample": LastSample, "LaggedFeatures": LaggedFeatures,
                     "WindowModule": WindowModule}
     return _TORCH_CACHE
 
@@ -596,7 +579,7 @@ def _masked_mse(pred: Any, target: Any, mask: Any) -> Any:
 
 
 class _TorchBase(_Base):
-    """Training loop shared by the MLP and the TCN."""
+    """Training loop shared by the MLP and the temporal model."""
 
     _learned = _Base._learned
 
@@ -807,70 +790,104 @@ class MLPRegressor(_TorchBase):
         return _WindowModule(_LastSample(copy.deepcopy(self.module_)), self, 1)
 
 
-# =============================================================================== TCN
+# =============================================================================== temporal
 class TemporalRegressor(_TorchBase):
-    """Causal temporal convolutional network over a window of past sensor samples.
+    """Lagged-feature model: a linear base over the recent past plus a small learned correction.
 
-    ``levels`` residual layers of dilated convolutions (dilations 1, 2, 4, ...) see a window of
-    ``1 + (kernel_size - 1)(2^levels - 1)`` samples (63 for the defaults: 0.31 s at 200 Hz),
-    long enough to undo a relaxation of a few tenths of a second and to remember from which
-    side a hysteresis loop was entered.  In parallel, a linear causal filter over the same
-    window maps the raw history directly: it carries the linear part (a delay, the inverse of a
-    linear relaxation), which the small nonlinear network would otherwise learn only slowly
-    (without it, models trained on little data led the truth by ~10 ms).
+    The features of sample ``k`` are the standardised channels at ``k, k - stride, ...,
+    k - (lags - 1) stride`` and their squares (:func:`sensing.sensors.features.lagged_features`),
+    the same as :class:`LaggedRidgeRegressor`'s.  The model is, in standardised units,
+
+        ŷ = A w + b + beta * mean_m MLP_m(features),
+
+    * ``w, b``: ridge regression in closed form whose penalty, besides ``alpha`` (chosen from
+      ``alphas`` on the validation data), holds what the training augmentation's random
+      per-channel gain, offset and drift errors would cost the estimate
+      (:func:`~sensing.sensors.features.calibration_penalty`): a calibrated session's residual
+      calibration errors then pass less into the estimate;
+    * ``MLP_m``: ``members`` small MLPs (one hidden layer of ``hidden`` GELU units per group)
+      trained together on the base's residual, on augmented inputs, stopped early on the
+      validation loss of their mean; averaging them keeps the result steady across seeds;
+    * ``beta``: per target in ``[0, 1]``, the least-squares weight of the mean correction on the
+      validation residual, so that the model is never worse there than its linear base.
+
+    Why this and not an LSTM or a temporal convolutional network: a linear filter over a window
+    inverts the sensors' linear lag (anticipating it from the signal's history, so that the
+    estimate is on time), and is fitted exactly and identically for every seed; what a sensor
+    adds beyond it (saturation, a quadratic term, the play hysteresis' dependence on the
+    direction of motion, which is in the differences of the lagged samples) is small and smooth,
+    and a small network over the same features learns it from little data.  A recurrent or
+    convolutional network has to find the linear filter by gradient descent, from a random start,
+    and varied by seed (on a real actuator the earlier TCN scored 2.27 to 3.75 mm with the seed
+    where a lagged ridge reached 1.10 mm).
+
+    Without ``validation`` in :meth:`fit`, the last ``holdout_fraction`` of the training samples
+    choose the penalty, the stopping epoch and ``beta`` (the base is then refitted on all).
 
     Parameters
     ----------
-    channels
-        Width of the hidden layers (per group).
-    kernel_size, levels
-        Convolution kernel length and number of dilated layers.
+    lags, stride
+        Samples of history used and their spacing [samples]; the window is ``1 + (lags - 1) stride``.
+    squares
+        Also use the squares of the lagged channels.
+    alphas
+        Candidate ridge penalties [1] (relative to the number of samples).
+    hidden, members
+        Width of the correction's hidden layer (per group) and number of averaged networks.
     groups
-        Independent sub-networks, as for :class:`MLPRegressor`.
-    learning_rate, weight_decay
-        Adam settings.
-    batch_size
-        Random crops per step.
-    crop
-        Predicted samples per crop (each crop carries ``window_ - 1`` more samples of history).
-    max_epochs, patience
-        An epoch draws as many crops as cover the training samples once; stop after
-        ``patience`` epochs without a better validation loss (the best weights are kept).
+        Independent corrections: group ``g`` sees only the features of input columns ``g C/G ..``
+        and corrects only output columns ``g T/G ..`` (the base uses every column).
+    learning_rate, weight_decay, batch_size, max_epochs, patience
+        Training of the correction (Adam; samples per step; epochs over all training samples).
     seed
-        Seed of the initial weights and the crops.
+        Seed of the initial weights, the shuffling and the augmentation.
     progress
         ``None``: a progress bar on a terminal only; ``True``/``False``: always / never.
     augment_gain, augment_offset, augment_drift
-        Standard deviations of a random gain [1], offset [training std] and linear drift over the
-        crop [training std] drawn per crop and channel during training (0: none).
+        Standard deviations of a random gain [1], offset [training std] and linear drift over
+        :data:`~sensing.sensors.features.DRIFT_CROP` samples [training std], per sample and
+        channel, in the correction's training and, in closed form, in the base's penalty.
+    holdout_fraction
+        Share of the training samples that stand in for validation data when none is given.
 
     Attributes
     ----------
-    module_, history_, best_epoch_, best_val_loss_, n_epochs_
-        As for :class:`MLPRegressor`.
+    module_
+        The trained ``torch.nn.Module`` (standardised lagged features in, standardised targets out).
+    alpha_, beta_
+        The base's penalty and the correction's weight per target.
+    base_val_mse_, val_mse_
+        Validation mean squared error (standardised targets) of the base alone and of the model.
+    history_, best_epoch_, best_val_loss_, n_epochs_
+        As for :class:`MLPRegressor` (the loss of the mean correction, before ``beta``).
     x_mean_, x_scale_, y_mean_, y_scale_
         Normalisation statistics of the training data.
     window_
-        Samples of history used per prediction.
+        ``1 + (lags - 1) stride``.
     """
 
     kind = "temporal"
-    _param_names = ("channels", "kernel_size", "levels", "groups", "learning_rate", "weight_decay", "batch_size",
-                    "crop", "max_epochs", "patience", "seed", "progress", "augment_gain", "augment_offset",
-                    "augment_drift")
+    _param_names = ("lags", "stride", "squares", "alphas", "hidden", "members", "groups", "learning_rate",
+                    "weight_decay", "batch_size", "max_epochs", "patience", "seed", "progress", "augment_gain",
+                    "augment_offset", "augment_drift", "holdout_fraction")
+    _learned = _Base._learned + ("alpha_", "beta_")
 
-    def __init__(self, channels: int = 16, kernel_size: int = 3, levels: int = 5, groups: int = 1,
-                 learning_rate: float = 1e-2, weight_decay: float = 0.0, batch_size: int = 16, crop: int = 256,
-                 max_epochs: int = 150, patience: int = 15, seed: int = 0, progress: bool | None = None,
-                 augment_gain: float = 0.0, augment_offset: float = 0.0, augment_drift: float = 0.0) -> None:
-        self.channels = channels
+    def __init__(self, lags: int = 8, stride: int = 8, squares: bool = True,
+                 alphas: Sequence[float] = (1e-7, 1e-6, 1e-5, 1e-4, 1e-3, 1e-2), hidden: int = 32, members: int = 4,
+                 groups: int = 1, learning_rate: float = 3e-3, weight_decay: float = 0.0, batch_size: int = 512,
+                 max_epochs: int = 40, patience: int = 6, seed: int = 0, progress: bool | None = None,
+                 augment_gain: float = 0.0, augment_offset: float = 0.0, augment_drift: float = 0.0,
+                 holdout_fraction: float = 0.2) -> None:
+        self.lags = lags
+        self.stride = stride
+        self.squares = squares
+        self.alphas = alphas
+        self.hidden = hidden
+        self.members = members
         self.groups = groups
-        self.kernel_size = kernel_size
-        self.levels = levels
         self.learning_rate = learning_rate
         self.weight_decay = weight_decay
         self.batch_size = batch_size
-        self.crop = crop
         self.max_epochs = max_epochs
         self.patience = patience
         self.seed = seed
@@ -878,79 +895,145 @@ class TemporalRegressor(_TorchBase):
         self.augment_gain = augment_gain
         self.augment_offset = augment_offset
         self.augment_drift = augment_drift
+        self.holdout_fraction = holdout_fraction
 
     @property
     def window_(self) -> int:
-        return 1 + (int(self.kernel_size) - 1) * (2 ** int(self.levels) - 1)
+        return 1 + (int(self.lags) - 1) * int(self.stride)
+
+    @property
+    def delays(self) -> list[int]:
+        """Delays of the lagged samples [samples], newest first."""
+        return [i * int(self.stride) for i in range(int(self.lags))]
+
+    def get_params(self) -> dict[str, Any]:
+        p = super().get_params()
+        p["alphas"] = [float(a) for a in p["alphas"]]
+        p["squares"] = bool(p["squares"])
+        return p
 
     def _build(self, n_in: int, n_out: int) -> Any:
-        return _torch_modules()["TCN"](n_in, n_out, int(self.channels), int(self.kernel_size), int(self.levels),
-                                       int(self.groups))
+        return temporal_modules()["TemporalNet"](n_in, n_out, self.delays, bool(self.squares), int(self.hidden),
+                                                 int(self.groups), int(self.members))
+
+    def _lin(self, x: np.ndarray) -> np.ndarray:
+        return lagged_features((x - self.x_mean_) / self.x_scale_, self.delays, squares=False)
 
     def fit(self, X: Any, y: Any, *, validation: tuple[Any, Any] | None = None,
             callback: Callback | None = None) -> TemporalRegressor:
-        """Train on blocks ``(X, y)``; stop early on ``validation = (X_val, y_val)`` when given."""
+        """Fit the base in closed form and train the correction; ``validation = (X_val, y_val)`` tunes both."""
         import torch
 
         self._common_checks()
         _check_augment(self)
-        _check_positive_int("channels", self.channels)
-        _check_positive_int("kernel_size", self.kernel_size, 2)
-        _check_positive_int("levels", self.levels)
-        _check_positive_int("crop", self.crop)
+        for k in ("lags", "stride", "hidden", "members"):
+            _check_positive_int(k, getattr(self, k))
+        frac = _check_positive_float("holdout_fraction", self.holdout_fraction)
+        if not frac < 1.0:
+            raise ParameterError(f"holdout_fraction: expected a share in (0, 1), got {self.holdout_fraction!r}")
+        alphas = [_check_positive_float("alphas[i]", a, allow_zero=True) for a in self.alphas]
+        if not alphas:
+            raise ParameterError("alphas: give at least one candidate penalty")
         W = self.window_
         xs, ys, _ = _blocks(X, y)
         _check_groups(self.groups, xs[0].shape[1], ys[0].shape[1])
         self.x_mean_, self.x_scale_, self.y_mean_, self.y_scale_ = _stats(xs, ys)
-        self.n_features_in_, self.n_outputs_ = xs[0].shape[1], ys[0].shape[1]
-        usable = [i for i, x in enumerate(xs) if x.shape[0] >= W]
-        if not usable:
-            raise DataError(f"every training block is shorter than the model's window ({W} samples); use longer "
-                            "blocks (block_s) or fewer levels")
-        zs = [torch.as_tensor(((xs[i] - self.x_mean_) / self.x_scale_).T.copy(), dtype=torch.float32) for i in usable]
-        yn = [(ys[i] - self.y_mean_) / self.y_scale_ for i in usable]
-        ms = [torch.as_tensor(np.isfinite(a).T.copy(), dtype=torch.float32) for a in yn]
-        yt = [torch.as_tensor(np.nan_to_num(a).T.copy(), dtype=torch.float32) for a in yn]
-        S = min(int(self.crop), min(z.shape[1] for z in zs) - W + 1)
-        L = S + W - 1
-        # every (block, start) whose crop fits; targets are rows start+W-1 .. start+L-1
-        starts = np.concatenate([np.c_[np.full(z.shape[1] - L + 1, b), np.arange(z.shape[1] - L + 1)]
-                                 for b, z in enumerate(zs)])
-        n_out = sum(max(0, z.shape[1] - W + 1) for z in zs)
-        steps = max(1, int(np.ceil(n_out / (S * int(self.batch_size)))))
-        bs = int(self.batch_size)
+        C = self.n_features_in_ = xs[0].shape[1]
+        T = self.n_outputs_ = ys[0].shape[1]
 
-        def batches(rng: np.random.Generator) -> Any:
-            for _ in range(steps):
-                pick = starts[rng.integers(0, starts.shape[0], size=bs)]
-                xb = _augment(torch.stack([zs[b][:, s:s + L] for b, s in pick]), self, rng)
-                yb = torch.stack([yt[b][:, s + W - 1:s + L] for b, s in pick])
-                mb = torch.stack([ms[b][:, s + W - 1:s + L] for b, s in pick])
-                yield xb, yb, mb
+        def rows(xl: list[np.ndarray], yl: list[np.ndarray], what: str) -> tuple[np.ndarray, np.ndarray]:
+            use = [i for i, a in enumerate(xl) if a.shape[0] >= W]
+            if not use:
+                raise DataError(f"every {what} block is shorter than the model's window ({W} samples); use longer "
+                                "blocks or fewer lags")
+            lin = np.concatenate([self._lin(xl[i]) for i in use])
+            Yn = np.concatenate([(yl[i][W - 1:] - self.y_mean_) / self.y_scale_ for i in use])
+            ok = np.all(np.isfinite(Yn), axis=1)  # complete rows only
+            return lin[ok], Yn[ok]
 
-        val_fn = None
+        lin, Y = rows(xs, ys, "training")
         if validation is not None:
             vx, vy, _ = _blocks(validation[0], validation[1], name="validation X")
             self._check_X(vx)
-            keep = [i for i, x in enumerate(vx) if x.shape[0] >= W]
-            if not keep:
-                raise DataError(f"every validation block is shorter than the model's window ({W} samples)")
-            vz = [torch.as_tensor(((vx[i] - self.x_mean_) / self.x_scale_).T.copy(), dtype=torch.float32)[None]
-                  for i in keep]
-            vyn = [((vy[i] - self.y_mean_) / self.y_scale_)[W - 1:] for i in keep]
-            vm = [torch.as_tensor(np.isfinite(a).T.copy(), dtype=torch.float32)[None] for a in vyn]
-            vt = [torch.as_tensor(np.nan_to_num(a).T.copy(), dtype=torch.float32)[None] for a in vyn]
+            lin_v, Y_v = rows(vx, vy, "validation")
+            n_fit = lin.shape[0]
+        else:
+            n_fit = int(round((1.0 - frac) * lin.shape[0]))
+            lin_v, Y_v = lin[n_fit:], Y[n_fit:]
+        F = lin.shape[1] * (2 if self.squares else 1)
+        if n_fit < 2 * F or lin_v.shape[0] < 10:
+            raise DataError(f"temporal model: {n_fit} complete training samples for {F} features; need at least "
+                            f"{2 * F} to fit and 10 to validate (record longer or use fewer lags)")
 
-            def val_fn() -> float:
-                num, den = 0.0, 0.0
-                for z, t, m in zip(vz, vt, vm):
-                    num += float((((self.module_(z) - t) ** 2) * m).sum())
-                    den += float(m.sum())
-                return num / max(den, 1.0)
+        def feats(a: np.ndarray) -> np.ndarray:
+            return np.concatenate([a, a * a], axis=1) if self.squares else a
 
-        self.module_ = self._fresh_module(self.n_features_in_, self.n_outputs_)
-        self._train(self.module_, batches, val_fn, callback)
+        Fa = feats(lin[:n_fit])
+        f_mean, f_scale = Fa.mean(axis=0), Fa.std(axis=0)
+        f_scale = np.where(f_scale > 0, f_scale, 1.0)
+        P = calibration_penalty(lin[:n_fit], int(self.lags), squares=bool(self.squares), f_scale=f_scale,
+                                gain=float(self.augment_gain), offset=float(self.augment_offset),
+                                drift=float(self.augment_drift))
+
+        def std(a: np.ndarray) -> np.ndarray:
+            return (feats(a) - f_mean) / f_scale
+
+        coef, icpt, best, _ = penalised_ridge((Fa - f_mean) / f_scale, Y[:n_fit], alphas, penalty=P,
+                                              validation=(std(lin_v), Y_v))
+        self.alpha_ = np.asarray(alphas[best])
+        if validation is None:  # refit on all, with the chosen penalty
+            coef, icpt, _, _ = penalised_ridge(std(lin), Y, [alphas[best]], penalty=P)
+
+        net = self._fresh_module(C, T)
+        with torch.no_grad():
+            for k, v in (("f_mean", f_mean), ("f_inv_scale", 1.0 / f_scale), ("coef", coef), ("intercept", icpt)):
+                getattr(net, k).copy_(torch.as_tensor(v, dtype=torch.float32))
+        self.module_ = net
+        K, L = int(self.members), int(self.lags)
+        Lt = torch.as_tensor(lin[:n_fit], dtype=torch.float32).reshape(-1, L, C)
+        Yt = torch.as_tensor(Y[:n_fit], dtype=torch.float32)
+        ones = torch.ones(1, K, T)
+        ramp = torch.as_tensor(-np.asarray(self.delays, dtype=np.float64) / DRIFT_CROP, dtype=torch.float32)
+        bs = int(self.batch_size)
+        sg, so, sd = float(self.augment_gain), float(self.augment_offset), float(self.augment_drift)
+
+        def batches(rng: np.random.Generator) -> Any:
+            order = rng.permutation(n_fit)
+            for i in range(0, n_fit, bs):
+                idx = torch.as_tensor(order[i:i + bs])
+                z = Lt[idx]  # (B, L, C)
+                if sg or so or sd:
+                    shape = (z.shape[0], 1, C)
+                    g = torch.as_tensor(rng.normal(0.0, sg, size=shape), dtype=torch.float32)
+                    o = torch.as_tensor(rng.normal(0.0, so, size=shape), dtype=torch.float32)
+                    d = torch.as_tensor(rng.normal(0.0, sd, size=shape), dtype=torch.float32)
+                    z = z * (1.0 + g) + o + d * ramp[None, :, None]
+                yield z.reshape(z.shape[0], -1), Yt[idx].unsqueeze(1) * ones, ones.expand(z.shape[0], K, T)
+
+        Lv = torch.as_tensor(lin_v, dtype=torch.float32)
+        Yv = torch.as_tensor(Y_v, dtype=torch.float32)
+        with torch.no_grad():
+            base_v = net.base(Lv)
+        self.base_val_mse_ = float(((base_v - Yv) ** 2).mean())
+
+        def val_fn() -> float:
+            return float(((base_v + net.correction(Lv).mean(dim=1) - Yv) ** 2).mean())
+
+        self._train(net, batches, val_fn, callback)
+        with torch.no_grad():  # the correction's weight per target, on the validation residual
+            c = net.correction(Lv).mean(dim=1).double().numpy()
+            r = (Yv - base_v).double().numpy()
+            beta = np.clip(np.sum(c * r, axis=0) / np.maximum(np.sum(c * c, axis=0), 1e-300), 0.0, 1.0)
+            net.beta.copy_(torch.as_tensor(beta, dtype=torch.float32))
+            self.val_mse_ = float(((net(Lv) - Yv) ** 2).mean())
+        self.beta_ = beta
         return self
+
+    def _load_weights(self, arrays: dict[str, np.ndarray]) -> None:
+        super()._load_weights(arrays)
+        if not all(k in arrays for k in ("net.coef", "net.beta")):
+            raise DataError("saved temporal model lacks its linear base (net.coef, net.beta): it is from an older "
+                            "version of the model; train it again")
 
     def _predict_block(self, x: np.ndarray, chunk: int = 1 << 15) -> np.ndarray:
         import torch
@@ -959,15 +1042,16 @@ class TemporalRegressor(_TorchBase):
         out = np.full((x.shape[0], self.n_outputs_), np.nan)
         if x.shape[0] < W:
             return out
-        z = torch.as_tensor(((x - self.x_mean_) / self.x_scale_).T.copy(), dtype=torch.float32)[None]
+        lin = self._lin(x)
         with torch.no_grad():
-            for a in range(0, x.shape[0] - W + 1, chunk):  # outputs a .. a+chunk-1 need inputs a .. a+chunk+W-2
-                seg = z[:, :, a:a + chunk + W - 1]
-                out[a + W - 1:a + W - 1 + seg.shape[2] - W + 1] = self.module_(seg)[0].T.double().numpy()
+            for a in range(0, lin.shape[0], chunk):
+                seg = torch.as_tensor(lin[a:a + chunk], dtype=torch.float32)
+                out[W - 1 + a:W - 1 + a + seg.shape[0]] = self.module_(seg).double().numpy()
         return out * self.y_scale_ + self.y_mean_
 
     def export_module(self) -> Any:
-        return _WindowModule(copy.deepcopy(self.module_), self, self.window_)
+        net = temporal_modules()["WindowFeatures"](copy.deepcopy(self.module_), self.window_, self.delays)
+        return _WindowModule(net, self, self.window_)
 
 
 REGRESSORS: dict[str, type[_Base]] = {"ridge": RidgeRegressor, "lagged-ridge": LaggedRidgeRegressor,

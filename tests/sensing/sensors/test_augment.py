@@ -11,7 +11,8 @@ from sysid.errors import ParameterError
 
 torch.set_num_threads(1)
 
-TINY = {"TemporalRegressor": {"channels": 4, "levels": 2, "crop": 64, "batch_size": 4, "max_epochs": 3},
+TINY = {"TemporalRegressor": {"lags": 3, "stride": 4, "hidden": 8, "members": 2, "batch_size": 64,
+                              "max_epochs": 3},
         "MLPRegressor": {"hidden_sizes": (8,), "batch_size": 128, "max_epochs": 3}}
 
 

@@ -30,7 +30,7 @@ from sysid.fileio import sha256_file
 
 torch.set_num_threads(1)
 
-SMALL = {"temporal": {"channels": 4, "levels": 3, "max_epochs": 3, "progress": False},
+SMALL = {"temporal": {"lags": 3, "stride": 7, "hidden": 8, "members": 2, "max_epochs": 3, "progress": False},
          "mlp": {"hidden_sizes": (8,), "max_epochs": 3, "progress": False},
          "ridge": {}}
 
@@ -70,8 +70,8 @@ def test_exports_match_the_eager_model(trained, kind):
     # 1e-5 (in units of each target's standard deviation) asked of an export
     assert par["torchscript_max_abs"] <= 1e-5
     assert par["onnx_max_abs"] <= 1e-5
-    # and the exports agree with predict() on the same windows (eager float32 convolution over
-    # the whole block versus windowed inference: same arithmetic, rounding-level differences)
+    # and the exports agree with predict() on the same windows (eager float32 features of the
+    # whole block versus windowed inference: same arithmetic, rounding-level differences)
     W = res.estimator.window_
     win = sliding_windows(x, W)
     onx = onnx_session(folder).run(None, {"sensors": win})[0]
