@@ -148,8 +148,40 @@ class Actuation:
     __hash__ = None  # type: ignore[assignment]
 
 
+class TomlDocument:
+    """``to_toml`` / ``from_toml`` / ``load`` for a parameter type with ``to_toml_dict`` and
+    ``from_toml_dict`` (floats written at ``repr`` precision, so the round trip is exact)."""
+
+    #: how to make the file, named in the error for a missing one
+    MISSING_FILE_HINT = "run 'softarm fit' to make one"
+
+    def to_toml(self, extra: Mapping[str, Any] | None = None) -> str:
+        """TOML text; ``extra`` adds top-level tables (provenance, metrics, intervals)."""
+        doc = self.to_toml_dict()  # type: ignore[attr-defined]
+        if extra:
+            doc.update(extra)
+        return dumps_toml(doc)
+
+    @classmethod
+    def from_toml(cls, text: str, *, source: str = "params") -> Any:
+        """Parse TOML text written by :meth:`to_toml`."""
+        try:
+            doc = tomllib.loads(text)
+        except tomllib.TOMLDecodeError as err:
+            raise FileFormatError(f"{source}: not valid TOML ({err})") from err
+        return cls.from_toml_dict(doc, source=source)  # type: ignore[attr-defined]
+
+    @classmethod
+    def load(cls, path: str | Path) -> Any:
+        """Read a ``params.toml`` file written by :meth:`to_toml`."""
+        path = Path(path)
+        if not path.is_file():
+            raise FileFormatError(f"{path}: no such params file; {cls.MISSING_FILE_HINT}")
+        return cls.from_toml(path.read_text(encoding="utf-8"), source=str(path))
+
+
 @dataclass(frozen=True, eq=False)
-class ArmParams:
+class ArmParams(TomlDocument):
     """Geometry, inertia, elasticity, damping and actuation of a planar PCC arm.
 
     Parameters
@@ -337,29 +369,6 @@ class ArmParams:
                 f"{source}: [arm] and [arm.actuation] must be tables as written by softarm ({err})"
             ) from err
 
-    def to_toml(self, extra: Mapping[str, Any] | None = None) -> str:
-        """TOML text; ``extra`` adds top-level tables (provenance, metrics, intervals)."""
-        doc = self.to_toml_dict()
-        if extra:
-            doc.update(extra)
-        return dumps_toml(doc)
-
-    @classmethod
-    def from_toml(cls, text: str, *, source: str = "params") -> ArmParams:
-        """Parse TOML text written by :meth:`to_toml`."""
-        try:
-            doc = tomllib.loads(text)
-        except tomllib.TOMLDecodeError as err:
-            raise FileFormatError(f"{source}: not valid TOML ({err})") from err
-        return cls.from_toml_dict(doc, source=source)
-
-    @classmethod
-    def load(cls, path: str | Path) -> ArmParams:
-        """Read a ``params.toml`` file."""
-        path = Path(path)
-        if not path.is_file():
-            raise FileFormatError(f"{path}: no such params file; run 'softarm fit' to make one")
-        return cls.from_toml(path.read_text(encoding="utf-8"), source=str(path))
 
 
 def _fields_equal(a: Any, b: Any) -> bool:

@@ -40,17 +40,15 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import tomllib
 from collections.abc import Mapping
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
 
 from sysid.checks import as_vector, check_finite, check_positive
 from sysid.errors import FileFormatError, ParameterError
-from sysid.model.params import ArmParams, dumps_toml
+from sysid.model.params import ArmParams, TomlDocument
 
 __all__ = ["SPATIAL_PARAMS_FORMAT_VERSION", "MASS_MODELS", "SpatialActuation", "SpatialArmParams", "sopra_like"]
 
@@ -203,7 +201,7 @@ class SpatialActuation:
 
 
 @dataclass(frozen=True, eq=False)
-class SpatialArmParams:
+class SpatialArmParams(TomlDocument):
     """Geometry, inertia, elasticity, damping and actuation of a spatial PCC arm (module notes).
 
     Parameters
@@ -231,6 +229,8 @@ class SpatialArmParams:
     name
         Free text naming the arm.
     """
+
+    MISSING_FILE_HINT = "write one with SpatialArmParams.to_toml"
 
     n_segments: int
     lengths: np.ndarray
@@ -452,29 +452,6 @@ class SpatialArmParams:
                 f"{source}: [arm] and [arm.actuation] must be tables as written by softarm ({err})"
             ) from err
 
-    def to_toml(self, extra: Mapping[str, Any] | None = None) -> str:
-        """TOML text (floats at ``repr`` precision, so the round trip is exact)."""
-        doc = self.to_toml_dict()
-        if extra:
-            doc.update(extra)
-        return dumps_toml(doc)
-
-    @classmethod
-    def from_toml(cls, text: str, *, source: str = "params") -> SpatialArmParams:
-        """Parse TOML text written by :meth:`to_toml`."""
-        try:
-            doc = tomllib.loads(text)
-        except tomllib.TOMLDecodeError as err:
-            raise FileFormatError(f"{source}: not valid TOML ({err})") from err
-        return cls.from_toml_dict(doc, source=source)
-
-    @classmethod
-    def load(cls, path: str | Path) -> SpatialArmParams:
-        """Read a spatial ``params.toml`` file."""
-        path = Path(path)
-        if not path.is_file():
-            raise FileFormatError(f"{path}: no such params file; write one with SpatialArmParams.to_toml")
-        return cls.from_toml(path.read_text(encoding="utf-8"), source=str(path))
 
 
 def sopra_like(n_segments: int = 2, gravity: float = 9.81) -> SpatialArmParams:
