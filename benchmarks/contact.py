@@ -383,8 +383,8 @@ def time_updates(params: ArmParams, report: Any, cal: tuple[float, float]) -> di
     m = min(300, t.size)
     counts = {"in": 0}
 
-    def record() -> float:
-        det = ContactDetector(params, thr)
+    def record(change: str = "chi2") -> float:
+        det = ContactDetector(params, thr, change=change)
         det.reset(float(t[0]))
         t0 = time.perf_counter()
         n_ev = 0
@@ -397,8 +397,8 @@ def time_updates(params: ArmParams, report: Any, cal: tuple[float, float]) -> di
 
     push = model.external_torque(q[:m], np.array([0.0, 2.0]), params.n_segments - 1, float(params.lengths[-1]))
 
-    def in_event() -> float:
-        det = ContactDetector(params, thr, skip_s=0.0, adapt=False)
+    def in_event(change: str = "chi2") -> float:
+        det = ContactDetector(params, thr, skip_s=0.0, adapt=False, change=change)
         det.reset(float(t[0]))
         t0 = time.perf_counter()
         for k in range(m):
@@ -431,6 +431,10 @@ def time_updates(params: ArmParams, report: Any, cal: tuple[float, float]) -> di
     out = {"us_all": 1e6 * _best_of(record), "us_event": 1e6 * _best_of(in_event),
            "us_numpy": 1e6 * _best_of(numpy_event), "us_observer": 1e6 * _best_of(observer)}
     out["event_fraction"] = counts["in"] / t.size
+    for fn in (record, in_event):  # the CUSUM start rule (change="cusum"), same process
+        fn("cusum")
+    out["us_all_cusum"] = 1e6 * _best_of(lambda: record("cusum"))
+    out["us_event_cusum"] = 1e6 * _best_of(lambda: in_event("cusum"))
     return out
 
 
@@ -529,7 +533,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     ap.add_argument("--smoothers", default="kalman",
                     help="pipelines, comma-separated: kalman (momentum observer on the causal state estimate, "
                          "forces re-estimated offline after each event), kalman-online (the same, forces as "
-                         "output online), rts (offline state estimate), dob-kf (disturbance-observer Kalman filter)")
+                         "output online), rts (offline state estimate), dob-kf (disturbance-observer Kalman filter), "
+                         "kalman-cusum, kalman-cusum-k0.5 (events started by the CUSUM of the whitened innovations)")
     ap.add_argument("--true-params", action="store_true",
                     help="observe with the true parameters instead of softarm's fit (isolates the fit's share of the errors)")
     ap.add_argument("--quick", action="store_true", help="3 arms x 2 set-ups (while iterating)")
@@ -589,7 +594,9 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                        "offline over each event (the default of softarm observe)",
              "kalman-online": "causal state estimate (Kalman filter), forces as the online detector outputs them",
              "rts": "offline state estimate (RTS smoother, softarm observe --smoother rts): delays may be negative",
-             "dob-kf": "disturbance-observer Kalman filter (softarm observe --observer dob-kf)"}
+             "dob-kf": "disturbance-observer Kalman filter (softarm observe --observer dob-kf)",
+             "kalman-cusum": "as kalman, events started by the CUSUM of the whitened innovations (change='cusum')",
+             "kalman-cusum-k0.5": "as kalman-cusum with the CUSUM reference value 0.5 instead of 1"}
     held = ("held-out: every figure (the default decision margin was chosen on set-up 0 of each arm at "
             "--seed 0; no setting was tuned on this seed)" if args.seed != 0 else
             "partly in-sample: the default decision margin was chosen on set-up 0 of each arm at this seed "
@@ -602,6 +609,9 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         print(f"ContactDetector.update                 : {timing['us_all']:.1f} us per sample over a record "
               f"({100 * timing['event_fraction']:.0f} % of samples in events); {timing['us_event']:.1f} us inside an "
               f"event (target <= 50 us)")
+        print(f"with change='cusum'                    : {timing['us_all_cusum']:.1f} us per sample over the record, "
+              f"{timing['us_event_cusum']:.1f} us inside an event (ratio to the chi-square start rule "
+              f"{timing['us_all_cusum'] / timing['us_all']:.2f}, {timing['us_event_cusum'] / timing['us_event']:.2f})")
         print(f"baseline: numpy doing the event update : {timing['us_numpy']:.0f} us; ratio "
               f"{timing['us_event'] / timing['us_numpy']:.4f}; the momentum observer's own step "
               f"{timing['us_observer']:.1f} us")
@@ -623,6 +633,8 @@ PIPELINES: dict[str, dict[str, Any]] = {
     "kalman-online": {"smoother": "kalman", "refine_force": False},
     "rts": {"smoother": "rts"},
     "dob-kf": {"observer": "dob-kf"},
+    "kalman-cusum": {"smoother": "kalman", "change": "cusum"},
+    "kalman-cusum-k0.5": {"smoother": "kalman", "change": "cusum", "cusum_reference": 0.5},
 }
 """Benchmark pipeline name -> :func:`sensing.contact.detect.observe_recording` options."""
 

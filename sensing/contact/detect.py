@@ -12,7 +12,9 @@ Two detectors
   fitting a force at every candidate point and comparing likelihoods, with the runner-up
   segment, the margin and "undecidable" (:mod:`sensing.contact.isolation`); online and offline
   with the same numbers (:mod:`sensing.contact.online`).  :func:`detect_events` hands
-  ``"chi2"`` thresholds to :func:`sensing.contact.online.detect_contacts`.
+  ``"chi2"`` thresholds to :func:`sensing.contact.online.detect_contacts`.  With the option
+  ``change="cusum"`` events start when a CUSUM of the whitened innovations crosses its threshold
+  for the same false-alarm rate (:mod:`sensing.contact.change`); the release is the same.
 * **Per-segment thresholds** (``method="max"`` or ``"gaussian"`` of
   :func:`~sensing.contact.noise.calibrate_thresholds`), described below: the earlier rule, kept for
   thresholds files written with it.  On set-ups unlike the calibration (a short free window,

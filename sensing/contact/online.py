@@ -7,7 +7,12 @@ a whole record.
 Per sample
 ----------
 1. The whitened statistic ``d = (r - mu)^T Sigma^-1 (r - mu)`` (:mod:`sensing.contact.noise`).
-2. An event starts when ``d >= h_on`` (after the observer's start-up, ``skip_s``) and lasts while
+2. An event starts when ``d >= h_on`` (after the observer's start-up, ``skip_s``), or with
+   ``change="cusum"`` when the multivariate CUSUM of the whitened AR innovations crosses its
+   threshold for the same false-alarm rate (:mod:`sensing.contact.change`: it sums the evidence
+   of a change in mean over samples instead of waiting for one low-passed value; inside an event
+   it is held at its threshold while it keeps alarming, counts as ``d >= h_off`` then, and
+   restarts at 0 when the event ends), and lasts while
    ``d`` comes back above the release level ``h_off`` within ``hold_s``: a release is the end of
    the event, and a dip shorter than ``hold_s`` (a bounce, the transient after a release) does
    not start a new one.  The event's end is the first sample of the final stretch below ``h_off``.
@@ -36,6 +41,7 @@ from typing import Any
 import numpy as np
 from numba import njit
 
+from sensing.contact.change import DEFAULT_REFERENCE, innovation_inflation, mcusum_threshold
 from sensing.contact.isolation import (
     ARCS_PER_SEGMENT,
     DECISION_MARGIN,
@@ -51,7 +57,7 @@ from sensing.contact.isolation import (
     point_jacobian,
     whiten_columns,
 )
-from sensing.contact.noise import ResidualNoise, Thresholds
+from sensing.contact.noise import ResidualNoise, Thresholds, json_float
 from sensing.contact.records import ContactEvent
 from sensing.contact.refine import peak_window
 from sysid.checks import as_array
@@ -66,8 +72,8 @@ STARTED, ENDED, RECALIBRATE, BAD_SAMPLE = 1, 2, 4, 8
 _JIT = {"cache": True, "nogil": True}
 
 # integer configuration / state slots
-_C_P, _C_HOLD, _C_LAG, _C_L, _C_G, _C_CAP, _C_NEXT, _C_ADAPT, _C_BLOCK = range(9)
-_F_ON, _F_OFF, _F_SE, _F_SKIP, _F_RCOND = range(5)
+_C_P, _C_HOLD, _C_LAG, _C_L, _C_G, _C_CAP, _C_NEXT, _C_ADAPT, _C_BLOCK, _C_CHANGE = range(10)
+_F_ON, _F_OFF, _F_SE, _F_SKIP, _F_RCOND, _F_CH, _F_CK, _F_CSC = range(8)
 (_S_MODE, _S_BELOW, _S_QUIET, _S_SEEN, _S_COUNT, _S_CONTIG, _S_LASTC, _S_NACT, _S_START, _S_TRUNC,
  _S_BEST, _S_TOTAL, _S_BCOUNT, _S_NBLK) = range(14)
 _T_RESET, _T_START, _T_DPEAK, _T_PEAK, _T_BELOW, _T_LAST = range(6)
@@ -76,8 +82,9 @@ _T_RESET, _T_START, _T_DPEAK, _T_PEAK, _T_BELOW, _T_LAST = range(6)
 @njit(**_JIT)
 def _step(t, q, r, icfg, fcfg, ist, fst, mu, chol, phi, cands, ranks, lengths, shift, ring, ring_k,
           s1, s2, lp, la, lb, lc, cost, buf_t, buf_q, buf_x, buf_e, buf_d, wk, out) -> int:  # pragma: no cover
-    """One detector update (module notes); returns status bits.  ``out (6,)``: ``d``, in event
-    (0/1), best candidate (-1 none), ``fx``, ``fy`` [N] of that candidate at this sample, ``h_on``."""
+    """One detector update (module notes); returns status bits.  ``out (7,)``: ``d``, in event
+    (0/1), best candidate (-1 none), ``fx``, ``fy`` [N] of that candidate at this sample, ``h_on``,
+    the CUSUM's ``|S|`` (0 with the chi-square start rule)."""
     n = q.shape[0]
     for i in range(n):
         if not (math.isfinite(q[i]) and math.isfinite(r[i])):
@@ -95,6 +102,7 @@ def _step(t, q, r, icfg, fcfg, ist, fst, mu, chol, phi, cands, ranks, lengths, s
     ye = wk[8]
     jac = wk[9:11]
     bsum = wk[11]
+    cus = wk[12]
     for i in range(n):
         x[i] = r[i] - mu[i]
         e[i] = x[i]
@@ -114,13 +122,33 @@ def _step(t, q, r, icfg, fcfg, ist, fst, mu, chol, phi, cands, ranks, lengths, s
     h_on = fcfg[_F_ON]
     h_off = fcfg[_F_OFF]
     started = t - fst[_T_RESET] >= fcfg[_F_SKIP]
+    alarm = d >= h_on
+    cs = 0.0
+    if icfg[_C_CHANGE] == 1:  # CUSUM of the whitened innovations (sensing.contact.change)
+        if started and fcfg[_F_CSC] > 0.0:
+            forward_solve(chol, e, ye)
+            c2 = 0.0
+            for i in range(n):
+                cus[i] += ye[i] * fcfg[_F_CSC]
+                c2 += cus[i] * cus[i]
+            c = math.sqrt(c2)
+            shrink = 1.0 - fcfg[_F_CK] / c if c > fcfg[_F_CK] else 0.0
+            cs = c * shrink
+            if cs > fcfg[_F_CH]:  # held at the threshold while alarming: it falls soon after a release
+                shrink *= fcfg[_F_CH] / cs
+            for i in range(n):
+                cus[i] *= shrink
+        else:
+            for i in range(n):
+                cus[i] = 0.0
+        alarm = cs > fcfg[_F_CH]
     a = np.empty((n, 2))
     fv = np.zeros(2)
     ev = np.zeros(6)
     out[2] = -1.0
     out[3] = np.nan
     out[4] = np.nan
-    if ist[_S_MODE] == 0 and started and d >= h_on:
+    if ist[_S_MODE] == 0 and started and alarm:
         ist[_S_MODE] = 1
         ist[_S_BELOW] = 0
         ist[_S_NACT] = 0
@@ -141,7 +169,7 @@ def _step(t, q, r, icfg, fcfg, ist, fst, mu, chol, phi, cands, ranks, lengths, s
     if ist[_S_MODE] == 1:
         ist[_S_QUIET] = 0
         ist[_S_TOTAL] += 1
-        if d >= h_off:
+        if d >= h_off or alarm:
             ist[_S_BELOW] = 0
             na = ist[_S_NACT]
             if na < buf_t.shape[0]:
@@ -195,6 +223,8 @@ def _step(t, q, r, icfg, fcfg, ist, fst, mu, chol, phi, cands, ranks, lengths, s
             out[2] = ist[_S_BEST]
             if ist[_S_BELOW] >= icfg[_C_HOLD]:
                 ist[_S_MODE] = 0
+                for i in range(n):  # the CUSUM restarts: the release's own transient starts nothing
+                    cus[i] = 0.0
                 status |= 2
     else:
         if started and d < h_off:
@@ -233,6 +263,7 @@ def _step(t, q, r, icfg, fcfg, ist, fst, mu, chol, phi, cands, ranks, lengths, s
     out[0] = d
     out[1] = float(ist[_S_MODE])
     out[5] = h_on
+    out[6] = cs
     return status
 
 
@@ -240,14 +271,14 @@ def _step(t, q, r, icfg, fcfg, ist, fst, mu, chol, phi, cands, ranks, lengths, s
 def _run(k0, t, q, r, icfg, fcfg, ist, fst, mu, chol, phi, cands, ranks, lengths, shift, ring, ring_k,
          s1, s2, lp, la, lb, lc, cost, buf_t, buf_q, buf_x, buf_e, buf_d, wk, rows) -> tuple[int, int]:  # pragma: no cover
     """:func:`_step` over samples ``k0..`` until one needs attention (an event ended, thresholds due,
-    a bad sample); returns ``(next sample, status)``.  ``rows (N, 7)``: ``out`` and ``h_off``."""
-    out = np.zeros(6)
+    a bad sample); returns ``(next sample, status)``.  ``rows (N, 8)``: ``out`` and ``h_off``."""
+    out = np.zeros(7)
     for k in range(k0, t.shape[0]):
         st = _step(t[k], q[k], r[k], icfg, fcfg, ist, fst, mu, chol, phi, cands, ranks, lengths, shift, ring,
                    ring_k, s1, s2, lp, la, lb, lc, cost, buf_t, buf_q, buf_x, buf_e, buf_d, wk, out)
-        for j in range(6):
+        for j in range(7):
             rows[k, j] = out[j]
-        rows[k, 6] = fcfg[_F_OFF]
+        rows[k, 7] = fcfg[_F_OFF]
         if st & 14:
             return k + 1, st
     return t.shape[0], 0
@@ -269,6 +300,8 @@ class DetectorTrace:
         Best candidate so far inside an event (row of :attr:`ContactDetector.candidates`), -1 elsewhere.
     force : (N, 2) [N]
         That candidate's force at each event sample above the release level (NaN elsewhere).
+    cusum : (N,)
+        ``|S|`` of the CUSUM start rule (``change="cusum"``; 0 with the chi-square rule).
     """
 
     statistic: np.ndarray
@@ -277,6 +310,7 @@ class DetectorTrace:
     in_event: np.ndarray
     candidate: np.ndarray
     force: np.ndarray
+    cusum: np.ndarray
 
 
 class ContactDetector:
@@ -307,13 +341,20 @@ class ContactDetector:
         The peak force is the largest force averaged over this window.
     max_event_s : [s]
         Samples stored per event (longer events keep their first ``max_event_s``).
+    change
+        Start rule: ``"chi2"`` (``d >= h_on``) or ``"cusum"``: the multivariate CUSUM of the whitened
+        AR innovations, its threshold set for the same false-alarm rate per second
+        (:mod:`sensing.contact.change`); the release is the chi-square one in both.
+    cusum_reference
+        ``k_ref`` of the CUSUM (innovation standard deviations; half the shift detected fastest).
     """
 
     def __init__(self, params: ArmParams, thresholds: Thresholds, *, arcs_per_segment: int = ARCS_PER_SEGMENT,
                  hold_s: float = 0.1, commit_lag_s: float = 0.2, adapt: bool = True, skip_s: float = 0.2,
                  block_s: float = 0.1,
                  decision_margin: float = DECISION_MARGIN, pair_margin: float = PAIR_MARGIN, rcond: float = RCOND,
-                 peak_window_s: float = 0.1, max_event_s: float = 120.0) -> None:
+                 peak_window_s: float = 0.1, max_event_s: float = 120.0, change: str = "chi2",
+                 cusum_reference: float = DEFAULT_REFERENCE) -> None:
         if not isinstance(thresholds, Thresholds) or thresholds.method != "chi2":
             raise ParameterError("ContactDetector: needs chi-square thresholds (calibrate_thresholds(..., "
                                  "method='chi2')); the per-segment rules run through detect_events")
@@ -329,13 +370,18 @@ class ContactDetector:
                 and pair_margin >= 0 and 0 <= rcond < 1):
             raise ParameterError(f"decision_margin, pair_margin >= 0 and 0 <= rcond < 1 expected, got "
                                  f"{decision_margin}, {pair_margin}, {rcond}")
+        if change not in ("chi2", "cusum"):
+            raise ParameterError(f"change: expected 'chi2' or 'cusum', got {change!r}")
+        if not (math.isfinite(cusum_reference) and cusum_reference > 0):
+            raise ParameterError(f"cusum_reference: expected > 0 (innovation standard deviations), got {cusum_reference!r}")
         self.params = params
         self.n = n
         self.settings = {"arcs_per_segment": int(arcs_per_segment), "hold_s": float(hold_s),
                          "commit_lag_s": float(commit_lag_s), "adapt": bool(adapt), "skip_s": float(skip_s),
                          "block_s": float(block_s),
                          "decision_margin": float(decision_margin), "pair_margin": float(pair_margin),
-                         "rcond": float(rcond), "peak_window_s": float(peak_window_s), "max_event_s": float(max_event_s)}
+                         "rcond": float(rcond), "peak_window_s": float(peak_window_s), "max_event_s": float(max_event_s),
+                         "change": change, "cusum_reference": float(cusum_reference)}
         self.settings["block"] = max(1, int(round(block_s / thresholds.noise.dt_s)))
         self.candidates = contact_candidates(params, arcs_per_segment)
         self._ranks = candidate_ranks(self.candidates)
@@ -348,8 +394,9 @@ class ContactDetector:
         lag_n = max(1, int(round(commit_lag_s / dt)))
         self._icfg = np.array([0, hold_n, lag_n, big_l, self.candidates.shape[0],
                                max(1, int(round(max_event_s / dt))), 0, int(bool(adapt)),
-                               max(1, int(round(block_s / dt)))], dtype=np.int64)
-        self._fcfg = np.array([math.inf, math.inf, 1.0, float(skip_s), float(rcond)])
+                               max(1, int(round(block_s / dt))), int(change == "cusum")], dtype=np.int64)
+        self._fcfg = np.array([math.inf, math.inf, 1.0, float(skip_s), float(rcond), math.inf,
+                               float(cusum_reference), 0.0])
         self._ist = np.zeros(14, dtype=np.int64)
         self._fst = np.zeros(6)
         self._shift = np.ascontiguousarray(noise.shift, dtype=np.float64).copy()
@@ -372,8 +419,8 @@ class ContactDetector:
         self._buf_q = np.zeros((cap, n))
         self._buf_x = np.zeros((cap, n))
         self._buf_e = np.zeros((cap, n))
-        self._wk = np.zeros((12, n))
-        self._out = np.zeros(6)
+        self._wk = np.zeros((13, n))
+        self._out = np.zeros(7)
         self._false_alarm = thresholds.false_alarm_per_s
         self._release_p = thresholds.release_p
         self.initial_thresholds = thresholds
@@ -395,6 +442,15 @@ class ContactDetector:
         self._fcfg[_F_OFF] = thr.chi2_off
         self._fcfg[_F_SE] = noise.innovation_ratio
         self._mean_factor = noise.mean_factor
+        infl = innovation_inflation(self.n, noise.dof, noise.mean_count)
+        if math.isfinite(thr.chi2_on) and math.isfinite(infl):
+            rate = thr.false_alarm_per_s
+            self._fcfg[_F_CH] = mcusum_threshold(self.n, float(self._fcfg[_F_CK]), 1.0 / (rate * noise.dt_s))
+            self._fcfg[_F_CSC] = 1.0 / math.sqrt(noise.innovation_ratio * infl)
+        else:  # not armed
+            self._fcfg[_F_CH] = math.inf
+            self._fcfg[_F_CSC] = 0.0
+        self.settings["cusum_threshold"] = json_float(self._fcfg[_F_CH])
         count = noise.count
         self._icfg[_C_NEXT] = count + max(50, min(int(0.5 * count), 3000))  # recompute after 1.5 x the data
 
@@ -427,6 +483,7 @@ class ContactDetector:
         self._ist[[_S_MODE, _S_BELOW, _S_QUIET, _S_SEEN, _S_CONTIG, _S_NACT]] = 0
         self._ist[_S_LASTC] = -(10 ** 9)
         self._ring_k[:] = -1
+        self._wk[12] = 0.0
         self._fst[_T_RESET] = float(t0)
         self._fst[_T_LAST] = -math.inf
 
@@ -633,7 +690,7 @@ def detect_contacts(
     if detector is not None and options:
         raise ParameterError("detect_contacts: give settings to the detector, not with detector=")
     first = len(det.events)
-    rows = np.full((t.size, 7), np.nan)
+    rows = np.full((t.size, 8), np.nan)
     if t.size:
         det.reset(float(t[0]))
     k = 0
@@ -645,7 +702,7 @@ def detect_contacts(
         if st:
             det._attend(st, float(t[k - 1]))
     det.finish()
-    trace = DetectorTrace(statistic=rows[:, 0], threshold=rows[:, 5], release=rows[:, 6],
+    trace = DetectorTrace(statistic=rows[:, 0], threshold=rows[:, 5], release=rows[:, 7],
                           in_event=rows[:, 1] == 1.0, candidate=np.where(np.isfinite(rows[:, 2]), rows[:, 2], -1).astype(np.int64),
-                          force=rows[:, 3:5])
+                          force=rows[:, 3:5], cusum=rows[:, 6])
     return det.events[first:], trace, det
