@@ -5,8 +5,9 @@ Data: :mod:`sensing.sensors.synthetic_sessions` (3-segment arm, 12 sensors at 20
 noise and sensor-clock offset of 20-300 ms with a random sign), for several seeds.  Per seed:
 ``--train`` training sessions and ``--test`` held-out sessions of ``--duration`` seconds.
 
-Printed, for both estimators (:func:`sensing.sensors.clock.estimate_clock_offset` with and without
-``separate_lag``), run in the same process:
+Printed, for both estimators (``build_dataset(..., clock_method="lag-model" | "xcorr")``, i.e.
+:func:`sensing.sensors.clock.estimate_clock_offset` with and without ``separate_lag``), run in the
+same process:
 
 * **held out**: the offset estimated on each held-out session's first ``--calibration-s``
   seconds with mocap (what ``estimate --calibrate REC:0:10`` does), minus the simulator's true
@@ -25,7 +26,6 @@ Nothing is asserted.  Run: ``python benchmarks/sensor_clock.py [--seeds 0 1 2] [
 from __future__ import annotations
 
 import argparse
-import functools
 import time
 import warnings
 
@@ -45,16 +45,14 @@ def main() -> None:
     if args.quick:
         args.seeds, args.train, args.test, args.duration = args.seeds[:1], 3, 2, 24.0
 
-    import sensing.sensors.dataset as dataset_mod
     from sensing.sensors.calibration import calibrate_dataset
-    from sensing.sensors.clock import estimate_clock_offset
+    from sensing.sensors.dataset import build_dataset
     from sensing.sensors.metrics import evaluate
     from sensing.sensors.regressors import make_regressor
     from sensing.sensors.session_maps import stretch_clock_offset
     from sensing.sensors.synthetic_sessions import session_set
 
-    methods = {"lag model": functools.partial(estimate_clock_offset, separate_lag=True),
-               "cross-correlation": functools.partial(estimate_clock_offset, separate_lag=False)}
+    methods = {"lag model": "lag-model", "cross-correlation": "xcorr"}  # build_dataset's clock_method
     kinds = {"ridge": {}, "lagged-ridge": {}}
     if args.temporal:
         import torch
@@ -70,15 +68,15 @@ def main() -> None:
     for seed in args.seeds:
         sets = session_set(n_train=args.train, n_test=args.test, duration_s=args.duration, seed=seed)
         truth = {k: r.metadata["truth"]["clock_offset_s"] for k, r in {**sets.train, **sets.test}.items()}
-        for mname, fn in methods.items():
-            dataset_mod.estimate_clock_offset = fn  # build_dataset's estimator, for this method
+        for mname, method in methods.items():
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")  # the training offsets differ (one clock each): expected here
                 t0 = time.perf_counter()
-                offs = {k: stretch_clock_offset(r, (0.0, args.calibration_s), name=k) for k, r in sets.test.items()}
+                offs = {k: stretch_clock_offset(r, (0.0, args.calibration_s), name=k, clock_method=method)
+                        for k, r in sets.test.items()}
                 wall[mname] += time.perf_counter() - t0
-                ds = dataset_mod.build_dataset(sets.train, holdout=sets.test, fractions=(0.8, 0.2, 0.0),
-                                               clock_offset_s=offs, seed=seed)
+                ds = build_dataset(sets.train, holdout=sets.test, fractions=(0.8, 0.2, 0.0), clock_offset_s=offs,
+                                   seed=seed, clock_method=method)
             held[mname] += [1e3 * (offs[k] - truth[k]) for k in sets.test]
             own[mname] += [1e3 * (ds.clock_offsets[k].offset_s - truth[k]) for k in sets.train]
             cds, _ = calibrate_dataset(ds, calibration_s=args.calibration_s)
@@ -92,7 +90,6 @@ def main() -> None:
                 lags[mname][kind].append(1e3 * met.lag_s)
             line = ", ".join(f"{k} {v:+.1f}" for k, v in zip(sets.test, held[mname][-len(sets.test):]))
             print(f"  seed {seed}, {mname:17s}: held-out offset error [ms] {line}", flush=True)
-        dataset_mod.estimate_clock_offset = estimate_clock_offset
 
     def span(v: list[float]) -> str:
         a = np.asarray(v)

@@ -6,9 +6,10 @@ A model trained with ``softarm train-sensor --session-calibration`` takes calibr
 * ``--calibrate REC[:T0:T1]``: a recording of the same session with mocap (it may be the recording
   being estimated), optionally only its stretch ``T0..T1`` [s from its first sample]; about 10 s
   in which every segment bends in a few directions gives offsets, gains and their signs, and the
-  sensor clock's offset from the mocap clock (by cross-correlation, so it includes the sensors'
-  own delay: :func:`sensing.sensors.clock.estimate_clock_offset`), which stamps the session's
-  estimates unless an offset is declared;
+  sensor clock's offset from the mocap clock, estimated as for the model's training recordings
+  (the card's ``clock_method``; ``--clock-method lag-model`` separates the sensors' own delay from
+  it, ``xcorr`` leaves it in: :func:`sensing.sensors.clock.estimate_clock_offset`), which stamps
+  the session's estimates unless an offset is declared;
 * ``--calibrate FILE.json``: a calibration written earlier by ``--save-calibration`` (the same
   sensor mounting: other recordings of that session);
 * ``--calibrate-rest T0:T1``: a straight pose held still in the recording being estimated
@@ -51,7 +52,8 @@ def parse_calibrate(spec: str) -> tuple[Path, tuple[float, float] | None]:
 
 
 def session_map(card: Any, recording: Any, *, calibrate: str | None, calibrate_rest: str | None,
-                manifest: Path | None, sensor_channels: list[str] | None, name: str) -> Any:
+                manifest: Path | None, sensor_channels: list[str] | None, name: str,
+                clock_method: str | None = None) -> Any:
     """The session's :class:`~sensing.sensors.calibration.ChannelMap` from the options, or ``None``.
 
     Parameters
@@ -68,6 +70,9 @@ def session_map(card: Any, recording: Any, *, calibrate: str | None, calibrate_r
         Sensor channels instead of the card's.
     name
         The recording's name for messages.
+    clock_method
+        ``--clock-method`` (``lag-model`` or ``xcorr``) for the calibration stretch's clock offset;
+        None: the card's.
     """
     from sensing.sensors.calibration import ChannelMap
     from sensing.sensors.session_maps import calibration_from_recording, rest_calibration
@@ -91,10 +96,11 @@ def session_map(card: Any, recording: Any, *, calibrate: str | None, calibrate_r
 
     err_console.print(f"reading {path} (calibration)", markup=False, soft_wrap=True)
     rec = read_recording_or_session(path, manifest_for(path, manifest))
-    mp = calibration_from_recording(card, rec, span=span, sensor_channels=sensor_channels, name=path.name)
+    mp = calibration_from_recording(card, rec, span=span, sensor_channels=sensor_channels, name=path.name,
+                                    clock_method=clock_method)
     q = mp.quality
     where = f" {span[0]:g}-{span[1]:g} s" if span else ""
     err_console.print(f"calibrated on {path.name}{where} with mocap ({q.get('duration_s', 0.0):.1f} s, sensor clock offset "
-                      f"{1e3 * q.get('clock_offset_s', 0.0):+.1f} ms, lowest channel correlation "
+                      f"{1e3 * q.get('clock_offset_s', 0.0):+.1f} ms by {q.get('clock_offset_method') or 'cross-correlation'}, lowest channel correlation "
                       f"{min(abs(c) for c in q['correlation']):.3f})", markup=False, soft_wrap=True)
     return mp

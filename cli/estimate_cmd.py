@@ -14,7 +14,8 @@ never an input; the two paths are printed on stdout.
 The estimates are stamped on the mocap clock (sensor stamp minus the clock offset) when the
 offset is known: ``--clock-offset`` (declared; 0 for one clock), else the manifest's
 ``sensor_clock_offset_s``, else the offset estimated on the session's calibration stretch
-(``--calibrate REC[:T0:T1]``, or the one recorded in ``--calibrate FILE.json``), else the model
+(``--calibrate REC[:T0:T1]``, by the card's clock method unless ``--clock-method`` says otherwise,
+or the one recorded in ``--calibrate FILE.json``), else the model
 card's (the training recordings' offset, when they agreed); otherwise they stay on the sensor
 clock, next to the raw topics.  The clock used is printed on stderr.
 
@@ -81,6 +82,10 @@ def estimate(
     clock_offset: Annotated[float | None, typer.Option(
         "--clock-offset", help="Sensor stamp minus mocap stamp [s] of RECORDING (0: one clock); default: the "
                                "manifest's sensor_clock_offset_s, else the model card's.")] = None,
+    clock_method: Annotated[str | None, typer.Option(
+        "--clock-method", help="How --calibrate REC estimates the clock offset: lag-model (the sensors' own lag "
+                               "separated from it) or xcorr (cross-correlation alone: it includes that lag); "
+                               "default: the model card's (how its training recordings were aligned).")] = None,
 ) -> None:
     """Estimate the configuration q̂(t) of RECORDING with the model in MODEL_DIR (MCAP + CSV outputs)."""
     from sensing.io.mcap_io import write_mcap
@@ -94,6 +99,12 @@ def estimate(
 
         raise ParameterError(f"--out {out}: expected a file name ending in .mcap (the CSV goes beside it)")
     files = session_files(recording)
+    from sensing.sensors.dataset import CLOCK_METHODS
+
+    if clock_method is not None and clock_method not in CLOCK_METHODS:
+        from sysid.errors import ParameterError
+
+        raise ParameterError(f"--clock-method: expected {' or '.join(CLOCK_METHODS)}, got {clock_method!r}")
     from cli.calibration_opts import parse_calibrate, session_map
 
     cal_inputs = session_files(parse_calibrate(calibrate)[0]) if calibrate else []
@@ -114,7 +125,7 @@ def estimate(
         channels = find_sensors(rec)
     name = "+".join(f.name for f in files)
     calibration = session_map(loaded.card, rec, calibrate=calibrate, calibrate_rest=calibrate_rest,
-                              manifest=manifest, sensor_channels=channels, name=name)
+                              manifest=manifest, sensor_channels=channels, name=name, clock_method=clock_method)
     if save_calibration is not None:
         if calibration is None:
             from sysid.errors import ParameterError

@@ -17,7 +17,9 @@ Which channels play which role comes from, in order:
 
 The sensor clock's offset from the mocap clock is declared by ``--clock-offset`` (or the
 manifest's ``sensor_clock_offset_s``; ``--max-offset 0`` for one clock), else estimated on each
-recording's training blocks only; a ``--holdout`` recording is never aligned with its own targets
+recording's training blocks only (``--clock-method lag-model``, the default: fitted jointly with the
+sensors' own lag, so the targets are aligned on the true clock; ``xcorr``: cross-correlation
+alone, whose offset includes that lag; recorded in the card); a ``--holdout`` recording is never aligned with its own targets
 but takes the training recordings' median (with a warning when they disagree), and that median
 goes into the card when they agree, for ``softarm estimate`` to stamp its output on the mocap clock.
 
@@ -148,6 +150,9 @@ def train_sensor(
                                "training blocks (held-out ones take the training recordings' median).")] = None,
     max_offset: Annotated[float, typer.Option(
         "--max-offset", help="Clock offsets are searched within +-this [s]; 0: the clocks are the same.")] = 0.5,
+    clock_method: Annotated[str, typer.Option(
+        "--clock-method", help="How an offset is estimated: lag-model (the sensors' own lag separated from "
+                               "it) or xcorr (cross-correlation alone: the offset includes that lag).")] = "lag-model",
     seed: Annotated[int, typer.Option("--seed", help="Seed of the splits and of the training.")] = 0,
     max_epochs: Annotated[int | None, typer.Option("--max-epochs", help="Training epochs at most.")] = None,
     groups: Annotated[str, typer.Option(
@@ -188,6 +193,10 @@ def train_sensor(
         raise ParameterError(f"--clock-offset: expected a finite number of seconds, got {clock_offset}")
     if not (math.isfinite(max_offset) and max_offset >= 0):
         raise ParameterError(f"--max-offset: expected >= 0 s (0: the clocks are the same), got {max_offset}")
+    from sensing.sensors.dataset import CLOCK_METHODS
+
+    if clock_method not in CLOCK_METHODS:
+        raise ParameterError(f"--clock-method: expected {' or '.join(CLOCK_METHODS)}, got {clock_method!r}")
     recs = read_recordings(list(recordings), manifest, keep_unassigned=True)  # other channels may be targets
     held = read_recordings(list(holdout), manifest, keep_unassigned=True) if holdout else {}
     clash = set(recs) & set(held)
@@ -202,7 +211,7 @@ def train_sensor(
         "targets": list(target) if target else ["configuration"],
         "length_m": _one_or_many(_option_or_manifest(segment_length, manifest, "lengths_m", recs)),
         "radius_m": _one_or_many(_option_or_manifest(sensor_radius, manifest, "sensor_radius_m", recs)),
-        "block_s": block_s, "seed": seed, "max_offset_s": float(max_offset),
+        "block_s": block_s, "seed": seed, "max_offset_s": float(max_offset), "clock_method": clock_method,
     }
     if clock_offset is not None:
         options["clock_offset_s"] = float(clock_offset)

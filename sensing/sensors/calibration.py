@@ -50,6 +50,7 @@ from typing import Any
 
 import numpy as np
 
+from sensing.sensors.clock import delayed_rows, map_delays
 from sensing.sensors.dataset import Block, SensorDataset
 from sensing.sensors.shift import (
     ChannelConsistency,
@@ -594,6 +595,11 @@ class SessionCalibration:
     rest_pose
         ``(T,)`` targets of the straight pose (zeros for configuration targets) or ``None``
         when the targets are not the configuration (no rest calibration then).
+    map_delay_s
+        Median over the training sessions of the delay [s] by which the maps' targets were
+        taken earlier (:func:`~sensing.sensors.clock.map_delays`: the sensors' own lag where the
+        clock offset left it out, 0 for cross-correlation offsets); a new session whose offset is
+        declared is calibrated with it.
     """
 
     reference: ChannelReference
@@ -605,6 +611,7 @@ class SessionCalibration:
     calibration_s: float = CALIBRATION_S
     holdout_maps: Mapping[str, ChannelMap] = field(default_factory=dict)
     rest_pose: np.ndarray | None = None
+    map_delay_s: float = 0.0
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready form (the card's ``session_calibration``)."""
@@ -617,6 +624,7 @@ class SessionCalibration:
             "augmentation": dict(self.augmentation), "calibration_s": float(self.calibration_s),
             "holdout_maps": {k: v.to_dict() for k, v in self.holdout_maps.items()},
             "rest_pose": None if self.rest_pose is None else np.asarray(self.rest_pose).tolist(),
+            "map_delay_s": float(self.map_delay_s),
         }
 
     @classmethod
@@ -630,7 +638,8 @@ class SessionCalibration:
                        augmentation=dict(d.get("augmentation", {})),
                        calibration_s=float(d.get("calibration_s", CALIBRATION_S)),
                        holdout_maps={k: ChannelMap.from_dict(v) for k, v in d.get("holdout_maps", {}).items()},
-                       rest_pose=None if d.get("rest_pose") is None else np.asarray(d["rest_pose"], dtype=np.float64))
+                       rest_pose=None if d.get("rest_pose") is None else np.asarray(d["rest_pose"], dtype=np.float64),
+                       map_delay_s=float(d.get("map_delay_s", 0.0)))
         except (KeyError, TypeError, AttributeError) as err:
             raise DataError(f"the model card's session calibration is incomplete ({err}); train the model again") from err
 
@@ -761,8 +770,13 @@ def calibrate_dataset(ds: SensorDataset, *, calibration_s: float = CALIBRATION_S
     if not np.isfinite(calibration_s) or calibration_s <= 0:
         raise ParameterError(f"calibration_s: expected > 0 s, got {calibration_s!r}")
     per = _session_blocks(ds)
+    # the maps (and the reference) are fitted on the targets delayed by the sensors' own lag where
+    # the clock offset left it out (the lag model's true clock), so that they see that lag as a
+    # delay, not as misfit; the blocks keep their targets on the true clock
+    delays = map_delays(ds.clock_offsets)
+    fit_per = {k: [_with_y(b, delayed_rows(b.y, delays.get(k, 0.0), ds.rate_hz)) for b in v] for k, v in per.items()}
     train_sessions = {k: ([b.x for b in v if b.split == "train"], [b.y for b in v if b.split == "train"])
-                      for k, v in per.items() if any(b.split == "train" for b in v)}
+                      for k, v in fit_per.items() if any(b.split == "train" for b in v)}
     G = segment_groups(ds) if groups == "auto" else groups
     if isinstance(G, bool) or not isinstance(G, (int, np.integer)) or G < 1:
         raise ParameterError(f"groups: expected 'auto' or an integer >= 1, got {groups!r}")
@@ -776,14 +790,16 @@ def calibrate_dataset(ds: SensorDataset, *, calibration_s: float = CALIBRATION_S
             mp, rest = maps[name], bl
         else:
             cal, rest = split_calibration(bl, n_cal)
-            mp = fit_channel_map(ref, [b.x for b in cal], [b.y for b in cal], method="mocap", rate_hz=ds.rate_hz,
-                                 name=f"{name}: calibration stretch")
+            fit_cal, _ = split_calibration(fit_per[name], n_cal)
+            mp = fit_channel_map(ref, [b.x for b in fit_cal], [b.y for b in fit_cal], method="mocap",
+                                 rate_hz=ds.rate_hz, name=f"{name}: calibration stretch")
+            mp = replace(mp, quality={**mp.quality, "target_delay_s": delays.get(name, 0.0)})
             held[name] = mp
             blocks += [_with_x(b, mp.apply(b.x)) for b in cal]
         blocks += [_with_x(b, mp.apply(b.x)) for b in rest if b.n_samples >= 2 * ds.window]
     tr = np.concatenate([b.x for b in blocks if b.split == "train"])
     x_mean, x_scale = tr.mean(axis=0), tr.std(axis=0)
-    consistency = consistency_reference(_stretch_calibrated(ref, per, maps, n_cal, ds.rate_hz), ds.sensor_fields,
+    consistency = consistency_reference(_stretch_calibrated(ref, fit_per, maps, n_cal, ds.rate_hz), ds.sensor_fields,
                                         coef=ref.coef, degree=ref.degree, groups=ref.groups,
                                         n_targets=len(ds.target_names))
     targets = list(ds.settings.get("targets", []))
@@ -791,7 +807,8 @@ def calibrate_dataset(ds: SensorDataset, *, calibration_s: float = CALIBRATION_S
     cal = SessionCalibration(reference=ref, training_maps=maps, default=default_map(maps), consistency=consistency,
                              raw_unit=ds.sensor_unit, augmentation=dict(AUGMENT_DEFAULTS if augmentation is None
                                                                         else augmentation),
-                             calibration_s=float(calibration_s), holdout_maps=held, rest_pose=rest_pose)
+                             calibration_s=float(calibration_s), holdout_maps=held, rest_pose=rest_pose,
+                             map_delay_s=float(np.median([delays.get(k, 0.0) for k in maps])))
     settings = dict(ds.settings)
     settings["session_calibration"] = {"calibration_s": float(calibration_s), "degree": int(degree),
                                        "groups": int(G)}
@@ -818,6 +835,11 @@ def _stretch_calibrated(ref: ChannelReference, per: Mapping[str, list[Block]], m
         zs = [mp.apply(b.x) for b in rest]
         out[k] = zs if zs else [maps[k].apply(b.x) for b in train]
     return out
+
+
+def _with_y(block: Block, y: np.ndarray) -> Block:
+    """The same block with other targets ``y`` ``(N, T)``."""
+    return Block(recording=block.recording, split=block.split, t_ns=block.t_ns, x=block.x, y=y)
 
 
 def _with_x(block: Block, x: np.ndarray) -> Block:

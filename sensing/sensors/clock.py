@@ -7,7 +7,8 @@ cross-correlation (which puts the sensors' own delay into the offset), and with
 that takes that delay out where the motion allows it;
 :class:`ClockOffset` records it, or an offset declared or taken from other recordings
 (:func:`sensing.sensors.dataset.build_dataset`); :func:`output_clock_offset` is the offset that
-puts a model's estimates on the mocap clock.
+puts a model's estimates on the mocap clock; :func:`map_delays` and :func:`delayed_rows` give
+the per-session calibration maps the targets delayed by the sensors' lag that the offset left out.
 """
 
 from __future__ import annotations
@@ -23,14 +24,17 @@ from sensing.io.recording import Recording
 from sysid.errors import DataError, NotIdentifiableError, ParameterError
 
 __all__ = ["ClockOffset", "estimate_clock_offset", "output_clock_offset", "CLOCK_AGREEMENT_SAMPLES",
-           "uniform_grid", "true_runs", "fit_lag_and_offset", "LagFit", "LAG_TAUS_S", "ClockLagWarning"]
+           "uniform_grid", "true_runs", "fit_lag_and_offset", "LagFit", "LAG_TAUS_S", "ClockLagWarning",
+           "map_delays", "delayed_rows"]
 
 CLOCK_AGREEMENT_SAMPLES = 2.0
 """Sensor samples within which the training recordings' clock offsets must agree for their median
 to hold for a new session (:attr:`sensing.sensors.dataset.SensorDataset.clock_offset_s`).
-Sessions of one sensor set on clocks in a fixed relation give estimates within one sample of
-each other (5 ms at 200 Hz on the synthetic arm, ``tests/sensing/sensors/test_sensor_dataset.py``);
-unsynchronised loggers differ by tens to hundreds of milliseconds from session to session."""
+Sessions of one sensor set on clocks in a fixed relation give cross-correlation estimates within
+one sample of each other (5 ms at 200 Hz on the synthetic arm, ``tests/sensing/sensors/test_sensor_dataset.py``);
+the lag model's (closer to the true clock) scatter more, up to 15 ms there, so such a set may then
+be judged to disagree (declare the offset); unsynchronised loggers differ by tens to hundreds of
+milliseconds from session to session."""
 
 
 @dataclass(frozen=True)
@@ -703,3 +707,74 @@ def output_clock_offset(card: Mapping[str, Any], recording: Recording, declared:
                 raise DataError(f"clock offset ({source}): expected a finite number of seconds, got {value!r}")
             return float(value), source
     return None, None
+
+
+def map_delays(offsets: Mapping[str, ClockOffset], fallback: float | None = None) -> dict[str, float]:
+    """Recording name -> how far [s] its sensors lag the targets aligned with its clock offset.
+
+    A per-channel affine calibration map (:func:`sensing.sensors.calibration.fit_channel_map`)
+    compares each sensor with its expected reading at the same instant.  On a cross-correlation
+    offset the sensors' own delay is in the offset, so the pairs are already matched (0 here);
+    on a lag-model offset (the true clock) the sensors trail the targets by ``sensor_lag_s``,
+    which a map fitted on those pairs would see as misfit (a gain shrunk by the decorrelation,
+    and an offset error wherever the session's mean pose differs from the stretch's).  A
+    declared offset, or one taken from the training recordings, gets the median of the lags
+    separated here, else ``fallback``, else 0.
+
+    Parameters
+    ----------
+    offsets
+        Recording name -> its :class:`ClockOffset`.
+    fallback
+        Lag [s] for offsets that were not estimated, when none here was separated (e.g. the
+        training sessions' median for a new session whose offset is declared).
+
+    Returns
+    -------
+    dict
+        Name -> delay [s] (``>= 0`` for a separated lag, which is never early).
+    """
+    seen = [o.sensor_lag_s for o in offsets.values() if o.method == "lag model" and np.isfinite(o.sensor_lag_s)]
+    other = float(np.median(seen)) if seen else (0.0 if fallback is None else float(fallback))
+    out: dict[str, float] = {}
+    for name, o in offsets.items():
+        if o.method == "lag model" and np.isfinite(o.sensor_lag_s):
+            out[name] = float(o.sensor_lag_s)
+        elif o.method == "cross-correlation":
+            out[name] = 0.0
+        else:
+            out[name] = other
+    return out
+
+
+def delayed_rows(y: np.ndarray, delay_s: float, rate_hz: float) -> np.ndarray:
+    """Rows of a uniformly sampled block taken ``delay_s`` earlier: ``out[k] = y(t_k - delay_s)``.
+
+    Parameters
+    ----------
+    y : (N, T)
+        Samples at ``rate_hz`` [Hz] (NaN allowed: it spreads to the interpolated neighbours).
+    delay_s
+        [s]; sub-sample delays are interpolated linearly.
+    rate_hz
+        Sample rate [Hz].
+
+    Returns
+    -------
+    (N, T) float64
+        NaN where ``t_k - delay_s`` lies outside the block.
+    """
+    y = np.asarray(y, dtype=np.float64)
+    if not np.isfinite(delay_s):
+        raise ParameterError(f"delay_s: expected a finite number of seconds, got {delay_s!r}")
+    if delay_s == 0.0 or y.shape[0] == 0:
+        return y.copy()
+    pos = np.arange(y.shape[0]) - float(delay_s) * float(rate_hz)
+    i0 = np.floor(pos).astype(np.int64)
+    frac = (pos - i0)[:, None]
+    ok = (i0 >= 0) & (i0 + (frac[:, 0] > 0) <= y.shape[0] - 1)
+    a = y[np.clip(i0, 0, y.shape[0] - 1)]
+    b = y[np.clip(i0 + 1, 0, y.shape[0] - 1)]
+    out = np.where(frac > 0, (1.0 - frac) * a + frac * b, a)
+    out[~ok] = np.nan
+    return out

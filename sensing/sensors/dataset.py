@@ -12,8 +12,10 @@
    sample is shared by two blocks, and a model's window never straddles two blocks;
 4. the clock offset between the sensor clock and the targets' clock is **declared**
    (``clock_offset_s``, the manifest's ``sensor_clock_offset_s``, or ``max_offset_s=0`` for
-   clocks that are the same) or **estimated** per recording by cross-correlation
-   (:func:`estimate_clock_offset`) on that recording's *training* blocks only, and reported;
+   clocks that are the same) or **estimated** per recording (:func:`estimate_clock_offset`) on
+   that recording's *training* blocks only, and reported: by default with the sensors' own lag
+   separated from the offset (``clock_method="lag-model"``), else by cross-correlation alone
+   (``"xcorr"``, whose offset includes that lag);
 5. the targets are resampled at the sensor samples' times on the targets' clock;
 6. normalisation statistics are computed on the training blocks only.
 
@@ -59,6 +61,7 @@ __all__ = [
     "CONFIGURATION",
     "DEFAULT_SENSOR_CHANNEL",
     "CLOCK_AGREEMENT_SAMPLES",
+    "CLOCK_METHODS",
     "output_fields",
 ]
 
@@ -71,6 +74,10 @@ SPLITS: tuple[Split, ...] = ("train", "validation", "test")
 _FRAME_RES = (re.compile(r"^frame/(\d+)$"), re.compile(r"^/tf/seg(\d+)$"))
 _SENSOR_RE = re.compile(r"^sensor/(\d+)$")
 DEFAULT_SENSOR_CHANNEL = "/sensors/raw"
+
+CLOCK_METHODS: tuple[str, ...] = ("lag-model", "xcorr")
+"""Clock-offset estimators of :func:`build_dataset` (``clock_method``): the lag model fitted jointly
+with the offset (:func:`~sensing.sensors.clock.fit_lag_and_offset`), or cross-correlation alone."""
 
 
 
@@ -603,6 +610,7 @@ def build_dataset(
     tangent_axis: str | None = None,
     straight: tuple[float, float] | None = None,
     clock_offset_s: float | Mapping[str, float] | None = None,
+    clock_method: str = "lag-model",
 ) -> SensorDataset:
     """Align, block and split recordings of raw sensors and mocap into a :class:`SensorDataset`.
 
@@ -655,6 +663,12 @@ def build_dataset(
         recording's manifest ``sensor_clock_offset_s``, else estimated on the recording's
         training blocks (:func:`estimate_clock_offset` with ``within_ns``); a held-out recording,
         or one without a training block, takes the median of the training recordings' offsets.
+    clock_method
+        How an offset is estimated (one of :data:`CLOCK_METHODS`): ``"lag-model"`` (default) fits
+        it jointly with each channel's lag (``separate_lag=True``), so the targets are aligned on
+        the true clock and a model learns the sensors' lag; ``"xcorr"``: the cross-correlation's
+        alignment, which includes the sensors' own delay (the targets are aligned with the
+        lagged sensors).
 
     Returns
     -------
@@ -684,6 +698,8 @@ def build_dataset(
         raise ParameterError(f"fractions: expected (train > 0, validation >= 0, test >= 0), got {fractions!r}")
     if not np.isfinite(max_offset_s) or max_offset_s < 0:
         raise ParameterError(f"max_offset_s: expected >= 0 s (0: the clocks are the same), got {max_offset_s!r}")
+    if clock_method not in CLOCK_METHODS:
+        raise ParameterError(f"clock_method: expected one of {', '.join(CLOCK_METHODS)}, got {clock_method!r}")
     targets = [targets] if isinstance(targets, str) else list(targets)
     train_named = _named(recordings)
     hold_named = _named(holdout, start=len(train_named))
@@ -774,7 +790,8 @@ def build_dataset(
         t_ref = pc["tchans"][0][0].t_ns  # the targets share one (reference) clock: the first's stamps
         x_ok = np.all(np.isfinite(pc["x"]), axis=1)
         off_ = estimate_clock_offset(pc["t"][x_ok], pc["x"][x_ok], t_ref, _resample_targets(pc["tchans"], t_ref),
-                                     rate_hz=rate, max_offset_s=max_offset_s, within_ns=spans)
+                                     rate_hz=rate, max_offset_s=max_offset_s, within_ns=spans,
+                                     separate_lag=clock_method == "lag-model")
         offsets[pc["name"]] = off_
         pc["y"] = _resample_targets(pc["tchans"], pc["t"] - int(round(off_.offset_s * 1e9)))
     # held-out recordings (and any without a training block): the training recordings' offset
@@ -811,6 +828,7 @@ def build_dataset(
         "targets": list(targets), "length_m": _jsonable(length_m), "radius_m": _jsonable(radius_m),
         "window": window, "rate_hz": rate, "block_s": block_s, "fractions": fr.tolist(),
         "max_offset_s": max_offset_s, "clock_offset_s": _jsonable_offsets(clock_offset_s),
+        "clock_method": clock_method,
         "seed": seed, "holdout": [n for n, _ in hold_named],
         "tangent_axis": tangent_axis, "straight_s": list(straight) if straight is not None else None,
     }

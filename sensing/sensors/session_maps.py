@@ -6,8 +6,9 @@ with the targets derived and aligned exactly as the model's training recordings 
 in its card):
 
 * :func:`calibration_from_recording`: a stretch (``<= 10 s`` suffices) of a recording with mocap;
-  its clock offset is estimated on the stretch itself, so a logger with a clock of its own is
-  fine (:func:`stretch_clock_offset` gives that offset alone);
+  its clock offset is estimated on the stretch itself, the way the model's training recordings'
+  were (the card's ``clock_method``), so a logger with a clock of its own is fine
+  (:func:`stretch_clock_offset` gives that offset alone);
 * :func:`rest_calibration`: a straight pose held still, no mocap: offsets only.
 """
 
@@ -21,6 +22,7 @@ import numpy as np
 
 from sensing.io.recording import Recording
 from sensing.sensors.calibration import ChannelMap, fit_channel_map, rest_channel_map, session_calibration_of
+from sensing.sensors.clock import delayed_rows, map_delays
 from sensing.sensors.dataset import SensorDataset, build_dataset, sensor_inputs
 from sysid.errors import DataError, NotIdentifiableError, ParameterError
 
@@ -74,6 +76,8 @@ def _card_options(card: Mapping[str, Any], sensor_channels: Sequence[str] | None
                 rate_hz=float(card["inputs"]["rate_hz"]),
                 max_offset_s=float(0.5 if settings.get("max_offset_s") is None else settings["max_offset_s"]),
                 straight=tuple(straight) if straight else None)
+    # cards from before the lag model was the default were aligned by cross-correlation
+    opts["clock_method"] = str(settings.get("clock_method") or "xcorr")
     declared = settings.get("clock_offset_s")
     if isinstance(declared, (int, float)) and not isinstance(declared, bool):
         opts["clock_offset_s"] = float(declared)  # one offset declared for every recording holds for this one
@@ -85,8 +89,8 @@ def stretch_clock_offset(recording: Recording, span: tuple[float, float] | None,
     """The sensor clock's offset [s] estimated on a stretch of a recording with mocap.
 
     A new session's sensor logger may have a clock of its own: its calibration stretch, which
-    has mocap, is where its offset is found (by cross-correlation, as for the training
-    recordings).  Declare it for the rest of the session
+    has mocap, is where its offset is found (as for the training recordings: by default with the
+    sensors' lag separated from it, ``clock_method="lag-model"``).  Declare it for the rest of the session
     (``build_dataset(..., clock_offset_s={name: offset})``).
 
     Parameters
@@ -99,7 +103,7 @@ def stretch_clock_offset(recording: Recording, span: tuple[float, float] | None,
         For messages.
     **dataset_options
         As for :func:`~sensing.sensors.dataset.build_dataset` (``sensor_channel``, ``targets``,
-        ``frames``, ``length_m``, ``radius_m``, ``rate_hz``, ``max_offset_s``, ...).
+        ``frames``, ``length_m``, ``radius_m``, ``rate_hz``, ``max_offset_s``, ``clock_method``, ...).
 
     Returns
     -------
@@ -112,12 +116,14 @@ def stretch_clock_offset(recording: Recording, span: tuple[float, float] | None,
 
 def calibration_from_recording(card: Mapping[str, Any], recording: Recording, *,
                                span: tuple[float, float] | None = None, sensor_channels: Sequence[str] | None = None,
-                               name: str = "recording") -> ChannelMap:
+                               name: str = "recording", clock_method: str | None = None) -> ChannelMap:
     """Calibrate a new session from a stretch of a recording with mocap (``<= 10 s`` suffices).
 
     The stretch is aligned with its mocap as the training recordings were (targets from the
-    card's settings, the clock offset estimated by cross-correlation on the stretch), then
-    :func:`fit_channel_map` fits each channel's offset and gain.
+    card's settings, the clock offset estimated on the stretch with the card's ``clock_method``), then
+    :func:`fit_channel_map` fits each channel's offset and gain against the targets delayed by the
+    sensors' lag that the offset left out (:func:`~sensing.sensors.clock.map_delays`), as the
+    training sessions' maps were.
 
     Parameters
     ----------
@@ -131,25 +137,34 @@ def calibration_from_recording(card: Mapping[str, Any], recording: Recording, *,
         Sensor channels instead of the card's.
     name
         For messages.
+    clock_method
+        ``"lag-model"`` or ``"xcorr"`` (:data:`~sensing.sensors.dataset.CLOCK_METHODS`) instead of the
+        card's (the training recordings' method; ``"xcorr"`` for a card that records none).
 
     Returns
     -------
     ChannelMap
-        ``method="mocap"``; ``quality`` records the stretch, the clock offset estimated on it and
-        the fit.
+        ``method="mocap"``; ``quality`` records the stretch, the clock offset estimated on it (and
+        how) and the fit.
     """
     cal = session_calibration_of(card)
     if cal is None:
         raise DataError(f"{name}: the model was trained on raw sensor channels, without session calibration; "
                         "retrain it with session calibration (softarm train-sensor --session-calibration)")
-    ds = _stretch_dataset(recording, span, name, **_card_options(card, sensor_channels))
+    opts = _card_options(card, sensor_channels)
+    if clock_method is not None:
+        opts["clock_method"] = clock_method
+    ds = _stretch_dataset(recording, span, name, **opts)
     blocks = ds.blocks_of("train")
     where = f"{name}: calibration stretch" + (f" {span[0]:g}:{span[1]:g} s" if span else "")
-    mp = fit_channel_map(cal.reference, [b.x for b in blocks], [b.y for b in blocks], method="mocap",
-                         rate_hz=ds.rate_hz, name=where)
     off = ds.clock_offsets[name]
+    # the targets delayed by the sensors' lag that the offset left out, as for the training maps
+    delay = map_delays({name: off}, fallback=cal.map_delay_s)[name]
+    mp = fit_channel_map(cal.reference, [b.x for b in blocks], [delayed_rows(b.y, delay, ds.rate_hz) for b in blocks],
+                         method="mocap", rate_hz=ds.rate_hz, name=where)
     quality = {**mp.quality, "source": name, "span_s": list(span) if span else None, "clock_offset_s": off.offset_s,
-               "clock_offset_score": off.score}
+               "clock_offset_score": off.score, "clock_method": opts["clock_method"],
+               "clock_offset_method": off.method, "target_delay_s": delay}
     return replace(mp, quality=quality)
 
 

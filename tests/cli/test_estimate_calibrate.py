@@ -54,6 +54,10 @@ def test_the_card_keeps_the_training_space_and_the_holdout_is_scored_after_its_c
     assert sc["raw_unit"] == "V" and "calibrated channels" in card["inputs"]["layout"]
     blocks = card["training_data"]["settings"]
     assert blocks["session_calibration"]["calibration_s"] == 10.0
+    # the training recordings aligned on the true clock by the lag model (the default), so the maps were
+    # fitted against targets delayed by the sensors' lag; the lag model takes out at most 100 ms
+    assert blocks["clock_method"] == "lag-model"
+    assert 0.0 < sc["map_delay_s"] < 0.1
 
 
 def test_a_mocap_stretch_calibrates_and_can_be_saved_and_reused(model, sessions, tmp_path, capsys):
@@ -67,6 +71,17 @@ def test_a_mocap_stretch_calibrates_and_can_be_saved_and_reused(model, sessions,
     assert "calibrated on test00.mcap 0-10 s with mocap" in err and _warnings(err) == [], err
     saved = json.loads(cal.read_text())
     assert saved["method"] == "mocap" and saved["quality"]["span_s"] == [0.0, 10.0]
+    q = saved["quality"]
+    assert q["clock_method"] == "lag-model" and q["clock_offset_method"] == "lag model"
+    # cross-correlation alone on the same stretch: its alignment is the lag-model offset plus the lag
+    # that was taken out (the delay of the lag model's map targets), and its map's targets are not delayed
+    xc = tmp_path / "xc.json"
+    assert main(["estimate", str(model), str(new), "--calibrate", f"{new}:0:10", "--clock-method", "xcorr",
+                 "--save-calibration", str(xc), "--out", str(tmp_path / "xc.mcap")]) == 0
+    assert "by cross-correlation" in capsys.readouterr().err
+    qx = json.loads(xc.read_text())["quality"]
+    assert qx["clock_method"] == "xcorr" and qx["target_delay_s"] == 0.0
+    assert qx["clock_offset_s"] == pytest.approx(q["clock_offset_s"] + q["target_delay_s"], abs=1e-6)  # float sums
     assert main(["estimate", str(model), str(new), "--calibrate", str(cal), "--out", str(b)]) == 0
     # the same map from the file: the same estimate (CSV round trip of the same float64 values)
     qa, qb = read_csv(a.with_suffix(".csv")), read_csv(b.with_suffix(".csv"))
@@ -106,6 +121,12 @@ def test_calibration_options_are_checked(model, sessions, tmp_path, capsys):
     assert "give one" in capsys.readouterr().err
     assert main(["estimate", str(model), str(new), "--calibrate-rest", "3:1", "--out", str(tmp_path / "y.mcap")]) == 2
     assert "0 <= T0 < T1" in capsys.readouterr().err
+    assert main(["estimate", str(model), str(new), "--calibrate", f"{new}:0:10", "--clock-method", "peak",
+                 "--out", str(tmp_path / "p.mcap")]) == 2
+    assert "--clock-method: expected lag-model or xcorr, got 'peak'" in capsys.readouterr().err
+    assert main(["train-sensor", str(sessions["train00"]), "--out", str(tmp_path / "p"), "--clock-method", "peak",
+                 *GEOMETRY]) == 2
+    assert "--clock-method: expected lag-model or xcorr, got 'peak'" in capsys.readouterr().err
     raw = tmp_path / "raw"
     assert main(["train-sensor", str(sessions["train00"]), str(sessions["train01"]), "--out", str(raw), "--model",
                  "lagged-ridge", "--block-s", "5", "--no-onnx", "--no-figures", *GEOMETRY]) == 0

@@ -15,6 +15,7 @@ from sensing.sensors.calibration import (
     fit_reference,
     rest_channel_map,
 )
+from sensing.sensors.clock import delayed_rows
 from sensing.sensors.dataset import build_dataset
 from sensing.sensors.sensorarm import SensorArmParams
 from sensing.sensors.session_maps import stretch_clock_offset
@@ -90,6 +91,26 @@ def test_a_short_stretch_of_a_new_session_recovers_its_gains_signs_and_offsets(t
     # so the new session's calibrated channels read what the reference expects
     z = mp.apply(x)
     assert np.sqrt(np.mean((z - ref.channels(y)) ** 2)) < 0.05
+
+
+def test_a_map_of_lagging_sensors_on_the_true_clock_is_fitted_against_the_delayed_targets(trained):
+    ref = trained[0]
+    rng = np.random.default_rng(5)
+    gain, offset, lag, noise = np.array([3.0, -2.5, 4.0, 2.0]), np.array([0.5, -0.3, 0.1, 0.8]), 8, 0.01
+    y = _targets(2000, rng)
+    x = gain * _reading(y[:-lag]) + offset + rng.normal(0.0, noise, size=(2000 - lag, 4))  # 8 samples late
+    y = y[lag:]  # the targets on the true clock
+    ideal = fit_channel_map(ref, gain * _reading(y) + offset, y)  # the same sensors without their lag
+    late = fit_channel_map(ref, x, y)
+    fit = fit_channel_map(ref, x, delayed_rows(y, lag / 200.0, 200.0))
+    # against the same targets the lag is misfit: residuals far above the noise, gains shrunk
+    assert min(late.quality["residual_std"]) > 10 * noise
+    assert np.all(late.gain / ideal.gain < 0.997)
+    # against the targets delayed by the lag: residuals at the noise (10 %: its sampling spread on 2000
+    # samples is 1.6 %) and the gains and offsets of the lag-free map (0.1 %: noise / 2000^0.5 / gain)
+    np.testing.assert_allclose(fit.quality["residual_std"], noise, rtol=0.1)
+    np.testing.assert_allclose(fit.gain, ideal.gain, rtol=1e-3)
+    assert np.all(np.abs(fit.offset - ideal.offset) < 1e-3 * np.abs(ideal.gain))
 
 
 def test_a_still_straight_pose_gives_the_offsets_but_keeps_the_prior_gains(trained):

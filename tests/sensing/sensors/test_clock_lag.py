@@ -9,7 +9,14 @@ import numpy as np
 import pytest
 
 from sensing.io.recording import Recording
-from sensing.sensors.clock import ClockLagWarning, estimate_clock_offset, fit_lag_and_offset
+from sensing.sensors.clock import (
+    ClockLagWarning,
+    ClockOffset,
+    delayed_rows,
+    estimate_clock_offset,
+    fit_lag_and_offset,
+    map_delays,
+)
 from sensing.sensors.sensorarm import SensorArmParams, simulate_sensor_arm
 from sensing.sensors.session_maps import stretch_clock_offset
 
@@ -115,3 +122,27 @@ def test_a_calibration_stretch_never_sees_the_targets_after_it(relaxing):
     a = stretch_clock_offset(rec, (0.0, 10.0), name="r", **opts)
     b = stretch_clock_offset(spoilt, (0.0, 10.0), name="r", **opts)
     assert a == pytest.approx(b, abs=1e-12)  # the same arithmetic on the same samples
+
+
+def test_delayed_rows_are_the_signal_taken_earlier():
+    rate, f = 200.0, 1.5
+    t = np.arange(400) / rate
+    y = np.c_[np.sin(2 * np.pi * f * t), np.cos(2 * np.pi * f * t)]
+    out = delayed_rows(y, 0.0125, rate)  # 2.5 samples
+    assert np.all(np.isnan(out[:3])) and np.all(np.isfinite(out[3:]))
+    want = np.c_[np.sin(2 * np.pi * f * (t - 0.0125)), np.cos(2 * np.pi * f * (t - 0.0125))]
+    # linear interpolation's error bound h^2/8 max|y''| = (5 ms)^2 / 8 (2 pi 1.5 Hz)^2 = 2.8e-4
+    np.testing.assert_allclose(out[3:], want[3:], atol=2.8e-4)
+    np.testing.assert_allclose(delayed_rows(y, 0.01, rate)[2:], y[:-2], atol=1e-12)  # whole samples: a shift
+
+
+def test_map_delays_are_the_lag_the_offset_left_out():
+    def off(method: str, lag: float = float("nan"), source: str = "estimated") -> ClockOffset:
+        return ClockOffset(0.1, 0.9, 0.005, (0.0, 0.2), source=source, method=method, sensor_lag_s=lag)
+
+    got = map_delays({"a": off("lag model", 0.02), "b": off("lag model", 0.03), "c": off("cross-correlation"),
+                      "d": off("", source="declared"), "e": off("", source="training")}, fallback=0.5)
+    # separated lags as they are; a cross-correlation offset holds the lag already; the others the median
+    assert got == pytest.approx({"a": 0.02, "b": 0.03, "c": 0.0, "d": 0.025, "e": 0.025}, abs=1e-12)
+    assert map_delays({"d": off("", source="declared")}, fallback=0.02) == {"d": 0.02}
+    assert map_delays({"d": off("", source="declared")}) == {"d": 0.0}

@@ -34,14 +34,28 @@ def test_offset_of_instantaneous_sensors_is_recovered_to_a_fraction_of_a_sample(
 
 
 def test_offsets_of_one_sensor_set_agree_between_sessions(sessions):
-    ds = build_dataset(sessions, window=64)
-    # each session has a training block, on which its own offset is estimated
+    ds = build_dataset(sessions, window=64)  # clock_method="lag-model", the default
+    # each session has a training block, on which its own offset is estimated with its lag separated
     assert {o.source for o in ds.clock_offsets.values()} == {"estimated"}
-    err = np.array([ds.clock_offsets[k].offset_s - r.metadata["truth"]["clock_offset_s"] for k, r in sessions.items()])
-    # the viscoelastic relaxation (same sensors in every session) makes every estimate late by the
-    # same ~20 ms; what differs between sessions is the clock, recovered within a sample (5 ms)
-    assert np.ptp(err) < 5e-3
-    assert 0.0 < err.mean() < 0.05
+    assert {o.method for o in ds.clock_offsets.values()} == {"lag model"}
+    truth = np.array([r.metadata["truth"]["clock_offset_s"] for r in sessions.values()])
+    err = np.array([o.offset_s for o in ds.clock_offsets.values()]) - truth
+    # against the simulator's true clock: the lag model's errors on this simulator's seeds 0-5, under
+    # two draws of the training blocks, lie in -17..+6 ms (mocap noise makes it take a little more
+    # than the relaxation's delay out); 4 samples (20 ms) bound them with a sample to spare.  They
+    # scatter more than the cross-correlation's (up to 15 ms between these sessions, beyond
+    # CLOCK_AGREEMENT_SAMPLES), so that spread is not asserted
+    assert np.all(np.abs(err) < 4 * 5e-3)
+    # cross-correlation alone puts the viscoelastic relaxation's delay into every offset: late by
+    # ~20 ms on each session (within a sample of each other), and farther from the truth than above
+    xc = build_dataset(sessions, window=64, clock_method="xcorr")
+    err_xc = np.array([o.offset_s for o in xc.clock_offsets.values()]) - truth
+    assert {o.method for o in xc.clock_offsets.values()} == {"cross-correlation"}
+    assert np.ptp(err_xc) < 5e-3 and 0.0 < err_xc.mean() < 0.05
+    assert np.all(np.abs(err) < np.abs(err_xc))
+    assert xc.settings["clock_method"] == "xcorr" and ds.settings["clock_method"] == "lag-model"
+    with pytest.raises(ParameterError, match="clock_method: expected one of lag-model, xcorr"):
+        build_dataset(sessions, window=64, clock_method="peak")
 
 
 def test_offset_estimate_refuses_unrelated_streams():
