@@ -4,10 +4,12 @@ The temporal model of :mod:`sensing.sensors.regressors` is a strong linear base 
 learned nonlinear correction:
 
 * **features** (:func:`lagged_features`): each standardised channel at delays ``0, s, 2 s, ...``
-  samples and their squares.  A linear filter over the past can undo a linear sensor lag (the
-  viscoelastic relaxation) and so anticipate it; the squares take a quadratic nonlinearity; the
-  direction of the recent motion, which decides which branch of a play (backlash) hysteresis the
-  sensor is on, is in the differences of the lagged samples;
+  samples and its powers up to ``degree`` (2: the squares).  A linear filter over the past can
+  undo a linear sensor lag (the viscoelastic relaxation) and so anticipate it; the powers take a
+  per-channel polynomial nonlinearity (saturation, a quadratic or cubic term), the degree chosen
+  with the penalty on validation data (:func:`degree_ridge`); the direction of the recent motion,
+  which decides which branch of a play (backlash) hysteresis the sensor is on, is in the
+  differences of the lagged samples;
 * **base** (:func:`penalised_ridge`): ridge regression over those features whose penalty adds,
   in closed form, what random per-channel gain, offset and drift errors of a per-session
   calibration would cost (:func:`calibration_penalty`): the first-order effect of training on
@@ -19,24 +21,66 @@ learned nonlinear correction:
   there than its linear base.
 
 Features are *delay-major*: column ``l C + c`` of the linear part is channel ``c`` at delay
-``delays[l]``; the squares follow in the same order.
+``delays[l]``; the squares, cubes, ... follow in the same order (power ``p`` in columns
+``(p - 1) L C ..``), so the features of a lower degree are the leading columns of a higher one.
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
-__all__ = ["lagged_features", "calibration_penalty", "penalised_ridge", "temporal_modules", "DRIFT_CROP"]
+from sysid.errors import ParameterError
+
+__all__ = ["lagged_features", "power_features", "calibration_penalty", "penalised_ridge", "degree_ridge",
+           "degree_candidates", "degree_setting", "torch_powers", "temporal_modules", "DRIFT_CROP", "DEFAULT_DEGREES"]
 
 DRIFT_CROP = 256
 """Samples over which an augmented drift runs from ``-d/2`` to ``+d/2`` [samples] (1.28 s at 200 Hz)."""
 
+DEFAULT_DEGREES = (2, 3, 4)
+"""Candidate highest powers of the linear bases' per-channel polynomial, chosen on validation."""
 
-def lagged_features(z: np.ndarray, delays: Sequence[int], squares: bool = True) -> np.ndarray:
-    """Lagged samples (and their squares) of every sample that has a full window.
+
+def degree_candidates(degree: Any, squares: bool) -> list[int]:
+    """The candidate polynomial degrees of a ``degree`` setting (None: :data:`DEFAULT_DEGREES`).
+
+    ``squares=False`` means a linear base: ``degree`` must then be None or 1.
+    """
+    if not squares:
+        if degree not in (None, 1):
+            raise ParameterError(f"degree={degree!r} with squares=False: a linear base has degree 1; set "
+                                 "squares=True for powers of the channels")
+        return [1]
+    cands = list(DEFAULT_DEGREES) if degree is None else [degree] if np.ndim(degree) == 0 else list(degree)
+    for d in cands:
+        if isinstance(d, bool) or not isinstance(d, (int, np.integer)) or not 1 <= d <= 6:
+            raise ParameterError(f"degree: expected an integer from 1 to 6 or a list of them, got {degree!r}")
+    if not cands:
+        raise ParameterError("degree: give at least one candidate degree (or None for the default)")
+    return sorted({int(d) for d in cands})
+
+
+def degree_setting(degree: Any) -> int | list[int] | None:
+    """A ``degree`` setting as plain JSON values (None, an int or a list of ints)."""
+    return None if degree is None else int(degree) if np.ndim(degree) == 0 else [int(d) for d in degree]
+
+
+def power_features(lin: np.ndarray, degree: int) -> np.ndarray:
+    """``[lin, lin², ..., lin^degree]`` ``(n, degree F)`` of lagged samples ``lin`` ``(n, F)``."""
+    parts, pw = [lin], lin
+    for _ in range(int(degree) - 1):
+        pw = pw * lin
+        parts.append(pw)
+    return np.concatenate(parts, axis=1)
+
+
+def lagged_features(z: np.ndarray, delays: Sequence[int], squares: bool = True,
+                    degree: int | None = None) -> np.ndarray:
+    """Lagged samples (and their squares or higher powers) of every sample that has a full window.
 
     Parameters
     ----------
@@ -46,25 +90,27 @@ def lagged_features(z: np.ndarray, delays: Sequence[int], squares: bool = True) 
         Delays [samples], newest first; the window is ``max(delays) + 1``.
     squares
         Append the squares of the lagged samples.
+    degree
+        Append every power up to this one instead (overrides ``squares``; 1: the samples only).
 
     Returns
     -------
     numpy.ndarray
-        ``(N - W + 1, F)`` with ``F = len(delays) C`` (twice that with squares), delay-major.
+        ``(N - W + 1, F)`` with ``F = degree len(delays) C``, delay-major within each power.
     """
     W, N = max(delays) + 1, z.shape[0]
     lin = np.concatenate([z[W - 1 - d:N - d] for d in delays], axis=1)
-    return np.concatenate([lin, lin * lin], axis=1) if squares else lin
+    return power_features(lin, (2 if squares else 1) if degree is None else degree)
 
 
 def calibration_penalty(lin: np.ndarray, n_lags: int, *, squares: bool, f_scale: np.ndarray, gain: float,
-                        offset: float, drift: float) -> np.ndarray:
+                        offset: float, drift: float, degree: int | None = None) -> np.ndarray:
     """Quadratic penalty ``P`` of a linear map ``w`` over standardised features for calibration errors.
 
     If channel ``c`` is read as ``(1 + g_c) z_c + o_c`` with independent ``g_c ~ N(0, gain²)``
     and ``o_c ~ N(0, offset² + drift²/12)`` (a drift over a crop is on average an offset of
     that variance), a feature ``f`` moves by ``g_c ∂f/∂g + o_c ∂f/∂o`` to first order (linear
-    feature: ``z`` and ``1``; square: ``2 z²`` and ``2 z``), and the mean squared change of the
+    feature: ``z`` and ``1``; power ``p``: ``p z^p`` and ``p z^(p-1)``), and the mean squared change of the
     estimate ``wᵀ A`` is ``wᵀ P w`` with ``P = Σ_c gain² E[a_c a_cᵀ] + offset_eff² E[b_c b_cᵀ]``.
 
     Parameters
@@ -75,6 +121,8 @@ def calibration_penalty(lin: np.ndarray, n_lags: int, *, squares: bool, f_scale:
         ``L``.
     squares
         Whether the features include the squares.
+    degree
+        The features' highest power (overrides ``squares``).
     f_scale : (F,)
         Standard deviations the features are divided by.
     gain, offset, drift
@@ -88,6 +136,7 @@ def calibration_penalty(lin: np.ndarray, n_lags: int, *, squares: bool, f_scale:
     n, LC = lin.shape
     C = LC // n_lags
     F = f_scale.size
+    deg = (2 if squares else 1) if degree is None else int(degree)
     P = np.zeros((F, F))
     o2 = offset * offset + drift * drift / 12.0
     if gain == 0.0 and o2 == 0.0:
@@ -95,11 +144,9 @@ def calibration_penalty(lin: np.ndarray, n_lags: int, *, squares: bool, f_scale:
     for c in range(C):
         cols = [lv * C + c for lv in range(n_lags)]
         zc = lin[:, cols]
-        if squares:
-            idx = cols + [LC + j for j in cols]
-            ag, ao = np.c_[zc, 2.0 * zc * zc], np.c_[np.ones_like(zc), 2.0 * zc]
-        else:
-            idx, ag, ao = cols, zc, np.ones_like(zc)
+        idx = [(p - 1) * LC + j for p in range(1, deg + 1) for j in cols]
+        ag = np.concatenate([p * zc ** p for p in range(1, deg + 1)], axis=1)
+        ao = np.concatenate([p * zc ** (p - 1) for p in range(1, deg + 1)], axis=1)
         s = f_scale[idx]
         ag, ao = ag / s, ao / s
         P[np.ix_(idx, idx)] = (gain * gain * (ag.T @ ag) + o2 * (ao.T @ ao)) / n
@@ -154,17 +201,127 @@ def penalised_ridge(A: np.ndarray, Y: np.ndarray, alphas: Sequence[float], *, pe
     return sols[best][0], sols[best][1], best, mse
 
 
+@dataclass(frozen=True)
+class DegreeFit:
+    """A linear base chosen by :func:`degree_ridge`.
+
+    Attributes
+    ----------
+    degree, alpha
+        The chosen highest power and penalty.
+    coef : (F, T)
+        Weights on the standardised features ``(power_features(lin, degree) - f_mean) / f_scale``.
+    intercept : (T,)
+    f_mean, f_scale : (F,)
+        Standardisation of the features (statistics of the fitting samples).
+    penalty : (F, F)
+        The calibration-error penalty ``P`` at the chosen degree.
+    val_mse : (len(degrees), len(alphas))
+        Validation mean squared error (standardised targets) of every candidate.
+    """
+
+    degree: int
+    alpha: float
+    coef: np.ndarray
+    intercept: np.ndarray
+    f_mean: np.ndarray
+    f_scale: np.ndarray
+    penalty: np.ndarray
+    val_mse: np.ndarray
+
+
+def degree_ridge(lin: np.ndarray, Y: np.ndarray, validation: tuple[np.ndarray, np.ndarray], *, n_lags: int,
+                 degrees: Sequence[int], alphas: Sequence[float], gain: float = 0.0, offset: float = 0.0,
+                 drift: float = 0.0, refit: tuple[np.ndarray, np.ndarray] | None = None) -> DegreeFit:
+    """Penalised ridge over the powers of lagged samples, the degree and the penalty chosen on validation.
+
+    The features of the highest candidate degree hold those of every lower one as their leading
+    columns (:func:`power_features`), and so do their centred Gram matrix and calibration penalty
+    (:func:`calibration_penalty`, block-diagonal by channel): both are computed once, and each
+    degree solves its leading block for every penalty (one eigendecomposition per degree).
+
+    Parameters
+    ----------
+    lin : (n, L C)
+        Lagged standardised samples of the fitting rows (delay-major, :func:`lagged_features`
+        with ``degree=1``).
+    Y : (n, T)
+        Standardised targets (finite).
+    validation : (lin_v, Y_v)
+        The same of the rows on which degree and penalty are chosen.
+    n_lags
+        ``L``.
+    degrees, alphas
+        Candidate highest powers (>= 1) and penalties [1].
+    gain, offset, drift
+        Calibration-error standard deviations of the penalty (see :func:`calibration_penalty`).
+    refit : (lin_r, Y_r) or None
+        Refit the chosen candidate on these rows (e.g. fitting and validation rows together),
+        with the same feature standardisation and penalty.
+
+    Returns
+    -------
+    DegreeFit
+    """
+    degs = sorted({int(d) for d in degrees})
+    D, LC = degs[-1], lin.shape[1]
+    A = power_features(lin, D)
+    f_mean, f_scale = A.mean(axis=0), A.std(axis=0)
+    f_scale = np.where(f_scale > 0, f_scale, 1.0)
+    A -= f_mean
+    A /= f_scale
+    P = calibration_penalty(lin, n_lags, squares=True, f_scale=f_scale, gain=gain, offset=offset, drift=drift,
+                            degree=D)
+    n = A.shape[0]
+    ym = Y.mean(axis=0)
+    G = A.T @ A / n + P  # A is centred: its columns have mean 0
+    rhs = A.T @ (Y - ym) / n
+    Av = (power_features(validation[0], D) - f_mean) / f_scale
+    Yv = validation[1]
+    mse = np.full((len(degs), len(alphas)), np.inf)
+    best: tuple[float, int, int, np.ndarray] = (np.inf, 0, 0, np.zeros((0, Y.shape[1])))
+    for i, d in enumerate(degs):
+        k = d * LC
+        lam, V = np.linalg.eigh(G[:k, :k])
+        proj = V.T @ rhs[:k]
+        for j, al in enumerate(alphas):
+            w = V @ (proj / (np.maximum(lam, 0.0) + float(al))[:, None])
+            mse[i, j] = float(np.mean((Av[:, :k] @ w + ym - Yv) ** 2))
+            if mse[i, j] < best[0]:
+                best = (mse[i, j], i, j, w)
+    _, i, j, w = best
+    k = degs[i] * LC
+    fm, fs, Pk = f_mean[:k], f_scale[:k], P[:k, :k]
+    b = ym.copy()  # the fitting features are centred
+    if refit is not None:
+        w, b, _, _ = penalised_ridge((power_features(refit[0], degs[i]) - fm) / fs, refit[1], [alphas[j]], penalty=Pk)
+    return DegreeFit(degree=degs[i], alpha=float(alphas[j]), coef=w, intercept=b, f_mean=fm, f_scale=fs, penalty=Pk,
+                     val_mse=mse)
+
+
 # =============================================================================== torch pieces
 _CACHE: dict[str, Any] = {}
+
+
+def torch_powers(lin: Any, degree: int) -> Any:
+    """:func:`power_features` of a ``(B, F)`` tensor (traceable for TorchScript and ONNX)."""
+    import torch
+
+    parts, pw = [lin], lin
+    for _ in range(int(degree) - 1):
+        pw = pw * lin
+        parts.append(pw)
+    return torch.cat(parts, dim=1) if len(parts) > 1 else lin
 
 
 def temporal_modules() -> dict[str, Any]:
     """The torch classes of the temporal model, defined on first use (importing this file needs no torch).
 
-    * ``TemporalNet(n_channels, n_targets, delays, squares, hidden, groups, members)``: lagged
-      features ``(B, L C)`` (standardised channels, delay-major) -> standardised targets
-      ``(B, T)``: the linear base (buffers, not trained) plus ``beta`` times the mean of
-      ``members`` grouped MLP corrections; in training mode it returns every member's estimate
+    * ``TemporalNet(n_channels, n_targets, delays, squares, hidden, groups, members, degree)``:
+      lagged features ``(B, L C)`` (standardised channels, delay-major) -> standardised targets
+      ``(B, T)``: the linear base over the powers up to ``degree`` (None: 2 with ``squares``,
+      else 1; buffers, not trained) plus ``beta`` times the mean of
+      ``members`` grouped MLP corrections (on the samples and, with ``squares``, their squares); in training mode it returns every member's estimate
       ``(B, members, T)`` instead, so that each member learns on its own;
     * ``WindowFeatures(net, window, delays)``: the same as dense products, on standardised windows
       ``(B, C, W)`` -> ``(B, T, 1)`` (for export).
@@ -192,10 +349,11 @@ def temporal_modules() -> dict[str, Any]:
 
     class TemporalNet(nn.Module):
         def __init__(self, n_channels: int, n_targets: int, delays: Sequence[int], squares: bool, hidden: int,
-                     groups: int, members: int) -> None:
+                     groups: int, members: int, degree: int | None = None) -> None:
             super().__init__()
             L, C, T = len(delays), n_channels, n_targets
-            F = L * C * (2 if squares else 1)
+            self.degree = (2 if squares else 1) if degree is None else int(degree)
+            F = L * C * self.degree
             self.n_lags, self.n_channels, self.n_targets = L, C, T
             self.groups, self.members, self.squares = groups, members, squares
             self.register_buffer("f_mean", torch.zeros(F))
@@ -207,7 +365,7 @@ def temporal_modules() -> dict[str, Any]:
             self.corr = GroupMLP(members * groups, n_in, hidden, T // groups)
 
         def base(self, lin: torch.Tensor) -> torch.Tensor:
-            f = torch.cat([lin, lin * lin], dim=1) if self.squares else lin
+            f = torch_powers(lin, self.degree)
             return ((f - self.f_mean) * self.f_inv_scale) @ self.coef + self.intercept
 
         def correction(self, lin: torch.Tensor) -> torch.Tensor:
@@ -240,7 +398,7 @@ def temporal_modules() -> dict[str, Any]:
             Cg, Tg = C // G, T // G
             w1, b1, w2, b2 = (p.detach().double() for p in (net.corr.w1, net.corr.b1, net.corr.w2, net.corr.b2))
             H = w1.shape[2]
-            F = L * C * (2 if net.squares else 1)
+            F = L * C * (2 if net.squares else 1)  # the correction's features: the first F of the base's
             W1 = torch.zeros(F, K * G * H, dtype=torch.float64)
             W2 = torch.zeros(K * G * H, T, dtype=torch.float64)
             beta = net.beta.double()
@@ -257,6 +415,11 @@ def temporal_modules() -> dict[str, Any]:
             bias = net.intercept.double() - net.f_mean.double() @ coef
             bias = bias + beta * b2.reshape(K, T).mean(dim=0)
             self.register_buffer("index", torch.as_tensor([window - 1 - d for d in delays], dtype=torch.long))
+            if net.degree > (2 if net.squares else 1):  # the correction reads none of the higher powers
+                W1 = torch.cat([W1, torch.zeros(L * C * net.degree - F, K * G * H, dtype=torch.float64)])
+            self.degree = int(max(net.degree, 2 if net.squares else 1))
+            if net.degree < self.degree:  # a linear base under a correction that reads the squares
+                coef = torch.cat([coef, torch.zeros(F - coef.shape[0], T, dtype=torch.float64)])
             self.register_buffer("w_base", coef.float())
             self.register_buffer("bias", bias.float())
             self.register_buffer("w1", W1.float())
@@ -267,7 +430,7 @@ def temporal_modules() -> dict[str, Any]:
 
         def forward(self, z: torch.Tensor) -> torch.Tensor:
             lin = z.index_select(2, self.index).transpose(1, 2).reshape(z.shape[0], -1)  # delay-major
-            f = torch.cat([lin, lin * lin], dim=1) if self.squares else lin
+            f = torch_powers(lin, self.degree)
             h = self.act(torch.addmm(self.b1, f, self.w1))
             return torch.addmm(torch.addmm(self.bias, f, self.w_base), h, self.w2).unsqueeze(-1)
 

@@ -7,12 +7,12 @@ returns ``self``):
 * :class:`RidgeRegressor`: closed-form ridge regression on the current sample (the baseline);
 * :class:`MLPRegressor`: a static multilayer perceptron on the current sample;
 * :class:`TemporalRegressor`: over a window of past samples, a linear base (lagged samples and
-  their squares, ridge with a calibration-error penalty) plus a small ensemble of MLP
+  their powers, ridge with a calibration-error penalty) plus a small ensemble of MLP
   corrections weighted on validation (:mod:`sensing.sensors.features`), which undoes the
   sensors' lag and anticipates it;
 * :class:`LaggedRidgeRegressor`: closed-form ridge over the current sample, a few past samples
-  and their squares (the strong linear baseline for the temporal model), its penalty chosen on
-  the last 20 % of the training data.
+  and their powers (the strong linear baseline for the temporal model), its penalty and degree
+  chosen on the last 20 % of the training data.
 
 The MLP and the temporal model can be trained with random per-channel gains, offsets and drifts added to
 their inputs (``augment_gain``, ``augment_offset``, ``augment_drift``; off by default), so that
@@ -43,10 +43,12 @@ import numpy as np
 
 from sensing.sensors.features import (
     DRIFT_CROP,
-    calibration_penalty,
+    degree_candidates,
+    degree_ridge,
+    degree_setting,
     lagged_features,
-    penalised_ridge,
     temporal_modules,
+    torch_powers,
 )
 from sysid.errors import DataError, NotIdentifiableError, ParameterError, ShapeError
 
@@ -315,11 +317,11 @@ class RidgeRegressor(_Base):
 
 # =============================================================================== lagged ridge
 class LaggedRidgeRegressor(_Base):
-    """Ridge regression over the current sample, ``lags - 1`` past samples and their squares.
+    """Ridge regression over the current sample, ``lags - 1`` past samples and their powers.
 
     The features of sample ``k`` are the standardised channels at ``k, k - stride, ...,
-    k - (lags - 1) stride`` and (with ``squares``) their squares, each feature standardised; a
-    ridge penalty ``alpha`` is chosen from ``alphas`` by the error on the last
+    k - (lags - 1) stride`` and (with ``squares``) their powers up to ``degree_``, each feature
+    standardised; a ridge penalty ``alpha`` and the degree are chosen by the error on the last
     ``holdout_fraction`` of the training samples (in the order given: with blocks of several
     sessions in turn, the last session's), fitting on the rest; the model is then fitted on all
     of them with that penalty.  A linear filter over the history undoes a linear lag; the squares
@@ -331,8 +333,9 @@ class LaggedRidgeRegressor(_Base):
         Samples of history used, ``N >= 1`` (the current one included).
     stride
         Spacing of those samples [samples]; the window is ``1 + (N - 1) stride``.
-    squares
-        Also use the squares of the lagged channels.
+    squares, degree
+        Also use the squares (with ``degree``: every power up to it) of the lagged channels; the
+        degree is an int or candidates chosen with the penalty (None: ``(2, 3, 4)``).
     alphas
         Candidate penalties [1] (relative to the number of samples, as for :class:`RidgeRegressor`).
     holdout_fraction
@@ -345,9 +348,9 @@ class LaggedRidgeRegressor(_Base):
     intercept_ : (T,)
     f_mean_, f_scale_ : (F,)
         Standardisation of the features.
-    alpha_
-        The penalty chosen.
-    validation_mse_ : (len(alphas),)
+    alpha_, degree_
+        The penalty and the degree chosen.
+    validation_mse_ : (len(degrees), len(alphas))
         Mean squared error of the standardised targets on the held-back samples, per candidate.
     x_mean_, x_scale_, y_mean_, y_scale_
         Normalisation statistics of the training data.
@@ -356,15 +359,16 @@ class LaggedRidgeRegressor(_Base):
     """
 
     kind = "lagged-ridge"
-    _param_names = ("lags", "stride", "squares", "alphas", "holdout_fraction")
+    _param_names = ("lags", "stride", "squares", "alphas", "holdout_fraction", "degree")
     _learned = _Base._learned + ("coef_", "intercept_", "f_mean_", "f_scale_", "alpha_")
 
     def __init__(self, lags: int = 8, stride: int = 8, squares: bool = True,
                  alphas: Sequence[float] = (1e-8, 1e-7, 1e-6, 1e-5, 1e-4, 1e-3, 1e-2, 1e-1),
-                 holdout_fraction: float = 0.2) -> None:
+                 holdout_fraction: float = 0.2, degree: int | Sequence[int] | None = None) -> None:
         self.lags = lags
         self.stride = stride
         self.squares = squares
+        self.degree = degree
         self.alphas = alphas
         self.holdout_fraction = holdout_fraction
 
@@ -375,7 +379,7 @@ class LaggedRidgeRegressor(_Base):
     def get_params(self) -> dict[str, Any]:
         p = super().get_params()
         p["alphas"] = [float(a) for a in p["alphas"]]
-        p["squares"] = bool(p["squares"])
+        p["squares"], p["degree"] = bool(p["squares"]), degree_setting(p["degree"])
         return p
 
     @property
@@ -383,12 +387,16 @@ class LaggedRidgeRegressor(_Base):
         """Delays of the lagged samples [samples], newest first."""
         return [i * int(self.stride) for i in range(int(self.lags))]
 
-    def _features(self, x: np.ndarray) -> np.ndarray:
-        """``(N - W + 1, F)`` raw features of the samples that have a full window."""
+    def _features(self, x: np.ndarray, degree: int | None = None) -> np.ndarray:
+        """``(N - W + 1, F)`` raw features of the samples that have a full window (``degree``: of the fit)."""
         z = (x - self.x_mean_) / self.x_scale_
-        W, N = self.window_, x.shape[0]
-        lin = np.concatenate([z[W - 1 - d:N - d] for d in self.delays], axis=1)
-        return np.concatenate([lin, lin * lin], axis=1) if self.squares else lin
+        return lagged_features(z, self.delays, degree=self.degree_ if degree is None else degree)
+
+    def _weights(self) -> dict[str, np.ndarray]:
+        return {"degree_": np.asarray(self.degree_)}
+
+    def _load_weights(self, arrays: dict[str, np.ndarray]) -> None:  # older folders: the squares only
+        self.degree_ = int(arrays.get("degree_", 2 if self.squares else 1))
 
     def fit(self, X: Any, y: Any, *, validation: tuple[Any, Any] | None = None,
             callback: Callback | None = None) -> LaggedRidgeRegressor:
@@ -401,6 +409,7 @@ class LaggedRidgeRegressor(_Base):
         alphas = np.asarray([_check_positive_float("alphas[i]", a, allow_zero=True) for a in self.alphas])
         if alphas.size == 0:
             raise ParameterError("alphas: give at least one candidate penalty")
+        degrees = degree_candidates(self.degree, bool(self.squares))
         xs, ys, _ = _blocks(X, y)
         self.x_mean_, self.x_scale_, self.y_mean_, self.y_scale_ = _stats(xs, ys)
         self.n_features_in_, self.n_outputs_ = xs[0].shape[1], ys[0].shape[1]
@@ -409,39 +418,20 @@ class LaggedRidgeRegressor(_Base):
         if not use:
             raise DataError(f"every training block is shorter than the model's window ({W} samples); use longer "
                             "blocks or fewer lags")
-        F = np.concatenate([self._features(xs[i]) for i in use])
+        lin = np.concatenate([self._features(xs[i], 1) for i in use])
         Y = np.concatenate([(ys[i][W - 1:] - self.y_mean_) / self.y_scale_ for i in use])
         ok = np.all(np.isfinite(Y), axis=1)
-        F, Y = F[ok], Y[ok]
-        n = F.shape[0]
+        lin, Y = lin[ok], Y[ok]
+        n, nf = lin.shape[0], lin.shape[1] * degrees[-1]
         n_fit = int(round((1.0 - frac) * n))
-        if n_fit < 2 * F.shape[1] or n - n_fit < 10:
-            raise DataError(f"lagged ridge: {n} complete training samples for {F.shape[1]} features; need at least "
-                            f"{2 * F.shape[1]} to fit and 10 to choose the penalty (record longer or use fewer lags)")
-        self.f_mean_, self.f_scale_ = F[:n_fit].mean(axis=0), F[:n_fit].std(axis=0)
-        self.f_scale_ = np.where(self.f_scale_ > 0, self.f_scale_, 1.0)
-        A = (F - self.f_mean_) / self.f_scale_
-
-        def solve(rows: slice, alpha_list: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
-            a, yv = A[rows], Y[rows]
-            am, ym = a.mean(axis=0), yv.mean(axis=0)
-            ac = a - am
-            # one eigendecomposition of the centred Gram matrix serves every penalty
-            lam, V = np.linalg.eigh(ac.T @ ac)
-            proj = V.T @ (ac.T @ (yv - ym))
-            out = []
-            for al in alpha_list:
-                w = V @ (proj / (np.maximum(lam, 0.0) + al * a.shape[0])[:, None])
-                out.append((w, ym - am @ w))
-            return out
-
-        sols = solve(slice(0, n_fit), alphas)
-        A_v, Y_v = A[n_fit:], Y[n_fit:]
-        self.validation_mse_ = np.array([float(np.mean((A_v @ w + b - Y_v) ** 2)) for w, b in sols])
-        best = int(np.argmin(self.validation_mse_))
-        self.alpha_ = np.asarray(float(alphas[best]))
-        (w, b), = solve(slice(0, n), alphas[best:best + 1])
-        self.coef_, self.intercept_ = w, b
+        if n_fit < 2 * nf or n - n_fit < 10:
+            raise DataError(f"lagged ridge: {n} complete training samples for {nf} features; need at least "
+                            f"{2 * nf} to fit and 10 to choose the penalty (record longer, use fewer lags or a "
+                            "lower degree)")
+        fit = degree_ridge(lin[:n_fit], Y[:n_fit], (lin[n_fit:], Y[n_fit:]), n_lags=int(self.lags), degrees=degrees,
+                           alphas=[float(a) for a in alphas], refit=(lin, Y))
+        self.degree_, self.alpha_, self.validation_mse_ = fit.degree, np.asarray(fit.alpha), fit.val_mse
+        self.coef_, self.intercept_, self.f_mean_, self.f_scale_ = fit.coef, fit.intercept, fit.f_mean, fit.f_scale
         return self
 
     def _predict_block(self, x: np.ndarray) -> np.ndarray:
@@ -460,7 +450,7 @@ class LaggedRidgeRegressor(_Base):
         with torch.no_grad():
             lin.weight.copy_(torch.as_tensor(self.coef_.T, dtype=torch.float32))
             lin.bias.copy_(torch.as_tensor(self.intercept_, dtype=torch.float32))
-        net = _torch_modules()["LaggedFeatures"](lin, self.window_, self.delays, bool(self.squares), self.f_mean_,
+        net = _torch_modules()["LaggedFeatures"](lin, self.window_, self.delays, self.degree_, self.f_mean_,
                                                  self.f_scale_)
         return _WindowModule(net, self, self.window_)
 
@@ -521,20 +511,20 @@ def _torch_modules() -> Any:
             return self.inner(z[:, :, -1]).unsqueeze(-1)
 
     class LaggedFeatures(nn.Module):
-        """``(B, C, W)`` standardised windows -> ``(B, T, 1)``: lagged samples, squares, a linear map."""
+        """``(B, C, W)`` standardised windows -> ``(B, T, 1)``: lagged samples, their powers, a linear map."""
 
-        def __init__(self, inner: nn.Module, window: int, delays: Sequence[int], squares: bool,
+        def __init__(self, inner: nn.Module, window: int, delays: Sequence[int], degree: int,
                      f_mean: np.ndarray, f_scale: np.ndarray) -> None:
             super().__init__()
             self.inner = inner
             self.register_buffer("index", torch.as_tensor([window - 1 - d for d in delays], dtype=torch.long))
-            self.squares = squares
+            self.degree = int(degree)
             self.register_buffer("f_mean", torch.as_tensor(f_mean, dtype=torch.float32))
             self.register_buffer("f_inv_scale", torch.as_tensor(1.0 / f_scale, dtype=torch.float32))
 
         def forward(self, z: torch.Tensor) -> torch.Tensor:
             lin = z.index_select(2, self.index).transpose(1, 2).reshape(z.shape[0], -1)  # delay-major
-            f = torch.cat([lin, lin * lin], dim=1) if self.squares else lin
+            f = torch_powers(lin, self.degree)
             return self.inner((f - self.f_mean) * self.f_inv_scale).unsqueeze(-1)
 
     class WindowModule(nn.Module):
@@ -795,13 +785,14 @@ class TemporalRegressor(_TorchBase):
     """Lagged-feature model: a linear base over the recent past plus a small learned correction.
 
     The features of sample ``k`` are the standardised channels at ``k, k - stride, ...,
-    k - (lags - 1) stride`` and their squares (:func:`sensing.sensors.features.lagged_features`),
-    the same as :class:`LaggedRidgeRegressor`'s.  The model is, in standardised units,
+    k - (lags - 1) stride`` and their powers up to ``degree_`` (the base's) or 2 (the
+    correction's; :func:`sensing.sensors.features.lagged_features`), as :class:`LaggedRidgeRegressor`'s.
+    The model is, in standardised units,
 
         ŷ = A w + b + beta * mean_m MLP_m(features),
 
-    * ``w, b``: ridge regression in closed form whose penalty, besides ``alpha`` (chosen from
-      ``alphas`` on the validation data), holds what the training augmentation's random
+    * ``w, b``: ridge regression in closed form whose penalty, besides ``alpha`` (chosen with the
+      degree from ``alphas`` and ``degree`` on the validation data), holds what the training augmentation's random
       per-channel gain, offset and drift errors would cost the estimate
       (:func:`~sensing.sensors.features.calibration_penalty`): a calibrated session's residual
       calibration errors then pass less into the estimate;
@@ -828,8 +819,9 @@ class TemporalRegressor(_TorchBase):
     ----------
     lags, stride
         Samples of history used and their spacing [samples]; the window is ``1 + (lags - 1) stride``.
-    squares
-        Also use the squares of the lagged channels.
+    squares, degree
+        Also use the squares of the lagged channels; the base also their powers up to ``degree``
+        (an int, or candidates chosen on validation; None: ``(2, 3, 4)``).
     alphas
         Candidate ridge penalties [1] (relative to the number of samples).
     hidden, members
@@ -854,8 +846,8 @@ class TemporalRegressor(_TorchBase):
     ----------
     module_
         The trained ``torch.nn.Module`` (standardised lagged features in, standardised targets out).
-    alpha_, beta_
-        The base's penalty and the correction's weight per target.
+    alpha_, degree_, beta_
+        The base's penalty and degree and the correction's weight per target.
     base_val_mse_, val_mse_
         Validation mean squared error (standardised targets) of the base alone and of the model.
     history_, best_epoch_, best_val_loss_, n_epochs_
@@ -869,7 +861,7 @@ class TemporalRegressor(_TorchBase):
     kind = "temporal"
     _param_names = ("lags", "stride", "squares", "alphas", "hidden", "members", "groups", "learning_rate",
                     "weight_decay", "batch_size", "max_epochs", "patience", "seed", "progress", "augment_gain",
-                    "augment_offset", "augment_drift", "holdout_fraction")
+                    "augment_offset", "augment_drift", "holdout_fraction", "degree")
     _learned = _Base._learned + ("alpha_", "beta_")
 
     def __init__(self, lags: int = 8, stride: int = 8, squares: bool = True,
@@ -877,7 +869,8 @@ class TemporalRegressor(_TorchBase):
                  groups: int = 1, learning_rate: float = 3e-3, weight_decay: float = 0.0, batch_size: int = 512,
                  max_epochs: int = 40, patience: int = 6, seed: int = 0, progress: bool | None = None,
                  augment_gain: float = 0.0, augment_offset: float = 0.0, augment_drift: float = 0.0,
-                 holdout_fraction: float = 0.2) -> None:
+                 holdout_fraction: float = 0.2, degree: int | Sequence[int] | None = None) -> None:
+        self.degree = degree
         self.lags = lags
         self.stride = stride
         self.squares = squares
@@ -909,12 +902,12 @@ class TemporalRegressor(_TorchBase):
     def get_params(self) -> dict[str, Any]:
         p = super().get_params()
         p["alphas"] = [float(a) for a in p["alphas"]]
-        p["squares"] = bool(p["squares"])
+        p["squares"], p["degree"] = bool(p["squares"]), degree_setting(p["degree"])
         return p
 
     def _build(self, n_in: int, n_out: int) -> Any:
         return temporal_modules()["TemporalNet"](n_in, n_out, self.delays, bool(self.squares), int(self.hidden),
-                                                 int(self.groups), int(self.members))
+                                                 int(self.groups), int(self.members), int(self.degree_))
 
     def _lin(self, x: np.ndarray) -> np.ndarray:
         return lagged_features((x - self.x_mean_) / self.x_scale_, self.delays, squares=False)
@@ -934,6 +927,7 @@ class TemporalRegressor(_TorchBase):
         alphas = [_check_positive_float("alphas[i]", a, allow_zero=True) for a in self.alphas]
         if not alphas:
             raise ParameterError("alphas: give at least one candidate penalty")
+        degrees = degree_candidates(self.degree, bool(self.squares))
         W = self.window_
         xs, ys, _ = _blocks(X, y)
         _check_groups(self.groups, xs[0].shape[1], ys[0].shape[1])
@@ -960,33 +954,19 @@ class TemporalRegressor(_TorchBase):
         else:
             n_fit = int(round((1.0 - frac) * lin.shape[0]))
             lin_v, Y_v = lin[n_fit:], Y[n_fit:]
-        F = lin.shape[1] * (2 if self.squares else 1)
+        F = lin.shape[1] * max(degrees[-1], 2 if self.squares else 1)
         if n_fit < 2 * F or lin_v.shape[0] < 10:
             raise DataError(f"temporal model: {n_fit} complete training samples for {F} features; need at least "
                             f"{2 * F} to fit and 10 to validate (record longer or use fewer lags)")
 
-        def feats(a: np.ndarray) -> np.ndarray:
-            return np.concatenate([a, a * a], axis=1) if self.squares else a
-
-        Fa = feats(lin[:n_fit])
-        f_mean, f_scale = Fa.mean(axis=0), Fa.std(axis=0)
-        f_scale = np.where(f_scale > 0, f_scale, 1.0)
-        P = calibration_penalty(lin[:n_fit], int(self.lags), squares=bool(self.squares), f_scale=f_scale,
-                                gain=float(self.augment_gain), offset=float(self.augment_offset),
-                                drift=float(self.augment_drift))
-
-        def std(a: np.ndarray) -> np.ndarray:
-            return (feats(a) - f_mean) / f_scale
-
-        coef, icpt, best, _ = penalised_ridge((Fa - f_mean) / f_scale, Y[:n_fit], alphas, penalty=P,
-                                              validation=(std(lin_v), Y_v))
-        self.alpha_ = np.asarray(alphas[best])
-        if validation is None:  # refit on all, with the chosen penalty
-            coef, icpt, _, _ = penalised_ridge(std(lin), Y, [alphas[best]], penalty=P)
-
+        fit = degree_ridge(lin[:n_fit], Y[:n_fit], (lin_v, Y_v), n_lags=int(self.lags), degrees=degrees, alphas=alphas,
+                           gain=float(self.augment_gain), offset=float(self.augment_offset),
+                           drift=float(self.augment_drift), refit=None if validation is not None else (lin, Y))
+        self.alpha_, self.degree_, self.base_val_mses_ = np.asarray(fit.alpha), fit.degree, fit.val_mse
         net = self._fresh_module(C, T)
         with torch.no_grad():
-            for k, v in (("f_mean", f_mean), ("f_inv_scale", 1.0 / f_scale), ("coef", coef), ("intercept", icpt)):
+            for k, v in (("f_mean", fit.f_mean), ("f_inv_scale", 1.0 / fit.f_scale), ("coef", fit.coef),
+                         ("intercept", fit.intercept)):
                 getattr(net, k).copy_(torch.as_tensor(v, dtype=torch.float32))
         self.module_ = net
         K, L = int(self.members), int(self.lags)
@@ -1029,7 +1009,11 @@ class TemporalRegressor(_TorchBase):
         self.beta_ = beta
         return self
 
+    def _weights(self) -> dict[str, np.ndarray]:
+        return {**super()._weights(), "degree_": np.asarray(self.degree_)}
+
     def _load_weights(self, arrays: dict[str, np.ndarray]) -> None:
+        self.degree_ = int(arrays.get("degree_", 2 if self.squares else 1))  # older folders: the squares only
         super()._load_weights(arrays)
         if not all(k in arrays for k in ("net.coef", "net.beta")):
             raise DataError("saved temporal model lacks its linear base (net.coef, net.beta): it is from an older "

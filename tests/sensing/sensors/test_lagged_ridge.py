@@ -51,8 +51,9 @@ def test_a_lagged_quadratic_system_is_recovered_and_plain_ridge_cannot():
 def test_the_penalty_is_the_best_one_on_the_last_fifth_of_the_training_data():
     x, y = _lagged_system(n=1500, noise=0.3, seed=3)
     alphas = (1e-6, 1e-3, 1e-1, 10.0)
-    m = LaggedRidgeRegressor(lags=3, stride=4, alphas=alphas).fit(x, y)
-    assert float(m.alpha_) == alphas[int(np.argmin(m.validation_mse_))]
+    m = LaggedRidgeRegressor(lags=3, stride=4, alphas=alphas, degree=2).fit(x, y)  # the squares only
+    assert m.validation_mse_.shape == (1, len(alphas))  # one row per candidate degree
+    assert float(m.alpha_) == alphas[int(np.argmin(m.validation_mse_[0]))]
     # recomputed independently: plain least squares on standardised features of the first 80 %
     # of the complete rows, scored on the last 20 %, for the chosen penalty
     z = (x - m.x_mean_) / m.x_scale_
@@ -69,7 +70,7 @@ def test_the_penalty_is_the_best_one_on_the_last_fifth_of_the_training_data():
     w = np.linalg.solve((a - am).T @ (a - am) + float(m.alpha_) * n_fit * np.eye(a.shape[1]), (a - am).T @ (b - bm))
     mse = float(np.mean((A[n_fit:] @ w + (bm - am @ w) - Y[n_fit:]) ** 2))
     # two solutions of the same normal equations (eigendecomposition vs direct solve)
-    assert mse == pytest.approx(m.validation_mse_[int(np.argmin(m.validation_mse_))], rel=1e-6)
+    assert mse == pytest.approx(m.validation_mse_.min(), rel=1e-6)
 
 
 def test_the_exported_module_and_a_reload_give_the_same_predictions():

@@ -113,7 +113,9 @@ def test_the_calibration_penalty_makes_the_model_robust_to_gain_errors():
     xv, yv = _plant(1500, 11)
     xt, yt = _plant(1500, 21)
     gains = np.array([1.1, 0.92, 0.9, 1.08])  # a new session's residual calibration errors (~9 %)
-    kw = {"lags": 6, "stride": 3, "members": 1, "hidden": 4, "max_epochs": 1, "progress": False}
+    # the penalty's effect at fixed features (a cubic term of its own undoes much of the tanh's
+    # saturation, and with it most of what these gain errors cost)
+    kw = {"lags": 6, "stride": 3, "members": 1, "hidden": 4, "max_epochs": 1, "progress": False, "degree": 2}
     errs = {}
     for sg in (0.0, 0.1):
         m = TemporalRegressor(**kw, augment_gain=sg).fit(x, y, validation=(xv, yv))
