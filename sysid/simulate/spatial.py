@@ -12,7 +12,9 @@ scalar implementation of the model; the tests compare the two) and the integrato
 from __future__ import annotations
 
 import math
+import os
 from collections.abc import Mapping, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from types import MappingProxyType
 from typing import Any
@@ -25,7 +27,8 @@ from sysid.model.spatial import SpatialPCC
 from sysid.model.spatial_params import SpatialArmParams
 from sysid.simulate import spatial_kernels as kern
 
-__all__ = ["KnownLoad", "SpatialSimResult", "pack_spatial", "simulate_spatial", "spatial_accelerations"]
+__all__ = ["KnownLoad", "SpatialSimResult", "pack_spatial", "simulate_spatial", "simulate_spatial_batch",
+           "spatial_accelerations"]
 
 _MAX_STEPS = 2_000_000
 _STATUS = {
@@ -241,6 +244,8 @@ def simulate_spatial(
     rtol: float = 1e-6,
     atol: float = 1e-8,
     max_steps: int = _MAX_STEPS,
+    jacobian: str = "local",
+    jacobian_every: int = 1,
 ) -> SpatialSimResult:
     """Simulate a spatial arm from rest (or ``q0, qd0``) under held commands and known loads.
 
@@ -269,6 +274,15 @@ def simulate_spatial(
         use ``rtol`` times the largest command as their absolute tolerance.
     max_steps
         Limit of attempted steps.
+    jacobian
+        How ``dq''/dq`` is differenced: ``"local"`` recomputes only the perturbed segment's local
+        terms in each column; ``"fd"`` evaluates the whole model per column (the original path,
+        kept as the baseline).  Both give the same Jacobian up to round-off.
+    jacobian_every
+        Accepted steps between Jacobian refreshes (>= 1); it is also refreshed at every command or
+        load change and before a rejected step is retried.  1 (the default) is exact Rodas4; more
+        makes Rodas4 (not a W-method) lose order, which pays only at loose ``rtol`` (see
+        ``benchmarks/simulate_spatial.py``).
 
     Returns
     -------
@@ -302,6 +316,10 @@ def simulate_spatial(
         tout = np.atleast_1d(np.asarray(t_out, dtype=np.float64))
         if tout.ndim != 1 or np.any(np.diff(tout) <= 0) or tout[0] < tu[0] or tout[-1] > t_stop:
             raise DataError(f"t_out: expected increasing times inside [{tu[0]}, {t_stop}] s")
+    if jacobian not in ("local", "fd"):
+        raise ParameterError(f"jacobian: expected 'local' or 'fd', got {jacobian!r}")
+    if isinstance(jacobian_every, bool) or not isinstance(jacobian_every, (int, np.integer)) or jacobian_every < 1:
+        raise ParameterError(f"jacobian_every: expected an integer >= 1 (accepted steps), got {jacobian_every!r}")
     for ld in loads:
         if not isinstance(ld, KnownLoad):
             raise ParameterError(f"loads: expected KnownLoad objects, got {type(ld).__name__}")
@@ -328,7 +346,8 @@ def simulate_spatial(
     stats = np.zeros(5, dtype=np.int64)
     h0 = min(0.01, 0.1 * (t_stop - tu[0]))
     status = kern.solve(*(pk[k] for k in _KERNEL_ORDER), lpts, pk["act"], brk, ucmd, fl, y0, tout, float(rtol),
-                        at, h0, int(max_steps), y_out, stats)
+                        at, h0, int(max_steps), int(jacobian_every), jacobian == "local", y_out,
+                        stats)
     if status != kern.OK:
         raise DataError(f"simulate_spatial: {_STATUS[status]}")
     idx = np.searchsorted(tu, tout, side="right") - 1
@@ -347,3 +366,60 @@ def simulate_spatial(
         effort=effort, filter_state=np.stack([x1, x2], axis=-1), params=params,
         stats=MappingProxyType({k: int(v) for k, v in zip(names, stats)}),
     )
+
+
+def simulate_spatial_batch(
+    params: SpatialArmParams | Sequence[SpatialArmParams],
+    t_u: Any,
+    u: Any,
+    t_end: float | None = None,
+    *,
+    workers: int | None = None,
+    **options: Any,
+) -> list[SpatialSimResult]:
+    """Several spatial simulations at once, on threads (the compiled integrator releases the GIL).
+
+    Parameters
+    ----------
+    params
+        One arm for every run, or one per run.
+    t_u : (N_u,) [s]
+        Command times shared by every run.
+    u : (B, N_u, m) or sequence of (N_u, m) [command unit]
+        One command sequence per run (a single ``(N_u, m)`` array with a sequence of ``params``
+        is shared by every run).
+    t_end : [s]
+        End time of every run; default ``t_u[-1]``.
+    workers
+        Threads; default the CPU count, at most the number of runs.
+    **options
+        Passed on to :func:`simulate_spatial` (``t_out``, ``loads``, ``rtol``, ``jacobian``, ...).
+
+    Returns
+    -------
+    list of SpatialSimResult
+        In the order of the runs.
+    """
+    arms = [params] if isinstance(params, SpatialArmParams) else list(params)
+    ua = np.asarray(u, dtype=np.float64)
+    if ua.ndim == 3:
+        cmds = list(ua)
+    elif ua.ndim == 2 and len(arms) > 1:
+        cmds = [ua] * len(arms)
+    else:
+        raise DataError(f"u: expected (B, N_u, m) commands, one sequence per run, got shape {ua.shape}")
+    if len(arms) == 1:
+        arms = arms * len(cmds)
+    if len(arms) != len(cmds) or not arms:
+        raise DataError(f"params, u: expected as many arms as command sequences, got {len(arms)} and {len(cmds)}")
+    n_work = min(len(arms), workers if workers is not None else (os.cpu_count() or 1))
+    if n_work < 1:
+        raise ParameterError(f"workers: expected an integer >= 1, got {workers!r}")
+
+    def one(k: int) -> SpatialSimResult:
+        return simulate_spatial(arms[k], t_u, cmds[k], t_end, **options)
+
+    if n_work == 1:
+        return [one(k) for k in range(len(arms))]
+    with ThreadPoolExecutor(max_workers=n_work) as pool:
+        return list(pool.map(one, range(len(arms))))

@@ -27,7 +27,12 @@ kernels) on ``y = (q, q', x1, x2)``, ``x`` the double-pole filter states ``x1' =
 ``x2' = (x1 - x2)/gamma`` (effort ``gain * x2``, i.e. ``gain/(gamma s + 1)^2``).  The Jacobian has
 ``dq''/dq`` from forward differences of the acceleration, ``dq''/dq' = -B^-1 (2 C + D)`` and
 ``dq''/dx2 = B^-1 A gain`` analytic, and the filter rows analytic; each stage's linear system is
-reduced by block elimination to one ``3n x 3n`` LU per step.  Commands and loads are zero-order held
+reduced by block elimination to one ``3n x 3n`` LU per step.  A difference column perturbs one
+segment's coordinate, so only that segment's local terms (its ``T, dT, d^2T`` and those of its mass
+points) are recomputed; the other segments' are kept (``jac_local``; the full re-evaluation is kept
+as the baseline).  The Jacobian may be kept over several accepted steps (``jac_every``); Rodas4 is
+not a W-method, so this lowers its order and the step control then takes more, cheaper steps.
+Commands and loads are zero-order held
 between breaks where the integrator lands exactly; outputs come from Rodas4's order-3 continuous
 extension.
 """
@@ -187,8 +192,12 @@ def mm4(a, b, out) -> None:
 
 
 @njit(**_JIT)
-def chain(q, qd, geo, order, ws) -> None:
-    """Frames, inverses, twists ``Xi``, twist rates ``W`` and ``Xi2`` contracted with ``qd``."""
+def chain(q, qd, geo, order, ws, seg_only) -> None:
+    """Frames, inverses, twists ``Xi``, twist rates ``W`` and ``Xi2`` contracted with ``qd``.
+
+    The local terms ``T_j, dT_j, d^2T_j`` (``ws[5:8]``) are recomputed for every segment when
+    ``seg_only < 0``, else for segment ``seg_only`` alone (the others are kept from the last call).
+    """
     g, gin, xi, ww, xi2, ts, dts, d2ts = ws[0], ws[1], ws[2], ws[3], ws[4], ws[5], ws[6], ws[7]
     bt = ws[11]
     n = geo.shape[0]
@@ -198,8 +207,9 @@ def chain(q, qd, geo, order, ws) -> None:
     for r in range(4):
         g[0, r, r] = 1.0
     for j in range(n):
-        seg_terms(q[3 * j], q[3 * j + 1], q[3 * j + 2], geo[j, 0], geo[j, 1], 1.0, order, ts[j], dts[j],
-                  d2ts[j], bt)
+        if seg_only < 0 or j == seg_only:
+            seg_terms(q[3 * j], q[3 * j + 1], q[3 * j + 2], geo[j, 0], geo[j, 1], 1.0, order, ts[j], dts[j],
+                      d2ts[j], bt)
         mm4(g[j], ts[j], g[j + 1])
         gi = gin[j]
         gi[:, :] = 0.0
@@ -232,14 +242,18 @@ def chain(q, qd, geo, order, ws) -> None:
 
 
 @njit(**_JIT)
-def point_terms(i, s, q, qd, geo, order, ws, xb, jac, jd) -> None:
-    """Homogeneous position ``xb (4,)``, Jacobian ``jac (3, 3n)`` and (``order >= 2``) ``dJ/dt`` ``jd``."""
+def point_terms(i, s, q, qd, geo, order, ws, xb, jac, jd, slot, fresh) -> None:
+    """Homogeneous position ``xb (4,)``, Jacobian ``jac (3, 3n)`` and (``order >= 2``) ``dJ/dt`` ``jd``.
+
+    The point's local terms live in slot ``slot`` of ``ws[12:15]``; they are recomputed when ``fresh``.
+    """
     g, xi, ww, xi2 = ws[0], ws[2], ws[3], ws[4]
     bt = ws[11]
-    tl = np.empty((4, 4))
-    dtl = np.empty((3, 4, 4))
-    d2tl = np.empty((3, 3, 4, 4))
-    seg_terms(q[3 * i], q[3 * i + 1], q[3 * i + 2], geo[i, 0], geo[i, 1], s, order, tl, dtl, d2tl, bt)
+    tl = ws[12][slot]
+    dtl = ws[13][slot]
+    d2tl = ws[14][slot]
+    if fresh:
+        seg_terms(q[3 * i], q[3 * i + 1], q[3 * i + 2], geo[i, 0], geo[i, 1], s, order, tl, dtl, d2tl, bt)
     gi = g[i]
     for r in range(4):
         acc = 0.0
@@ -262,20 +276,18 @@ def point_terms(i, s, q, qd, geo, order, ws, xb, jac, jd) -> None:
     if order < 2:
         return
     jd[:, :] = 0.0
-    yseg = np.zeros((i + 1, 3))
+    yseg, suffix, wacc = ws[15], ws[16], ws[17]
+    yseg[:, :] = 0.0
+    wacc[:, :] = 0.0
+    suffix[i + 1, :] = 0.0
     for l in range(i + 1):
         for mm in range(3):
             for r in range(3):
                 yseg[l, r] += jac[r, 3 * l + mm] * qd[3 * l + mm]
-    after = np.zeros(3)
-    wacc = np.zeros((3, 3))
-    suffix = np.zeros((i + 2, 3))
     for l in range(i, -1, -1):
         for r in range(3):
             suffix[l, r] = suffix[l + 1, r] + yseg[l, r]
     for l in range(i + 1):
-        for r in range(3):
-            after[r] = suffix[l + 1, r]
         for k in range(3):
             b = 3 * l + k
             for r in range(3):
@@ -284,7 +296,7 @@ def point_terms(i, s, q, qd, geo, order, ws, xb, jac, jd) -> None:
                     acc += wacc[r, c] * jac[c, b]
                 if l < i:
                     for c in range(3):
-                        acc += xi[b, r, c] * after[c]
+                        acc += xi[b, r, c] * suffix[l + 1, c]
                     for c in range(4):
                         acc += xi2[b, r, c] * xb[c]
                 else:
@@ -300,18 +312,20 @@ def point_terms(i, s, q, qd, geo, order, ws, xb, jac, jd) -> None:
 
 
 @njit(**_JIT)
-def dynamics(q, qd, eff, fload, geo, kd, glob, pts, wmat, mu, amat, rho, route, lpts, want_c, ws,
+def dynamics(q, qd, eff, fload, geo, kd, glob, pts, wmat, mu, amat, rho, route, lpts, want_c, seg_only, ws,
              bmat, force, cmat, acol) -> None:
     """``B (3n, 3n)``, the force ``A e + J^T f - C q' - D q' - G - K q`` and optionally ``C``, ``A``.
 
     ``eff (m,)`` are the efforts (tension clipped at 0 for tendons), ``fload (n_load, 3)`` the load
-    forces at the points ``lpts``; ``acol (3n, m)`` receives the actuation matrix.
+    forces at the points ``lpts``; ``acol (3n, m)`` receives the actuation matrix.  With
+    ``seg_only >= 0`` only that segment's local terms are recomputed (``q`` differs from the last
+    call in that segment alone; see :func:`chain`).
     """
     nq = q.shape[0]
     n = geo.shape[0]
     m = eff.shape[0]
     order = 2
-    chain(q, qd, geo, order, ws)
+    chain(q, qd, geo, order, ws, seg_only)
     je, jde = ws[8], ws[9]
     je[:, :, :] = 0.0
     jde[:, :, :] = 0.0
@@ -320,7 +334,8 @@ def dynamics(q, qd, eff, fload, geo, kd, glob, pts, wmat, mu, amat, rho, route, 
     jd = np.empty((3, nq))
     n_el = mu.shape[0]
     for p in range(pts.shape[0]):
-        point_terms(int(pts[p, 0]), pts[p, 1], q, qd, geo, 2, ws, xb, jac, jd)
+        pseg = int(pts[p, 0])
+        point_terms(pseg, pts[p, 1], q, qd, geo, 2, ws, xb, jac, jd, p, seg_only < 0 or pseg == seg_only)
         for e in range(n_el):
             w = wmat[e, p]
             if w != 0.0:
@@ -395,7 +410,7 @@ def dynamics(q, qd, eff, fload, geo, kd, glob, pts, wmat, mu, amat, rho, route, 
     for ld in range(lpts.shape[0]):
         if fload[ld, 0] == 0.0 and fload[ld, 1] == 0.0 and fload[ld, 2] == 0.0:
             continue
-        point_terms(int(lpts[ld, 0]), lpts[ld, 1], q, qd, geo, 1, ws, xb, jac, jd)
+        point_terms(int(lpts[ld, 0]), lpts[ld, 1], q, qd, geo, 1, ws, xb, jac, jd, pts.shape[0], True)
         for a in range(nq):
             for r in range(3):
                 force[a] += jac[r, a] * fload[ld, r]
@@ -455,8 +470,8 @@ def rhs(y, ucur, fload, geo, kd, glob, pts, wmat, mu, amat, rho, route, lpts, ac
     q = y[:nq]
     qd = y[nq:2 * nq]
     efforts(y, ucur, act, glob[3], eff)
-    dynamics(q, qd, eff, fload, geo, kd, glob, pts, wmat, mu, amat, rho, route, lpts, False, ws, bm, force, cm,
-             acol)
+    dynamics(q, qd, eff, fload, geo, kd, glob, pts, wmat, mu, amat, rho, route, lpts, False, -1, ws, bm, force,
+             cm, acol)
     if not cholesky(bm):
         return False
     chol_solve(bm, force)
@@ -478,15 +493,42 @@ def rhs(y, ucur, fload, geo, kd, glob, pts, wmat, mu, amat, rho, route, lpts, ac
 
 
 @njit(**_JIT)
+def refresh_segment(q, geo, pts, seg, ws) -> None:
+    """Recompute segment ``seg``'s local terms (its frame and its mass points) at ``q``."""
+    bt = ws[11]
+    q0, q1, q2 = q[3 * seg], q[3 * seg + 1], q[3 * seg + 2]
+    seg_terms(q0, q1, q2, geo[seg, 0], geo[seg, 1], 1.0, 2, ws[5][seg], ws[6][seg], ws[7][seg], bt)
+    for p in range(pts.shape[0]):
+        if int(pts[p, 0]) == seg:
+            seg_terms(q0, q1, q2, geo[seg, 0], geo[seg, 1], pts[p, 1], 2, ws[12][p], ws[13][p], ws[14][p], bt)
+
+
+@njit(**_JIT)
+def workspace(n, n_el, n_pts):
+    """Scratch arrays of the model kernels (index layout used by :func:`chain` and :func:`point_terms`)."""
+    nq = 3 * n
+    return (np.zeros((n + 1, 4, 4)), np.zeros((n, 4, 4)), np.zeros((nq, 4, 4)), np.zeros((n, 4, 4)),
+            np.zeros((nq, 4, 4)), np.zeros((n, 4, 4)), np.zeros((n, 3, 4, 4)), np.zeros((n, 3, 3, 4, 4)),
+            np.zeros((n_el, 3, nq)), np.zeros((n_el, 3, nq)), np.zeros((1, 3, nq)), np.zeros(16),
+            np.zeros((n_pts + 1, 4, 4)), np.zeros((n_pts + 1, 3, 4, 4)), np.zeros((n_pts + 1, 3, 3, 4, 4)),
+            np.zeros((n, 3)), np.zeros((n + 1, 3)), np.zeros((3, 3)))
+
+
+@njit(**_JIT)
 def jacobian(y, ucur, fload, geo, kd, glob, pts, wmat, mu, amat, rho, route, lpts, act, ws, bm, force, cm, acol,
-             eff, f0, aq, av, ax) -> None:
-    """Mechanical Jacobian blocks ``aq = dq''/dq`` (differences), ``av = dq''/dq'``, ``ax = dq''/dx2``."""
+             eff, f0, aq, av, ax, local) -> None:
+    """Mechanical Jacobian blocks ``aq = dq''/dq`` (differences), ``av = dq''/dq'``, ``ax = dq''/dx2``.
+
+    With ``local`` each difference column recomputes only the perturbed segment's local terms (the
+    frames, twists and point Jacobians are still rebuilt); otherwise every column is a full model
+    evaluation.  Both give the same differences up to round-off.
+    """
     nq = kd.shape[0]
     m = act.shape[0]
     q = y[:nq].copy()
     qd = y[nq:2 * nq]
     efforts(y, ucur, act, glob[3], eff)
-    dynamics(q, qd, eff, fload, geo, kd, glob, pts, wmat, mu, amat, rho, route, lpts, True, ws, bm, force, cm,
+    dynamics(q, qd, eff, fload, geo, kd, glob, pts, wmat, mu, amat, rho, route, lpts, True, -1, ws, bm, force, cm,
              acol)
     cholesky(bm)
     base = force.copy()
@@ -508,18 +550,22 @@ def jacobian(y, ucur, fload, geo, kd, glob, pts, wmat, mu, amat, rho, route, lpt
         for a in range(nq):
             ax[a, j] = col[a]
     bm2 = np.empty((nq, nq))
+    qp = q.copy()
     for b in range(nq):
-        scale = geo[b // 3, 0] if b % 3 < 2 else geo[b // 3, 1]
+        seg = b // 3
+        scale = geo[seg, 0] if b % 3 < 2 else geo[seg, 1]
         h = _FD_REL * max(abs(q[b]), scale)
-        qp = q.copy()
-        qp[b] += h
+        qp[b] = q[b] + h
         h = qp[b] - q[b]
-        dynamics(qp, qd, eff, fload, geo, kd, glob, pts, wmat, mu, amat, rho, route, lpts, False, ws, bm2, f0, cm,
-                 acol)
+        dynamics(qp, qd, eff, fload, geo, kd, glob, pts, wmat, mu, amat, rho, route, lpts, False,
+                 seg if local else -1, ws, bm2, f0, cm, acol)
+        qp[b] = q[b]
         cholesky(bm2)
         chol_solve(bm2, f0)
         for a in range(nq):
             aq[a, b] = (f0[a] - base[a]) / h
+        if local and b % 3 == 2:  # restore the segment's local terms at the unperturbed q
+            refresh_segment(q, geo, pts, seg, ws)
 
 
 @njit(**_JIT)
@@ -602,15 +648,18 @@ def stage_solve(c, sm, piv, aq, ax, act, r, out) -> None:
 
 @njit(**_JIT)
 def solve(geo, kd, glob, pts, wmat, mu, amat, rho, route, lpts, act, brk, ucmd, floads, y0, t_out, rtol, atol,
-          h_restart, max_steps, y_out, stats) -> int:
-    """Rodas4 from ``brk[0]`` to ``brk[-1]``; fills ``y_out (N, ny)`` at ``t_out`` (see the module notes)."""
+          h_restart, max_steps, jac_every, jac_local, y_out, stats) -> int:
+    """Rodas4 from ``brk[0]`` to ``brk[-1]``; fills ``y_out (N, ny)`` at ``t_out`` (see the module notes).
+
+    The Jacobian is refreshed at every break, after ``jac_every`` accepted steps and before retrying a
+    rejected step with a Jacobian older than the step's start (``jac_every = 1``: fresh every step);
+    ``jac_local`` selects the segment-local differences of :func:`jacobian`.
+    """
     n = geo.shape[0]
     nq = 3 * n
     m = act.shape[0]
     ny = 2 * nq + 2 * m
-    ws = (np.zeros((n + 1, 4, 4)), np.zeros((n, 4, 4)), np.zeros((nq, 4, 4)), np.zeros((n, 4, 4)),
-          np.zeros((nq, 4, 4)), np.zeros((n, 4, 4)), np.zeros((n, 3, 4, 4)), np.zeros((n, 3, 3, 4, 4)),
-          np.zeros((mu.shape[0], 3, nq)), np.zeros((mu.shape[0], 3, nq)), np.zeros((1, 3, nq)), np.zeros(16))
+    ws = workspace(n, mu.shape[0], pts.shape[0])
     bm = np.zeros((nq, nq))
     cm = np.zeros((nq, nq))
     force = np.zeros(nq)
@@ -661,6 +710,7 @@ def solve(geo, kd, glob, pts, wmat, mu, amat, rho, route, lpts, act, brk, ucmd, 
         errold = 1.0
         hold = h
         need_jac = True
+        jac_age = 0
         while True:
             n_try += 1
             if n_try > max_steps:
@@ -675,10 +725,11 @@ def solve(geo, kd, glob, pts, wmat, mu, amat, rho, route, lpts, act, brk, ucmd, 
                 return STEP_UNDERFLOW
             if need_jac:
                 jacobian(y, ucur, fl, geo, kd, glob, pts, wmat, mu, amat, rho, route, lpts, act, ws, bm, force,
-                         cm, acol, eff, fq, aq, av, ax)
+                         cm, acol, eff, fq, aq, av, ax, jac_local)
                 stats[ST_JAC] += 1
                 stats[ST_RHS] += nq + 1
                 need_jac = False
+                jac_age = 0
             c = 1.0 / (_GAM * h)
             for a in range(nq):
                 for b in range(nq):
@@ -775,11 +826,13 @@ def solve(geo, kd, glob, pts, wmat, mu, amat, rho, route, lpts, act, brk, ucmd, 
                            cm, acol, eff, f0):
                     return NOT_FINITE
                 stats[ST_RHS] += 1
-                need_jac = True
+                jac_age += 1
+                need_jac = jac_age >= jac_every
                 h = hnew
             else:
                 stats[ST_REJECTED] += 1
                 reject = True
+                need_jac = jac_age > 0
                 h = hnew
     while io < n_out:
         for i in range(ny):
@@ -794,13 +847,12 @@ def accelerations(q, qd, eff, fload, geo, kd, glob, pts, wmat, mu, amat, rho, ro
     n = geo.shape[0]
     nq = 3 * n
     m = eff.shape[0]
-    ws = (np.zeros((n + 1, 4, 4)), np.zeros((n, 4, 4)), np.zeros((nq, 4, 4)), np.zeros((n, 4, 4)),
-          np.zeros((nq, 4, 4)), np.zeros((n, 4, 4)), np.zeros((n, 3, 4, 4)), np.zeros((n, 3, 3, 4, 4)),
-          np.zeros((mu.shape[0], 3, nq)), np.zeros((mu.shape[0], 3, nq)), np.zeros((1, 3, nq)), np.zeros(16))
+    ws = workspace(n, mu.shape[0], pts.shape[0])
     bm = np.zeros((nq, nq))
     cm = np.zeros((nq, nq))
     acol = np.zeros((nq, m))
-    dynamics(q, qd, eff, fload, geo, kd, glob, pts, wmat, mu, amat, rho, route, lpts, False, ws, bm, out, cm, acol)
+    dynamics(q, qd, eff, fload, geo, kd, glob, pts, wmat, mu, amat, rho, route, lpts, False, -1, ws, bm, out, cm,
+             acol)
     if not cholesky(bm):
         return False
     chol_solve(bm, out)

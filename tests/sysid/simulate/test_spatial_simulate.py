@@ -10,7 +10,14 @@ from scipy.integrate import solve_ivp
 from sysid.errors import DataError, ParameterError
 from sysid.model.spatial import SpatialPCC
 from sysid.model.spatial_params import SpatialActuation, SpatialArmParams, sopra_like
-from sysid.simulate.spatial import KnownLoad, pack_spatial, simulate_spatial, spatial_accelerations
+from sysid.simulate import spatial_kernels as kern
+from sysid.simulate.spatial import (
+    KnownLoad,
+    pack_spatial,
+    simulate_spatial,
+    simulate_spatial_batch,
+    spatial_accelerations,
+)
 from sysid.simulate.spatial_kernels import accelerations
 
 
@@ -146,3 +153,63 @@ def test_bad_input_raises_one_line_errors():
     with pytest.raises(ParameterError, match="load.segment"):
         simulate_spatial(p, [0.0], np.zeros((1, 6)), 0.1, loads=[KnownLoad(segment=5, s=0.5, t=[0.0],
                                                                              force=[[0, 0, 0]])])
+
+
+@pytest.mark.parametrize("local", [True, False])
+def test_difference_jacobian_matches_central_differences_of_the_accelerations(local):
+    # both Jacobian paths ("local": only the perturbed segment's terms recomputed) against central
+    # differences of the compiled accelerations, taken here column by column
+    p = arm("tendon", n=3)
+    pk = pack_spatial(p)
+    args = [pk[k] for k in ("geo", "kd", "glob", "pts", "wmat", "mu", "amat", "rho", "route")]
+    nq, m = p.n_q, p.n_actuators
+    rng = np.random.default_rng(11)
+    y = np.zeros(2 * nq + 2 * m)
+    y[:nq] = (rng.normal(size=(3, 3)) * np.c_[p.chamber_distance, p.chamber_distance, [0.004] * 3]).reshape(-1)
+    y[nq:2 * nq] = rng.normal(size=nq) * 0.05
+    y[2 * nq:] = rng.uniform(0.5, 2.0, size=2 * m)
+    ucur = np.ones(m)
+    lpts, fl = np.array([[1.0, 0.5]]), np.array([[0.1, 0.2, -0.3]])
+    ws = kern.workspace(3, pk["mu"].shape[0], pk["pts"].shape[0])
+    aq, av, ax = np.zeros((nq, nq)), np.zeros((nq, nq)), np.zeros((nq, m))
+    kern.jacobian(y, ucur, fl, *args, lpts, pk["act"], ws, np.zeros((nq, nq)), np.zeros(nq), np.zeros((nq, nq)),
+                  np.zeros((nq, m)), np.zeros(m), np.zeros(nq), aq, av, ax, local)
+    eff = p.actuation.gain * y[2 * nq + m:]
+
+    def acc(q):
+        out = np.zeros(nq)
+        accelerations(q, y[nq:2 * nq].copy(), eff, fl, *args, lpts, out)
+        return out
+
+    ref = np.zeros((nq, nq))
+    for b in range(nq):
+        h = 1e-5 * (p.chamber_distance[b // 3] if b % 3 < 2 else p.lengths[b // 3])
+        e = np.zeros(nq)
+        e[b] = h
+        ref[:, b] = (acc(y[:nq] + e) - acc(y[:nq] - e)) / (2 * h)
+    # forward differences at step ~1.5e-8 of the scale: error ~sqrt(eps) of the column size
+    np.testing.assert_allclose(aq, ref, atol=1e-5 * np.abs(ref).max())
+
+
+def test_lagged_jacobian_and_batch_match_the_scipy_reference():
+    p = arm("chamber", n=2)
+    t_u = np.array([0.0, 0.01, 0.05])
+    u = np.zeros((3, 6))
+    u[1] = [0.3, 0.0, 0.1, 0.0, 0.2, 0.0]  # bar
+    u[2] = [0.0, 0.2, 0.0, 0.3, 0.0, 0.1]
+    load = KnownLoad(segment=1, s=1.0, t=[0.03, 0.12], force=[[0.0, 0.2, -0.1], [0.0, 0.0, 0.0]])
+    t_out = np.linspace(0.0, 0.2, 41)
+    ref = _reference(p, t_u, u, t_out, load)
+    lag = simulate_spatial(p, t_u, u, 0.2, t_out=t_out, loads=[load], rtol=1e-8, atol=1e-12, jacobian_every=4)
+    # a Jacobian kept over 4 steps lowers Rodas4's order, but the step control still holds rtol 1e-8
+    np.testing.assert_allclose(lag.q, ref, atol=1e-5 * np.abs(ref).max())
+    p2 = p.replace(masses=p.masses * 1.3)
+    batch = simulate_spatial_batch([p, p2], t_u, [u, 0.5 * u], 0.2, t_out=t_out, loads=[load], rtol=1e-8,
+                                   atol=1e-12, workers=2)
+    np.testing.assert_allclose(batch[0].q, ref, atol=1e-5 * np.abs(ref).max())  # as the single run above
+    ref2 = _reference(p2, t_u, 0.5 * u, t_out, load)
+    np.testing.assert_allclose(batch[1].q, ref2, atol=1e-5 * np.abs(ref2).max())  # its own arm and commands
+    with pytest.raises(ParameterError, match="jacobian_every"):
+        simulate_spatial(p, t_u, u, 0.2, jacobian_every=0)
+    with pytest.raises(ParameterError, match="jacobian"):
+        simulate_spatial(p, t_u, u, 0.2, jacobian="exact")
