@@ -423,12 +423,11 @@ _FRAMES_Q = "observer/q_from_frames"
 """Name of the configuration channel computed from the frames (not one a manifest makes)."""
 
 
-def _states(recording: Any, params: ArmParams, *, smoother: str, commands: Sequence[str] | None,
-            frames: Sequence[str] | None, configuration: str | None, min_duration_s: float
-            ) -> tuple[list[Any], np.ndarray, np.ndarray, list[str]]:
-    from sensing.mocap.estimate import experiment_from_recording
-
-    n, m = params.n_segments, params.n_actuators
+def _recorded_commands(recording: Any, params: ArmParams, commands: Sequence[str] | None
+                       ) -> tuple[np.ndarray, np.ndarray, list[str]]:
+    """The command stamps ``(K,)`` [ns], values ``(K, m)`` and channel names the observer needs,
+    checked against ``params``."""
+    m = params.n_actuators
     cmd = list(commands) if commands is not None else _numbered(recording, "command/")
     if not cmd:
         raise DataError(
@@ -441,6 +440,16 @@ def _states(recording: Any, params: ArmParams, *, smoother: str, commands: Seque
             f"the recording has {u.shape[1]} command columns but the params describe {m} actuators; "
             "use the params identified for this arm (or fix the manifest's [command.<i>] roles)"
         )
+    return t_u_ns, u, cmd
+
+
+def _states(recording: Any, params: ArmParams, *, smoother: str, commands: Sequence[str] | None,
+            frames: Sequence[str] | None, configuration: str | None, min_duration_s: float
+            ) -> tuple[list[Any], np.ndarray, np.ndarray, list[str]]:
+    from sensing.mocap.estimate import experiment_from_recording
+
+    n = params.n_segments
+    t_u_ns, u, cmd = _recorded_commands(recording, params, commands)
     if configuration is None:
         fr = list(frames) if frames is not None else _numbered(recording, "frame/")
         if fr and len(fr) not in (n, n + 1):
@@ -493,19 +502,8 @@ def _dob_residuals(recording: Any, params: ArmParams, *, commands: Sequence[str]
     from sensing.contact.dobkf import dob_filter
     from sensing.contact.observer import actuator_efforts
 
-    n, m = params.n_segments, params.n_actuators
-    cmd = list(commands) if commands is not None else _numbered(recording, "command/")
-    if not cmd:
-        raise DataError(
-            "the recording has no actuator commands (no command/<i> channels); the observer needs them: "
-            "give a manifest with [command.<i>] roles (--manifest) or name the channels (commands=[...])"
-        )
-    t_u_ns, u, _ = _command_arrays(recording, cmd)
-    if u.shape[1] != m:
-        raise ShapeError(
-            f"the recording has {u.shape[1]} command columns but the params describe {m} actuators; "
-            "use the params identified for this arm (or fix the manifest's [command.<i>] roles)"
-        )
+    n = params.n_segments
+    t_u_ns, u, cmd = _recorded_commands(recording, params, commands)
     if configuration is None:
         fr = list(frames) if frames is not None else _numbered(recording, "frame/")
         if len(fr) not in (n, n + 1):
