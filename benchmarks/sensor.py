@@ -171,7 +171,32 @@ def main() -> None:
         print(f"{'':12s} {'batch 1 [us/sample]':>20s} {'(CPU us)':>9s} {'batch 1024 [samples/s]':>24s} "
               f"{'vs eager (b1)':>14s}")
         base = None
-        for label, fn in (("eager", run_eager), ("TorchScript", run_ts), ("onnxruntime", run_onnx)):
+        from sensing.sensors.features import temporal_modules
+
+        class Unfused(torch.nn.Module):
+            """The export before the fused module: normalisation, base and first layers as separate operators."""
+
+            def __init__(self) -> None:
+                super().__init__()
+                self.feat = temporal_modules()["WindowFeatures"](tcn.module_, W, tcn.delays)
+                for name, v in (("xm", tcn.x_mean_), ("xs", 1.0 / tcn.x_scale_), ("ym", tcn.y_mean_),
+                                ("ys", tcn.y_scale_)):
+                    self.register_buffer(name, torch.as_tensor(v, dtype=torch.float32))
+
+            def forward(self, a: torch.Tensor) -> torch.Tensor:
+                return self.feat(((a - self.xm) * self.xs).transpose(1, 2))[:, :, -1] * self.ys + self.ym
+
+        with torch.no_grad():
+            old_ts = torch.jit.trace(Unfused().eval(), torch.from_numpy(win1))
+            gap = float(np.max(np.abs(old_ts(torch.from_numpy(win_b)).numpy() - ts(torch.from_numpy(win_b)).numpy())))
+        print(f"fused export against the unfused one: max |difference| {gap:.2e} (target units, float32)")
+
+        def run_old_ts(a):
+            with torch.no_grad():
+                return old_ts(torch.from_numpy(a))
+
+        for label, fn in (("eager", run_eager), ("TorchScript", run_ts), ("onnxruntime", run_onnx),
+                          ("unfused TS", run_old_ts)):
             l1, c1 = _latency(fn, win1, args.repeat)
             lb, _ = _latency(fn, win_b, max(20, args.repeat // 50))
             base = l1 if base is None else base

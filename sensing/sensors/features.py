@@ -324,7 +324,9 @@ def temporal_modules() -> dict[str, Any]:
       ``members`` grouped MLP corrections (on the samples and, with ``squares``, their squares); in training mode it returns every member's estimate
       ``(B, members, T)`` instead, so that each member learns on its own;
     * ``WindowFeatures(net, window, delays)``: the same as dense products, on standardised windows
-      ``(B, C, W)`` -> ``(B, T, 1)`` (for export).
+      ``(B, C, W)`` -> ``(B, T, 1)``;
+    * ``FusedWindow(features, x_mean, x_scale, y_mean, y_scale, window)``: a ``WindowFeatures`` on raw
+      windows ``(B, W, C)`` -> targets ``(B, T)`` with the normalisation folded in (what is exported).
     """
     if _CACHE:
         return _CACHE
@@ -434,5 +436,43 @@ def temporal_modules() -> dict[str, Any]:
             h = self.act(torch.addmm(self.b1, f, self.w1))
             return torch.addmm(torch.addmm(self.bias, f, self.w_base), h, self.w2).unsqueeze(-1)
 
-    _CACHE.update({"TemporalNet": TemporalNet, "WindowFeatures": WindowFeatures, "GroupMLP": GroupMLP})
+    class FusedWindow(nn.Module):
+        """A :class:`WindowFeatures` with its window's normalisation, in the fewest operations (for export).
+
+        Raw windows ``(B, W, C)`` [sensor units] -> targets ``(B, T)`` [target units], equal to
+        ``WindowModule(WindowFeatures(...))``: the lagged samples are gathered first and
+        standardised in one fused multiply-add; the base's and the members' first layers are one
+        matrix ``[w_base | w1]``, and the targets' scale and mean are folded into ``w_base``,
+        ``w2`` and the bias.  At batch 1 the cost is the number of operator dispatches (about 10
+        here against 17), not the arithmetic.
+        """
+
+        def __init__(self, feat: nn.Module, x_mean: np.ndarray, x_scale: np.ndarray, y_mean: np.ndarray,
+                     y_scale: np.ndarray, window: int) -> None:
+            super().__init__()
+            ys = torch.as_tensor(np.asarray(y_scale, dtype=np.float64))
+            ym = torch.as_tensor(np.asarray(y_mean, dtype=np.float64))
+            inv = 1.0 / torch.as_tensor(np.asarray(x_scale, dtype=np.float64))
+            self.register_buffer("index", feat.index.clone())
+            self.register_buffer("inv", inv.float())
+            self.register_buffer("shift", (-torch.as_tensor(np.asarray(x_mean, dtype=np.float64)) * inv).float())
+            w_base = feat.w_base.double() * ys
+            bias = feat.bias.double() * ys + ym
+            self.n_targets = int(w_base.shape[1])
+            self.register_buffer("w_all", torch.cat([w_base, feat.w1.double()], dim=1).float())
+            self.register_buffer("b_all", torch.cat([bias, feat.b1.double()]).float())
+            self.register_buffer("w2", (feat.w2.double() * ys).float())
+            self.degree = int(feat.degree)
+            self.window = int(window)
+            self.act = nn.GELU()
+
+        def forward(self, x: torch.Tensor) -> torch.Tensor:
+            z = torch.addcmul(self.shift, x.index_select(1, self.index), self.inv)  # (B, L, C) standardised
+            f = torch_powers(z.reshape(x.shape[0], -1), self.degree)  # delay-major, as WindowFeatures
+            a = torch.addmm(self.b_all, f, self.w_all)
+            h = self.act(a[:, self.n_targets:])
+            return torch.addmm(a[:, :self.n_targets], h, self.w2)
+
+    _CACHE.update({"TemporalNet": TemporalNet, "WindowFeatures": WindowFeatures, "GroupMLP": GroupMLP,
+                   "FusedWindow": FusedWindow})
     return _CACHE

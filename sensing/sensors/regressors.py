@@ -1034,8 +1034,10 @@ class TemporalRegressor(_TorchBase):
         return out * self.y_scale_ + self.y_mean_
 
     def export_module(self) -> Any:
-        net = temporal_modules()["WindowFeatures"](copy.deepcopy(self.module_), self.window_, self.delays)
-        return _WindowModule(net, self, self.window_)
+        mods = temporal_modules()
+        feat = mods["WindowFeatures"](copy.deepcopy(self.module_), self.window_, self.delays)
+        fused = mods["FusedWindow"](feat, self.x_mean_, self.x_scale_, self.y_mean_, self.y_scale_, self.window_)
+        return fused.eval()
 
 
 REGRESSORS: dict[str, type[_Base]] = {"ridge": RidgeRegressor, "lagged-ridge": LaggedRidgeRegressor,
