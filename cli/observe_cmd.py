@@ -86,6 +86,9 @@ def observe(
                            "offline once it has ended), rts (offline) or savgol.")] = "kalman",
     configuration: Annotated[str | None, typer.Option(
         "--configuration", help="Use this channel as q [rad] instead of the frames.")] = None,
+    change: Annotated[str, typer.Option(
+        "--change", help="chi2: start rule of events: chi2 (the statistic over its threshold, the default) or "
+                         "cusum (a CUSUM of the whitened innovations for the same false-alarm rate).")] = "chi2",
 ) -> None:
     """Residuals, contact forces and contact events of RECORDING with the arm of PARAMS.
 
@@ -123,9 +126,16 @@ def observe(
         raise ParameterError(f"--method {method!r}: expected chi2, max or gaussian")
     if margin is not None and method != "max":
         raise ParameterError(f"--margin belongs to --method max, not {method}; leave it out or use --method max")
+    if change not in ("chi2", "cusum"):
+        raise ParameterError(f"--change {change!r}: expected chi2 or cusum")
+    if change != "chi2" and method != "chi2":
+        raise ParameterError(f"--change {change} belongs to the chi2 detector, not --method {method}; leave it out "
+                             "or use --method chi2")
     kw: dict[str, Any] = {"observer": observer, "gain": gain, "method": method,
                           "margin": 1.5 if margin is None else margin, "false_alarm_per_s": false_alarm_per_s,
                           "smoother": smoother, "configuration": configuration}
+    if change != "chi2":
+        kw["change"] = change
     if thresholds is not None:
         try:
             doc = json.loads(Path(thresholds).read_text(encoding="utf-8"))

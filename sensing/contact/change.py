@@ -33,6 +33,16 @@ degrees of freedom of the covariance (:mod:`sensing.contact.noise`).  A new whit
 divided by ``sqrt(c)``, ``c = (1 + 1/m) nu / (nu - n - 1)``, so that their second moment is the
 one the threshold assumes (:func:`innovation_inflation`; ``inf`` until ``nu > n + 1``: not armed).
 
+Heavy tails
+~~~~~~~~~~~
+Where model error, not sensor noise, dominates the free residual, its innovations are heavier-tailed
+than Gaussian and the chain's threshold is too low.  As with the chi-square statistic
+(:data:`sensing.contact.noise.TAIL_GUARD`), the largest ``|S|`` the CUSUM reaches over the calibration
+window (:func:`mcusum_path`, the detector's own recursion run offline) x ``TAIL_GUARD`` is a floor of
+``h`` (:func:`cusum_threshold`) where that peak is one Gaussian innovations would reach with less
+than 5 % probability over the window (:func:`sensing.contact.noise.cusum_tail_peak`); with
+noise-dominated residuals there is no floor and the chain's threshold stands.
+
 Detection delay
 ~~~~~~~~~~~~~~~
 For a shift of size ``delta`` (in whitened units) the statistic drifts at ``delta - k_ref`` along the
@@ -47,11 +57,13 @@ import math
 from functools import lru_cache
 
 import numpy as np
+from numba import njit
 from scipy.stats import ncx2
 
 from sysid.errors import ParameterError
 
-__all__ = ["DEFAULT_REFERENCE", "mcusum_arl", "mcusum_threshold", "siegmund_arl", "innovation_inflation"]
+__all__ = ["DEFAULT_REFERENCE", "mcusum_arl", "mcusum_threshold", "siegmund_arl", "innovation_inflation",
+           "mcusum_path", "cusum_threshold"]
 
 DEFAULT_REFERENCE = 1.0
 """Default reference value ``k_ref`` of the CUSUM (innovation standard deviations)."""
@@ -134,3 +146,51 @@ def innovation_inflation(n: int, dof: float, mean_count: float) -> float:
     if not (dof > n + 1 and mean_count > 0):
         return math.inf
     return (1.0 + 1.0 / mean_count) * dof / (dof - n - 1.0)
+
+
+def mcusum_path(w: np.ndarray, k_ref: float, *, pieces: list[tuple[int, int]] | None = None) -> np.ndarray:
+    """``|S_k|`` of Crosier's CUSUM over whitened innovations ``w (N, n)`` (module notes), ``(N,)``.
+
+    The statistic starts at 0 at the start of each ``[a, b)`` of ``pieces`` (default: one piece),
+    and is the shrunk one the alarm compares with ``h`` (:class:`sensing.contact.online.ContactDetector`
+    runs the same recursion online).
+    """
+    w = np.ascontiguousarray(np.atleast_2d(np.asarray(w, dtype=np.float64)))
+    if not (math.isfinite(k_ref) and k_ref > 0):
+        raise ParameterError(f"mcusum_path: expected k_ref > 0, got {k_ref!r}")
+    bounds = np.asarray(pieces if pieces is not None else [(0, w.shape[0])], dtype=np.int64).reshape(-1, 2)
+    out = np.zeros(w.shape[0])
+    _crosier(w, float(k_ref), bounds, out)
+    return out
+
+
+@njit(cache=True, nogil=True)
+def _crosier(w, k_ref, bounds, out) -> None:  # pragma: no cover - compiled
+    n = w.shape[1]
+    acc = np.zeros(n)
+    for p in range(bounds.shape[0]):
+        acc[:] = 0.0
+        for k in range(bounds[p, 0], bounds[p, 1]):
+            c2 = 0.0
+            for i in range(n):
+                acc[i] += w[k, i]
+                c2 += acc[i] * acc[i]
+            c = math.sqrt(c2)
+            if c > k_ref:
+                shrink = 1.0 - k_ref / c
+                for i in range(n):
+                    acc[i] *= shrink
+                out[k] = c - k_ref
+            else:
+                acc[:] = 0.0
+
+
+def cusum_threshold(n: int, k_ref: float, rate_per_s: float, dt_s: float, calibration_peak: float = math.nan,
+                    tail_guard: float = 1.2) -> float:
+    """CUSUM alarm threshold ``h``: the chain's one for ``rate_per_s`` false alarms per second at a
+    sample spacing ``dt_s`` [s] (:func:`mcusum_threshold`), floored at ``tail_guard`` x the
+    calibration window's largest ``|S|`` (module notes; NaN: no floor)."""
+    h = mcusum_threshold(int(n), float(k_ref), 1.0 / (float(rate_per_s) * float(dt_s)))
+    if math.isfinite(calibration_peak):
+        h = max(h, float(tail_guard) * float(calibration_peak))
+    return h

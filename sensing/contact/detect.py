@@ -686,13 +686,15 @@ def observe_recording(
                 )
             thr = calibrate_thresholds(t_s[sel], r["tau"][sel], method=method, margin=margin,
                                        false_alarm_per_s=false_alarm_per_s,
-                                       skip_s=0.2 if a_s <= t_s[0] + 1e-9 else 0.0)
+                                       skip_s=0.2 if a_s <= t_s[0] + 1e-9 else 0.0,
+                                       cusum_reference=detect_options.get("cusum_reference"))
             calib_desc = {"source": "window", "window_s": [a_s, b_s]}
         else:
             rc = _residuals(calibration, p, **kw)
             tc = (rc["t_ns"] - rc["t_ns"][0]).astype(np.float64) * 1e-9
             thr = calibrate_thresholds(tc, rc["tau"], method=method, margin=margin,
-                                       false_alarm_per_s=false_alarm_per_s)
+                                       false_alarm_per_s=false_alarm_per_s,
+                                       cusum_reference=detect_options.get("cusum_reference"))
             calib_desc = {"source": "recording", "metadata_sha256": (calibration.metadata or {}).get("sha256")}
     if thr.n_segments != p.n_segments:
         raise ShapeError(

@@ -52,7 +52,9 @@ The statistic is the whitened chi-square ``d_k = (r_k - mu)^T Sigma^-1 (r_k - mu
 * **Heavier tails.**  Where model error, not sensor noise, dominates the free residual (strong
   motion, a well-measured arm), its excursions outgrow the Gaussian law.  The calibration window's
   own largest statistic x ``TAIL_GUARD`` (1.2) and its upper ``release_p`` quantile are floors of
-  the two thresholds; with noise-dominated residuals they lie below the Gaussian ones.
+  the two thresholds; with noise-dominated residuals they lie below the Gaussian ones.  The CUSUM
+  start rule's threshold has the same kind of floor, from the calibration window's largest CUSUM
+  where Gaussian innovations would not reach it (:func:`cusum_tail_peak`).
 
 The older rules remain: ``method="max"`` (``margin`` x the largest free deviation per segment) and
 ``method="gaussian"`` (per-segment normal quantiles); see :func:`calibrate_thresholds`.
@@ -69,6 +71,7 @@ import numpy as np
 from scipy import special
 from scipy.stats import chi2, ncx2, norm
 
+from sensing.contact.change import DEFAULT_REFERENCE, innovation_inflation, mcusum_path, mcusum_threshold
 from sysid.checks import as_array
 from sysid.errors import DataError, FileFormatError, ParameterError, ShapeError
 
@@ -80,10 +83,13 @@ __all__ = [
     "false_alarm_rate",
     "statistic",
     "contiguous_pieces",
+    "whitened_innovations",
     "json_float",
     "DEFAULT_FALSE_ALARM_PER_S",
     "DEFAULT_RELEASE_P",
     "TAIL_GUARD",
+    "CUSUM_TAIL_P",
+    "cusum_tail_peak",
     "MAX_LAG",
 ]
 
@@ -95,6 +101,10 @@ DEFAULT_RELEASE_P = 0.01
 
 TAIL_GUARD = 1.2
 """The start threshold is at least this x the largest statistic of the calibration window."""
+
+CUSUM_TAIL_P = 0.05
+"""A calibration window's CUSUM peak floors the CUSUM threshold only where Gaussian innovations would
+reach it with less than this probability over the window (:func:`cusum_tail_peak`)."""
 
 MAX_LAG = 40
 """Lags [samples] of the pooled autocorrelation kept in the sufficient statistics."""
@@ -477,6 +487,12 @@ class Thresholds:
         quantile.  They are floors of the start (``TAIL_GUARD`` x the peak) and release thresholds:
         where model error makes the free residual heavier-tailed than Gaussian, the excursions the
         window showed must not read as contacts (NaN: no floor).
+    calibration_cusum_peak, cusum_reference : float
+        ``"chi2"``: the largest ``|S|`` of the CUSUM start rule over the calibration window, where
+        Gaussian innovations would reach it with less than :data:`CUSUM_TAIL_P` probability
+        (:func:`cusum_tail_peak`; NaN otherwise: no floor), and the reference value ``k_ref`` it was
+        run with (:func:`sensing.contact.change.mcusum_path`): x ``TAIL_GUARD`` a floor of the CUSUM
+        threshold of a detector with the same ``k_ref``.
     """
 
     values: np.ndarray
@@ -494,6 +510,8 @@ class Thresholds:
     levels: dict[str, float] = field(default_factory=dict)
     calibration_peak: float = math.nan
     calibration_quantile: float = math.nan
+    calibration_cusum_peak: float = math.nan
+    cusum_reference: float = math.nan
 
     def __post_init__(self) -> None:
         for name in ("values", "offset", "spread"):
@@ -515,7 +533,8 @@ class Thresholds:
     @classmethod
     def chi2(cls, noise: ResidualNoise, false_alarm_per_s: float = DEFAULT_FALSE_ALARM_PER_S,
              release_p: float = DEFAULT_RELEASE_P, *, calibration_peak: float = math.nan,
-             calibration_quantile: float = math.nan) -> Thresholds:
+             calibration_quantile: float = math.nan, calibration_cusum_peak: float = math.nan,
+             cusum_reference: float = math.nan) -> Thresholds:
         """Chi-square thresholds from noise statistics (:func:`chi2_levels`), with the floors of a
         calibration window (see the attributes)."""
         lev = chi2_levels(noise, false_alarm_per_s, release_p)
@@ -538,7 +557,8 @@ class Thresholds:
                    false_alarm_per_s=float(false_alarm_per_s), calibration_s=float(noise.duration_s),
                    n_samples=int(noise.count), noise=noise, chi2_on=float(lev["on"]), chi2_off=float(lev["off"]),
                    release_p=float(release_p), levels={k: float(v) for k, v in lev.items()},
-                   calibration_peak=float(calibration_peak), calibration_quantile=float(calibration_quantile))
+                   calibration_peak=float(calibration_peak), calibration_quantile=float(calibration_quantile),
+                   calibration_cusum_peak=float(calibration_cusum_peak), cusum_reference=float(cusum_reference))
 
     @property
     def n_segments(self) -> int:
@@ -561,6 +581,8 @@ class Thresholds:
                      release_p=json_float(self.release_p), armed=self.armed,
                      calibration_peak=json_float(self.calibration_peak),
                      calibration_quantile=json_float(self.calibration_quantile),
+                     calibration_cusum_peak=json_float(self.calibration_cusum_peak),
+                     cusum_reference=json_float(self.cusum_reference),
                      levels={k: json_float(v) for k, v in self.levels.items()}, noise=self.noise.to_dict())
         return d
 
@@ -573,7 +595,9 @@ class Thresholds:
                 noise = ResidualNoise.from_dict(d["noise"], source=source)
                 return cls.chi2(noise, _float(d.get("false_alarm_per_s")), _float(d.get("release_p")),
                                 calibration_peak=_float(d.get("calibration_peak")),
-                                calibration_quantile=_float(d.get("calibration_quantile")))
+                                calibration_quantile=_float(d.get("calibration_quantile")),
+                                calibration_cusum_peak=_float(d.get("calibration_cusum_peak")),
+                                cusum_reference=_float(d.get("cusum_reference")))
             return cls(values=d["values_Nm"], offset=d["offset_Nm"], spread=d["spread_Nm"],
                        method=method, margin=_float(d.get("margin")),
                        false_alarm_per_s=_float(d.get("false_alarm_per_s")),
@@ -594,6 +618,7 @@ def calibrate_thresholds(
     false_alarm_per_s: float = DEFAULT_FALSE_ALARM_PER_S,
     release_p: float = DEFAULT_RELEASE_P,
     skip_s: float = 0.2,
+    cusum_reference: float | None = None,
 ) -> Thresholds:
     """Thresholds from the residual of free motion (see the module notes).
 
@@ -617,6 +642,9 @@ def calibrate_thresholds(
         ``"chi2"``: per-sample exceedance probability of the release level.
     skip_s
         The observer's start-up transient to leave out [s] (the residual starts at 0).
+    cusum_reference
+        ``"chi2"``: ``k_ref`` of the CUSUM start rule whose calibration peak is recorded (the floor
+        of its threshold; default :data:`sensing.contact.change.DEFAULT_REFERENCE`).
 
     Returns
     -------
@@ -641,8 +669,12 @@ def calibrate_thresholds(
         noise = ResidualNoise.from_residual(tk, r)
         plain = Thresholds.chi2(noise, false_alarm_per_s, release_p)
         d = statistic(r, plain)
+        k_ref = DEFAULT_REFERENCE if cusum_reference is None else float(cusum_reference)
+        w = whitened_innovations(tk, r, noise)
+        c_peak = cusum_tail_peak(mcusum_path(w, k_ref, pieces=contiguous_pieces(tk)), k_ref, noise.n_segments)
         return Thresholds.chi2(noise, false_alarm_per_s, release_p, calibration_peak=float(d.max()),
-                               calibration_quantile=float(np.quantile(d, 1.0 - release_p)))
+                               calibration_quantile=float(np.quantile(d, 1.0 - release_p)),
+                               calibration_cusum_peak=c_peak, cusum_reference=k_ref)
     offset = r.mean(axis=0)
     dev = r - offset
     spread = dev.std(axis=0, ddof=1)
@@ -674,6 +706,47 @@ def statistic(tau: np.ndarray, thresholds: Thresholds) -> np.ndarray:
     chol = np.linalg.cholesky(noise.covariance)
     y = np.linalg.solve(chol, (np.asarray(tau, dtype=np.float64) - noise.mean).T)
     return np.sum(y * y, axis=0)
+
+
+def cusum_tail_peak(path: np.ndarray, k_ref: float, n: int, p_gauss: float = CUSUM_TAIL_P) -> float:
+    """The largest ``|S|`` of a calibration window's CUSUM ``path (N,)`` where Gaussian innovations
+    would exceed it with probability below ``p_gauss`` over the window's ``N`` samples, else NaN.
+
+    With i.i.d. ``N(0, I_n)`` innovations the first passage over ``h`` is near geometric with the
+    chain's ARL(h) (:func:`sensing.contact.change.mcusum_arl`), so ``P(max > h) = 1 - exp(-N / ARL(h))``:
+    the peak counts as heavy-tailed where it exceeds ``h`` with ``ARL(h) = N / -log(1 - p_gauss)``.
+    """
+    path = np.asarray(path, dtype=np.float64)
+    if path.size == 0 or not np.all(np.isfinite(path)):
+        return math.nan
+    peak = float(path.max())
+    arl = path.size / -math.log1p(-p_gauss)
+    arl = 2.0 ** (math.ceil(4.0 * math.log2(max(arl, 2.0))) / 4.0)  # rounded up to 2^(1/4) steps (cached)
+    return peak if peak > mcusum_threshold(int(n), float(k_ref), arl) else math.nan
+
+
+def whitened_innovations(t: Any, tau: Any, noise: ResidualNoise) -> np.ndarray:
+    """The CUSUM's input ``w (N, n)`` for a residual ``tau (N, n)`` [N m] at times ``t (N,)`` [s].
+
+    ``e_k = x_k - sum_i phi_i x_{k-i}`` (``x = tau - mu``; the lags restart after a gap, as the
+    online detector's do), ``w_k = L^-1 e_k / sqrt(s_e c)`` with ``c`` the estimation inflation
+    (:func:`sensing.contact.change.innovation_inflation`); all NaN while that is not finite.
+    """
+    t = np.asarray(t, dtype=np.float64).ravel()
+    x = np.asarray(tau, dtype=np.float64) - noise.mean
+    n = noise.n_segments
+    infl = innovation_inflation(n, noise.dof, noise.mean_count)
+    if not math.isfinite(infl):
+        return np.full(x.shape, np.nan)
+    phi = noise.ar
+    e = x.copy()
+    for a, b in contiguous_pieces(t):
+        for lag in range(1, phi.size + 1):
+            if b - a > lag:
+                e[a + lag:b] -= phi[lag - 1] * x[a:b - lag]
+    chol = np.linalg.cholesky(noise.covariance)
+    y = np.linalg.solve(chol, e.T).T
+    return y / math.sqrt(noise.innovation_ratio * infl)
 
 
 def false_alarm_rate(t: Any, tau: Any, thresholds: Thresholds) -> tuple[float, float]:

@@ -41,7 +41,7 @@ from typing import Any
 import numpy as np
 from numba import njit
 
-from sensing.contact.change import DEFAULT_REFERENCE, innovation_inflation, mcusum_threshold
+from sensing.contact.change import DEFAULT_REFERENCE, cusum_threshold, innovation_inflation
 from sensing.contact.isolation import (
     ARCS_PER_SEGMENT,
     DECISION_MARGIN,
@@ -57,7 +57,7 @@ from sensing.contact.isolation import (
     point_jacobian,
     whiten_columns,
 )
-from sensing.contact.noise import ResidualNoise, Thresholds, json_float
+from sensing.contact.noise import TAIL_GUARD, ResidualNoise, Thresholds, json_float
 from sensing.contact.records import ContactEvent
 from sensing.contact.refine import peak_window
 from sysid.checks import as_array
@@ -344,7 +344,10 @@ class ContactDetector:
     change
         Start rule: ``"chi2"`` (``d >= h_on``) or ``"cusum"``: the multivariate CUSUM of the whitened
         AR innovations, its threshold set for the same false-alarm rate per second
-        (:mod:`sensing.contact.change`); the release is the chi-square one in both.
+        (:mod:`sensing.contact.change`) and floored, where the calibration window's innovations
+        were heavier-tailed than Gaussian, at ``TAIL_GUARD`` x that window's largest CUSUM
+        (:attr:`Thresholds.calibration_cusum_peak`, for the same ``cusum_reference``); the release is
+        the chi-square one in both.
     cusum_reference
         ``k_ref`` of the CUSUM (innovation standard deviations; half the shift detected fastest).
     """
@@ -424,6 +427,8 @@ class ContactDetector:
         self._false_alarm = thresholds.false_alarm_per_s
         self._release_p = thresholds.release_p
         self.initial_thresholds = thresholds
+        self._cusum_floor = float(thresholds.calibration_cusum_peak)
+        self._cusum_floor_reference = float(thresholds.cusum_reference)
         self.events: list[ContactEvent] = []
         self._install(thresholds)
         self.reset(0.0)
@@ -444,13 +449,16 @@ class ContactDetector:
         self._mean_factor = noise.mean_factor
         infl = innovation_inflation(self.n, noise.dof, noise.mean_count)
         if math.isfinite(thr.chi2_on) and math.isfinite(infl):
-            rate = thr.false_alarm_per_s
-            self._fcfg[_F_CH] = mcusum_threshold(self.n, float(self._fcfg[_F_CK]), 1.0 / (rate * noise.dt_s))
+            k_ref = float(self._fcfg[_F_CK])
+            floor = self._cusum_floor if abs(self._cusum_floor_reference - k_ref) <= 1e-12 * k_ref else math.nan
+            self._fcfg[_F_CH] = cusum_threshold(self.n, k_ref, thr.false_alarm_per_s, noise.dt_s, floor, TAIL_GUARD)
             self._fcfg[_F_CSC] = 1.0 / math.sqrt(noise.innovation_ratio * infl)
         else:  # not armed
             self._fcfg[_F_CH] = math.inf
             self._fcfg[_F_CSC] = 0.0
         self.settings["cusum_threshold"] = json_float(self._fcfg[_F_CH])
+        self.settings["cusum_floor"] = json_float(TAIL_GUARD * self._cusum_floor) if abs(
+            self._cusum_floor_reference - float(self._fcfg[_F_CK])) <= 1e-12 * float(self._fcfg[_F_CK]) else None
         count = noise.count
         self._icfg[_C_NEXT] = count + max(50, min(int(0.5 * count), 3000))  # recompute after 1.5 x the data
 
@@ -460,7 +468,9 @@ class ContactDetector:
         try:
             thr = Thresholds.chi2(noise, self._false_alarm, self._release_p,
                                   calibration_peak=self.initial_thresholds.calibration_peak,
-                                  calibration_quantile=self.initial_thresholds.calibration_quantile)
+                                  calibration_quantile=self.initial_thresholds.calibration_quantile,
+                                  calibration_cusum_peak=self._cusum_floor,
+                                  cusum_reference=self._cusum_floor_reference)
         except DataError:  # a degenerate interim covariance: keep the current thresholds, try again later
             self._icfg[_C_NEXT] = int(self._ist[_S_COUNT]) + 50
             return

@@ -162,3 +162,26 @@ def test_bad_options_are_clear_errors(scenario, capsys):
     assert "only one of" in capsys.readouterr().err
     assert main([*base, "--out", str(root / "x6"), "--observer", "kalman"]) == 2
     assert "momentum" in capsys.readouterr().err
+
+
+def test_cusum_start_rule_from_the_command_line(scenario, capsys):
+    root, files, _ = scenario
+    out = root / "cusum"
+    rc = main(["observe", str(files["params"]), str(files["mcap"]), "--manifest", str(files["manifest"]),
+               "--out", str(out), "--change", "cusum"])
+    assert rc == 0, capsys.readouterr().err
+    doc = json.loads((out / "events.json").read_text())
+    assert doc["settings"]["detect"]["change"] == "cusum"
+    assert doc["settings"]["detect"]["cusum_threshold"] > 0  # armed on the 5-s free window
+    truth = json.loads(files["truth"].read_text())["events"]
+    # the same contacts as the chi-square rule's test: each inside an event that starts no later than
+    # 0.25 s after it (the CUSUM also sums the slow drift of the model error in free motion, so an
+    # event may start before the contact and run into it: the benchmark counts such starts as false)
+    for c, e in zip(truth, _matches(doc["events"], truth)):
+        assert e is not None, c
+        assert e["start_s"] - c["start_s"] < 0.25
+    base = ["observe", str(files["params"]), str(files["mcap"]), "--manifest", str(files["manifest"])]
+    assert main([*base, "--out", str(root / "c1"), "--change", "glr"]) == 2
+    assert "chi2 or cusum" in capsys.readouterr().err
+    assert main([*base, "--out", str(root / "c2"), "--change", "cusum", "--method", "max"]) == 2
+    assert "--method chi2" in capsys.readouterr().err

@@ -3,14 +3,22 @@ its detection delay through the detector, on synthetic residuals with known trut
 
 from __future__ import annotations
 
+import dataclasses
+import json
 import math
 
 import numpy as np
 import pytest
 from scipy.signal import lfilter
 
-from sensing.contact.change import innovation_inflation, mcusum_arl, mcusum_threshold, siegmund_arl
-from sensing.contact.noise import calibrate_thresholds
+from sensing.contact.change import (
+    innovation_inflation,
+    mcusum_arl,
+    mcusum_path,
+    mcusum_threshold,
+    siegmund_arl,
+)
+from sensing.contact.noise import TAIL_GUARD, Thresholds, calibrate_thresholds
 from sensing.contact.online import ContactDetector, detect_contacts
 from sysid.errors import ParameterError
 from sysid.model.params import arm_001
@@ -156,3 +164,74 @@ def test_release_ends_event_and_chi2_rule_unchanged() -> None:
     assert np.all(tr_x.cusum == 0.0)
     with pytest.raises(ParameterError):
         ContactDetector(PARAMS, thr, change="glr")
+
+
+def test_offline_cusum_path_has_the_chain_run_length() -> None:
+    rng = np.random.default_rng(21)
+    n, k_ref = 3, 0.75
+    h = mcusum_threshold(n, k_ref, 50.0)
+    pieces, length = 2000, 500
+    w = rng.standard_normal((pieces * length, n))
+    bounds = [(length * i, length * (i + 1)) for i in range(pieces)]
+    path = mcusum_path(w, k_ref, pieces=bounds).reshape(pieces, length)
+    over = path > h
+    assert over.any(axis=1).all()  # 500 samples = 10 ARLs: every piece alarms
+    runs = np.argmax(over, axis=1) + 1.0
+    # the Markov chain (160 cells) against the recursion run offline: 4 standard errors of 2000 near
+    # geometric run lengths (~2.2 % of the mean) plus 1 % for the discretisation
+    assert runs.mean() == pytest.approx(50.0, abs=4 * runs.std() / math.sqrt(pieces) + 0.5)
+    # the recursion agrees with the plain-numpy one of the tests on the same draws
+    ref = np.zeros(n)
+    for k in range(length):
+        v = ref + w[k]
+        c = float(np.linalg.norm(v))
+        ref = v * (1 - k_ref / c) if c > k_ref else 0.0 * v
+        assert path[0, k] == pytest.approx(float(np.linalg.norm(ref)), abs=1e-12)
+
+
+def heavy_noise(rng: np.random.Generator, n_samples: int) -> np.ndarray:
+    """AR(1) noise whose innovations are Student-t with 2.5 dof (heavy tails, as model error gives)."""
+    w = rng.standard_t(2.5, (n_samples + 500, N)) @ MIX.T
+    x = lfilter([1.0], [1.0, -0.6], w, axis=0)[500:]
+    return x / x.std(axis=0) * SD
+
+
+def test_heavy_tailed_calibration_floors_the_cusum_threshold() -> None:
+    rng = np.random.default_rng(22)
+    x = heavy_noise(rng, 50_000)
+    t = np.arange(x.shape[0]) * DT
+    cal = 3000  # 30 s of free motion
+    rate = 1e-3  # [1/s]
+    thr = calibrate_thresholds(t[:cal], x[:cal], false_alarm_per_s=rate, skip_s=0.0)
+    chain = mcusum_threshold(N, 1.0, 1.0 / (rate * DT))
+    # t(2.5) innovations: the window's CUSUM outgrows what Gaussian ones reach in 3000 samples
+    assert math.isfinite(thr.calibration_cusum_peak) and thr.cusum_reference == 1.0
+    bare = dataclasses.replace(thr, calibration_cusum_peak=math.nan)
+    q = np.broadcast_to(Q0, x.shape)
+    counts = {}
+    for name, th in (("floor", thr), ("chain", bare)):
+        _, tr, det = detect_contacts(t[cal:], q[cal:], x[cal:], th, PARAMS, adapt=False, skip_s=0.0,
+                                     change="cusum", arcs_per_segment=1)
+        counts[name] = starts(tr.in_event)
+        if name == "floor":  # the floor is the calibration peak x the chi-square rule's guard factor
+            assert det.settings["cusum_threshold"] == pytest.approx(max(chain, TAIL_GUARD * thr.calibration_cusum_peak))
+            assert det.settings["cusum_threshold"] > chain
+    # 470 s of heavy-tailed free motion: the Gaussian chain's threshold alarms far above the wanted
+    # 0.47 events, the floored one at least halves that (computed on this seed: see the counts)
+    assert counts["chain"] >= 5
+    assert counts["floor"] <= counts["chain"] / 2
+
+
+def test_gaussian_calibration_sets_no_cusum_floor() -> None:
+    rng = np.random.default_rng(23)
+    x = ar_noise(rng, 3000, (0.6,))
+    t = np.arange(x.shape[0]) * DT
+    thr = calibrate_thresholds(t, x, skip_s=0.0)
+    # Gaussian innovations reach past the 5 % level of the window's own maximum in 5 % of windows:
+    # this seed's does not, so there is no floor and the chain's threshold stands (the JSON round trip keeps it)
+    assert math.isnan(thr.calibration_cusum_peak)
+    again = Thresholds.from_dict(json.loads(json.dumps(thr.to_dict())))
+    assert math.isnan(again.calibration_cusum_peak) and again.cusum_reference == 1.0
+    heavy = calibrate_thresholds(t, heavy_noise(rng, 3000), skip_s=0.0)
+    back = Thresholds.from_dict(json.loads(json.dumps(heavy.to_dict())))
+    assert back.calibration_cusum_peak == pytest.approx(heavy.calibration_cusum_peak, rel=1e-12)
