@@ -3,8 +3,9 @@
 ``integrator`` runs single and batch simulations (:func:`simulate`, :func:`simulate_batch`)
 and makes command signals; ``kernels`` holds the numba-compiled right-hand sides and the
 Rodas4 stepper; ``contact`` the wall and force-pulse models; ``rod`` a discretised elastic rod
-(a plant outside the PCC model's assumptions, for mismatch benchmarks); ``spatial`` and
-``spatial_kernels`` the simulator of spatial (3D) arms in ``(dx, dy, dL)``.  Names load on first use, so
+(a plant outside the PCC model's assumptions, for mismatch benchmarks); ``spatial``,
+``spatial_rosw`` (Rosenbrock-W, the default) and ``spatial_kernels`` (Rodas4) the simulator of
+spatial (3D) arms in ``(dx, dy, dL)``.  Names load on first use, so
 that importing the package does not compile anything.
 """
 

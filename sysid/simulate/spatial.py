@@ -4,9 +4,12 @@
 :class:`sysid.model.spatial.SpatialPCC` with the efforts ``e = gain * x2`` of the double-pole filters
 ``gain / (gamma s + 1)^2`` driven by zero-order-held commands delayed by each actuator's dead time
 (a ``gamma`` of 0 passes the command through), and known point loads (:class:`KnownLoad`: a force at a backbone point, zero-order held
-over its own time samples).  The kernels are in :mod:`sysid.simulate.spatial_kernels` (a second,
-scalar implementation of the model; the tests compare the two) and the integrator is Rodas4
-(Hairer & Wanner, IV.7) with exact landing on every command and load change.
+over its own time samples).  The default integrator is the Rosenbrock-W method ROS34PW2 (Rang &
+Angermann, 2005) of :mod:`sysid.simulate.spatial_rosw`, on a lean compiled model evaluation and with
+a Jacobian kept over many steps (a W-method keeps its order with it); the earlier compiled Rodas4
+(Hairer & Wanner, IV.7) of :mod:`sysid.simulate.spatial_kernels` stays selectable
+(``method="rodas4"``).  Both are scalar implementations of the model (the tests compare them with
+it) and land exactly on every command and load change.
 """
 
 from __future__ import annotations
@@ -26,11 +29,23 @@ from sysid.errors import DataError, ParameterError
 from sysid.model.spatial import SpatialPCC
 from sysid.model.spatial_params import SpatialArmParams
 from sysid.simulate import spatial_kernels as kern
+from sysid.simulate import spatial_rosw as rosw
 
-__all__ = ["KnownLoad", "SpatialSimResult", "pack_spatial", "simulate_spatial", "simulate_spatial_batch",
-           "spatial_accelerations"]
+__all__ = ["DEFAULT_ATOL", "DEFAULT_RTOL", "METHODS", "W_JACOBIAN_EVERY", "KnownLoad",
+           "SpatialSimResult", "pack_spatial", "simulate_spatial", "simulate_spatial_batch", "spatial_accelerations"]
 
 _MAX_STEPS = 2_000_000
+METHODS = ("ros34pw2", "ros34pw3", "rodas4")
+"""Integrators of :func:`simulate_spatial`: two Rosenbrock-W methods and the earlier Rodas4."""
+DEFAULT_RTOL, DEFAULT_ATOL = 5e-5, 1e-6
+"""Default tolerances [-, m and m/s]: a ``q`` error under 1e-5 m over 10 s (see :func:`simulate_spatial`)."""
+W_JACOBIAN_EVERY = 20
+_FILTER_RTOL = 1e-7  # the filter states' tolerance relative to the largest command, at most
+"""Accepted steps between Jacobians of the W-methods by default."""
+_W_CONTROL = np.array([0.9, 5.0, 6.0, 0.0])
+# step control of the W-methods: safety factor, largest decrease and increase, no Jacobian on a
+# rejection (a rejection is for accuracy; a W-method's order does not depend on the Jacobian)
+_TABLEAU = {name: rosw.transformed_tableau(name) for name in rosw.TABLEAUX}
 _STATUS = {
     kern.TOO_MANY_STEPS: "too many steps; raise max_steps or loosen rtol",
     kern.STEP_UNDERFLOW: "the step size underflowed (a discontinuity or an unstable arm); check the parameters",
@@ -229,6 +244,40 @@ def _schedule(t_u: np.ndarray, u: np.ndarray, dead: np.ndarray, loads: Sequence[
     return np.ascontiguousarray(brk), np.ascontiguousarray(ucmd), fl
 
 
+def _filter_outputs(brk: np.ndarray, ucmd: np.ndarray, x0: np.ndarray, gamma: np.ndarray, tout: np.ndarray
+                    ) -> np.ndarray:
+    """Double-pole filter states ``(N, m, 2)`` at ``tout`` in closed form, from ``x0 (m, 2)`` at ``brk[0]``.
+
+    Over an interval with held input ``u`` and ``tau = (t - t_b) / gamma``: ``x1 = u + a e^-tau``,
+    ``x2 = u + (b + a tau) e^-tau`` with ``a = x1(t_b) - u``, ``b = x2(t_b) - u``; a pass-through
+    actuator holds ``x1 = x2 = u``.  The integrator carries the same states to its tolerance; the
+    outputs (and so the efforts) take the exact ones, which no interpolation between steps limits.
+    """
+    m = x0.shape[0]
+    out = np.empty((tout.size, m, 2))
+    live = gamma > kern.GAMMA_ZERO
+    g = np.where(live, gamma, 1.0)
+    x1, x2 = x0[:, 0].copy(), x0[:, 1].copy()
+    n_br = brk.size - 1
+    idx = np.clip(np.searchsorted(brk, tout, side="right") - 1, 0, n_br - 1)
+    bounds = np.searchsorted(idx, np.arange(n_br + 1))
+    for b in range(n_br):
+        ub = ucmd[b]
+        x1 = np.where(live, x1, ub)
+        x2 = np.where(live, x2, ub)
+        a, c = x1 - ub, x2 - ub
+        lo, hi = bounds[b], bounds[b + 1]
+        if hi > lo:
+            tau = np.where(live, (tout[lo:hi, None] - brk[b]) / g, 0.0)
+            e = np.exp(-tau)
+            out[lo:hi, :, 0] = ub + a * e
+            out[lo:hi, :, 1] = ub + (c + a * tau) * e
+        tau_end = np.where(live, (brk[b + 1] - brk[b]) / g, 0.0)
+        e = np.exp(-tau_end)
+        x1, x2 = ub + a * e, ub + (c + a * tau_end) * e
+    return out
+
+
 def simulate_spatial(
     params: SpatialArmParams,
     t_u: Any,
@@ -241,11 +290,12 @@ def simulate_spatial(
     qd0: Any = None,
     loads: Sequence[KnownLoad] = (),
     filter0: Any = None,
-    rtol: float = 1e-6,
-    atol: float = 1e-8,
+    rtol: float = DEFAULT_RTOL,
+    atol: float = DEFAULT_ATOL,
     max_steps: int = _MAX_STEPS,
+    method: str = "ros34pw2",
     jacobian: str = "local",
-    jacobian_every: int = 1,
+    jacobian_every: int | None = None,
 ) -> SpatialSimResult:
     """Simulate a spatial arm from rest (or ``q0, qd0``) under held commands and known loads.
 
@@ -271,18 +321,29 @@ def simulate_spatial(
         Initial filter states; default at rest at ``u[0]``.
     rtol, atol
         Step-size control: relative, and absolute on ``q`` [m] and ``q'`` [m/s]; the filter states
-        use ``rtol`` times the largest command as their absolute tolerance.
+        use ``min(rtol, 1e-7)`` times the largest command as their absolute tolerance (the linear
+        filters cost no extra steps at that tolerance, and the efforts are outputs).  The defaults keep the
+        ``q`` error of 10 s of a SoPrA-like 3-segment arm under random pressure steps below 1e-5 m
+        (a tenth of mocap noise; ``benchmarks/simulate_spatial.py`` prints it against a tight run).
     max_steps
         Limit of attempted steps.
+    method
+        ``"ros34pw2"`` (default: Rosenbrock-W of order 3, L-stable, on the lean model evaluation of
+        :mod:`sysid.simulate.spatial_rosw`), ``"ros34pw3"`` (Rosenbrock-W, order 4 with a fresh
+        Jacobian, 3 with a kept one) or ``"rodas4"`` (the earlier compiled Rodas4 of
+        :mod:`sysid.simulate.spatial_kernels`, kept as the baseline).  A W-method keeps its order
+        with a kept Jacobian.
     jacobian
-        How ``dq''/dq`` is differenced: ``"local"`` recomputes only the perturbed segment's local
-        terms in each column; ``"fd"`` evaluates the whole model per column (the original path,
-        kept as the baseline).  Both give the same Jacobian up to round-off.
+        ``"rodas4"`` only: how ``dq''/dq`` is differenced: ``"local"`` recomputes only the perturbed
+        segment's local terms in each column; ``"fd"`` evaluates the whole model per column (the
+        original path).  Both give the same Jacobian up to round-off.  The W-methods difference the
+        lean model, one full evaluation per column.
     jacobian_every
-        Accepted steps between Jacobian refreshes (>= 1); it is also refreshed at every command or
-        load change and before a rejected step is retried.  1 (the default) is exact Rodas4; more
-        makes Rodas4 (not a W-method) lose order, which pays only at loose ``rtol`` (see
-        ``benchmarks/simulate_spatial.py``).
+        Accepted steps between Jacobian refreshes (>= 1).  Default 1 for ``"rodas4"`` (exact
+        Rodas4; more makes it, not a W-method, lose order), which also refreshes it at every
+        command or load change and before a rejected step is retried with an older one; default
+        ``W_JACOBIAN_EVERY`` for the W-methods, which keep their order with any Jacobian and keep
+        it across breaks and rejections.
 
     Returns
     -------
@@ -316,8 +377,14 @@ def simulate_spatial(
         tout = np.atleast_1d(np.asarray(t_out, dtype=np.float64))
         if tout.ndim != 1 or np.any(np.diff(tout) <= 0) or tout[0] < tu[0] or tout[-1] > t_stop:
             raise DataError(f"t_out: expected increasing times inside [{tu[0]}, {t_stop}] s")
+    if method not in METHODS:
+        raise ParameterError(f"method: expected one of {', '.join(METHODS)}, got {method!r}")
     if jacobian not in ("local", "fd"):
         raise ParameterError(f"jacobian: expected 'local' or 'fd', got {jacobian!r}")
+    if jacobian == "fd" and method != "rodas4":
+        raise ParameterError("jacobian: 'fd' selects Rodas4's original differences; pass method='rodas4' with it")
+    if jacobian_every is None:
+        jacobian_every = 1 if method == "rodas4" else W_JACOBIAN_EVERY
     if isinstance(jacobian_every, bool) or not isinstance(jacobian_every, (int, np.integer)) or jacobian_every < 1:
         raise ParameterError(f"jacobian_every: expected an integer >= 1 (accepted steps), got {jacobian_every!r}")
     for ld in loads:
@@ -341,13 +408,19 @@ def simulate_spatial(
     lpts = np.array([[float(ld.segment), ld.s] for ld in loads]) if loads else np.zeros((1, 2))
     pk = pack_spatial(params)
     at = np.concatenate([np.full(2 * nq, float(atol)),
-                         np.full(2 * m, max(float(rtol) * float(np.abs(ua).max(initial=0.0)), 1e-300))])
+                         np.full(2 * m, max(min(float(rtol), _FILTER_RTOL) * float(np.abs(ua).max(initial=0.0)),
+                                             1e-300))])
     y_out = np.zeros((tout.size, y0.size))
     stats = np.zeros(5, dtype=np.int64)
     h0 = min(0.01, 0.1 * (t_stop - tu[0]))
-    status = kern.solve(*(pk[k] for k in _KERNEL_ORDER), lpts, pk["act"], brk, ucmd, fl, y0, tout, float(rtol),
-                        at, h0, int(max_steps), int(jacobian_every), jacobian == "local", y_out,
-                        stats)
+    if method == "rodas4":
+        status = kern.solve(*(pk[k] for k in _KERNEL_ORDER), lpts, pk["act"], brk, ucmd, fl, y0, tout,
+                            float(rtol), at, h0, int(max_steps), int(jacobian_every), jacobian == "local", y_out,
+                            stats)
+    else:
+        status = rosw.solve_w(*(pk[k] for k in _KERNEL_ORDER), lpts, pk["act"], brk, ucmd, fl, y0, tout,
+                              float(rtol), at, h0, int(max_steps), int(jacobian_every), _TABLEAU[method],
+                              _W_CONTROL, y_out, stats)
     if status != kern.OK:
         raise DataError(f"simulate_spatial: {_STATUS[status]}")
     idx = np.searchsorted(tu, tout, side="right") - 1
@@ -355,15 +428,15 @@ def simulate_spatial(
     dead = params.actuation.dead_time
     u_held = np.stack([ua[np.maximum(np.searchsorted(tu + dead[j], tout, side="right") - 1, 0), j]
                        for j in range(m)], axis=-1)
-    x1, x2 = y_out[:, 2 * nq:2 * nq + m], y_out[:, 2 * nq + m:]
+    filt = _filter_outputs(brk, ucmd, y0[2 * nq:].reshape(2, m).T, params.actuation.gamma, tout)
     passthrough = params.actuation.gamma <= kern.GAMMA_ZERO
-    effort = params.actuation.gain * np.where(passthrough, u_held, x2)
+    effort = params.actuation.gain * np.where(passthrough, u_held, filt[:, :, 1])
     if params.actuation.kind == "tendon":
         effort = np.maximum(effort, 0.0)
     names = ("steps", "rejected", "rhs_evaluations", "jacobian_evaluations", "lu_decompositions")
     return SpatialSimResult(
         t=tout, u=u_out, q=np.ascontiguousarray(y_out[:, :nq]), qd=np.ascontiguousarray(y_out[:, nq:2 * nq]),
-        effort=effort, filter_state=np.stack([x1, x2], axis=-1), params=params,
+        effort=effort, filter_state=filt, params=params,
         stats=MappingProxyType({k: int(v) for k, v in zip(names, stats)}),
     )
 
