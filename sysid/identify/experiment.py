@@ -46,11 +46,12 @@ class Experiment:
     command_unit
         The unit of ``u`` (kept for the record).
     f_ext
-        Optional ``(N, 2)`` known external point force [N] in the base frame.
+        Optional ``(N, 2)`` known external point force [N] in the base frame (``(N, 3)`` for a
+        spatial arm, whose base frame is 3D).
     f_ext_point
         ``(segment, s)``: where ``f_ext`` acts (0-based segment index, arc length [m] along it).
     f_ext_record
-        Optional ``(t_f (K,) [s], f (K, 2) [N])``: the same force on its own clock (a load cell's
+        Optional ``(t_f (K,) [s], f (K, 2 or 3) [N])``: the same force on its own clock (a load cell's
         samples, each held until the next, on the clock of ``t``).  The output-error simulations
         then apply it at its own change times instead of at the samples of ``t`` (a load released
         between two mocap frames is released when it was); ``f_ext`` still serves the equations.
@@ -84,7 +85,7 @@ class Experiment:
             )
         object.__setattr__(self, "t", t)
         n_t = t.size
-        for fname, width in (("u", None), ("q", None), ("qd", "q"), ("qdd", "q"), ("q_var", "q"), ("f_ext", 2)):
+        for fname, width in (("u", None), ("q", None), ("qd", "q"), ("qdd", "q"), ("q_var", "q"), ("f_ext", (2, 3))):
             val = getattr(self, fname)
             if val is None:
                 continue
@@ -99,6 +100,11 @@ class Experiment:
             if isinstance(want, int) and arr.shape[1] != want:
                 raise ShapeError(
                     f"experiment {self.name!r}: {fname} must have {want} columns, got {arr.shape[1]}"
+                )
+            if isinstance(want, tuple) and arr.shape[1] not in want:
+                raise ShapeError(
+                    f"experiment {self.name!r}: {fname} must have 2 columns (planar) or 3 (spatial), "
+                    f"got {arr.shape[1]}"
                 )
             object.__setattr__(self, fname, arr)
         for fname in ("u", "q"):
@@ -115,9 +121,10 @@ class Experiment:
             if self.f_ext is None:
                 raise DataError(f"experiment {self.name!r}: f_ext_record given without f_ext (the force on t)")
             t_f, f = (_ro(np.ravel(self.f_ext_record[0])), _ro(self.f_ext_record[1]))
-            if f.ndim != 2 or f.shape != (t_f.size, 2):
+            if f.ndim != 2 or f.shape != (t_f.size, self.f_ext.shape[1]):
                 raise ShapeError(
-                    f"experiment {self.name!r}: f_ext_record must be (t_f (K,), f (K, 2)), got "
+                    f"experiment {self.name!r}: f_ext_record must be (t_f (K,), f (K, {self.f_ext.shape[1]})) "
+                    "like f_ext, got "
                     f"{np.shape(self.f_ext_record[0])} and {np.shape(self.f_ext_record[1])}"
                 )
             if t_f.size < 1 or not np.all(np.isfinite(t_f)) or np.any(np.diff(t_f) <= 0) or not np.all(np.isfinite(f)):
