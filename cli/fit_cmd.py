@@ -32,6 +32,11 @@ summary, the same keys in ``[metrics]`` of params.toml, labelled tables in the r
 model does not fit the data (residuals not white, above the noise, records that disagree, held-out
 error above the in-sample one: :mod:`sysid.identify.mismatch`) ``model_mismatch`` is true and
 the intervals are marked as not to be trusted.
+
+A manifest with ``[arm] model = "spatial"`` (a pneumatic trunk, ``q = (dx, dy, dL)`` per segment,
+:mod:`sensing.io.manifest_spatial`) routes to the spatial fit (:mod:`cli.spatial_cmd`): masses from
+``--mass-kg`` or ``--arm``, gravity from the manifest, the same held-out rules, ``params.toml`` a
+spatial parameter file with intervals and the mismatch flag.
 """
 
 from __future__ import annotations
@@ -122,6 +127,9 @@ def fit(
         "--per-segment-damping/--shared-damping", help="One damping per segment (default: shared).")] = None,
     share_gamma: Annotated[bool | None, typer.Option(
         "--share-gamma/--per-actuator-gamma", help="One actuator time constant for all actuators.")] = None,
+    gamma_mode: Annotated[str | None, typer.Option(
+        "--gamma-mode", help="Spatial arms: chamber (default: one time constant per chamber), segment or shared.")
+    ] = None,
     known_stiffness: Annotated[float | None, typer.Option(
         "--known-stiffness", help="Known stiffness \\[N m/rad] fixing the absolute scale.")] = None,
     known_damping: Annotated[float | None, typer.Option(
@@ -182,6 +190,32 @@ def fit(
     held = read_actuators_toml(actuators_file) if actuators_file is not None else None  # its form, before the data
     if no_holdout and holdout is not None:
         raise DataError(f"--holdout {holdout} and --no-holdout: give one of them")
+    from sensing.pipeline.spatial_load import is_spatial_manifest
+
+    if is_spatial_manifest(_manifest_arg(manifest) if manifest else (beside_manifests(recordings[:1]) or None)):
+        from cli.spatial_cmd import refuse_planar_options, run_spatial_fit
+
+        refuse_planar_options({"--known-load": known_load, "--load-manifest": load_manifest, "--gravity": gravity,
+                               "--settings": settings_file, "--share-dead-time": share_dead_time,
+                               "--per-segment-stiffness": per_segment_stiffness,
+                               "--per-segment-damping": per_segment_damping, "--share-gamma": share_gamma,
+                               "--known-stiffness": known_stiffness, "--known-damping": known_damping,
+                               "--known-segment": known_segment, "--q-source": q_source, "--n-refine": n_refine,
+                               "--initial-state": initial_state, "--swap-check": swap_check,
+                               "--actuator-outputs": actuator_outputs, "--actuators": actuators_file})
+        run_spatial_fit(recordings, out, _manifest_arg(manifest), mass_kg=mass_kg, arm=arm,
+                        holdout="none" if no_holdout else (holdout or "auto"), figures=figures, force=force,
+                        load_options={"smoother": smoother, "max_bridge_s": max_bridge_s if max_bridge_s is not None
+                                      else 0.2, "min_duration_s": min_duration_s if min_duration_s is not None else 1.0,
+                                      "measurement_var": measurement_var, "straight": parse_straight(straight),
+                                      "q_checks": None if q_checks else "warn"},
+                        fit_options={"gamma_grid": gamma_grid, "dead_time_grid": dead_time_grid,
+                                     "gamma_mode": gamma_mode, "max_nfev": max_nfev, "bootstrap": bootstrap,
+                                     "seed": seed}, say=Stage())
+        return
+    if gamma_mode is not None:
+        raise DataError("--gamma-mode: for spatial arms only (manifest [arm] model = \"spatial\"); planar arms take "
+                        "--share-gamma/--per-actuator-gamma")
     say = Stage()
     settings = settings_from_options(settings_file, {
         "gamma_grid": gamma_grid, "dead_time_grid": dead_time_grid,

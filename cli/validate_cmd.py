@@ -13,7 +13,8 @@ in a viewer); it is built atomically and an existing one is replaced only with `
 Progress goes to stderr, a JSON summary to stdout.  Every fit % says whether it is held-out or
 in-sample (``fit_basis``): a recording whose checksum is among the fit's inputs in PARAMS'
 provenance is in-sample unless the fit held it out whole
-(:func:`sensing.pipeline.holdout.validation_basis`).
+(:func:`sensing.pipeline.holdout.validation_basis`).  A spatial params.toml (``[arm] model =
+"spatial"``) is scored per coordinate ``(dx, dy, dL)`` of every segment (:mod:`cli.spatial_cmd`).
 """
 
 from __future__ import annotations
@@ -75,8 +76,19 @@ def validate(
     if initial_state not in ("rest", "measured"):
         raise ParameterError(f"--initial-state: expected rest or measured, got {initial_state!r}")
     say = Stage()
-    arm, fit_extra = read_params_toml(params)
     man = None if not manifest else (manifest[0] if len(manifest) == 1 else list(manifest))
+    from cli.spatial_cmd import is_spatial_params, run_spatial_validate
+
+    if is_spatial_params(params):  # [arm] model = "spatial": q = (dx, dy, dL) per segment
+        if initial_state != "rest":
+            raise ParameterError("--initial-state measured: a spatial arm is simulated from rest under each record's "
+                                 "first command (as its fit simulates it); drop the option")
+        run_spatial_validate(params, recordings, man, folder, figures=figures, force=force, say=say, load_options={
+            "smoother": smoother, "max_bridge_s": max_bridge_s, "min_duration_s": min_duration_s,
+            "measurement_var": measurement_var, "straight": parse_straight(straight),
+            "q_checks": None if q_checks else "warn"})
+        return
+    arm, fit_extra = read_params_toml(params)
     data = load_experiments(recordings, man, smoother=smoother, max_bridge_s=max_bridge_s,
                             min_duration_s=min_duration_s, progress=say, straight=parse_straight(straight),
                             q_checks=None if q_checks else "warn", measurement_var=measurement_var)

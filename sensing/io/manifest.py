@@ -101,6 +101,23 @@ positions and, as ``R' = C R C^T``, to orientations (quaternion vector part ``C 
 convention as :mod:`sensing.io.hsa`.  Quaternion columns named ``qx, qy, qz, qw`` are taken by
 name; unnamed ones in ``quaternion_order``.
 
+Spatial arms
+------------
+``[arm] model = "spatial"`` (default ``"planar"``) describes a pneumatic trunk whose ``q`` is 000's
+``(dx, dy, dL)`` per segment: ``chambers_per_segment``, ``chamber_angles_deg`` (or
+``chamber_first_angle_deg``), ``chamber_radius_m``, ``chamber_area_m2`` and ``gravity_m_s2`` (in the
+mocap world); see :mod:`sensing.io.manifest_spatial`::
+
+    [arm]
+    model = "spatial"
+    n_segments = 2
+    lengths_m = [0.1, 0.1]
+    chambers_per_segment = 3                  # command j: chamber j % 3 of segment j // 3 + 1
+    chamber_first_angle_deg = 0.0             # 0 on the segment's local +y side, the others equally spaced
+    chamber_radius_m = 0.012                  # the chambers' distance from the backbone [m]
+    chamber_area_m2 = 5e-5                    # a chamber's cross-section [m^2]
+    gravity_m_s2 = [0.0, 0.0, -9.81]          # gravity in the mocap world, as recorded [m/s^2]
+
 Reader options
 --------------
 ``[reader]`` takes ``time_column``, ``time_unit``, ``rate_hz``, ``zeros_as_missing``, ``header =

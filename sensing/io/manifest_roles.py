@@ -17,6 +17,12 @@ from typing import Any
 
 import numpy as np
 
+from sensing.io.manifest_spatial import (
+    SPATIAL_ARM_KEYS,
+    check_spatial_arm,
+    parse_spatial_arm,
+    spatial_arm_dict,
+)
 from sysid.errors import FileFormatError, ParameterError
 
 MANIFEST_VERSION = 1
@@ -165,7 +171,9 @@ class ArmGeometry:
     distance of the soft sensors from the backbone [m] (one for all segments, or one per segment),
     and the mocap conventions: the bodies' tangent axis (``"x"``, ``"-z"``, ... or ``"detect"``), a
     stretch ``(t0, t1)`` [s from the start of the recording] where the arm is straight, and what a
-    failed mocap -> q self-check does (``"error"``, ``"warn"`` or ``"off"``)."""
+    failed mocap -> q self-check does (``"error"``, ``"warn"`` or ``"off"``).  ``model`` is
+    ``"planar"`` (``None``: the default) or ``"spatial"``; a spatial arm's chambers and gravity are
+    the remaining fields (:mod:`sensing.io.manifest_spatial`)."""
 
     n_segments: int | None = None
     lengths_m: tuple[float, ...] = ()
@@ -174,6 +182,13 @@ class ArmGeometry:
     tangent_axis: str | None = None
     straight_s: tuple[float, float] | None = None
     q_checks: str | None = None
+    model: str | None = None
+    chambers_per_segment: int | None = None
+    chamber_angles_deg: tuple[float, ...] = ()
+    chamber_first_angle_deg: float | None = None
+    chamber_radius_m: tuple[float, ...] = ()
+    chamber_area_m2: tuple[float, ...] = ()
+    gravity_m_s2: tuple[float, float, float] | None = None
 
 
 @dataclass(frozen=True)
@@ -451,8 +466,8 @@ class Manifest:
         a = data.get("arm", {})
         if not isinstance(a, Mapping):
             raise _err("[arm]", "expected a table", "write [arm] with n_segments/lengths_m/plane")
-        _keys(a, {"n_segments", "lengths_m", "plane", "sensor_radius_m", "tangent_axis", "straight_s", "q_checks"},
-              "[arm]")
+        _keys(a, {"n_segments", "lengths_m", "plane", "sensor_radius_m", "tangent_axis", "straight_s", "q_checks",
+                  *SPATIAL_ARM_KEYS}, "[arm]")
         lengths = a.get("lengths_m", [])
         if not isinstance(lengths, list):
             raise _err("[arm] lengths_m", f"expected a list of lengths in metres, got {lengths!r}",
@@ -470,7 +485,7 @@ class Manifest:
             lengths_m=tuple(_num(x, "[arm] lengths_m", positive=True) for x in lengths), plane=plane,
             sensor_radius_m=tuple(_num(x, "[arm] sensor_radius_m", positive=True) for x in radius),
             tangent_axis=a.get("tangent_axis"), q_checks=a.get("q_checks"),
-            straight_s=_straight(a.get("straight_s")),
+            straight_s=_straight(a.get("straight_s")), **parse_spatial_arm(a),
         )
         r = data.get("reader", {})
         if not isinstance(r, Mapping):
@@ -522,6 +537,7 @@ class Manifest:
             arm["straight_s"] = list(self.arm.straight_s)
         if self.arm.q_checks is not None:
             arm["q_checks"] = self.arm.q_checks
+        arm.update(spatial_arm_dict(self.arm))
         if arm:
             d["arm"] = arm
         units: dict[str, Any] = {}
@@ -676,6 +692,7 @@ def _validate(m: Manifest) -> None:
         raise _err("[arm] sensor_radius_m", f"{len(a.sensor_radius_m)} radii for n_segments = {a.n_segments}",
                    "give one radius for all segments or one per segment")
     n_seg = a.n_segments if a.n_segments is not None else (len(a.lengths_m) or None)
+    check_spatial_arm(a, n_seg)
     if n_seg is not None:
         for f in m.frames:
             if f.index > n_seg:

@@ -15,7 +15,9 @@ The library side of ``softarm fit`` and ``softarm validate`` (and of the fit sta
 the model there; ``validation`` compares it with held-out records;
 ``outputs`` writes the fit's and the validation's folders; ``report`` writes the HTML reports;
 ``datasets`` makes and checks the bundled datasets; ``rod_records`` records a simulated elastic
-rod as a lab would (the mismatch benchmark's plant).
+rod as a lab would (the mismatch benchmark's plant).  ``spatial_load``, ``spatial_fit`` and
+``spatial_outputs`` do the loading, fit, scores and outputs for spatial arms (manifest ``[arm] model =
+"spatial"``, ``q = (dx, dy, dL)`` per segment); ``spatial_datasets`` makes the ``sopra_sim`` dataset.
 """
 
 from __future__ import annotations

@@ -19,6 +19,9 @@ name                   content
                        raw sensor voltages beside mocap, for the curvature regressors
 ``arm001-contact``     wall contacts and known force pulses (:mod:`sensing.contact.scenario`),
                        with the true external torques and contact events
+``sopra_sim``          a SoPrA-like hanging 2-segment trunk with 3 chambers per segment
+                       (:mod:`sensing.pipeline.spatial_datasets`): pressure steps and random
+                       pressures, mocap of the base and segment ends in a turned world frame
 =====================  =====================================================================
 
 The truth arm of the ``arm001-*`` sets is :func:`sysid.model.params.arm_001` (001's identified values):
@@ -600,6 +603,12 @@ def _build_contact(out: Path) -> _Card:
     )
 
 
+def _build_sopra(out: Path) -> _Card:
+    from sensing.pipeline.spatial_datasets import build_sopra_sim
+
+    return _Card(**build_sopra_sim(out, _write_mcap))
+
+
 def _rounded(obj: Any) -> Any:
     if isinstance(obj, float):
         return float(np.round(obj, 7)) if math.isfinite(obj) else obj
@@ -624,6 +633,9 @@ DATASETS: dict[str, DatasetInfo] = {
                     "Training and test sessions for the sensor-to-curvature regressors.", _build_sensorarm),
         DatasetInfo("arm001-contact", "wall contacts and force pulses with true external torques",
                     "For the contact observer and event detection.", _build_contact),
+        DatasetInfo("sopra_sim", "SoPrA-like hanging 3D trunk: pressure steps and random pressures",
+                    "Identification and validation records of a spatial arm (manifest [arm] model = \"spatial\").",
+                    _build_sopra),
     )
 }
 """Every bundled dataset by name."""

@@ -627,6 +627,9 @@ def load_experiments(
     if not recs:
         raise ParameterError("recordings: give at least one recording")
     mans = _manifests_for(recs, manifest)
+    if any(m is not None and m.arm.model == "spatial" for m in mans):
+        raise ParameterError("the manifest describes a spatial arm ([arm] model = \"spatial\"), this path a planar one; "
+                             "fit it with softarm fit (which routes it) and validate a spatial params.toml")
     if check_load_files is not None:
         _check_load_keys(mans, [*recs, *check_load_files])
     labels = list(names) if names is not None else [
