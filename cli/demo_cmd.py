@@ -14,6 +14,9 @@ Stages, each a call of the same library functions the single commands use:
    compared with the truth;
 6. **controller check** — 001's controllers with the fitted parameters on the simulator's truth
    arm (:mod:`sysid.control.closed_loop`).
+7. **3d arm** — the spatial dataset ``sopra_sim``: one record fitted by the spatial identification
+   (what ``softarm fit`` runs on a spatial manifest), another validated as held out
+   (:mod:`cli.demo_spatial`) -> ``spatial_fit/``, ``spatial_validation.json``.
 
 The output folder is built in a temporary sibling and moved into place when complete
 (:func:`sysid.fileio.atomic_dir`); an existing folder is replaced only with ``--force``.  It holds
@@ -40,6 +43,7 @@ import numpy as np
 import typer
 
 from cli.app import app, check_output_path, err_console
+from cli.demo_spatial import stage_spatial
 
 __all__ = ["demo", "run_demo", "GUESS_MASS_KG"]
 
@@ -491,6 +495,7 @@ _STAGES: tuple[tuple[str, Callable[..., None], tuple[str, ...]], ...] = (
     ("train-sensor + estimate", _stage_sensor, ()),
     ("observe", _stage_observe, ("fit",)),
     ("controller check", _stage_control, ("fit",)),
+    ("3d arm", stage_spatial, ()),
 )
 
 
@@ -575,6 +580,6 @@ def demo(
     quick: Annotated[bool, typer.Option(
         "--quick", help="Coarser grid, fewer epochs, shorter runs: a smoke test, not the reference numbers.")] = False,
 ) -> None:
-    """Run fit -> validate -> train-sensor -> estimate -> observe -> controller check on the bundled data."""
+    """Run fit -> validate -> train-sensor -> estimate -> observe -> controller check -> 3D arm on the bundled data."""
     summary = run_demo(out, force=force, data=data, quick=quick)
     typer.echo(json.dumps(summary, indent=2, default=float))

@@ -8,7 +8,8 @@ from pathlib import Path
 import pytest
 
 NOTEBOOKS = Path(__file__).resolve().parent.parent / "notebooks"
-NAMES = ["01_identify_from_steps.ipynb", "02_train_a_curvature_estimator.ipynb", "03_detect_contacts.ipynb"]
+NAMES = ["01_identify_from_steps.ipynb", "02_train_a_curvature_estimator.ipynb", "03_detect_contacts.ipynb",
+         "04_spatial_arm.ipynb"]
 
 
 def test_notebooks_are_committed_without_outputs():

@@ -37,7 +37,7 @@ def demo_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict, str]
 def test_every_stage_ran_and_progress_was_shown(demo_run):
     out, summary, err = demo_run
     assert set(summary["stages"].values()) == {"done"}
-    for word in ("fit:", "validate:", "train-sensor:", "estimate:", "observe:", "controller check:"):
+    for word in ("fit:", "validate:", "train-sensor:", "estimate:", "observe:", "controller check:", "3d arm:"):
         assert word in err
     for name in ("params.toml", "validation.json", "events.json", "closed_loop.json", "summary.json",
                  "report.html", "sensor_model/card.json"):
@@ -87,6 +87,29 @@ def test_report_is_self_contained_with_every_plot(demo_run):
     assert summary["observe"]["found"] >= 1
     l2 = summary["controller_check"]["tracking_mismatched_l2_rad"]
     assert l2["0.0"] > l2["0.3"]  # integral action helps on the mismatched arm
+
+
+@pytest.mark.slow
+def test_the_spatial_section_validates_on_a_held_out_record(demo_run):
+    from sensing.pipeline.spatial_datasets import sopra_truth
+
+    out, summary, err = demo_run
+    assert "3d arm:" in err and "s CPU" in err  # the stage's cost is in the progress output
+    html = (out / "report.html").read_text(encoding="utf-8")
+    assert "6. Spatial arm (3D)" in html and "1. Fit" in html  # beside the planar sections
+    sp = summary["spatial"]
+    assert sp["held_out_record"] not in sp["fit_records"]
+    assert sp["held_out_basis"] == "held-out"  # read back from params.toml's provenance, not assumed
+    # the smoothed q carries ~0.03 mm of noise on dx, dy and ~0.2 mm on dL: the true arm scores ~97 %
+    # on a record it never saw, so 95 % leaves the fitted arm 2 points
+    assert len(sp["held_out_fit_percent"]) == 6 and min(sp["held_out_fit_percent"]) >= 95.0
+    truth = sopra_truth()
+    # the first segment's stiffnesses, the gains and gamma are sharp (~1 % half-widths): 5 % is several of them
+    assert sp["fitted"]["bending_stiffness[0]"][0] == pytest.approx(truth.bending_stiffness[0], rel=0.05)
+    assert sp["fitted"]["gamma"][0] == pytest.approx(truth.actuation.gamma[0], rel=0.05)
+    for name in ("spatial_fit/params.toml", "spatial_validation.json", "figures/spatial_heldout_q.png",
+                 "figures/spatial_intervals.png"):
+        assert (out / name).is_file(), name
 
 
 @pytest.mark.slow
