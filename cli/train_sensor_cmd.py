@@ -25,7 +25,7 @@ goes into the card when they agree, for ``softarm estimate`` to stamp its output
 
 The configuration target needs the segment rest lengths (``--segment-length`` or the manifest)
 and the distance of the sensors from the backbone (``--sensor-radius`` or the manifest's
-``[arm] sensor_radius_m``).  The bodies' tangent axis and a stretch where the arm is straight
+``[arm] sensor_radius_m``, else a spatial arm's ``chamber_radius_m``, 000's ``d``).  The bodies' tangent axis and a stretch where the arm is straight
 come from the manifest's ``[arm] tangent_axis`` and ``straight_s`` (``--straight T0:T1``
 overrides the latter), as for ``softarm fit``.  The model folder
 (written atomically; an existing one only with ``--force``) holds the weights, the TorchScript and
@@ -210,7 +210,9 @@ def train_sensor(
     options: dict[str, Any] = {
         "targets": list(target) if target else ["configuration"],
         "length_m": _one_or_many(_option_or_manifest(segment_length, manifest, "lengths_m", recs)),
-        "radius_m": _one_or_many(_option_or_manifest(sensor_radius, manifest, "sensor_radius_m", recs)),
+        # a spatial arm's chamber distance is 000's d, the radius its q = (dx, dy, dL) is measured at
+        "radius_m": _one_or_many(_option_or_manifest(sensor_radius, manifest, "sensor_radius_m", recs)
+                                 or _option_or_manifest(None, manifest, "chamber_radius_m", recs)),
         "block_s": block_s, "seed": seed, "max_offset_s": float(max_offset), "clock_method": clock_method,
     }
     if clock_offset is not None:
