@@ -46,6 +46,7 @@ __all__ = [
     "SurfaceRun",
     "TrackingRun",
     "curvature_tracking",
+    "loop_start",
     "simulate_closed_loop",
     "surface_following",
     "tracking_l2",
@@ -144,6 +145,50 @@ def _delayed_schedule(t_hist: np.ndarray, u_hist: np.ndarray, dead: np.ndarray, 
     return bp, vals
 
 
+def loop_start(controller: Any, T: float | None, duration_s: float, q0: Any, qd0: Any, n_q: int, q_noise: float,
+               qd_noise: float, seed: int | None, *, noise_names: str = "q_noise, qd_noise"
+               ) -> tuple[float, float, np.ndarray, np.ndarray, np.random.Generator | None]:
+    """Check and set up a sampled-data loop (shared by the planar and the spatial loops).
+
+    Parameters
+    ----------
+    controller
+        Its ``T`` [s] is the period when ``T`` is None.
+    T, duration_s : [s]
+        Control period and length of the run (at least one period).
+    q0, qd0 : (n_q,)
+        Initial state (default zeros).
+    n_q
+        Number of generalised coordinates.
+    q_noise, qd_noise
+        Standard deviations of the sampled state's noise (>= 0).
+    seed
+        Seed of the noise (required when a level is > 0).
+    noise_names
+        How the caller names the two noise arguments (in the error message).
+
+    Returns
+    -------
+    period [s], duration [s], q (n_q,), qd (n_q,), the noise generator (None without noise)
+    """
+    period = float(getattr(controller, "T", math.nan) if T is None else T)
+    if not (math.isfinite(period) and period > 0):
+        raise ParameterError(f"T: give the control period [s] > 0 (the controller has none), got {T!r}")
+    dur = float(duration_s)
+    if not (math.isfinite(dur) and dur >= period):
+        raise ParameterError(f"duration_s: expected at least one period ({period} s), got {duration_s!r}")
+    q = np.zeros(n_q) if q0 is None else as_array("q0", q0, (n_q,)).reshape(n_q).copy()
+    qd = np.zeros(n_q) if qd0 is None else as_array("qd0", qd0, (n_q,)).reshape(n_q).copy()
+    check_finite("q0", q)
+    check_finite("qd0", qd)
+    if q_noise < 0 or qd_noise < 0:
+        raise ParameterError(f"{noise_names}: noise levels must be >= 0")
+    noisy = q_noise > 0 or qd_noise > 0
+    if noisy and seed is None:
+        raise ParameterError("seed: noise on the sampled state needs an explicit seed")
+    return period, dur, q, qd, (np.random.default_rng(seed) if noisy else None)
+
+
 def simulate_closed_loop(
     plant: ArmParams,
     controller: Controller,
@@ -197,23 +242,9 @@ def simulate_closed_loop(
         raise ParameterError(f"plant: expected an ArmParams, got {type(plant).__name__}")
     if not callable(controller):
         raise ParameterError("controller: expected a callable f(t, q, qd) -> commands")
-    period = float(getattr(controller, "T", math.nan) if T is None else T)
-    if not (math.isfinite(period) and period > 0):
-        raise ParameterError(f"T: give the control period [s] > 0 (the controller has none), got {T!r}")
-    dur = float(duration_s)
-    if not (math.isfinite(dur) and dur >= period):
-        raise ParameterError(f"duration_s: expected at least one period ({period} s), got {duration_s!r}")
     n, m = plant.n_segments, plant.n_actuators
-    q = np.zeros(n) if q0 is None else as_array("q0", q0, (n,)).reshape(n).copy()
-    qd = np.zeros(n) if qd0 is None else as_array("qd0", qd0, (n,)).reshape(n).copy()
-    check_finite("q0", q)
-    check_finite("qd0", qd)
-    noisy = q_noise_rad > 0 or qd_noise_rad_s > 0
-    if q_noise_rad < 0 or qd_noise_rad_s < 0:
-        raise ParameterError("q_noise_rad, qd_noise_rad_s: noise levels must be >= 0")
-    if noisy and seed is None:
-        raise ParameterError("seed: noise on the sampled state needs an explicit seed")
-    rng = np.random.default_rng(seed) if noisy else None
+    period, dur, q, qd, rng = loop_start(controller, T, duration_s, q0, qd0, n, q_noise_rad, qd_noise_rad_s, seed,
+                                         noise_names="q_noise_rad, qd_noise_rad_s")
     n_per = int(round(dur / period))
     dead = np.asarray(plant.actuation.dead_time, dtype=np.float64)
     sim_plant = plant.replace(actuation_dead_time=0.0) if np.any(dead > 0) else plant

@@ -29,7 +29,7 @@ from typing import Any
 import numpy as np
 
 from sysid.checks import as_array, check_finite
-from sysid.control.closed_loop import tracking_l2
+from sysid.control.closed_loop import loop_start, tracking_l2
 from sysid.control.spatial_control import (
     SpatialCurvatureController,
     SpatialImpedanceController,
@@ -177,23 +177,9 @@ def simulate_spatial_closed_loop(
         raise ParameterError(f"plant: expected a SpatialArmParams, got {type(plant).__name__}")
     if not callable(controller):
         raise ParameterError("controller: expected a callable f(t, q, qd) -> commands")
-    period = float(getattr(controller, "T", math.nan) if T is None else T)
-    if not (math.isfinite(period) and period > 0):
-        raise ParameterError(f"T: give the control period [s] > 0 (the controller has none), got {T!r}")
-    dur = float(duration_s)
-    if not (math.isfinite(dur) and dur >= period):
-        raise ParameterError(f"duration_s: expected at least one period ({period} s), got {duration_s!r}")
-    if q_noise_m < 0 or qd_noise_m_s < 0:
-        raise ParameterError("q_noise_m, qd_noise_m_s: noise levels must be >= 0")
-    noisy = q_noise_m > 0 or qd_noise_m_s > 0
-    if noisy and seed is None:
-        raise ParameterError("seed: noise on the sampled state needs an explicit seed")
     nq, m = plant.n_q, plant.n_actuators
-    q = np.zeros(nq) if q0 is None else as_array("q0", q0, (nq,)).reshape(nq).copy()
-    qd = np.zeros(nq) if qd0 is None else as_array("qd0", qd0, (nq,)).reshape(nq).copy()
-    check_finite("q0", q)
-    check_finite("qd0", qd)
-    rng = np.random.default_rng(seed) if noisy else None
+    period, dur, q, qd, rng = loop_start(controller, T, duration_s, q0, qd0, nq, q_noise_m, qd_noise_m_s, seed,
+                                         noise_names="q_noise_m, qd_noise_m_s")
     n_per = int(round(dur / period))
     dead = np.asarray(plant.actuation.dead_time, dtype=np.float64)
     sim_plant = plant.replace(actuation_dead_time=0.0) if np.any(dead > 0) else plant
