@@ -31,15 +31,18 @@ __all__ = [
     "step_response_metrics",
     "write_fit_outputs",
     "write_validation_outputs",
+    "jsonable",
 ]
 
-def _jsonable(x: Any) -> Any:
+def jsonable(x: Any) -> Any:
+    """``x`` as plain JSON values: mappings, sequences and arrays as dicts and lists, numpy scalars as
+    Python ones, non-finite floats as None, paths and unknown objects as strings (``to_dict`` used)."""
     if isinstance(x, Mapping):
-        return {str(k): _jsonable(v) for k, v in x.items()}
+        return {str(k): jsonable(v) for k, v in x.items()}
     if isinstance(x, (list, tuple)):
-        return [_jsonable(v) for v in x]
+        return [jsonable(v) for v in x]
     if isinstance(x, np.ndarray):
-        return _jsonable(x.tolist())
+        return jsonable(x.tolist())
     if isinstance(x, (np.bool_, bool)):
         return bool(x)
     if isinstance(x, np.integer):
@@ -51,12 +54,12 @@ def _jsonable(x: Any) -> Any:
     if isinstance(x, Path):
         return str(x)
     if hasattr(x, "to_dict"):
-        return _jsonable(x.to_dict())
+        return jsonable(x.to_dict())
     return str(x)
 
 
 def _write_json(path: Path, obj: Any) -> Path:
-    path.write_text(json.dumps(_jsonable(obj), indent=2, allow_nan=False) + "\n", encoding="utf-8")
+    path.write_text(json.dumps(jsonable(obj), indent=2, allow_nan=False) + "\n", encoding="utf-8")
     return path
 
 

@@ -33,6 +33,7 @@ from typing import Any
 import numpy as np
 
 from sensing.pipeline.load import ExperimentSet
+from sensing.pipeline.outputs import jsonable
 from sensing.pipeline.spatial_fit import RecordTrace, SpatialFit, SpatialScore, coordinate_names
 
 __all__ = ["SpatialOutputs", "write_spatial_fit_outputs", "write_spatial_validation_outputs", "plot_record",
@@ -53,26 +54,8 @@ class SpatialOutputs:
     files: Mapping[str, Path]
 
 
-def _jsonable(x: Any) -> Any:
-    if isinstance(x, Mapping):
-        return {str(k): _jsonable(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_jsonable(v) for v in x]
-    if isinstance(x, np.ndarray):
-        return _jsonable(x.tolist())
-    if isinstance(x, (np.bool_, bool)):
-        return bool(x)
-    if isinstance(x, np.integer):
-        return int(x)
-    if isinstance(x, (float, np.floating)):
-        return float(x) if math.isfinite(float(x)) else None
-    if isinstance(x, Path):
-        return str(x)
-    return x
-
-
 def _write_json(path: Path, obj: Any) -> None:
-    path.write_text(json.dumps(_jsonable(obj), indent=2, sort_keys=True) + "\n", encoding="utf-8")
+    path.write_text(json.dumps(jsonable(obj), indent=2, sort_keys=True) + "\n", encoding="utf-8")
 
 
 def _fmt(x: Any, digits: int = 4) -> str:
