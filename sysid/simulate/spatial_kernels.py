@@ -312,6 +312,37 @@ def point_terms(i, s, q, qd, geo, order, ws, xb, jac, jd, slot, fresh) -> None:
 
 
 @njit(**_JIT)
+def tendon_columns(ts, dts, rho, route, acol) -> None:
+    """Tendon actuation columns ``acol (3n, m) = -d(length)/dq``: each routed segment's chord between
+    its holes ``rho (m, 3)`` at the segment's ends, from the segment transforms ``ts (n, 4, 4)`` and
+    their derivatives ``dts (n, 3, 4, 4)``; ``route (n, m)`` is nonzero where tendon ``j`` runs
+    through segment ``i``."""
+    n, m = route.shape[0], route.shape[1]
+    for a in range(acol.shape[0]):
+        for j in range(m):
+            acol[a, j] = 0.0
+    cvec = np.empty(3)
+    for i in range(n):
+        for j in range(m):
+            if route[i, j] == 0.0:
+                continue
+            for r in range(3):
+                val = ts[i, r, 3] - rho[j, r]
+                for c in range(3):
+                    val += ts[i, r, c] * rho[j, c]
+                cvec[r] = val
+            ln = math.sqrt(cvec[0] ** 2 + cvec[1] ** 2 + cvec[2] ** 2)
+            for k in range(3):
+                gk = 0.0
+                for r in range(3):
+                    dc = dts[i, k, r, 3]
+                    for c in range(3):
+                        dc += dts[i, k, r, c] * rho[j, c]
+                    gk += cvec[r] * dc
+                acol[3 * i + k, j] = -gk / ln
+
+
+@njit(**_JIT)
 def dynamics(q, qd, eff, fload, geo, kd, glob, pts, wmat, mu, amat, rho, route, lpts, want_c, seg_only, ws,
              bmat, force, cmat, acol) -> None:
     """``B (3n, 3n)``, the force ``A e + J^T f - C q' - D q' - G - K q`` and optionally ``C``, ``A``.
@@ -322,7 +353,6 @@ def dynamics(q, qd, eff, fload, geo, kd, glob, pts, wmat, mu, amat, rho, route, 
     call in that segment alone; see :func:`chain`).
     """
     nq = q.shape[0]
-    n = geo.shape[0]
     m = eff.shape[0]
     order = 2
     chain(q, qd, geo, order, ws, seg_only)
@@ -381,28 +411,7 @@ def dynamics(q, qd, eff, fload, geo, kd, glob, pts, wmat, mu, amat, rho, route, 
                 acol[a, j] = amat[a, j]
     else:
         ts, dts = ws[5], ws[6]
-        for a in range(nq):
-            for j in range(m):
-                acol[a, j] = 0.0
-        cvec = np.empty(3)
-        for i in range(n):
-            for j in range(m):
-                if route[i, j] == 0.0:
-                    continue
-                for r in range(3):
-                    val = ts[i, r, 3] - rho[j, r]
-                    for c in range(3):
-                        val += ts[i, r, c] * rho[j, c]
-                    cvec[r] = val
-                ln = math.sqrt(cvec[0] ** 2 + cvec[1] ** 2 + cvec[2] ** 2)
-                for k in range(3):
-                    gk = 0.0
-                    for r in range(3):
-                        dc = dts[i, k, r, 3]
-                        for c in range(3):
-                            dc += dts[i, k, r, c] * rho[j, c]
-                        gk += cvec[r] * dc
-                    acol[3 * i + k, j] = -gk / ln
+        tendon_columns(ts, dts, rho, route, acol)
     for a in range(nq):
         for j in range(m):
             force[a] += acol[a, j] * eff[j]

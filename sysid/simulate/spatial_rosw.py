@@ -61,6 +61,7 @@ from sysid.simulate.spatial_kernels import (
     efforts,
     lu_factor,
     stage_solve,
+    tendon_columns,
     workspace,
 )
 
@@ -340,7 +341,6 @@ def fast_dynamics(q, qd, eff, fload, geo, kd, glob, pts, wmat, mu, amat, rho, ro
     element Jacobians, ``12`` element convective accelerations; ``13-15`` scratch.
     """
     nq = q.shape[0]
-    n = geo.shape[0]
     m = eff.shape[0]
     fast_chain(q, qd, geo, fw)
     ts, dts, tds, tdds = fw[0], fw[1], fw[2], fw[3]
@@ -388,28 +388,7 @@ def fast_dynamics(q, qd, eff, fload, geo, kd, glob, pts, wmat, mu, amat, rho, ro
             for j in range(m):
                 acol[a, j] = amat[a, j]
     else:  # tendons: A = -d(length)/dq of each routed segment's chord between its holes
-        for a in range(nq):
-            for j in range(m):
-                acol[a, j] = 0.0
-        cvec = np.empty(3)
-        for i in range(n):
-            for j in range(m):
-                if route[i, j] == 0.0:
-                    continue
-                for r in range(3):
-                    val = ts[i, r, 3] - rho[j, r]
-                    for c in range(3):
-                        val += ts[i, r, c] * rho[j, c]
-                    cvec[r] = val
-                ln = math.sqrt(cvec[0] ** 2 + cvec[1] ** 2 + cvec[2] ** 2)
-                for k in range(3):
-                    gk = 0.0
-                    for r in range(3):
-                        dc = dts[i, k, r, 3]
-                        for c in range(3):
-                            dc += dts[i, k, r, c] * rho[j, c]
-                        gk += cvec[r] * dc
-                    acol[3 * i + k, j] = -gk / ln
+        tendon_columns(ts, dts, rho, route, acol)
     for a in range(nq):
         for j in range(m):
             force[a] += acol[a, j] * eff[j]
