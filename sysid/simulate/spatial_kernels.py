@@ -44,6 +44,8 @@ import math
 import numpy as np
 from numba import njit
 
+from sysid.simulate.kernels import lu_factor, lu_solve  # the planar kernels' LU serves both
+
 _JIT = {"cache": True, "nogil": True}
 
 OK, TOO_MANY_STEPS, STEP_UNDERFLOW, NOT_FINITE = 0, 1, 2, 3
@@ -575,53 +577,6 @@ def jacobian(y, ucur, fload, geo, kd, glob, pts, wmat, mu, amat, rho, route, lpt
             aq[a, b] = (f0[a] - base[a]) / h
         if local and b % 3 == 2:  # restore the segment's local terms at the unperturbed q
             refresh_segment(q, geo, pts, seg, ws)
-
-
-@njit(**_JIT)
-def lu_factor(a, piv) -> bool:
-    n = a.shape[0]
-    for k in range(n):
-        p = k
-        big = abs(a[k, k])
-        for i in range(k + 1, n):
-            if abs(a[i, k]) > big:
-                big = abs(a[i, k])
-                p = i
-        piv[k] = p
-        if big == 0.0:
-            return False
-        if p != k:
-            for c in range(n):
-                t = a[k, c]
-                a[k, c] = a[p, c]
-                a[p, c] = t
-        for i in range(k + 1, n):
-            a[i, k] /= a[k, k]
-            f = a[i, k]
-            for c in range(k + 1, n):
-                a[i, c] -= f * a[k, c]
-    return True
-
-
-@njit(**_JIT)
-def lu_solve(a, piv, b) -> None:
-    n = a.shape[0]
-    for k in range(n):
-        p = piv[k]
-        if p != k:
-            t = b[k]
-            b[k] = b[p]
-            b[p] = t
-    for i in range(n):
-        t = b[i]
-        for k in range(i):
-            t -= a[i, k] * b[k]
-        b[i] = t
-    for i in range(n - 1, -1, -1):
-        t = b[i]
-        for k in range(i + 1, n):
-            t -= a[i, k] * b[k]
-        b[i] = t / a[i, i]
 
 
 @njit(**_JIT)

@@ -43,6 +43,7 @@ import numpy as np
 from numba import njit
 
 from sysid.errors import ParameterError
+from sysid.simulate.kernels import lu_factor
 from sysid.simulate.spatial_kernels import (
     GAMMA_ZERO,
     NOT_FINITE,
@@ -59,7 +60,6 @@ from sysid.simulate.spatial_kernels import (
     cholesky,
     dynamics,
     efforts,
-    lu_factor,
     stage_solve,
     tendon_columns,
     workspace,
