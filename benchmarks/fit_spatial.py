@@ -11,7 +11,16 @@ straight arm under its first command: 10 s by default; after 3 s the slowest ben
 pressures up to ``--pmax`` bar held for 0.4 s:
 
 * fitting: one step record (one chamber up at a time, another at 60 %), one of random bending
-  directions and sizes per segment, one of independent uniform pressures;
+  directions and sizes per segment, one of independent uniform pressures, and one of common
+  pressures (:func:`sysid.identify.spatial_excitation.common_pressure_squares`: each segment's three
+  chambers together between 0 and ``pmax``, held 0.1 s at the tip and 50 ms longer per segment
+  towards the base).  Without that record (``--no-common-step``, the earlier protocol) the
+  elongation damping is the weakest entry by far: a single chamber's pressure bends the segment
+  and gives a third of the common force on ``dL``, and held 0.4 s it hardly rings the elongation
+  modes (7-18 Hz) through the chambers' ~50-ms lag: its predicted (Cramer-Rao) standard error at
+  the truth was 3.1-11 % on the seed-0 2-segment arms and 1.1-5.1 % on the seed-1 3-segment arm;
+  with the record the fit's standard errors are 0.6-2.4 % and 0.5-1.3 %.  It is drawn from its own
+  generator, so the arm and the other records are the same with or without it;
 * held-out: one of random directions and one of uniform pressures, drawn separately, never seen by
   the fit.
 
@@ -21,12 +30,13 @@ Gaussian; ~1 % of the frames dropped and bridged by linear interpolation (as the
 does).  The noise variance is recorded in each record's ``source["measurement_var"]`` (the fit
 weights by it).
 
-Printed per arm: the error of every fitted entry against the truth [%], whether its 95 % (HAC
-sandwich) interval covers the truth, the mismatch flag, the **in-sample** fit per coordinate (the
-fitting records) and the **held-out** fit (the held-out records: against the noisy measurement,
-and against the noise-free truth), the truth's own held-out fit on the noisy records (the ceiling
-the noise leaves), wall time (under whatever load the machine carries); then the largest ``q``
-error of the fit's simulations (``rtol`` 1e-4) against rtol 1e-8 on the held-out commands beside
+Printed per arm: the error of every fitted entry against the truth [%], its standard error (HAC
+sandwich, relative), whether its 95 % interval covers the truth, the mismatch flag, the
+**in-sample** fit per coordinate (the fitting records) and the **held-out** fit (the held-out
+records: against the noisy measurement, and against the noise-free truth), the truth's own
+held-out fit on the noisy records (the ceiling the noise leaves), wall time (under whatever load
+the machine carries); then the largest ``q`` error of the fit's simulations (``rtol`` 1e-4)
+against rtol 1e-8 on the held-out commands beside
 the noise.  ``--rtol-check`` refits the first arm (same procedure) at ``rtol`` 1e-6 and prints how
 far each estimate moves, in its own standard errors.  The summary: the largest errors per family,
 the coverage over all entries, the smallest held-out fit.  Nothing is asserted.
@@ -45,6 +55,7 @@ import time
 import numpy as np
 
 from sysid.identify.experiment import Experiment
+from sysid.identify.spatial_excitation import common_pressure_squares
 from sysid.identify.spatial_fit import SpatialFitSettings, identify_spatial_arm, spatial_fit_percent
 from sysid.model.spatial_params import SpatialArmParams, sopra_like
 from sysid.simulate.spatial import simulate_spatial
@@ -94,7 +105,7 @@ def record(p: SpatialArmParams, rng: np.random.Generator, kind: str, duration: f
            name: str, preroll: float = 10.0) -> tuple[Experiment, np.ndarray]:
     """One mocap record of the arm (noisy, ~1 % frames dropped and bridged) and its noise-free ``q``."""
     t = np.arange(0.0, duration, 1.0 / FS)
-    u = commands(rng, t, p.n_actuators, kind, pmax)
+    u = common_pressure_squares(p, t, pmax) if kind == "common" else commands(rng, t, p.n_actuators, kind, pmax)
     sim = simulate_spatial(p, np.concatenate([[-preroll], t]), np.concatenate([u[:1], u]), float(t[-1]), t_out=t,
                            rtol=1e-8, atol=1e-10)
     d, length = np.repeat(p.chamber_distance, 3), np.repeat(p.lengths, 3)
@@ -129,6 +140,8 @@ def main() -> None:
     ap.add_argument("--max-nfev", type=int, default=8)
     ap.add_argument("--preroll", type=float, default=10.0, help="settling before each record [s]")
     ap.add_argument("--rtol-check", action="store_true", help="refit the first arm at rtol 1e-6")
+    ap.add_argument("--no-common-step", action="store_true",
+                    help="the earlier protocol: no common-pressure step record among the fitting records")
     args = ap.parse_args()
     rng = np.random.default_rng(args.seed)
     noise = 1e-3 * args.noise_mm
@@ -146,6 +159,9 @@ def main() -> None:
                     for k in ("steps", "direction", "random")]
         held_recs = [record(p, rng, k, args.duration, args.pmax, noise, f"held-{k}", args.preroll)
                      for k in ("direction", "random")]
+        if not args.no_common_step:  # its own generator: the arm and the other records stay as without it
+            fit_recs.append(record(p, np.random.default_rng([args.seed, a]), "common", args.duration, args.pmax,
+                                   noise, "common", args.preroll))
         prior = p.replace(bending_stiffness=0.3, elongation_stiffness=600.0, bending_damping=0.01,
                           elongation_damping=2.0, actuation_gain=1e5, actuation_gamma=0.05)
         t0 = time.perf_counter()
@@ -154,11 +170,14 @@ def main() -> None:
         truth = truth_values(p, res.free)
         err = 100 * (res.estimate / truth - 1)
         cov = (res.interval95[:, 0] <= truth) & (truth <= res.interval95[:, 1])
+        sdv = np.asarray(res.diagnostics["output_error"]["sandwich_std"])  # log scale: relative
         print(f"\narm {a}: fit in {wall:.1f} s wall (under load), {res.diagnostics['output_error']['simulations']} "
               f"simulations, {res.diagnostics['output_error']['nfev']} evaluations; mismatch {res.mismatch}"
               + (f" ({'; '.join(res.mismatch_reasons)})" if res.mismatch else ""))
-        for nm, e, c, tv in zip(res.free, err, cov, truth):
-            print(f"    {nm:<25} truth {tv:11.5g}  error {e:+7.2f} %  95 % interval covers: {'yes' if c else 'NO'}")
+        for nm, e, c, tv, sv in zip(res.free, err, cov, truth, sdv):
+            se = f"{1e3 * sv:5.2f} ms" if nm == "dead_time" else f"{100 * sv:5.2f} %"  # the dead time: not a log
+            print(f"    {nm:<25} truth {tv:11.5g}  error {e:+7.2f} %  std error {se}  "
+                  f"95 % interval covers: {'yes' if c else 'NO'}")
             fams[nm.split("[")[0]].append(abs(e))
         covered.extend(bool(c) for c in cov)
         held = [e for e, _ in held_recs]
@@ -184,7 +203,6 @@ def main() -> None:
             t1 = time.perf_counter()
             tight_s = SpatialFitSettings(rtol=1e-6, max_nfev=args.max_nfev, refine_gamma=False, jacobian_every=1)
             res2 = identify_spatial_arm([e for e, _ in fit_recs], res.params, settings=tight_s)
-            sdv = np.asarray(res.diagnostics["output_error"]["sandwich_std"])
             moved = np.abs(np.log(res2.estimate / res.estimate)) / np.where(sdv > 0, sdv, np.inf)
             print(f"    refit at rtol 1e-6 ({time.perf_counter() - t1:.1f} s): estimates move by at most "
                   f"{moved.max():.2f} standard errors (median {np.median(moved):.2f})")
