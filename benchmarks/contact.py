@@ -36,14 +36,20 @@ update, run in the same process.
 
 By default the causal pipeline reports each event's plateau and peak force as re-estimated after the
 event from the offline state estimate (:mod:`sensing.contact.refine`); ``kalman-online`` keeps the
-online forces, ``dob-kf`` runs the disturbance-observer Kalman filter, ``--true-params`` observes
-with the true parameters (how much of the error the fit explains).  The decision-margin table
+online forces, ``dob-kf`` runs the disturbance-observer Kalman filter, ``kalman-unc`` whitens the
+statistic with the state-dependent covariance of the fit's parameter uncertainty
+(:mod:`sensing.contact.uncertainty`, ``--uncertainty-scale`` on the fit's standard deviations),
+``kalman-lag`` takes the causal estimate's model-predicted lag out of the residual
+(:mod:`sensing.contact.lag`), ``kalman-lag-unc`` does both; ``--true-params`` observes
+with the true parameters (how much of the error the fit explains).  The cache keeps each fitted arm
+with its ``[intervals]``/``[ratio_intervals]`` (an older cache file without them serves every
+pipeline but ``kalman-unc``, for which the arm is fitted again).  The decision-margin table
 (how many events are decidable at each margin and how many of those are right) is in-sample; the
 default margin (3) was chosen on set-up 0 of each arm at ``--seed 0``, so ``--seed 1`` is the wholly
 held-out run (the README's figures).
 
 Run: ``python benchmarks/contact.py [--arms 10] [--setups 5] [--cache DIR] [--quick]
-[--smoothers kalman,kalman-online,dob-kf] [--true-params] [--first-arm K --save PART] [--merge PART ...]``;
+[--smoothers kalman,kalman-nolag,kalman-online,dob-kf,kalman-unc,kalman-lag] [--true-params] [--first-arm K --save PART] [--merge PART ...]``;
 prints, asserts nothing.
 """
 
@@ -64,6 +70,7 @@ from sensing.contact.detect import observe_recording
 from sensing.contact.noise import calibrate_thresholds
 from sensing.contact.online import ContactDetector
 from sensing.contact.scenario import ContactScenario, scenario_manifest, scenario_recording, simulate_scenario
+from sensing.contact.uncertainty import parameter_covariance
 from sensing.io.manifest_apply import apply_manifest
 from sensing.io.manifest_roles import Manifest
 from sysid.identify.output_error import rest_state
@@ -100,8 +107,14 @@ def _lab_record(truth: ArmParams, t_u: np.ndarray, u: np.ndarray, duration: floa
                            extra_channels=extra, command_unit="tick")
 
 
-def fit_arm_like_a_lab(truth: ArmParams, seed: int) -> tuple[ArmParams, float]:
-    """softarm's fit of ``truth`` from three steps and two known-load records; ``(params, seconds)``."""
+def fit_arm_like_a_lab(truth: ArmParams, seed: int) -> tuple[ArmParams, float, dict[str, Any]]:
+    """softarm's fit of ``truth`` from three steps and two known-load records.
+
+    Returns ``(params, seconds, intervals)``; ``intervals`` maps each fitted family and ratio to
+    :meth:`sysid.identify.results.Interval.to_dict` (the ``[intervals]`` and ``[ratio_intervals]`` of
+    ``params.toml``, which the state-dependent residual covariance of :mod:`sensing.contact.uncertainty`
+    reads).
+    """
     from sensing.io.manifest import ArmGeometry, CommandRole, FrameRole, LoadRole, Units
     from sensing.io.recording import Channel
     from sensing.pipeline import FitSettings, arm_guess, fit_arm, load_experiments
@@ -142,7 +155,8 @@ def fit_arm_like_a_lab(truth: ArmParams, seed: int) -> tuple[ArmParams, float]:
         fit = fit_arm(data, arm_guess(data, masses_kg=0.034),
                       FitSettings(share_stiffness=False, share_damping=True, n_refine=1, swap_check=True,
                                   gamma_grid=GAMMA_GRID))
-    return fit.params, time.perf_counter() - t0
+    sec = time.perf_counter() - t0
+    return fit.params, sec, {k: v.to_dict() for k, v in (*fit.result.intervals.items(), *fit.result.ratio_intervals.items())}
 
 
 # ============================================================================= set-ups
@@ -383,13 +397,16 @@ def time_updates(params: ArmParams, report: Any, cal: tuple[float, float]) -> di
     m = min(300, t.size)
     counts = {"in": 0}
 
-    def record(change: str = "chi2") -> float:
+    # a per-sample model covariance for timing the state-dependent statistic (its values do not change the work)
+    mcov = (0.1 * (1.0 + np.sin(t))[:, None, None] ** 2) * thr.noise.covariance[None]
+
+    def record(change: str = "chi2", with_cov: bool = False) -> float:
         det = ContactDetector(params, thr, change=change)
         det.reset(float(t[0]))
         t0 = time.perf_counter()
         n_ev = 0
         for k in range(t.size):
-            det.update(t[k], q[k], tau[k])
+            det.update(t[k], q[k], tau[k], mcov[k] if with_cov else None)
             n_ev += det.in_event
         det.finish()
         counts["in"] = n_ev
@@ -431,6 +448,8 @@ def time_updates(params: ArmParams, report: Any, cal: tuple[float, float]) -> di
     out = {"us_all": 1e6 * _best_of(record), "us_event": 1e6 * _best_of(in_event),
            "us_numpy": 1e6 * _best_of(numpy_event), "us_observer": 1e6 * _best_of(observer)}
     out["event_fraction"] = counts["in"] / t.size
+    record(with_cov=True)
+    out["us_all_cov"] = 1e6 * _best_of(lambda: record(with_cov=True))
     for fn in (record, in_event):  # the CUSUM start rule (change="cusum"), same process
         fn("cusum")
     out["us_all_cusum"] = 1e6 * _best_of(lambda: record("cusum"))
@@ -439,20 +458,30 @@ def time_updates(params: ArmParams, report: Any, cal: tuple[float, float]) -> di
 
 
 # ============================================================================= main
-def _fitted(arm: int, cache: Path | None) -> tuple[ArmParams, ArmParams, float]:
+def _fitted(arm: int, cache: Path | None, *, need_intervals: bool = False
+            ) -> tuple[ArmParams, ArmParams, float, dict[str, Any] | None]:
+    """``(truth, fitted params, fit seconds, intervals)`` of one arm, from ``cache`` when it holds them.
+
+    A cached arm written before the intervals were kept (three items) serves unless
+    ``need_intervals``; then the arm is fitted again and its cache file replaced.
+    """
     truth = random_truth(1000 + arm)
     path = cache / f"arm{arm}.pkl" if cache is not None else None
     if path is not None and path.is_file():
         with open(path, "rb") as fh:
-            t_stored, p, sec = pickle.load(fh)
-        if np.allclose(t_stored.stiffness, truth.stiffness):
-            return truth, p, sec
-    p, sec = fit_arm_like_a_lab(truth, 1000 + arm)
+            stored = pickle.load(fh)
+        t_stored, p, sec = stored[:3]
+        intervals = stored[3] if len(stored) > 3 else None
+        if np.allclose(t_stored.stiffness, truth.stiffness) and (intervals is not None or not need_intervals):
+            return truth, p, sec, intervals
+    p, sec, intervals = fit_arm_like_a_lab(truth, 1000 + arm)
     if path is not None:
         path.parent.mkdir(parents=True, exist_ok=True)
-        with open(path, "wb") as fh:
-            pickle.dump((truth, p, sec), fh)
-    return truth, p, sec
+        tmp = path.with_suffix(".tmp")
+        with open(tmp, "wb") as fh:
+            pickle.dump((truth, p, sec, intervals), fh)
+        tmp.replace(path)
+    return truth, p, sec, intervals
 
 
 def _pct(x: list[float], q: float) -> float:
@@ -537,6 +566,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                          "kalman-cusum, kalman-cusum-k0.5 (events started by the CUSUM of the whitened innovations)")
     ap.add_argument("--true-params", action="store_true",
                     help="observe with the true parameters instead of softarm's fit (isolates the fit's share of the errors)")
+    ap.add_argument("--uncertainty-scale", type=float, default=1.0,
+                    help="kalman-unc: factor on the fit's standard deviations in the parameter covariance")
     ap.add_argument("--quick", action="store_true", help="3 arms x 2 set-ups (while iterating)")
     ap.add_argument("--first-arm", type=int, default=0, help="start at this arm (to split a run over processes)")
     ap.add_argument("--save", type=Path, default=None, help="also pickle the scored rows here (for --merge)")
@@ -549,12 +580,13 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     from scipy.spatial.transform import Rotation
 
     smoothers = [x.strip() for x in args.smoothers.split(",") if x.strip()]
+    need_intervals = any(PIPELINES.get(sm, {}).get("uncertainty") for sm in smoothers)
     acc = {sm: {"rows": [], "false": 0, "extra": 0, "free_s": 0.0} for sm in smoothers}
     fit_s = []
     timing = None
     t_start = time.perf_counter()
     for arm in range(args.first_arm, args.first_arm + args.arms):
-        truth, params, sec = _fitted(arm, args.cache)
+        truth, params, sec, intervals = _fitted(arm, args.cache, need_intervals=need_intervals)
         fit_s.append(sec)
         k_err = np.abs(params.stiffness / truth.stiffness - 1).max()
         print(f"arm {arm}: fitted in {sec:.0f} s (largest stiffness error {100 * k_err:.2f} %)", flush=True)
@@ -571,8 +603,11 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                 warnings.simplefilter("ignore")
                 rec = apply_manifest(rec, Manifest.from_toml(scenario_manifest(truth)))
                 for sm in smoothers:
+                    opts = dict(PIPELINES[sm])
+                    if opts.get("uncertainty"):  # the fit's parameter covariance (sensing.contact.uncertainty)
+                        opts["uncertainty"] = parameter_covariance(params, intervals, scale=args.uncertainty_scale)
                     report = observe_recording(truth if args.true_params else params, rec, gain=GAIN,
-                                               calibration=cal, **PIPELINES[sm])
+                                               calibration=cal, **opts)
                     sc_out = score_setup(run, report, cal)
                     for r in sc_out["rows"]:
                         r["window_s"] = cal[1] - cal[0]
@@ -591,12 +626,18 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     print(f"\n{n_setups} set-ups ({args.arms} random arms fitted by softarm, {args.setups} set-ups each), "
           f"{len(acc[smoothers[0]]['rows'])} true contacts, {time.perf_counter() - t_start:.0f} s")
     names = {"kalman": "causal state estimate (Kalman filter): online detection and isolation, forces re-estimated "
-                       "offline over each event (the default of softarm observe)",
+                       "offline over each event, the lag correction on (the default of softarm observe)",
+             "kalman-nolag": "as kalman without the lag correction (lag_correction=False; the default before it)",
              "kalman-online": "causal state estimate (Kalman filter), forces as the online detector outputs them",
              "rts": "offline state estimate (RTS smoother, softarm observe --smoother rts): delays may be negative",
              "dob-kf": "disturbance-observer Kalman filter (softarm observe --observer dob-kf)",
              "kalman-cusum": "as kalman, events started by the CUSUM of the whitened innovations (change='cusum')",
-             "kalman-cusum-k0.5": "as kalman-cusum with the CUSUM reference value 0.5 instead of 1"}
+             "kalman-cusum-k0.5": "as kalman-cusum with the CUSUM reference value 0.5 instead of 1",
+             "kalman-unc": "as kalman-nolag, the statistic whitened by the state-dependent covariance of the fit's parameter "
+                           "uncertainty (uncertainty=, sensing.contact.uncertainty)",
+             "kalman-lag": "the causal estimate's lag predicted by the fitted model taken out of the residual "
+                           "(lag_correction=True, sensing.contact.lag; the same as kalman now)",
+             "kalman-lag-unc": "as kalman-lag with the state-dependent covariance of kalman-unc"}
     held = ("held-out: every figure (the default decision margin was chosen on set-up 0 of each arm at "
             "--seed 0; no setting was tuned on this seed)" if args.seed != 0 else
             "partly in-sample: the default decision margin was chosen on set-up 0 of each arm at this seed "
@@ -612,6 +653,9 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         print(f"with change='cusum'                    : {timing['us_all_cusum']:.1f} us per sample over the record, "
               f"{timing['us_event_cusum']:.1f} us inside an event (ratio to the chi-square start rule "
               f"{timing['us_all_cusum'] / timing['us_all']:.2f}, {timing['us_event_cusum'] / timing['us_event']:.2f})")
+        print(f"with a model covariance per sample     : {timing['us_all_cov']:.1f} us per sample over the record "
+              f"(ratio to without {timing['us_all_cov'] / timing['us_all']:.2f}; uncertainty=, the regressor "
+              f"computed beside the observer)")
         print(f"baseline: numpy doing the event update : {timing['us_numpy']:.0f} us; ratio "
               f"{timing['us_event'] / timing['us_numpy']:.4f}; the momentum observer's own step "
               f"{timing['us_observer']:.1f} us")
@@ -629,12 +673,16 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
 
 
 PIPELINES: dict[str, dict[str, Any]] = {
-    "kalman": {"smoother": "kalman"},
+    "kalman": {"smoother": "kalman"},  # the default: the lag correction on
+    "kalman-nolag": {"smoother": "kalman", "lag_correction": False},  # the default before the lag correction
     "kalman-online": {"smoother": "kalman", "refine_force": False},
     "rts": {"smoother": "rts"},
     "dob-kf": {"observer": "dob-kf"},
     "kalman-cusum": {"smoother": "kalman", "change": "cusum"},
     "kalman-cusum-k0.5": {"smoother": "kalman", "change": "cusum", "cusum_reference": 0.5},
+    "kalman-unc": {"smoother": "kalman", "lag_correction": False, "uncertainty": True},
+    "kalman-lag": {"smoother": "kalman", "lag_correction": True},
+    "kalman-lag-unc": {"smoother": "kalman", "lag_correction": True, "uncertainty": True},
 }
 """Benchmark pipeline name -> :func:`sensing.contact.detect.observe_recording` options."""
 

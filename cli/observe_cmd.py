@@ -89,6 +89,11 @@ def observe(
     change: Annotated[str, typer.Option(
         "--change", help="chi2: start rule of events: chi2 (the statistic over its threshold, the default) or "
                          "cusum (a CUSUM of the whitened innovations for the same false-alarm rate).")] = "chi2",
+    lag_correction: Annotated[bool | None, typer.Option(
+        "--lag-correction/--no-lag-correction",
+        help="Take the causal state estimate's lag, as the fitted arm predicts it from the commands, out "
+             "of the residual before calibrating and detecting (default: on with --smoother kalman and the "
+             "momentum or quasi-static observer).")] = None,
 ) -> None:
     """Residuals, contact forces and contact events of RECORDING with the arm of PARAMS.
 
@@ -133,7 +138,7 @@ def observe(
                              "or use --method chi2")
     kw: dict[str, Any] = {"observer": observer, "gain": gain, "method": method,
                           "margin": 1.5 if margin is None else margin, "false_alarm_per_s": false_alarm_per_s,
-                          "smoother": smoother, "configuration": configuration}
+                          "smoother": smoother, "configuration": configuration, "lag_correction": lag_correction}
     if change != "chi2":
         kw["change"] = change
     if thresholds is not None:
@@ -143,6 +148,10 @@ def observe(
             raise FileFormatError(f"{thresholds}: cannot read thresholds JSON ({err}); use a thresholds.json "
                                   "written by 'softarm observe'") from err
         kw["thresholds"] = Thresholds.from_dict(doc.get("thresholds", doc), source=str(thresholds))
+        if lag_correction is None and isinstance(doc.get("lag_correction"), bool):
+            # the residual the thresholds were calibrated on (files without the key: the default)
+            kw["lag_correction"] = doc["lag_correction"] and smoother == "kalman" and observer in (
+                "momentum", "quasi-static")
         calib_note = f"thresholds from {thresholds}"
     elif cal is not None:
         kw["calibration"] = cal
@@ -182,6 +191,7 @@ def observe(
         (tmp / "events.json").write_text(events_json(report.events, calibrated, extra), encoding="utf-8")
         (tmp / "thresholds.json").write_text(
             json.dumps({"format": "softarm.thresholds", "format_version": 1,
+                        "lag_correction": bool(report.settings.get("lag_correction", False)),
                         "thresholds": calibrated.to_dict()}, indent=2) + "\n", encoding="utf-8")
     typer.echo(f"{len(report.events)} contact events")
     if report.events:

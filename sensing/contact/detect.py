@@ -542,13 +542,13 @@ def _dob_residuals(recording: Any, params: ArmParams, *, commands: Sequence[str]
 
 def _residuals(recording: Any, params: ArmParams, *, observer: str, gain: Any, smoother: str,
                commands: Sequence[str] | None, frames: Sequence[str] | None, configuration: str | None,
-               min_duration_s: float) -> dict[str, Any]:
+               min_duration_s: float, uncertainty: Any = None, lag_correction: bool = False) -> dict[str, Any]:
     if observer in ("dob-kf", "dob_kf"):
         return _dob_residuals(recording, params, commands=commands, frames=frames, configuration=configuration)
     exps, t_u_ns, u, cmd = _states(recording, params, smoother=smoother, commands=commands, frames=frames,
                                    configuration=configuration, min_duration_s=min_duration_s)
     obs = _observer(params, observer, gain)
-    parts: dict[str, list[np.ndarray]] = {k: [] for k in ("t_ns", "q", "qd", "tau", "effort")}
+    parts: dict[str, list[np.ndarray]] = {k: [] for k in ("t_ns", "q", "qd", "tau", "effort", "model_cov")}
     stretches = []
     k0 = 0
     for e in exps:
@@ -559,11 +559,24 @@ def _residuals(recording: Any, params: ArmParams, *, observer: str, gain: Any, s
             res = obs.run(e.t, e.q, e.qd, t_u, u)
         else:
             res = obs.run(e.t, e.q, t_u, u)
-        for key, val in (("t_ns", t_ns), ("q", e.q), ("qd", e.qd), ("tau", res.tau_ext), ("effort", res.effort)):
+        tau = res.tau_ext
+        if lag_correction:  # the causal estimate's lag as the model predicts it (sensing.contact.lag)
+            from sensing.contact.lag import lag_artefact
+
+            qd0 = e.qd[0] if e.source.get("initial_state") == "measured" else np.zeros(e.q.shape[1])
+            tau = tau - lag_artefact(params, e.t, t_u, u, e.q[0], qd0, gain=gain, observer=observer,
+                                     measurement_var=e.source["measurement_var"],
+                                     process_var=e.source["process_var"], model=e.source.get("model", "white_jerk"))
+        for key, val in (("t_ns", t_ns), ("q", e.q), ("qd", e.qd), ("tau", tau), ("effort", res.effort)):
             parts[key].append(np.asarray(val))
+        if uncertainty is not None:  # the state-dependent covariance (sensing.contact.uncertainty)
+            from sensing.contact.uncertainty import model_covariance, residual_regressor
+
+            phi = residual_regressor(params, uncertainty, e.t, e.q, e.qd, t_u, u, gain, observer=observer)
+            parts["model_cov"].append(model_covariance(phi, uncertainty))
         stretches.append((k0, k0 + e.t.size))
         k0 += e.t.size
-    out = {k: np.concatenate(v) for k, v in parts.items()}
+    out = {k: np.concatenate(v) for k, v in parts.items() if v}
     out["stretches"] = tuple(stretches)
     out["commands"] = cmd
     out["gain"] = obs.gain
@@ -587,6 +600,8 @@ def observe_recording(
     configuration: str | None = None,
     min_duration_s: float = 1.0,
     refine_force: bool = True,
+    uncertainty: Any = None,
+    lag_correction: bool | None = None,
     **detect_options: Any,
 ) -> ContactReport:
     """Residuals, force estimates and contact events of a recording.
@@ -635,6 +650,18 @@ def observe_recording(
         re-estimate each event's plateau and peak force from the residual of the offline state
         estimate (``"rts"``) over the event window (:mod:`sensing.contact.refine`); the events'
         times, segments and isolation stay causal, the online forces stay in ``extra``.
+    uncertainty
+        A :class:`~sensing.contact.uncertainty.ParameterCovariance` (the fit's parameter covariance,
+        :func:`~sensing.contact.uncertainty.parameter_covariance` of ``params.toml``'s intervals):
+        with the momentum or quasi-static observer and the chi-square detector, each sample's
+        statistic is whitened by the free-motion covariance plus the residual covariance those
+        parameters' uncertainty leaves at that state (:mod:`sensing.contact.uncertainty`); None: the
+        free-motion covariance alone.
+    lag_correction
+        Subtract from the residual the lag artefact of the causal Kalman state estimate that the
+        identified model predicts for the recorded commands (:func:`sensing.contact.lag.lag_artefact`)
+        before calibrating and detecting.  None (the default): on with ``smoother="kalman"`` and the
+        momentum or quasi-static observer, off otherwise; True there only.
     **detect_options
         Passed to :func:`detect_events` (``"chi2"``: to :class:`~sensing.contact.online.ContactDetector`).
 
@@ -656,7 +683,16 @@ def observe_recording(
     p = load_params(params)
     kw = {"observer": observer, "gain": gain, "smoother": smoother, "commands": commands, "frames": frames,
           "configuration": configuration, "min_duration_s": min_duration_s}
-    r = _residuals(recording, p, **kw)
+    if lag_correction is None:
+        lag_correction = smoother == "kalman" and observer in ("momentum", "quasi-static")
+    if lag_correction and (smoother != "kalman" or observer not in ("momentum", "quasi-static")):
+        raise ParameterError("lag_correction: needs the causal Kalman state estimate (smoother='kalman') and the "
+                             f"momentum or quasi-static observer (got smoother={smoother!r}, observer={observer!r})")
+    if uncertainty is not None and (observer not in ("momentum", "quasi-static") or method != "chi2"):
+        raise ParameterError("uncertainty: the state-dependent covariance needs the momentum or quasi-static "
+                             f"observer and the chi-square detector (got observer={observer!r}, method={method!r})")
+    r = _residuals(recording, p, **kw, uncertainty=uncertainty, lag_correction=lag_correction)
+    mcov = r.get("model_cov")
     t_ref = int(r["t_ns"][0])
     t_s = (r["t_ns"] - t_ref).astype(np.float64) * 1e-9
     calib_desc: dict[str, Any]
@@ -687,14 +723,16 @@ def observe_recording(
             thr = calibrate_thresholds(t_s[sel], r["tau"][sel], method=method, margin=margin,
                                        false_alarm_per_s=false_alarm_per_s,
                                        skip_s=0.2 if a_s <= t_s[0] + 1e-9 else 0.0,
-                                       cusum_reference=detect_options.get("cusum_reference"))
+                                       cusum_reference=detect_options.get("cusum_reference"),
+                                       model_covariance=None if mcov is None else mcov[sel])
             calib_desc = {"source": "window", "window_s": [a_s, b_s]}
         else:
-            rc = _residuals(calibration, p, **kw)
+            rc = _residuals(calibration, p, **kw, uncertainty=uncertainty, lag_correction=lag_correction)
             tc = (rc["t_ns"] - rc["t_ns"][0]).astype(np.float64) * 1e-9
             thr = calibrate_thresholds(tc, rc["tau"], method=method, margin=margin,
                                        false_alarm_per_s=false_alarm_per_s,
-                                       cusum_reference=detect_options.get("cusum_reference"))
+                                       cusum_reference=detect_options.get("cusum_reference"),
+                                       model_covariance=rc.get("model_cov"))
             calib_desc = {"source": "recording", "metadata_sha256": (calibration.metadata or {}).get("sha256")}
     if thr.n_segments != p.n_segments:
         raise ShapeError(
@@ -712,6 +750,9 @@ def observe_recording(
     if thr.method == "chi2":
         rep = _observe_chi2(p, r, t_ref, t_s, thr, calib_desc, detect_options,
                             {"observer": observer, "smoother": smoother})
+        import dataclasses
+
+        rep = dataclasses.replace(rep, settings={**rep.settings, "lag_correction": bool(lag_correction)})
         if refine_force and rep.events and smoother != "rts" and observer in ("momentum", "quasi-static"):
             rep = _refined(rep, p, _residuals(recording, p, **{**kw, "smoother": "rts"}), t_ref)
         return rep
@@ -745,8 +786,10 @@ def _observe_chi2(p: ArmParams, r: dict[str, Any], t_ref: int, t_s: np.ndarray, 
     det = ContactDetector(p, thr, **options)
     stat = np.full((n_t, 3), np.nan)
     events: list[ContactEvent] = []
+    mcov = r.get("model_cov")
     for a, b in r["stretches"]:
-        evs, tr, det = detect_contacts(t_s[a:b], r["q"][a:b], r["tau"][a:b], thr, p, detector=det)
+        evs, tr, det = detect_contacts(t_s[a:b], r["q"][a:b], r["tau"][a:b], thr, p, detector=det,
+                                       model_covariance=None if mcov is None else mcov[a:b])
         stat[a:b] = np.stack([tr.statistic, tr.threshold, tr.release], axis=1)
         events.extend(evs)
     final = det.thresholds
@@ -766,6 +809,7 @@ def _observe_chi2(p: ArmParams, r: dict[str, Any], t_ref: int, t_s: np.ndarray, 
     settings = {"observer": how["observer"], "gain_per_s": np.asarray(r["gain"]).tolist(), "smoother": how["smoother"],
                 "commands": list(r["commands"]), "calibration": calib_desc, "method": "chi2",
                 "detect": dict(det.settings), "actuation": p.actuation.kind, "params_name": p.name,
+                "state_dependent_covariance": mcov is not None,
                 "thresholds_initial": {k: v for k, v in thr.to_dict().items() if k != "noise"},
                 "thresholds_final": {k: v for k, v in final.to_dict().items() if k != "noise"}}
     return ContactReport(t_ns=r["t_ns"], t_ref_ns=t_ref, q=r["q"], qd=r["qd"], tau_ext=r["tau"],

@@ -619,6 +619,7 @@ def calibrate_thresholds(
     release_p: float = DEFAULT_RELEASE_P,
     skip_s: float = 0.2,
     cusum_reference: float | None = None,
+    model_covariance: Any = None,
 ) -> Thresholds:
     """Thresholds from the residual of free motion (see the module notes).
 
@@ -645,6 +646,10 @@ def calibrate_thresholds(
     cusum_reference
         ``"chi2"``: ``k_ref`` of the CUSUM start rule whose calibration peak is recorded (the floor
         of its threshold; default :data:`sensing.contact.change.DEFAULT_REFERENCE`).
+    model_covariance : (N, n, n) [N^2 m^2], optional
+        ``"chi2"``: each sample's covariance from the parameters' uncertainty
+        (:mod:`sensing.contact.uncertainty`); the calibration's largest statistic and its release
+        quantile (the floors) are then those of the statistic the detector runs with it.
 
     Returns
     -------
@@ -658,6 +663,13 @@ def calibrate_thresholds(
         raise ShapeError(f"calibrate_thresholds: tau_free must be (N={t.size}, n), got {r.shape}")
     keep = t - t[0] >= float(skip_s) if t.size else np.zeros(0, bool)
     r, tk = r[keep], t[keep]
+    mcov = None
+    if model_covariance is not None:
+        mcov = np.asarray(model_covariance, dtype=np.float64)
+        if mcov.shape != (t.size, r.shape[1], r.shape[1]):
+            raise ShapeError(f"calibrate_thresholds: model_covariance must be (N={t.size}, {r.shape[1]}, "
+                             f"{r.shape[1]}), got {mcov.shape}")
+        mcov = mcov[keep]
     if r.shape[0] < 10:
         raise DataError(
             f"calibrate_thresholds: only {r.shape[0]} free-motion samples after skipping {skip_s} s; "
@@ -668,7 +680,7 @@ def calibrate_thresholds(
     if method == "chi2":
         noise = ResidualNoise.from_residual(tk, r)
         plain = Thresholds.chi2(noise, false_alarm_per_s, release_p)
-        d = statistic(r, plain)
+        d = statistic(r, plain, mcov)
         k_ref = DEFAULT_REFERENCE if cusum_reference is None else float(cusum_reference)
         w = whitened_innovations(tk, r, noise)
         c_peak = cusum_tail_peak(mcusum_path(w, k_ref, pieces=contiguous_pieces(tk)), k_ref, noise.n_segments)
@@ -700,11 +712,19 @@ def calibrate_thresholds(
                       n_samples=int(r.shape[0]))
 
 
-def statistic(tau: np.ndarray, thresholds: Thresholds) -> np.ndarray:
-    """The whitened chi-square ``d (N,)`` of ``tau (N, n)`` under ``"chi2"`` thresholds' noise."""
+def statistic(tau: np.ndarray, thresholds: Thresholds, model_covariance: np.ndarray | None = None) -> np.ndarray:
+    """The whitened chi-square ``d (N,)`` of ``tau (N, n)`` under ``"chi2"`` thresholds' noise.
+
+    With ``model_covariance (N, n, n)`` each sample is whitened by the noise covariance plus its
+    own (:mod:`sensing.contact.uncertainty`).
+    """
     noise = thresholds.noise
+    x = np.asarray(tau, dtype=np.float64) - noise.mean
+    if model_covariance is not None:
+        cov = noise.covariance[None] + np.asarray(model_covariance, dtype=np.float64)
+        return np.einsum("ki,ki->k", x, np.linalg.solve(cov, x[:, :, None])[:, :, 0])
     chol = np.linalg.cholesky(noise.covariance)
-    y = np.linalg.solve(chol, (np.asarray(tau, dtype=np.float64) - noise.mean).T)
+    y = np.linalg.solve(chol, x.T)
     return np.sum(y * y, axis=0)
 
 

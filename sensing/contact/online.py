@@ -60,6 +60,7 @@ from sensing.contact.isolation import (
 from sensing.contact.noise import TAIL_GUARD, ResidualNoise, Thresholds, json_float
 from sensing.contact.records import ContactEvent
 from sensing.contact.refine import peak_window
+from sensing.contact.uncertainty import chol_with
 from sysid.checks import as_array
 from sysid.errors import DataError, ParameterError, ShapeError
 from sysid.model.params import ArmParams
@@ -72,7 +73,7 @@ STARTED, ENDED, RECALIBRATE, BAD_SAMPLE = 1, 2, 4, 8
 _JIT = {"cache": True, "nogil": True}
 
 # integer configuration / state slots
-_C_P, _C_HOLD, _C_LAG, _C_L, _C_G, _C_CAP, _C_NEXT, _C_ADAPT, _C_BLOCK, _C_CHANGE = range(10)
+_C_P, _C_HOLD, _C_LAG, _C_L, _C_G, _C_CAP, _C_NEXT, _C_ADAPT, _C_BLOCK, _C_CHANGE, _C_MCOV = range(11)
 _F_ON, _F_OFF, _F_SE, _F_SKIP, _F_RCOND, _F_CH, _F_CK, _F_CSC = range(8)
 (_S_MODE, _S_BELOW, _S_QUIET, _S_SEEN, _S_COUNT, _S_CONTIG, _S_LASTC, _S_NACT, _S_START, _S_TRUNC,
  _S_BEST, _S_TOTAL, _S_BCOUNT, _S_NBLK) = range(14)
@@ -81,10 +82,13 @@ _T_RESET, _T_START, _T_DPEAK, _T_PEAK, _T_BELOW, _T_LAST = range(6)
 
 @njit(**_JIT)
 def _step(t, q, r, icfg, fcfg, ist, fst, mu, chol, phi, cands, ranks, lengths, shift, ring, ring_k,
-          s1, s2, lp, la, lb, lc, cost, buf_t, buf_q, buf_x, buf_e, buf_d, wk, out) -> int:  # pragma: no cover
+          s1, s2, lp, la, lb, lc, cost, buf_t, buf_q, buf_x, buf_e, buf_d, wk, out, mcov,
+          chol_t) -> int:  # pragma: no cover
     """One detector update (module notes); returns status bits.  ``out (7,)``: ``d``, in event
     (0/1), best candidate (-1 none), ``fx``, ``fy`` [N] of that candidate at this sample, ``h_on``,
-    the CUSUM's ``|S|`` (0 with the chi-square start rule)."""
+    the CUSUM's ``|S|`` (0 with the chi-square start rule).  With ``icfg[_C_MCOV]`` set, ``d`` is
+    whitened by ``chol chol^T + mcov`` (``mcov (n, n)``, the model-uncertainty covariance of this
+    sample, :mod:`sensing.contact.uncertainty`; ``chol_t (n, n)`` scratch)."""
     n = q.shape[0]
     for i in range(n):
         if not (math.isfinite(q[i]) and math.isfinite(r[i])):
@@ -117,8 +121,14 @@ def _step(t, q, r, icfg, fcfg, ist, fst, mu, chol, phi, cands, ranks, lengths, s
             e[i] -= phi[lag - 1] * (ring[pp, i] - mu[i])
     forward_solve(chol, x, y)
     d = 0.0
-    for i in range(n):
-        d += y[i] * y[i]
+    if icfg[_C_MCOV] == 1:  # the state-dependent covariance: the statistic only (isolation keeps chol)
+        chol_with(chol, mcov, chol_t)
+        forward_solve(chol_t, x, ye)
+        for i in range(n):
+            d += ye[i] * ye[i]
+    else:
+        for i in range(n):
+            d += y[i] * y[i]
     h_on = fcfg[_F_ON]
     h_off = fcfg[_F_OFF]
     started = t - fst[_T_RESET] >= fcfg[_F_SKIP]
@@ -269,13 +279,18 @@ def _step(t, q, r, icfg, fcfg, ist, fst, mu, chol, phi, cands, ranks, lengths, s
 
 @njit(**_JIT)
 def _run(k0, t, q, r, icfg, fcfg, ist, fst, mu, chol, phi, cands, ranks, lengths, shift, ring, ring_k,
-         s1, s2, lp, la, lb, lc, cost, buf_t, buf_q, buf_x, buf_e, buf_d, wk, rows) -> tuple[int, int]:  # pragma: no cover
+         s1, s2, lp, la, lb, lc, cost, buf_t, buf_q, buf_x, buf_e, buf_d, wk, rows, mcov,
+         chol_t) -> tuple[int, int]:  # pragma: no cover
     """:func:`_step` over samples ``k0..`` until one needs attention (an event ended, thresholds due,
-    a bad sample); returns ``(next sample, status)``.  ``rows (N, 8)``: ``out`` and ``h_off``."""
+    a bad sample); returns ``(next sample, status)``.  ``rows (N, 8)``: ``out`` and ``h_off``;
+    ``mcov (N, n, n)`` the model covariances (used where ``icfg[_C_MCOV]`` is set, else ``(1, n, n)``)."""
     out = np.zeros(7)
+    per_sample = icfg[_C_MCOV] == 1
     for k in range(k0, t.shape[0]):
+        km = k if per_sample else 0
         st = _step(t[k], q[k], r[k], icfg, fcfg, ist, fst, mu, chol, phi, cands, ranks, lengths, shift, ring,
-                   ring_k, s1, s2, lp, la, lb, lc, cost, buf_t, buf_q, buf_x, buf_e, buf_d, wk, out)
+                   ring_k, s1, s2, lp, la, lb, lc, cost, buf_t, buf_q, buf_x, buf_e, buf_d, wk, out,
+                   mcov[km], chol_t)
         for j in range(7):
             rows[k, j] = out[j]
         rows[k, 7] = fcfg[_F_OFF]
@@ -397,7 +412,7 @@ class ContactDetector:
         lag_n = max(1, int(round(commit_lag_s / dt)))
         self._icfg = np.array([0, hold_n, lag_n, big_l, self.candidates.shape[0],
                                max(1, int(round(max_event_s / dt))), 0, int(bool(adapt)),
-                               max(1, int(round(block_s / dt))), int(change == "cusum")], dtype=np.int64)
+                               max(1, int(round(block_s / dt))), int(change == "cusum"), 0], dtype=np.int64)
         self._fcfg = np.array([math.inf, math.inf, 1.0, float(skip_s), float(rcond), math.inf,
                                float(cusum_reference), 0.0])
         self._ist = np.zeros(14, dtype=np.int64)
@@ -423,6 +438,8 @@ class ContactDetector:
         self._buf_x = np.zeros((cap, n))
         self._buf_e = np.zeros((cap, n))
         self._wk = np.zeros((13, n))
+        self._chol_t = np.zeros((n, n))
+        self._no_mcov = np.zeros((1, n, n))
         self._out = np.zeros(7)
         self._false_alarm = thresholds.false_alarm_per_s
         self._release_p = thresholds.release_p
@@ -497,9 +514,12 @@ class ContactDetector:
         self._fst[_T_RESET] = float(t0)
         self._fst[_T_LAST] = -math.inf
 
-    def update(self, t: float, q: Any, tau: Any) -> int:
+    def update(self, t: float, q: Any, tau: Any, model_covariance: Any = None) -> int:
         """One residual sample: ``t`` [s], ``q (n,)`` [rad], ``tau (n,)`` [N m]; returns status bits.
 
+        ``model_covariance (n, n)`` [N^2 m^2], optional: this sample's residual covariance from the
+        parameters' uncertainty (:func:`sensing.contact.uncertainty.model_covariance`), added to the
+        free-motion covariance in the statistic.
         :data:`STARTED`: an event started here; :data:`ENDED`: one ended (it is now the last of
         :attr:`events`).  The outputs of this sample are :attr:`statistic`, :attr:`in_event`,
         :attr:`candidate` and :attr:`force`.
@@ -510,10 +530,18 @@ class ContactDetector:
         ra = np.asarray(tau, dtype=np.float64)
         if qa.shape != (self.n,) or ra.shape != (self.n,):
             raise ShapeError(f"ContactDetector.update: q and tau must be ({self.n},), got {qa.shape}, {ra.shape}")
+        if model_covariance is None:
+            self._icfg[_C_MCOV] = 0
+            mc = self._no_mcov[0]
+        else:
+            mc = np.asarray(model_covariance, dtype=np.float64)
+            if mc.shape != (self.n, self.n):
+                raise ShapeError(f"ContactDetector.update: model_covariance must be ({self.n}, {self.n}), got {mc.shape}")
+            self._icfg[_C_MCOV] = 1
         st = _step(float(t), qa, ra, self._icfg, self._fcfg, self._ist, self._fst, self._mu, self._chol, self._phi,
                    self.candidates, self._ranks, self._lengths, self._shift, self._ring, self._ring_k, self._s1,
                    self._s2, self._lp, self._la, self._lb, self._lc, self._cost, self._buf_t, self._buf_q,
-                   self._buf_x, self._buf_e, self._buf_d, self._wk, self._out)
+                   self._buf_x, self._buf_e, self._buf_d, self._wk, self._out, mc, self._chol_t)
         if st:
             self._attend(st, float(t))
         return st
@@ -659,6 +687,7 @@ def detect_contacts(
     params: ArmParams,
     *,
     detector: ContactDetector | None = None,
+    model_covariance: Any = None,
     **options: Any,
 ) -> tuple[list[ContactEvent], DetectorTrace, ContactDetector]:
     """Run :class:`ContactDetector` over a record (the online steps, compiled in one loop).
@@ -677,6 +706,9 @@ def detect_contacts(
         The arm.
     detector
         Continue with this detector (its statistics and thresholds; the next stretch of a recording).
+    model_covariance : (N, n, n) [N^2 m^2], optional
+        Each sample's residual covariance from the parameters' uncertainty
+        (:mod:`sensing.contact.uncertainty`), added to the free-motion one in the statistic.
     **options
         :class:`ContactDetector` settings.
 
@@ -700,6 +732,14 @@ def detect_contacts(
     if detector is not None and options:
         raise ParameterError("detect_contacts: give settings to the detector, not with detector=")
     first = len(det.events)
+    if model_covariance is None:
+        det._icfg[_C_MCOV] = 0
+        mcov = det._no_mcov
+    else:
+        mcov = np.ascontiguousarray(model_covariance, dtype=np.float64)
+        if mcov.shape != (t.size, n, n):
+            raise ShapeError(f"detect_contacts: model_covariance must be (N={t.size}, {n}, {n}), got {mcov.shape}")
+        det._icfg[_C_MCOV] = 1
     rows = np.full((t.size, 8), np.nan)
     if t.size:
         det.reset(float(t[0]))
@@ -708,7 +748,7 @@ def detect_contacts(
         k, st = _run(k, t, q, r, det._icfg, det._fcfg, det._ist, det._fst, det._mu, det._chol, det._phi,
                      det.candidates, det._ranks, det._lengths, det._shift, det._ring, det._ring_k, det._s1, det._s2,
                      det._lp, det._la, det._lb, det._lc, det._cost, det._buf_t, det._buf_q, det._buf_x,
-                     det._buf_e, det._buf_d, det._wk, rows)
+                     det._buf_e, det._buf_d, det._wk, rows, mcov, det._chol_t)
         if st:
             det._attend(st, float(t[k - 1]))
     det.finish()
