@@ -8,6 +8,16 @@ noise level and sensor-clock offset, and the voltages are quantised by a 12-bit 
 sessions of 60 s (80 % / 20 % train / validation time blocks) and 3 held-out sessions of 60 s,
 all from ``--seed``.
 
+The held-out sessions' calibration stretch is recorded as the lab protocol says (``--protocol
+sweep``, the default): the arm straight and still for ``--rest-s``, then a sweep of set points
+every ``--sweep-hold-s`` seconds that bends every segment over its range in several directions
+(:class:`sensing.sensors.sensorarm.CalibrationSweep`, drawn under the seed), up to the end of the
+stretch; after it the session goes on exactly as without the sweep (the same set points, sensors
+and noise).  ``--protocol steps``: the arm's ordinary 3-s set points from the start (the first
+still).  By default every session's own sensor lag is fitted (on its training blocks, or on a
+held-out session's calibration stretch) and undone before its map
+(:mod:`sensing.sensors.lag_inverse`); ``--no-lag-normalise`` keeps it.
+
 Every figure printed is **held out**: the held-out sessions are never trained on; each one's
 first ``--calibration-s`` seconds (with mocap) serve only to calibrate it (and to estimate its
 sensor clock's offset, which also aligns its mocap for scoring), and every model and every
@@ -19,8 +29,8 @@ calibration is scored on the rest of the session (the same samples for all).  Ca
 * ``rest``: offsets from the straight, still pose at the start (``--rest-s``), gains the
   training's (no mocap);
 * ``mocap``: offsets and gains from the calibration stretch with mocap;
-* ``oracle``: each held-out session mapped with a map fitted on all of it with its mocap: not
-  something a lab can do, it shows what the calibration stretch costs.
+* ``oracle``: each held-out session mapped with a map (and a lag normalisation) fitted on all of it
+  with its mocap: not something a lab can do, it shows what the calibration stretch costs.
 
 Also: the channels the shift check names in each case (and, for ``rest``, the channels whose
 gain is really off: by more than 25 % against the oracle map, or reversed), and the temporal
@@ -41,17 +51,18 @@ from __future__ import annotations
 
 import argparse
 import time
+from dataclasses import replace
 from typing import Any
 
 import numpy as np
 
 
-def raw_like(raw_blocks: list[Any], block: Any) -> np.ndarray:
-    """The raw sensor values of the samples of a calibrated ``block`` (same recording, same stamps)."""
-    for rb in raw_blocks:
+def raw_like(raw_blocks: list[Any], block: Any, values: list[np.ndarray] | None = None) -> np.ndarray:
+    """The raw sensor values (or ``values[i]`` of ``raw_blocks[i]``) of the samples of a calibrated ``block``."""
+    for i, rb in enumerate(raw_blocks):
         if rb.recording == block.recording and rb.t_ns[0] <= block.t_ns[0] <= rb.t_ns[-1]:
             i0 = int(np.searchsorted(rb.t_ns, block.t_ns[0]))
-            return rb.x[i0:i0 + block.n_samples]
+            return (rb.x if values is None else values[i])[i0:i0 + block.n_samples]
     raise LookupError(f"no raw block holds {block.recording} at {block.t_ns[0]}")
 
 
@@ -64,6 +75,13 @@ def main() -> None:
     ap.add_argument("--rest-s", type=float, default=3.0, help="the straight pose at the start [s]")
     ap.add_argument("--seeds", type=int, default=5, help="training seeds of the temporal model (spread)")
     ap.add_argument("--repeat", type=int, default=2000, help="calls per latency measurement")
+    ap.add_argument("--protocol", choices=("sweep", "steps"), default="sweep",
+                    help="how the held-out sessions' calibration stretch is recorded: the lab protocol's sweep "
+                         "(after the still start, set points every --sweep-hold-s until the stretch ends) or the "
+                         "arm's ordinary 3-s steps")
+    ap.add_argument("--sweep-hold-s", type=float, default=0.7, help="set-point interval of the sweep [s]")
+    ap.add_argument("--no-lag-normalise", dest="lag_normalise", action="store_false",
+                    help="keep each session's own sensor lag (default: undo it, fitted per session)")
     args = ap.parse_args()
 
     import torch
@@ -71,13 +89,17 @@ def main() -> None:
     from sensing.sensors.calibration import (
         AUGMENT_DEFAULTS,
         calibrate_dataset,
+        contiguous_runs,
         fit_channel_map,
+        map_blocks,
         rest_channel_map,
     )
     from sensing.sensors.dataset import build_dataset, sensor_inputs
     from sensing.sensors.export import check_inputs
+    from sensing.sensors.lag_inverse import fit_lag_inverse
     from sensing.sensors.metrics import evaluate
     from sensing.sensors.regressors import make_regressor
+    from sensing.sensors.sensorarm import CalibrationSweep
     from sensing.sensors.session_maps import stretch_clock_offset
     from sensing.sensors.shift import check_shift
     from sensing.sensors.synthetic_sessions import session_set
@@ -85,18 +107,27 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     n_train, dur, n_test, epochs = (4, 40.0, 2, 30) if args.quick else (8, 60.0, 3, 150)
     t0 = time.perf_counter()
-    sets = session_set(n_train=n_train, n_test=n_test, duration_s=dur, seed=args.seed)
+    sweep = None
+    if args.protocol == "sweep":
+        sweep = CalibrationSweep(duration_s=args.calibration_s - args.rest_s, hold_s=args.sweep_hold_s,
+                                 start_s=args.rest_s)
+    sets = session_set(n_train=n_train, n_test=n_test, duration_s=dur, seed=args.seed, test_sweep=sweep)
     t_sim = time.perf_counter() - t0
     t0 = time.perf_counter()
     offsets = {k: stretch_clock_offset(r, (0.0, args.calibration_s), name=k) for k, r in sets.test.items()}
     ds = build_dataset(sets.train, holdout=sets.test, fractions=(0.8, 0.2, 0.0), clock_offset_s=offsets)
     t_ds = time.perf_counter() - t0
     t0 = time.perf_counter()
-    cds, cal = calibrate_dataset(ds, calibration_s=args.calibration_s)
+    cds, cal = calibrate_dataset(ds, calibration_s=args.calibration_s, lag_normalise=args.lag_normalise)
     t_cal = time.perf_counter() - t0
     signs = {k: int(np.sum(np.asarray(r.metadata["truth"]["sign"]) < 0)) for k, r in sets.test.items()}
     print(f"data: {n_train} x {dur:.0f} s training, {n_test} x {dur:.0f} s held out (reversed channels per held-out "
           f"session: {signs}); simulated in {t_sim:.1f} s, dataset in {t_ds:.1f} s, calibration in {t_cal:.1f} s")
+    print(f"calibration stretch of the held-out sessions: first {args.calibration_s:g} s, "
+          + (f"the first {args.rest_s:g} s still, then a sweep of set points every {args.sweep_hold_s:g} s "
+             "(stratified over every segment's range and directions)" if sweep else
+             "the arm's ordinary set points held 3 s each (the first still)")
+          + "; lag normalisation " + ("on (each session's fitted lag undone)" if args.lag_normalise else "off"))
     err = [1e3 * (offsets[k] - sets.test[k].metadata["truth"]["clock_offset_s"]) for k in sets.test]
     own = [1e3 * (ds.clock_offsets[k].offset_s - sets.train[k].metadata["truth"]["clock_offset_s"]) for k in sets.train]
     print(f"clock offset estimate - truth: training sessions {min(own):+.1f}..{max(own):+.1f} ms (whole sessions), "
@@ -108,8 +139,15 @@ def main() -> None:
     y_test = [b.y for b in test]
     raw_test = [raw_like(list(ds.blocks), b) for b in test]
     ref = cal.reference
-    oracle = {k: fit_channel_map(ref, [b.x for b in ds.blocks if b.recording == k],
-                                 [b.y for b in ds.blocks if b.recording == k], method="oracle") for k in sets.test}
+    oracle = {}
+    for k in sets.test:
+        bl = [b for b in ds.blocks if b.recording == k]
+        lag = fit_lag_inverse([b.t_ns for b in bl], [b.x for b in bl], [b.y for b in bl], rate_hz=ds.rate_hz,
+                              name=k) if args.lag_normalise else None
+        xs = [lag.apply(np.concatenate([b.x for b in run])) if lag else np.concatenate([b.x for b in run])
+              for run in contiguous_runs(bl, ds.rate_hz)]
+        ys = [np.concatenate([b.y for b in run]) for run in contiguous_runs(bl, ds.rate_hz)]
+        oracle[k] = replace(fit_channel_map(ref, xs, ys, method="oracle"), lag=lag)
     rest = {}
     for k, rec in sets.test.items():
         t_ns, x, _, _, _ = sensor_inputs(rec, "/sensors/raw", rate_hz=ds.rate_hz, name=k)
@@ -119,7 +157,14 @@ def main() -> None:
     maps = {"none": {k: cal.default for k in sets.test}, "rest": rest, "mocap": dict(cal.holdout_maps),
             "oracle": oracle}
     inputs = {"raw": raw_test}
-    inputs.update({c: [m[b.recording].apply(x) for b, x in zip(test, raw_test)] for c, m in maps.items()})
+    raw_blocks = list(ds.blocks)
+    for c, m in maps.items():  # each session's raw stream mapped as one (a lag normalisation filters in time)
+        mapped = [None] * len(raw_blocks)
+        for k in sets.test:
+            idx = [i for i, b in enumerate(raw_blocks) if b.recording == k]
+            for i, z in zip(idx, map_blocks(m[k], [raw_blocks[i] for i in idx], ds.rate_hz)):
+                mapped[i] = z
+        inputs[c] = [raw_like(raw_blocks, b, mapped) for b in test]
     g_err = {k: float(np.abs(cal.holdout_maps[k].gain / oracle[k].gain - 1.0).max()) for k in sets.test}
     print("largest gain error of the mocap calibration against the whole-session map: "
           + ", ".join(f"{k} {100 * v:.0f} %" for k, v in g_err.items()))
@@ -231,7 +276,7 @@ def main() -> None:
     # ------------------------------------------------------------------ the model's own lag, clock known
     true_off = {k: r_.metadata["truth"]["clock_offset_s"] for k, r_ in {**sets.train, **sets.test}.items()}
     ds_t = build_dataset(sets.train, holdout=sets.test, fractions=(0.8, 0.2, 0.0), clock_offset_s=true_off)
-    cds_t, _ = calibrate_dataset(ds_t, calibration_s=args.calibration_s)
+    cds_t, _ = calibrate_dataset(ds_t, calibration_s=args.calibration_s, lag_normalise=args.lag_normalise)
     test_t = cds_t.blocks_of("test")
     truth_t = []
     for b in test_t:

@@ -52,6 +52,7 @@ import numpy as np
 
 from sensing.sensors.clock import delayed_rows, map_delays
 from sensing.sensors.dataset import Block, SensorDataset
+from sensing.sensors.lag_inverse import LagInverse, fit_lag_inverse, median_lag_inverse
 from sensing.sensors.shift import (
     ChannelConsistency,
     ShiftCheck,
@@ -77,6 +78,8 @@ __all__ = [
     "AUGMENT_DEFAULTS",
     "CALIBRATION_FORMAT",
     "split_calibration",
+    "contiguous_runs",
+    "map_blocks",
 ]
 
 CALIBRATION_S = 10.0
@@ -211,7 +214,9 @@ def _fit_coef(F: np.ndarray, Z: np.ndarray) -> np.ndarray:
 class ChannelMap:
     """A per-channel affine map of one session's raw values into the training channel space.
 
-    ``z = (x - offset) / gain`` column by column.
+    ``z = (x - offset) / gain`` column by column, after the session's lag normalisation
+    (``lag``: each channel's fitted relaxation undone, :mod:`sensing.sensors.lag_inverse`)
+    where the model was trained with one.
 
     Attributes
     ----------
@@ -228,6 +233,9 @@ class ChannelMap:
     quality
         JSON-ready details: ``correlation`` per channel, ``n_samples``, ``duration_s``,
         ``source``, ...
+    lag
+        The session's :class:`~sensing.sensors.lag_inverse.LagInverse`, or ``None`` (no lag
+        normalisation).
     """
 
     fields: tuple[str, ...]
@@ -235,19 +243,32 @@ class ChannelMap:
     offset: np.ndarray
     method: str
     quality: Mapping[str, Any] = field(default_factory=dict)
+    lag: LagInverse | None = None
 
     def apply(self, x: np.ndarray) -> np.ndarray:
-        """``(N, C)`` raw values -> ``(N, C)`` training-space values (NaN stays NaN)."""
+        """``(N, C)`` raw values -> ``(N, C)`` training-space values (NaN stays NaN).
+
+        With a ``lag``, ``x`` must be consecutive samples of one stream at the lag's rate (the
+        lag normalisation is a filter in time, at rest at the first sample): map a whole
+        recording, or contiguous blocks with :func:`map_blocks`.
+        """
         x = np.asarray(x, dtype=np.float64)
         if x.ndim != 2 or x.shape[1] != self.gain.size:
             raise ShapeError(f"calibration: the map has {self.gain.size} channels, the samples have shape {x.shape}; "
                              "use the calibration made for these sensors")
-        return (x - self.offset) / self.gain
+        return self.affine(self.lag.apply(x) if self.lag is not None else x)
+
+    def affine(self, x: np.ndarray) -> np.ndarray:
+        """The affine part alone: ``(x - offset) / gain`` of ``(N, C)`` (lag-normalised) values."""
+        return (np.asarray(x, dtype=np.float64) - self.offset) / self.gain
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready form (also the calibration file, with ``format``)."""
-        return {"format": CALIBRATION_FORMAT, "fields": list(self.fields), "gain": self.gain.tolist(),
-                "offset": self.offset.tolist(), "method": self.method, "quality": dict(self.quality)}
+        out = {"format": CALIBRATION_FORMAT, "fields": list(self.fields), "gain": self.gain.tolist(),
+               "offset": self.offset.tolist(), "method": self.method, "quality": dict(self.quality)}
+        if self.lag is not None:
+            out["lag"] = self.lag.to_dict()
+        return out
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> ChannelMap:
@@ -255,13 +276,17 @@ class ChannelMap:
         try:
             out = cls(fields=tuple(d["fields"]), gain=np.asarray(d["gain"], dtype=np.float64),
                       offset=np.asarray(d["offset"], dtype=np.float64), method=str(d["method"]),
-                      quality=dict(d.get("quality", {})))
+                      quality=dict(d.get("quality", {})),
+                      lag=None if d.get("lag") is None else LagInverse.from_dict(d["lag"]))
         except (KeyError, TypeError, ValueError) as err:
             raise DataError(f"calibration record is incomplete ({err}); calibrate again") from err
         if out.gain.shape != out.offset.shape or out.gain.ndim != 1 or np.any(out.gain == 0) \
                 or not np.all(np.isfinite(out.gain)) or not np.all(np.isfinite(out.offset)):
             raise DataError("calibration record: gains and offsets must be finite, non-zero gains, one per channel; "
                             "calibrate again")
+        if out.lag is not None and out.lag.n_channels != out.gain.size:
+            raise DataError(f"calibration record: its lag normalisation has {out.lag.n_channels} channels, the map "
+                            f"{out.gain.size}; calibrate again")
         return out
 
     def hint(self) -> str:
@@ -505,8 +530,10 @@ def default_map(maps: Mapping[str, ChannelMap]) -> ChannelMap:
     # a median of gains of both signs can sit near zero: keep the majority sign and the median magnitude
     sign = np.where(np.sum(np.sign(G), axis=0) >= 0, 1.0, -1.0)
     gain = sign * np.median(np.abs(G), axis=0)
+    lags = [m.lag for m in maps.values() if m.lag is not None]
     return ChannelMap(fields=first.fields, gain=gain, offset=np.median(O, axis=0), method="default",
-                      quality={"from_sessions": list(maps)})
+                      quality={"from_sessions": list(maps)},
+                      lag=median_lag_inverse(lags) if len(lags) == len(maps) else None)
 
 
 def rest_channel_map(reference: ChannelReference, x_rest: np.ndarray, prior: ChannelMap, *,
@@ -566,7 +593,8 @@ def rest_channel_map(reference: ChannelReference, x_rest: np.ndarray, prior: Cha
                                "note": "offsets only: the gains are the training sessions' median"}
     if rate_hz:
         quality["duration_s"] = float(X.shape[0] / rate_hz)
-    return ChannelMap(fields=prior.fields, gain=prior.gain.copy(), offset=offset, method="rest", quality=quality)
+    return ChannelMap(fields=prior.fields, gain=prior.gain.copy(), offset=offset, method="rest", quality=quality,
+                      lag=prior.lag)
 
 
 # ============================================================================ the card's record
@@ -600,6 +628,9 @@ class SessionCalibration:
         taken earlier (:func:`~sensing.sensors.clock.map_delays`: the sensors' own lag where the
         clock offset left it out, 0 for cross-correlation offsets); a new session whose offset is
         declared is calibrated with it.
+    lag_normalise
+        Every session's own fitted lag is undone before its map (:mod:`sensing.sensors.lag_inverse`;
+        the maps carry it): a new session is calibrated the same way.
     """
 
     reference: ChannelReference
@@ -612,6 +643,7 @@ class SessionCalibration:
     holdout_maps: Mapping[str, ChannelMap] = field(default_factory=dict)
     rest_pose: np.ndarray | None = None
     map_delay_s: float = 0.0
+    lag_normalise: bool = False
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready form (the card's ``session_calibration``)."""
@@ -624,7 +656,7 @@ class SessionCalibration:
             "augmentation": dict(self.augmentation), "calibration_s": float(self.calibration_s),
             "holdout_maps": {k: v.to_dict() for k, v in self.holdout_maps.items()},
             "rest_pose": None if self.rest_pose is None else np.asarray(self.rest_pose).tolist(),
-            "map_delay_s": float(self.map_delay_s),
+            "map_delay_s": float(self.map_delay_s), "lag_normalise": bool(self.lag_normalise),
         }
 
     @classmethod
@@ -639,7 +671,8 @@ class SessionCalibration:
                        calibration_s=float(d.get("calibration_s", CALIBRATION_S)),
                        holdout_maps={k: ChannelMap.from_dict(v) for k, v in d.get("holdout_maps", {}).items()},
                        rest_pose=None if d.get("rest_pose") is None else np.asarray(d["rest_pose"], dtype=np.float64),
-                       map_delay_s=float(d.get("map_delay_s", 0.0)))
+                       map_delay_s=float(d.get("map_delay_s", 0.0)),
+                       lag_normalise=bool(d.get("lag_normalise", False)))
         except (KeyError, TypeError, AttributeError) as err:
             raise DataError(f"the model card's session calibration is incomplete ({err}); train the model again") from err
 
@@ -736,9 +769,64 @@ def segment_groups(ds: SensorDataset) -> int:
     return 1
 
 
+def contiguous_runs(blocks: Sequence[Block], rate_hz: float) -> list[list[Block]]:
+    """Blocks grouped into runs of consecutive samples (each run in time order, one recording each).
+
+    Two blocks of a recording are consecutive when the second starts one sample interval
+    (at ``rate_hz``, within half a sample) after the first ends.
+    """
+    step = 1e9 / float(rate_hz)
+    runs: list[list[Block]] = []
+    for b in sorted(blocks, key=lambda b: (b.recording, int(b.t_ns[0]) if b.n_samples else 0)):
+        last = runs[-1][-1] if runs else None
+        if last is not None and last.recording == b.recording and b.n_samples and last.n_samples \
+                and abs(int(b.t_ns[0]) - int(last.t_ns[-1]) - step) <= 0.5 * step:
+            runs[-1].append(b)
+        else:
+            runs.append([b])
+    return runs
+
+
+def map_blocks(mp: ChannelMap, blocks: Sequence[Block], rate_hz: float) -> list[np.ndarray]:
+    """``mp.apply`` of every block's ``x``, consecutive blocks mapped as one stream (in the blocks' order).
+
+    A map with a lag normalisation filters in time; mapping each block on its own would start
+    the filter at rest at every block.
+    """
+    out: dict[int, np.ndarray] = {}
+    index = {id(b): i for i, b in enumerate(blocks)}
+    for run in contiguous_runs(blocks, rate_hz):
+        z = mp.apply(np.concatenate([b.x for b in run]))
+        i = 0
+        for b in run:
+            out[index[id(b)]] = z[i:i + b.n_samples]
+            i += b.n_samples
+    return [out[i] for i in range(len(blocks))]
+
+
+def _lag_normalised(per: Mapping[str, list[Block]], n_cal: int, rate_hz: float) -> tuple[
+        dict[str, list[Block]], dict[str, LagInverse]]:
+    """Every session's blocks with its own fitted lag undone (training blocks / calibration stretch fit it)."""
+    out, inverses = {}, {}
+    for k, bl in per.items():
+        fit = [b for b in bl if b.split == "train"] or split_calibration(bl, n_cal)[0]
+        inv = fit_lag_inverse([b.t_ns for b in fit], [b.x for b in fit], [b.y for b in fit], rate_hz=rate_hz,
+                              name=f"{k}: lag normalisation")
+        inverses[k] = inv
+        filtered: list[Block] = []
+        for run in contiguous_runs(bl, rate_hz):
+            z = inv.apply(np.concatenate([b.x for b in run]))
+            i = 0
+            for b in run:
+                filtered.append(_with_x(b, z[i:i + b.n_samples]))
+                i += b.n_samples
+        out[k] = sorted(filtered, key=lambda b: int(b.t_ns[0]))
+    return out, inverses
+
+
 def calibrate_dataset(ds: SensorDataset, *, calibration_s: float = CALIBRATION_S, degree: int = 2,
-                      groups: int | str = "auto",
-                      augmentation: Mapping[str, float] | None = None) -> tuple[SensorDataset, SessionCalibration]:
+                      groups: int | str = "auto", augmentation: Mapping[str, float] | None = None,
+                      lag_normalise: bool = False) -> tuple[SensorDataset, SessionCalibration]:
     """A raw-channel dataset mapped into the training channel space, session by session.
 
     Sessions with training blocks get their own map fitted on those blocks
@@ -759,6 +847,11 @@ def calibrate_dataset(ds: SensorDataset, *, calibration_s: float = CALIBRATION_S
         reference (see :class:`ChannelReference`).
     augmentation
         Recorded in the :class:`SessionCalibration` (default :data:`AUGMENT_DEFAULTS`).
+    lag_normalise
+        First undo every session's own fitted lag (:mod:`sensing.sensors.lag_inverse`), fitted
+        on the same samples as its map (a training session's training blocks, a held-out
+        session's calibration stretch); the maps then see instantaneous sensors (their targets
+        are not delayed) and carry the session's inverse (``ChannelMap.lag``).
 
     Returns
     -------
@@ -770,10 +863,17 @@ def calibrate_dataset(ds: SensorDataset, *, calibration_s: float = CALIBRATION_S
     if not np.isfinite(calibration_s) or calibration_s <= 0:
         raise ParameterError(f"calibration_s: expected > 0 s, got {calibration_s!r}")
     per = _session_blocks(ds)
+    n_cal = int(round(calibration_s * ds.rate_hz))
     # the maps (and the reference) are fitted on the targets delayed by the sensors' own lag where
     # the clock offset left it out (the lag model's true clock), so that they see that lag as a
-    # delay, not as misfit; the blocks keep their targets on the true clock
-    delays = map_delays(ds.clock_offsets)
+    # delay, not as misfit; the blocks keep their targets on the true clock.  With the lag undone
+    # the sensors are instantaneous: no delay.
+    inverses: dict[str, LagInverse] = {}
+    if lag_normalise:
+        per, inverses = _lag_normalised(per, n_cal, ds.rate_hz)
+        delays = {k: 0.0 for k in per}
+    else:
+        delays = map_delays(ds.clock_offsets)
     fit_per = {k: [_with_y(b, delayed_rows(b.y, delays.get(k, 0.0), ds.rate_hz)) for b in v] for k, v in per.items()}
     train_sessions = {k: ([b.x for b in v if b.split == "train"], [b.y for b in v if b.split == "train"])
                       for k, v in fit_per.items() if any(b.split == "train" for b in v)}
@@ -782,7 +882,6 @@ def calibrate_dataset(ds: SensorDataset, *, calibration_s: float = CALIBRATION_S
         raise ParameterError(f"groups: expected 'auto' or an integer >= 1, got {groups!r}")
     ref, maps = fit_reference(train_sessions, fields=ds.sensor_fields, target_names=ds.target_names,
                               degree=degree, groups=int(G), rate_hz=ds.rate_hz)
-    n_cal = int(round(calibration_s * ds.rate_hz))
     blocks: list[Block] = []
     held: dict[str, ChannelMap] = {}
     for name, bl in per.items():
@@ -795,8 +894,8 @@ def calibrate_dataset(ds: SensorDataset, *, calibration_s: float = CALIBRATION_S
                                  rate_hz=ds.rate_hz, name=f"{name}: calibration stretch")
             mp = replace(mp, quality={**mp.quality, "target_delay_s": delays.get(name, 0.0)})
             held[name] = mp
-            blocks += [_with_x(b, mp.apply(b.x)) for b in cal]
-        blocks += [_with_x(b, mp.apply(b.x)) for b in rest if b.n_samples >= 2 * ds.window]
+            blocks += [_with_x(b, mp.affine(b.x)) for b in cal]
+        blocks += [_with_x(b, mp.affine(b.x)) for b in rest if b.n_samples >= 2 * ds.window]
     tr = np.concatenate([b.x for b in blocks if b.split == "train"])
     x_mean, x_scale = tr.mean(axis=0), tr.std(axis=0)
     consistency = consistency_reference(_stretch_calibrated(ref, fit_per, maps, n_cal, ds.rate_hz), ds.sensor_fields,
@@ -804,14 +903,18 @@ def calibrate_dataset(ds: SensorDataset, *, calibration_s: float = CALIBRATION_S
                                         n_targets=len(ds.target_names))
     targets = list(ds.settings.get("targets", []))
     rest_pose = np.zeros(len(ds.target_names)) if targets == ["configuration"] else None
+    if inverses:  # the maps as a new session applies them to its raw stream: the lag undone first
+        maps = {k: replace(m, lag=inverses[k]) for k, m in maps.items()}
+        held = {k: replace(m, lag=inverses[k]) for k, m in held.items()}
     cal = SessionCalibration(reference=ref, training_maps=maps, default=default_map(maps), consistency=consistency,
                              raw_unit=ds.sensor_unit, augmentation=dict(AUGMENT_DEFAULTS if augmentation is None
                                                                         else augmentation),
                              calibration_s=float(calibration_s), holdout_maps=held, rest_pose=rest_pose,
-                             map_delay_s=float(np.median([delays.get(k, 0.0) for k in maps])))
+                             map_delay_s=float(np.median([delays.get(k, 0.0) for k in maps])),
+                             lag_normalise=bool(lag_normalise))
     settings = dict(ds.settings)
     settings["session_calibration"] = {"calibration_s": float(calibration_s), "degree": int(degree),
-                                       "groups": int(G)}
+                                       "groups": int(G), "lag_normalise": bool(lag_normalise)}
     out = replace(ds, blocks=tuple(blocks), x_mean=x_mean, x_scale=x_scale, sensor_unit="1", settings=settings)
     return out, cal
 

@@ -3,7 +3,8 @@
 :func:`estimate_clock_offset` finds ``sensor stamp - reference stamp`` of one instant from the
 two streams alone (optionally only inside given spans, e.g. a recording's training blocks): a
 cross-correlation (which puts the sensors' own delay into the offset), and with
-``separate_lag=True`` then a lag model fitted jointly with the offset (:func:`fit_lag_and_offset`)
+``separate_lag=True`` then a lag model fitted jointly with the offset (:func:`fit_lag_and_offset`,
+with the even and odd mocap frames as each other's instruments against the camera noise)
 that takes that delay out where the motion allows it;
 :class:`ClockOffset` records it, or an offset declared or taken from other recordings
 (:func:`sensing.sensors.dataset.build_dataset`); :func:`output_clock_offset` is the offset that
@@ -25,7 +26,7 @@ from sysid.errors import DataError, NotIdentifiableError, ParameterError
 
 __all__ = ["ClockOffset", "estimate_clock_offset", "output_clock_offset", "CLOCK_AGREEMENT_SAMPLES",
            "uniform_grid", "true_runs", "fit_lag_and_offset", "LagFit", "LAG_TAUS_S", "ClockLagWarning",
-           "map_delays", "delayed_rows"]
+           "map_delays", "delayed_rows", "TARGET_NOISE"]
 
 CLOCK_AGREEMENT_SAMPLES = 2.0
 """Sensor samples within which the training recordings' clock offsets must agree for their median
@@ -238,6 +239,16 @@ these time constants, so it can be slow but never early.  A delay shorter than t
 hertz (a first-order lag of 25 ms and a 25-ms shift differ by under 1 % below 2 Hz) and stays in
 the offset: that is the assumption."""
 
+TARGET_NOISE: tuple[str, ...] = ("split", "none")
+"""How :func:`fit_lag_and_offset` treats the noise of the targets: ``"split"`` (what
+:func:`estimate_clock_offset` uses, for targets on their own frames) fits
+the lag model with the even target frames as instruments for the odd ones and the reverse, so
+that noise independent from frame to frame (camera noise) biases neither the gains nor the
+comparison of an instantaneous response with a relaxing one; ``"none"`` fits it by least squares
+on all frames, which favours the smoother relaxations and leaves the offset early by a few ms
+on noisy mocap (its default, for targets resampled between frames, whose noise is not
+independent from sample to sample)."""
+
 _EDGE_S = 0.5
 """Start of every fitted stretch left out of the lag fit [s] (the relaxations' start-up)."""
 
@@ -256,7 +267,8 @@ class LagFit:
         ``sensor stamp - reference stamp`` [s] at the best fit.
     candidates_s, unexplained
         ``(K,)`` offsets tried [s] and the share of the sensors' (smoothed, detrended) variance
-        the lag model leaves unexplained at each, averaged over channels [1].
+        the lag model leaves unexplained at each, averaged over channels [1] (with split target
+        frames, its estimate with the targets' noise taken out).
     instantaneous
         ``(C,)`` share [0, 1] of each channel's response that is instantaneous at the best fit
         (1: no lag; 0: a pure relaxation, which is what a delay would look like).
@@ -310,12 +322,29 @@ def _nnls_gram(G: np.ndarray, b: np.ndarray) -> np.ndarray:
     return w
 
 
+_TARGET_SNR_MIN = 4.0
+"""Least ratio of a target direction's variance (signal and noise) to its noise variance for the
+lag model to fit it (:func:`fit_lag_and_offset` with ``target_noise="split"``).  Directions of pure
+camera noise come out at 0.6 to 1.6 on the 10-s stretches of ``benchmarks/sensor_clock.py``, those
+the arm moves along at 5 to 10⁷: a short stretch moves the arm along a few directions only."""
+
+
+def _psd_part(G: np.ndarray) -> np.ndarray:
+    """The positive semidefinite part of every symmetric matrix in the stack ``(..., k, k)``."""
+    lam, V = np.linalg.eigh(G)
+    return np.einsum("...ij,...j,...kj->...ik", V, np.maximum(lam, 0.0), V)
+
+
 def _lag_pieces(gs: np.ndarray, xg: np.ndarray, tt: np.ndarray, ty: np.ndarray, rate_hz: float,
-                fc: float, lo_s: float, hi_s: float) -> list[tuple[np.ndarray, Any, np.ndarray, int]]:
+                fc: float, lo_s: float, hi_s: float,
+                split: bool = False) -> list[tuple[np.ndarray, list[Any], np.ndarray, int]]:
     """Stretches of the sensor grid whose reference instants have targets at every offset tried.
 
-    Returns ``(sensor-grid times [s from tt[0]], target spline, smoothed sensors, index of the
-    first fitted row)`` per stretch.  Both streams are smoothed by the same zero-phase filter
+    Returns ``(sensor-grid times [s from tt[0]], target splines, smoothed sensors, index of the
+    first fitted row)`` per stretch: one spline through all the target samples, or with
+    ``split`` two, one through the even and one through the odd samples of the run (their
+    noise is independent where the camera noise is white from frame to frame), each smoothed
+    at its own rate by a filter of the same cut-off.  Both streams are smoothed by the same zero-phase filter
     (it moves no alignment, and it keeps the mocap noise out of the relaxations, which would
     otherwise be preferred for being smoother); the targets are interpolated by a cubic spline
     through their own samples (a run is split where a sample is missing).
@@ -344,19 +373,24 @@ def _lag_pieces(gs: np.ndarray, xg: np.ndarray, tt: np.ndarray, ty: np.ndarray, 
         for a, b in zip(np.r_[a0, a0 + cuts], np.r_[a0 + cuts, b0]):
             if b - a < max(_MIN_RUN, int(2 * _EDGE_S / step)):
                 continue
-            spline = make_interp_spline(tm[a:b], sosfiltfilt(sos_y, ty[a:b], axis=0), k=3)
+            if split:
+                sos_h = butter(2, min(fc, 0.1 / step), fs=0.5 / step, output="sos")
+                splines = [make_interp_spline(tm[a + i:b:2], sosfiltfilt(sos_h, ty[a + i:b:2], axis=0), k=3)
+                           for i in (0, 1)]
+            else:
+                splines = [make_interp_spline(tm[a:b], sosfiltfilt(sos_y, ty[a:b], axis=0), k=3)]
             # sensor samples whose reference instant lies in the run at every offset tried
             inside = use_x & (ts - hi_s >= tm[a]) & (ts - lo_s <= tm[b - 1])
             for c, d in true_runs(inside):
                 if d - c >= edge + max(_MIN_RUN, edge):
-                    out.append((ts[c:d], spline, xs[c:d], edge))
+                    out.append((ts[c:d], splines, xs[c:d], edge))
     return out
 
 
 def fit_lag_and_offset(sensor_t_ns: np.ndarray, sensor_x: np.ndarray, target_t_ns: np.ndarray,
                        target_y: np.ndarray, *, rate_hz: float, center_s: float,
                        search_s: tuple[float, float] = _SEARCH_S, taus_s: Sequence[float] = LAG_TAUS_S,
-                       smooth_hz: float = 5.0, iterations: int = 2) -> LagFit:
+                       smooth_hz: float = 5.0, iterations: int = 2, target_noise: str = "none") -> LagFit:
     """The clock offset fitted jointly with a causal lag model of every sensor channel.
 
     Each channel ``x_c`` (smoothed, with a constant and a linear drift per stretch removed) is
@@ -376,13 +410,26 @@ def fit_lag_and_offset(sensor_t_ns: np.ndarray, sensor_x: np.ndarray, target_t_n
     of the relaxations for an instantaneous response to be told from a relaxing one (steps,
     taps, set-point changes do); a delay shorter than ``min(taus_s)`` stays in the offset
     (:data:`LAG_TAUS_S`); the sensor's response is close to linear in the targets (its own
-    static nonlinearity and rate-independent hysteresis are left to the residual).  Noise in
-    the targets (mocap) makes the smoother relaxations look better than they are and the offset
-    early: the smoothing (5 Hz by default, below the 10 Hz of the cross-correlation) keeps that
-    small; on linear relaxing sensors with noiseless targets the offset is within 0.5 ms, on the
-    synthetic sessions of :mod:`sensing.sensors.synthetic_sessions` with frames from the mocap
-    it is 0 to 10 ms early (``benchmarks/sensor_clock.py``), against 12 to 28 ms late for the
-    cross-correlation alone.
+    static nonlinearity and rate-independent hysteresis are left to the residual).
+
+    Noise in the targets (mocap) is noise in the regressors: fitted by least squares
+    (``target_noise="none"``) it makes the smoother relaxations look better than they are and
+    the offset early, the more so the less the smoothing removes (5 Hz by default).  With
+    ``target_noise="split"`` every run of target frames gives two splines, one through its even
+    and one through its odd frames, whose noise is independent where the camera noise is
+    independent from frame to frame: the Gram matrices of both fits are their cross products
+    (instrumental variables: each half instruments the other; their positive parts), which the
+    noise does not bias, and the gains are fitted only along the target directions that the
+    stretch moves along above the noise (over 4 times the noise variance that half the two
+    splines' difference shows; a 10-s stretch moves a 9-target arm along 4 to 6 of them).
+    On the held-out 10-s stretches of ``benchmarks/sensor_clock.py`` (frames from the mocap,
+    seeds 0-2) that with 10-Hz smoothing, which :func:`estimate_clock_offset` uses, leaves the
+    offset -5.0 to +0.4 ms off (rms 2.5) against -9.9 to +0.2 ms (rms 4.6) by least squares at
+    5 Hz; with the noiseless configuration as targets it is -3.0 to +0.2 ms off (what is left is
+    the sensors' hysteresis and static nonlinearity, which the linear lag model does not hold);
+    on linear relaxing sensors with noiseless targets within 0.5 ms.  Targets resampled
+    between frames, or from a tracker that filters its poses, have noise correlated between
+    neighbouring samples, which the split removes only in part.
 
     Parameters
     ----------
@@ -404,6 +451,9 @@ def fit_lag_and_offset(sensor_t_ns: np.ndarray, sensor_x: np.ndarray, target_t_n
         Zero-phase smoothing of both streams [Hz] (capped at 0.2 × ``rate_hz``; see above).
     iterations
         Alternations of the gain and lag fits per offset tried (each starts from the last).
+    target_noise
+        ``"none"`` (least squares on all frames) or ``"split"`` (even and odd frames as each
+        other's instruments; for targets given on their own frames): :data:`TARGET_NOISE`.
 
     Returns
     -------
@@ -412,7 +462,8 @@ def fit_lag_and_offset(sensor_t_ns: np.ndarray, sensor_x: np.ndarray, target_t_n
     Raises
     ------
     NotIdentifiableError
-        If fewer than ``2 × 0.5 s`` of samples have targets at every offset tried.
+        If fewer than ``2 × 0.5 s`` of samples have targets at every offset tried, or (``"split"``)
+        the targets move along no direction above their noise.
     """
     sx = np.asarray(sensor_x, dtype=np.float64)
     ty = np.asarray(target_y, dtype=np.float64)
@@ -423,12 +474,16 @@ def fit_lag_and_offset(sensor_t_ns: np.ndarray, sensor_x: np.ndarray, target_t_n
     taus = tuple(float(t) for t in taus_s)
     if not taus or any(not np.isfinite(t) or t <= 0 for t in taus):
         raise ParameterError(f"taus_s: expected positive time constants [s], got {taus_s!r}")
+    if target_noise not in TARGET_NOISE:
+        raise ParameterError(f"target_noise: expected one of {', '.join(map(repr, TARGET_NOISE))}, got "
+                             f"{target_noise!r}")
     lo_s, hi_s = float(center_s) + float(search_s[0]), float(center_s) + float(search_s[1])
     h = 1.0 / float(rate_hz)
     gs = uniform_grid(st, rate_hz)
     xg = _grid_values(st, sx, gs)
     fc = min(float(smooth_hz), 0.2 * float(rate_hz))
-    pieces = _lag_pieces(gs, xg, tt, ty, rate_hz, fc, lo_s, hi_s)
+    split = target_noise == "split"
+    pieces = _lag_pieces(gs, xg, tt, ty, rate_hz, fc, lo_s, hi_s, split=split)
     n_fit = sum(len(t) - e for t, _, _, e in pieces)
     if n_fit < int(2 * _EDGE_S * rate_hz):
         raise NotIdentifiableError(
@@ -456,25 +511,54 @@ def fit_lag_and_offset(sensor_t_ns: np.ndarray, sensor_x: np.ndarray, target_t_n
     W = np.zeros((C, K1))
     W[:, 0] = 1.0  # each channel's weights of its instantaneous part and its relaxations (warm-started)
 
+    def features(delta: float) -> list[np.ndarray]:
+        """``(K1, N, T)`` targets through the instantaneous part and every relaxation, per spline set."""
+        out = []
+        for i in range(len(pieces[0][1])):
+            parts = []
+            for t, splines, _, e in pieces:
+                yd = splines[i](t - delta)  # the relaxations run from the stretch's start; the fit begins _EDGE_S later
+                parts.append(np.stack([yd] + [_zoh_lowpass(yd, tau, h) for tau in taus])[:, e:])
+            L = np.concatenate(parts, axis=1)
+            out.append(L - np.einsum("nm,kmt->knt", Q, np.einsum("nm,knt->kmt", Q, L, optimize=True), optimize=True))
+        return out
+
+    V: np.ndarray | None = None
+    if split:
+        # the target directions the stretch moves along above the camera noise: half the difference
+        # of the two splines is noise with the covariance of their mean's
+        e0, o0 = (f[0] for f in features(float(center_s)))
+        m0, d0 = 0.5 * (e0 + o0), 0.5 * (e0 - o0)
+        noise = d0.T @ d0
+        Ri = np.linalg.inv(np.linalg.cholesky(noise + (1e-12 * np.trace(noise) + 1e-300) * np.eye(noise.shape[0])))
+        lam, U = np.linalg.eigh(Ri @ (m0.T @ m0) @ Ri.T)
+        if not np.any(lam > _TARGET_SNR_MIN):
+            raise NotIdentifiableError("lag model: the targets do not move above their noise over the fitted "
+                                       "stretches; record a stretch in which the arm moves")
+        V = Ri.T @ U[:, lam > _TARGET_SNR_MIN]
+        V = V / np.linalg.norm(V, axis=0)
+
     def unexplained(delta: float) -> tuple[float, np.ndarray]:
         nonlocal W
-        parts = []
-        for t, spline, _, e in pieces:
-            yd = spline(t - delta)  # the relaxations run from the stretch's start; the fit begins _EDGE_S later
-            parts.append(np.stack([yd] + [_zoh_lowpass(yd, tau, h) for tau in taus])[:, e:])
-        L = np.concatenate(parts, axis=1)  # (K1, N, T)
-        L = L - np.einsum("nm,kmt->knt", Q, np.einsum("nm,knt->kmt", Q, L, optimize=True), optimize=True)
-        K1_, N, T = L.shape
+        sets = [f @ V for f in features(delta)] if split else features(delta)
+        Le, Lo = sets[0], sets[-1]  # with split targets: even and odd frames (independent noise)
+        K1_, N, T = Le.shape
         res = np.ones(C)
         for _ in range(max(int(iterations), 1)):
-            B = (W @ L.reshape(K1_, N * T)).reshape(C, N, T)  # the targets through each channel's lag
-            G = np.matmul(B.transpose(0, 2, 1), B)
-            g = np.matmul(B.transpose(0, 2, 1), Z.T[:, :, None])
+            Be = (W @ Le.reshape(K1_, N * T)).reshape(C, N, T)  # the targets through each channel's lag
+            Bo = (W @ Lo.reshape(K1_, N * T)).reshape(C, N, T) if split else Be
+            G = np.matmul(Be.transpose(0, 2, 1), Bo)  # split: free of the noise, which is independent
+            g = np.matmul(0.5 * (Be + Bo).transpose(0, 2, 1), Z.T[:, :, None])
+            if split:
+                G = _psd_part(0.5 * (G + G.transpose(0, 2, 1)))
             scale = np.maximum(np.trace(G, axis1=1, axis2=2), 1e-300)[:, None, None] / T
             a = np.linalg.solve(G + 1e-10 * scale * np.eye(T), g)[:, :, 0]  # (C, T) gains
-            A = np.tensordot(L, a.T, axes=(2, 0)).transpose(2, 0, 1)  # (C, K1, N)
-            GA = np.matmul(A, A.transpose(0, 2, 1))
-            bA = np.matmul(A, Z.T[:, :, None])[:, :, 0]
+            Ae = np.tensordot(Le, a.T, axes=(2, 0)).transpose(2, 0, 1)  # (C, K1, N)
+            Ao = np.tensordot(Lo, a.T, axes=(2, 0)).transpose(2, 0, 1) if split else Ae
+            GA = np.matmul(Ae, Ao.transpose(0, 2, 1))
+            if split:
+                GA = _psd_part(0.5 * (GA + GA.transpose(0, 2, 1)))
+            bA = np.matmul(0.5 * (Ae + Ao), Z.T[:, :, None])[:, :, 0]
             for c in range(C):
                 w = _nnls_gram(GA[c], bA[c])
                 res[c] = max(1.0 - 2.0 * w @ bA[c] + w @ GA[c] @ w, 0.0)
@@ -527,7 +611,10 @@ def estimate_clock_offset(sensor_t_ns: np.ndarray, sensor_x: np.ndarray, target_
     lag model of every channel (:func:`fit_lag_and_offset`): an instantaneous part plus
     relaxations of at least :data:`LAG_TAUS_S` ``[0]``, which can make a sensor slow but never
     early, so the relaxation's share of the delay is taken out of the offset
-    (``benchmarks/sensor_clock.py`` prints the figures).  A pure delay of the sensor (shorter
+    (``benchmarks/sensor_clock.py`` prints the figures).  That fit smooths both streams with
+    the same ``smooth_hz`` and takes the even and the odd target frames as each other's
+    instruments (``target_noise="split"``), so that the camera noise does not make the offset
+    early.  A pure delay of the sensor (shorter
     than that) and a clock offset change the data in the same way and stay together.  Where
     the lag cannot be separated (the fit prefers a pure relaxation, or its best offset lies on
     the edge of the search) a :class:`ClockLagWarning` says so, and the cross-correlation's
@@ -546,7 +633,8 @@ def estimate_clock_offset(sensor_t_ns: np.ndarray, sensor_x: np.ndarray, target_
     max_offset_s
         Offsets within ``±max_offset_s`` [s] of equal stamps are searched.
     smooth_hz
-        Cut-off of the zero-phase smoothing [Hz] (capped at 0.2 × the sample rate).
+        Cut-off of the zero-phase smoothing [Hz] (capped at 0.2 × the sample rate; for the lag
+        model's split target frames at 0.2 × half the frame rate).
     min_score
         Below this peak score the streams are declared unrelated.
     within_ns
@@ -656,7 +744,7 @@ def estimate_clock_offset(sensor_t_ns: np.ndarray, sensor_x: np.ndarray, target_
     else:
         try:
             fit = fit_lag_and_offset(st, sx, tt, ty, rate_hz=rate_hz, center_s=aligned, search_s=(lo_s, hi_s),
-                                     smooth_hz=min(float(smooth_hz), 5.0))
+                                     smooth_hz=float(smooth_hz), target_noise="split")
         except NotIdentifiableError as err:
             why = str(err)
         else:

@@ -46,7 +46,10 @@ a clock offset drawn per recording; the cameras give segment-end frames in the b
 * ``/command/q_ref``: the set points (zero-order hold) [m].
 
 ``metadata["truth"]`` holds the true clock offset and the per-sensor parameters.  The same
-parameters and seed give the same recording, bit for bit.
+parameters and seed give the same recording, bit for bit.  Optionally (``sweep=``) a recording
+starts with a :class:`CalibrationSweep`: after the straight, still pose, quick stratified set
+points that bend every segment in several directions, as a lab records to calibrate its sensors;
+everything else (sensors, noise, the set points after the sweep) is drawn as without it.
 """
 
 from __future__ import annotations
@@ -64,6 +67,7 @@ from sysid.errors import ParameterError
 
 __all__ = [
     "SensorArmParams",
+    "CalibrationSweep",
     "SENSOR_ANGLES_DEG",
     "fibre_strains",
     "second_order_response",
@@ -259,8 +263,94 @@ def second_order_response(q0: np.ndarray, v0: np.ndarray, q_ref: np.ndarray, wn:
     return q, v
 
 
-def _trajectory(p: SensorArmParams, t_s: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Set points and the exact configuration at sorted times ``t_s`` (starting at 0)."""
+@dataclass(frozen=True)
+class CalibrationSweep:
+    """A calibration sweep: quick random set points that bend every segment in several directions.
+
+    What a lab records at the start of a session to calibrate its sensors (the README's
+    protocol: after the straight, still pose, bend each segment in a few directions for about
+    10 s).  For ``duration_s`` seconds from ``start_s`` the set points change every ``hold_s``
+    seconds instead of the arm's ``hold_s``; per segment the ``K`` sweep set points (``K`` the
+    number of holds) are stratified over the arm's range, each in a random order: directions
+    ``φ_0 + 2π k/K`` (``φ_0`` random), bending angles with ``θ²/θ_max²`` in the ``K`` equal
+    strata of ``[0, 1]`` and elongations in the ``K`` equal strata of the elongation range (a
+    uniform draw inside each stratum).  After the sweep the arm's own set points resume where
+    they would have been without it (the set point in force at the sweep's end is the one of the
+    hold containing that instant), and they are drawn exactly as without a sweep.
+
+    Parameters
+    ----------
+    duration_s
+        Length of the sweep [s].
+    hold_s
+        How long each sweep set point is held [s].
+    start_s
+        Start of the sweep [s] (None: after the arm's first hold, the straight, still pose).
+    """
+
+    duration_s: float = 7.0
+    hold_s: float = 0.7
+    start_s: float | None = None
+
+    def __post_init__(self) -> None:
+        for name in ("duration_s", "hold_s"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not np.isfinite(v) or v <= 0:
+                raise ParameterError(f"calibration sweep {name}: expected a positive number of seconds, got {v!r}")
+        if self.start_s is not None and (not np.isfinite(self.start_s) or self.start_s < 0):
+            raise ParameterError(f"calibration sweep start_s: expected >= 0 s (or None), got {self.start_s!r}")
+
+    def span_s(self, arm: SensorArmParams) -> tuple[float, float]:
+        """``(start, end)`` of the sweep [s] on the arm ``arm``."""
+        t0 = float(arm.hold_s if self.start_s is None else self.start_s)
+        return t0, t0 + float(self.duration_s)
+
+
+def _sweep_points(p: SensorArmParams, k: int, rng: np.random.Generator) -> np.ndarray:
+    """``(k, 3 n)`` stratified sweep set points (see :class:`CalibrationSweep`)."""
+    n = p.n_segments
+    strata = (np.arange(k)[:, None] + rng.uniform(0.0, 1.0, size=(k, n))) / k
+    phi = rng.uniform(-np.pi, np.pi, size=n) + 2 * np.pi * np.arange(k)[:, None] / k
+    theta = p.bend_max_rad * np.sqrt(strata)
+    lo, hi = p.elongation_range_m
+    dl = lo + (hi - lo) * (np.arange(k)[:, None] + rng.uniform(0.0, 1.0, size=(k, n))) / k
+    # a random order per segment and per coordinate (directions, angles and elongations mixed)
+    phi, theta, dl = (np.take_along_axis(a, rng.permuted(np.tile(np.arange(k)[:, None], (1, n)), axis=0), axis=0)
+                      for a in (phi, theta, dl))
+    d = p.radius_m
+    return np.stack([d * theta * np.cos(phi), d * theta * np.sin(phi), dl], axis=-1).reshape(k, 3 * n)
+
+
+def _schedule(p: SensorArmParams, ref: np.ndarray, sweep: CalibrationSweep | None,
+              rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Set-point schedule: ``(starts [s], durations [s], set points (H, 3 n))`` in time order."""
+    n_hold = ref.shape[0]
+    starts = np.arange(n_hold) * p.hold_s
+    durs = np.full(n_hold, p.hold_s)
+    if sweep is None:
+        return starts, durs, ref
+    t0, t1 = sweep.span_s(p)
+    k = int(np.ceil(sweep.duration_s / sweep.hold_s - 1e-9))
+    pts = _sweep_points(p, k, rng)
+    s_sw = t0 + np.arange(k) * sweep.hold_s
+    e_sw = np.minimum(s_sw + sweep.hold_s, t1)
+    before = starts < t0
+    after = starts + p.hold_s > t1  # the hold containing the sweep's end resumes there
+    s_b, e_b = starts[before], np.minimum(starts[before] + p.hold_s, t0)
+    s_a = np.maximum(starts[after], t1)
+    e_a = starts[after] + p.hold_s
+    S = np.concatenate([s_b, s_sw, s_a])
+    E = np.concatenate([e_b, e_sw, e_a])
+    R = np.concatenate([ref[before], pts, ref[after]])
+    return S, E - S, R
+
+
+def _trajectory(p: SensorArmParams, t_s: np.ndarray, rng: np.random.Generator,
+                sweep: CalibrationSweep | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Set points and the exact configuration at sorted times ``t_s`` (starting at 0).
+
+    Returns ``q``, ``v`` (at ``t_s``), the set points ``(H, 3 n)`` and their start times [s].
+    """
     n = p.n_segments
     n_hold = int(np.ceil((t_s.max() + 1e-9) / p.hold_s)) + 1
     d = p.radius_m
@@ -270,22 +360,26 @@ def _trajectory(p: SensorArmParams, t_s: np.ndarray, rng: np.random.Generator) -
     dl = rng.uniform(*p.elongation_range_m, size=(n_hold, n))
     ref = np.stack([d * theta * np.cos(phi), d * theta * np.sin(phi), dl], axis=-1).reshape(n_hold, 3 * n)
     ref[0] = 0.0  # start straight, at rest
+    starts, durs, ref = _schedule(p, ref, sweep, rng)  # a sweep's draws come after the arm's own
     wn = 2 * np.pi * np.tile(np.array([p.natural_freq_hz[0], p.natural_freq_hz[0], p.natural_freq_hz[1]]), n)
     zeta = np.tile(np.array([p.damping_ratio[0], p.damping_ratio[0], p.damping_ratio[1]]), n)
     q = np.empty((t_s.size, 3 * n))
     v = np.empty((t_s.size, 3 * n))
     q0 = np.zeros(3 * n)
     v0 = np.zeros(3 * n)
-    k = np.floor(t_s / p.hold_s).astype(np.int64)
-    for h in range(n_hold):
-        t_start = h * p.hold_s
+    if sweep is None:
+        k = np.floor(t_s / p.hold_s).astype(np.int64)
+    else:
+        k = np.searchsorted(starts, t_s, side="right") - 1
+    for h in range(starts.size):
+        t_start = starts[h]
         sel = k == h
         if np.any(sel):
             q[sel], v[sel] = second_order_response(q0, v0, ref[h], wn, zeta, (t_s[sel] - t_start)[:, None])
         # state at the end of this hold, the start of the next one
-        qe, ve = second_order_response(q0, v0, ref[h], wn, zeta, np.array([[p.hold_s]]))
+        qe, ve = second_order_response(q0, v0, ref[h], wn, zeta, np.array([[durs[h]]]))
         q0, v0 = qe[0], ve[0]
-    return q, v, ref, k
+    return q, v, ref, starts
 
 
 def _sensor_params(p: SensorArmParams, rng: np.random.Generator) -> dict[str, np.ndarray]:
@@ -363,7 +457,7 @@ def sensor_voltages(strain: np.ndarray, dt_s: float, sensors: Mapping[str, np.nd
 
 
 def simulate_sensor_arm(params: SensorArmParams | None = None, duration_s: float = 60.0, *, seed: int,
-                        name: str = "") -> Recording:
+                        name: str = "", sweep: CalibrationSweep | None = None) -> Recording:
     """Simulate one recording of the sensorised arm (see the module docstring for the model).
 
     Parameters
@@ -377,13 +471,17 @@ def simulate_sensor_arm(params: SensorArmParams | None = None, duration_s: float
         noise); the sensors themselves come from ``params.sensor_seed``.
     name
         Label stored in ``metadata["name"]``.
+    sweep
+        A :class:`CalibrationSweep` at the start of the recording (default: none; the same seed
+        gives the same sensors, noise and set points outside the sweep either way).
 
     Returns
     -------
     Recording
         Channels ``/tf/seg<i>``, ``/sensors/raw``, ``/truth/q``, ``/truth/tip``,
         ``/command/q_ref``; ``metadata["truth"]["clock_offset_s"]`` is the sensor-clock offset
-        [s] (sensor stamp = true time + offset).
+        [s] (sensor stamp = true time + offset); with a sweep, ``metadata["calibration_sweep"]``
+        holds its settings and ``span_s``.
     """
     p = SensorArmParams() if params is None else params
     if not np.isfinite(duration_s) or duration_s < 2 * p.hold_s:
@@ -401,7 +499,12 @@ def simulate_sensor_arm(params: SensorArmParams | None = None, duration_s: float
     dt_s = 1.0 / p.sensor_rate_hz
     t_sen = np.arange(0.0, duration_s, dt_s)
     t_all = np.concatenate([t_cam, t_sen])
-    q_all, _, ref, _ = _trajectory(p, t_all, rng_traj)
+    if sweep is not None and not isinstance(sweep, CalibrationSweep):
+        raise ParameterError(f"sweep: expected a CalibrationSweep or None, got {type(sweep).__name__}")
+    if sweep is not None and sweep.span_s(p)[1] > duration_s:
+        raise ParameterError(f"sweep: the calibration sweep ends at {sweep.span_s(p)[1]:g} s, after the recording "
+                             f"({duration_s:g} s); record longer or shorten the sweep")
+    q_all, _, ref, ref_starts = _trajectory(p, t_all, rng_traj, sweep)
     q_cam, q_sen = q_all[: t_cam.size], q_all[t_cam.size:]
 
     # sensors (their own clock: stamp = true time + offset)
@@ -429,7 +532,7 @@ def simulate_sensor_arm(params: SensorArmParams | None = None, duration_s: float
     chans["/sensors/raw"] = Channel(t_sen_ns, volts, unit="V", source="/sensors/raw", fields=s_fields)
     chans["/truth/q"] = Channel(t_cam_ns, q_cam, unit="m", source="/truth/q", fields=q_fields)
     chans["/truth/tip"] = Channel(t_cam_ns, frames[:, -1, :3], unit="m", source="/truth/tip", fields=("x", "y", "z"))
-    t_ref_ns = EPOCH_NS + np.round(np.arange(ref.shape[0]) * p.hold_s * 1e9).astype(np.int64)
+    t_ref_ns = EPOCH_NS + np.round(ref_starts * 1e9).astype(np.int64)
     keep = t_ref_ns < EPOCH_NS + int(round(duration_s * 1e9))
     chans["/command/q_ref"] = Channel(t_ref_ns[keep], ref[keep], unit="m", source="/command/q_ref",
                                       fields=q_fields, kind="command")
@@ -441,4 +544,6 @@ def simulate_sensor_arm(params: SensorArmParams | None = None, duration_s: float
         "params": asdict(p),
         "truth": {"clock_offset_s": offset_s, "sensors": {k: v.tolist() for k, v in sp.items()}},
     }
+    if sweep is not None:
+        meta["calibration_sweep"] = {**asdict(sweep), "span_s": list(sweep.span_s(p))}
     return Recording(chans, (), meta)

@@ -21,9 +21,16 @@ from typing import Any
 import numpy as np
 
 from sensing.io.recording import Recording
-from sensing.sensors.calibration import ChannelMap, fit_channel_map, rest_channel_map, session_calibration_of
+from sensing.sensors.calibration import (
+    ChannelMap,
+    contiguous_runs,
+    fit_channel_map,
+    rest_channel_map,
+    session_calibration_of,
+)
 from sensing.sensors.clock import delayed_rows, map_delays
 from sensing.sensors.dataset import SensorDataset, build_dataset, sensor_inputs
+from sensing.sensors.lag_inverse import fit_lag_inverse
 from sysid.errors import DataError, NotIdentifiableError, ParameterError
 
 __all__ = ["calibration_from_recording", "rest_calibration", "stretch_clock_offset"]
@@ -123,7 +130,9 @@ def calibration_from_recording(card: Mapping[str, Any], recording: Recording, *,
     card's settings, the clock offset estimated on the stretch with the card's ``clock_method``), then
     :func:`fit_channel_map` fits each channel's offset and gain against the targets delayed by the
     sensors' lag that the offset left out (:func:`~sensing.sensors.clock.map_delays`), as the
-    training sessions' maps were.
+    training sessions' maps were; for a model trained with lag normalisation, the session's own
+    lag is fitted on the stretch and undone first (the map carries it), and the targets are not
+    delayed.
 
     Parameters
     ----------
@@ -158,14 +167,27 @@ def calibration_from_recording(card: Mapping[str, Any], recording: Recording, *,
     blocks = ds.blocks_of("train")
     where = f"{name}: calibration stretch" + (f" {span[0]:g}:{span[1]:g} s" if span else "")
     off = ds.clock_offsets[name]
-    # the targets delayed by the sensors' lag that the offset left out, as for the training maps
-    delay = map_delays({name: off}, fallback=cal.map_delay_s)[name]
-    mp = fit_channel_map(cal.reference, [b.x for b in blocks], [delayed_rows(b.y, delay, ds.rate_hz) for b in blocks],
-                         method="mocap", rate_hz=ds.rate_hz, name=where)
+    lag = None
+    if cal.lag_normalise:
+        # the session's own lag undone first, fitted on the stretch, as for the training sessions;
+        # the sensors are then instantaneous, so the targets are not delayed
+        lag = fit_lag_inverse([b.t_ns for b in blocks], [b.x for b in blocks], [b.y for b in blocks],
+                              rate_hz=ds.rate_hz, name=f"{where}: lag normalisation")
+        xs = []
+        for run in contiguous_runs(blocks, ds.rate_hz):
+            xs.append(lag.apply(np.concatenate([b.x for b in run])))
+        ys = [np.concatenate([b.y for b in run]) for run in contiguous_runs(blocks, ds.rate_hz)]
+        delay = 0.0
+    else:
+        # the targets delayed by the sensors' lag that the offset left out, as for the training maps
+        delay = map_delays({name: off}, fallback=cal.map_delay_s)[name]
+        xs = [b.x for b in blocks]
+        ys = [delayed_rows(b.y, delay, ds.rate_hz) for b in blocks]
+    mp = fit_channel_map(cal.reference, xs, ys, method="mocap", rate_hz=ds.rate_hz, name=where)
     quality = {**mp.quality, "source": name, "span_s": list(span) if span else None, "clock_offset_s": off.offset_s,
                "clock_offset_score": off.score, "clock_method": opts["clock_method"],
                "clock_offset_method": off.method, "target_delay_s": delay}
-    return replace(mp, quality=quality)
+    return replace(mp, quality=quality, lag=lag)
 
 
 def rest_calibration(card: Mapping[str, Any], recording: Recording, span: tuple[float, float], *,

@@ -20,7 +20,8 @@ operator, then relaxation, then the static nonlinearity, gain, offset, drift and
 with the parameters drawn here, and the sign and the quantisation are applied to its output.
 
 :func:`simulate_session` makes one session; :func:`session_set` makes seeded training and test
-sessions (8 and 3 by default).  Each recording's ``metadata["truth"]`` holds the clock offset,
+sessions (8 and 3 by default), the test sessions optionally starting with a calibration sweep
+(``test_sweep``: a new session calibrated as the lab protocol says).  Each recording's ``metadata["truth"]`` holds the clock offset,
 the per-channel parameters (``sensors``; ``gain_V`` and ``offset_V`` there are those of the
 recorded, signed voltage), the signs and the ADC step.
 """
@@ -33,7 +34,7 @@ from dataclasses import asdict, dataclass, field, replace
 import numpy as np
 
 from sensing.io.recording import Channel, Recording
-from sensing.sensors.sensorarm import SensorArmParams, simulate_sensor_arm
+from sensing.sensors.sensorarm import CalibrationSweep, SensorArmParams, simulate_sensor_arm
 from sysid.checks import check_positive
 from sysid.errors import ParameterError
 
@@ -118,7 +119,7 @@ class SessionParams:
 
 
 def simulate_session(params: SessionParams | None = None, duration_s: float = 60.0, *, seed: int,
-                     name: str = "") -> Recording:
+                     name: str = "", sweep: CalibrationSweep | None = None) -> Recording:
     """One recording session with freshly mounted sensors (see the module docstring).
 
     Parameters
@@ -131,6 +132,10 @@ def simulate_session(params: SessionParams | None = None, duration_s: float = 60
         Seed of everything drawn for the session: the sensors, the motion, the noise.
     name
         ``metadata["name"]`` (default ``session-seed<seed>``).
+    sweep
+        A calibration sweep after the still start (:class:`~sensing.sensors.sensorarm.
+        CalibrationSweep`; default none).  The session's sensors, noise and the set points after
+        the sweep are those of the same seed without it.
 
     Returns
     -------
@@ -147,7 +152,7 @@ def simulate_session(params: SessionParams | None = None, duration_s: float = 60
     m = p.arm.n_sensors
     sign = np.where(rng.random(m) < float(p.flip_probability), -1.0, 1.0)
     rec = simulate_sensor_arm(p.arm_of_session(sensor_seed, noise), duration_s, seed=motion_seed,
-                              name=name or f"session-seed{seed}")
+                              name=name or f"session-seed{seed}", sweep=sweep)
     raw = rec[SENSOR_CHANNEL]
     volts = raw.values * sign
     lsb = float(p.adc_lsb_V)
@@ -185,7 +190,7 @@ class SessionSet:
 
 
 def session_set(params: SessionParams | None = None, *, n_train: int = 8, n_test: int = 3,
-                duration_s: float = 60.0, seed: int = 0) -> SessionSet:
+                duration_s: float = 60.0, seed: int = 0, test_sweep: CalibrationSweep | None = None) -> SessionSet:
     """``n_train`` training and ``n_test`` test sessions, each with its own sensor calibration.
 
     Parameters
@@ -199,6 +204,10 @@ def session_set(params: SessionParams | None = None, *, n_train: int = 8, n_test
     seed
         Seed of the whole set; session seeds are derived from it (a test session never shares a
         seed with a training session).
+    test_sweep
+        A calibration sweep at the start of every test session (the protocol of a new session;
+        default none).  The training sessions, and everything of a test session outside its
+        sweep, are the same as without it.
 
     Returns
     -------
@@ -211,6 +220,7 @@ def session_set(params: SessionParams | None = None, *, n_train: int = 8, n_test
     p = SessionParams() if params is None else params
     train = {f"train{i:02d}": simulate_session(p, duration_s, seed=int(seeds[i]), name=f"train{i:02d}")
              for i in range(n_train)}
-    test = {f"test{i:02d}": simulate_session(p, duration_s, seed=int(seeds[n_train + i]), name=f"test{i:02d}")
+    test = {f"test{i:02d}": simulate_session(p, duration_s, seed=int(seeds[n_train + i]), name=f"test{i:02d}",
+                                             sweep=test_sweep)
             for i in range(n_test)}
     return SessionSet(train=train, test=test, params=p)

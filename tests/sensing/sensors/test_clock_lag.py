@@ -19,6 +19,7 @@ from sensing.sensors.clock import (
 )
 from sensing.sensors.sensorarm import SensorArmParams, simulate_sensor_arm
 from sensing.sensors.session_maps import stretch_clock_offset
+from sysid.errors import ParameterError
 
 RELAXING = SensorArmParams(n_segments=1, play_strain=(0.0, 0.0), saturation_strain=(1e3, 1e3), quadratic=(0.0, 0.0),
                            visco_fraction=(0.35, 0.45), visco_tau_s=(0.15, 0.3))
@@ -68,6 +69,32 @@ def test_the_fitted_lag_is_the_sensors_relaxation(relaxing):
     # in for each sensor's single one of 0.15-0.3 s
     np.testing.assert_allclose(fit.instantaneous, 1.0 - np.asarray(truth["sensors"]["visco_fraction"]), atol=0.1)
     assert np.all(fit.weights >= 0) and np.allclose(fit.weights.sum(axis=1), 1.0)
+
+
+def test_noisy_targets_do_not_make_the_offset_early():
+    """Camera noise on the targets: least squares prefers the smoother relaxations, the split frames do not."""
+    for seed in (61, 62):
+        rec = simulate_sensor_arm(RELAXING, 16.0, seed=seed)
+        truth = rec.metadata["truth"]["clock_offset_s"]
+        t_s, x, t_q, q = _streams(rec, 15.0)
+        # white noise on every frame, 5 % of each coordinate's spread (the benchmark's mocap gives its
+        # elongations 3-10 %), the same draw for both fits
+        noisy = q + np.random.default_rng(seed).normal(size=q.shape) * 0.05 * q.std(axis=0)
+        with warnings.catch_warnings():
+            warnings.simplefilter("error", ClockLagWarning)  # separable here: no warning
+            off = estimate_clock_offset(t_s, x, t_q, noisy, rate_hz=200.0, separate_lag=True)
+        plain = fit_lag_and_offset(t_s, x, t_q, noisy, rate_hz=200.0, center_s=off.offset_s + off.sensor_lag_s,
+                                   smooth_hz=10.0, target_noise="none")
+        # least squares on the noisy frames, smoothed as the default's: over 3 ms early (3.9 to 13 ms
+        # on seeds 60-63), the bias the split removes
+        assert plain.offset_s - truth < -3e-3
+        # even and odd frames as each other's instruments: within 2 ms (issue 14's goal): 1.5 ms as
+        # without noise (first test) plus the instruments' own scatter on this noise, about 1 ms
+        # (-1.7..+0.7 ms on seeds 60-63)
+        assert off.method == "lag model"
+        assert off.offset_s == pytest.approx(truth, abs=2e-3)
+    with pytest.raises(ParameterError, match="target_noise"):
+        fit_lag_and_offset(t_s, x, t_q, q, rate_hz=200.0, center_s=truth, target_noise="tls")
 
 
 def test_a_pure_delay_stays_in_the_offset():
