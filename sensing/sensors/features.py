@@ -41,7 +41,7 @@ __all__ = ["lagged_features", "power_features", "calibration_penalty", "penalise
 DRIFT_CROP = 256
 """Samples over which an augmented drift runs from ``-d/2`` to ``+d/2`` [samples] (1.28 s at 200 Hz)."""
 
-DEFAULT_DEGREES = (2, 3, 4)
+DEFAULT_DEGREES = (1, 2, 3, 4)
 """Candidate highest powers of the linear bases' per-channel polynomial, chosen on validation."""
 
 

@@ -335,7 +335,7 @@ class LaggedRidgeRegressor(_Base):
         Spacing of those samples [samples]; the window is ``1 + (N - 1) stride``.
     squares, degree
         Also use the squares (with ``degree``: every power up to it) of the lagged channels; the
-        degree is an int or candidates chosen with the penalty (None: ``(2, 3, 4)``).
+        degree is an int or candidates chosen with the penalty (None: ``(1, 2, 3, 4)``).
     alphas
         Candidate penalties [1] (relative to the number of samples, as for :class:`RidgeRegressor`).
     holdout_fraction

@@ -49,7 +49,7 @@ def test_a_cubic_reading_is_inverted_to_the_noise_by_degree_3_but_not_by_degree_
     assert rmse[2] == pytest.approx(np.hypot(miss, NOISE), rel=0.1)
     # chosen on the held-back end of the training data, the degree is one that holds the cubic
     auto = LaggedRidgeRegressor(lags=1).fit(x, y)
-    assert auto.degree_ >= 3 and auto.validation_mse_.shape == (3, len(auto.alphas))
+    assert auto.degree_ >= 3 and auto.validation_mse_.shape == (4, len(auto.alphas))  # candidates 1-4
 
 
 def test_degree_ridge_equals_a_direct_penalised_ridge_at_every_degree():
