@@ -32,6 +32,8 @@ __all__ = [
     "write_fit_outputs",
     "write_validation_outputs",
     "jsonable",
+    "fmt_number",
+    "md_table",
 ]
 
 def jsonable(x: Any) -> Any:
@@ -63,7 +65,8 @@ def _write_json(path: Path, obj: Any) -> Path:
     return path
 
 
-def _fmt(x: Any, digits: int = 4) -> str:
+def fmt_number(x: Any, digits: int = 4) -> str:
+    """``x`` to ``digits`` significant digits (``-`` where not finite; ``str(x)`` where not a number)."""
     try:
         v = float(x)
     except (TypeError, ValueError):
@@ -71,7 +74,8 @@ def _fmt(x: Any, digits: int = 4) -> str:
     return "-" if not math.isfinite(v) else f"{v:.{digits}g}"
 
 
-def _md_table(header: Sequence[str], rows: Sequence[Sequence[Any]]) -> str:
+def md_table(header: Sequence[str], rows: Sequence[Sequence[Any]]) -> str:
+    """A Markdown table of ``rows`` (each cell through ``str``) under ``header``."""
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     lines += ["| " + " | ".join(str(c) for c in r) + " |" for r in rows]
     return "\n".join(lines)
@@ -87,8 +91,8 @@ def _parameter_rows(fit: ArmFit) -> list[list[str]]:
         for i, v in enumerate(np.ravel(values)):
             if shared and i > 0:
                 break
-            ci = "-" if inter is None else f"{_fmt(inter.low[i])} .. {_fmt(inter.high[i])}"
-            rows.append([label if shared or values.size == 1 else f"{label}[{i + 1}]", _fmt(v, 5), ci])
+            ci = "-" if inter is None else f"{fmt_number(inter.low[i])} .. {fmt_number(inter.high[i])}"
+            rows.append([label if shared or values.size == 1 else f"{label}[{i + 1}]", fmt_number(v, 5), ci])
 
     s = fit.settings
     gain_key = next((k for k in iv if k.startswith("gain_")), "gain_Nm_per_unit")
@@ -114,8 +118,8 @@ def _parameter_rows(fit: ArmFit) -> list[list[str]]:
         for i in range(r.estimate.size):
             if shared and i > 0:
                 break
-            rows.append([label if shared or r.estimate.size == 1 else f"{label}[{i + 1}]", _fmt(r.estimate[i], 5),
-                         f"{_fmt(r.low[i])} .. {_fmt(r.high[i])}"])
+            rows.append([label if shared or r.estimate.size == 1 else f"{label}[{i + 1}]", fmt_number(r.estimate[i], 5),
+                         f"{fmt_number(r.low[i])} .. {fmt_number(r.high[i])}"])
     return rows
 
 
@@ -143,13 +147,13 @@ def _held_out_rows(fit: ArmFit) -> tuple[list[list[str]], list[str], str]:
     ceil = h.noise_ceiling_fit_percent
     header = ["segment / part", "held-out RMSE [mrad]", "held-out fit [%]"] + (
         [] if ceil is None else ["noise ceiling of the fit [%]"])
-    rows = [[f"segment {i + 1}", _fmt(1e3 * h.rmse[i], 3), _fmt(h.fit_percent[i], 4)]
-            + ([] if ceil is None else [_fmt(ceil[i], 4)]) for i in range(h.rmse.size)]
+    rows = [[f"segment {i + 1}", fmt_number(1e3 * h.rmse[i], 3), fmt_number(h.fit_percent[i], 4)]
+            + ([] if ceil is None else [fmt_number(ceil[i], 4)]) for i in range(h.rmse.size)]
     if len(h.per_record) > 1:
         for d in h.per_record:
             where = "whole record" if d["whole"] else f"after {d['from_s']:.2f} s"
-            rows.append([f"{d['record']} ({where})", " / ".join(_fmt(1e3 * v, 3) for v in d["rmse_rad"]),
-                         " / ".join(_fmt(v, 4) for v in d["fit_percent"])] + ([] if ceil is None else ["-"]))
+            rows.append([f"{d['record']} ({where})", " / ".join(fmt_number(1e3 * v, 3) for v in d["rmse_rad"]),
+                         " / ".join(fmt_number(v, 4) for v in d["fit_percent"])] + ([] if ceil is None else ["-"]))
     return rows, header, (f"{note[:1].upper() + note[1:]}; {h.n_samples} samples, scored against the q the fit uses "
                           "(measured at each frame by default: its noise caps the fit % at the ceiling shown).")
 
@@ -346,39 +350,39 @@ def write_fit_outputs(
         files["timings.json"] = out / "report" / "timings.json"
         param_rows = _parameter_rows(fit)
         fr = fit.fit_report
-        seg_rows = [[str(i + 1), _fmt(1e3 * fr.rmse[i], 3), _fmt(fr.fit_percent[i], 4)] for i in range(fr.rmse.size)]
+        seg_rows = [[str(i + 1), fmt_number(1e3 * fr.rmse[i], 3), fmt_number(fr.fit_percent[i], 4)] for i in range(fr.rmse.size)]
         seg_header = ["segment", "in-sample RMSE [mrad]", "in-sample fit [%]"]
         held_rows, held_header, held_text = _held_out_rows(fit)
         lines = [f"# softarm fit ({sysid.__version__})", "",
                  f"{len(fit.estimator.refinements_)} output-error refinement(s) from the best grid point(s) "
                  "(wall times in timings.json).", "", "## Identified parameters (95 % intervals)", "",
-                 _md_table(["parameter", "value", "interval"], param_rows), "", _interval_line(res), "",
+                 md_table(["parameter", "value", "interval"], param_rows), "", _interval_line(res), "",
                  "## In-sample: simulated versus measured q on the data the fit saw", "",
-                 _md_table(seg_header, seg_rows), "", "## Held-out: simulated versus measured q on data the fit "
+                 md_table(seg_header, seg_rows), "", "## Held-out: simulated versus measured q on data the fit "
                  "did not see", "", held_text, ""]
         if held_rows:
-            lines += [_md_table(held_header, held_rows), ""]
+            lines += [md_table(held_header, held_rows), ""]
         if fit.actuators is not None:
             a = fit.actuators
-            act_rows = [[str(j + 1), _fmt(a.gain[j], 5), _fmt(a.offset[j], 5), _fmt(a.gamma[j], 4),
-                         _fmt(a.dead_time[j], 3), _fmt(a.fit_percent[j], 4)] for j in range(a.gain.size)]
+            act_rows = [[str(j + 1), fmt_number(a.gain[j], 5), fmt_number(a.offset[j], 5), fmt_number(a.gamma[j], 4),
+                         fmt_number(a.dead_time[j], 3), fmt_number(a.fit_percent[j], 4)] for j in range(a.gain.size)]
             lines += ["## Actuators, from their recorded outputs (time constants held in the arm fit)", "",
-                      _md_table(["actuator", "gain [output/command]", "offset [output]", "gamma [s]",
+                      md_table(["actuator", "gain [output/command]", "offset [output]", "gamma [s]",
                                  "dead time [s]", "in-sample fit [%]"], act_rows), ""]
         step_rows = [[st["name"], str(i + 1),
-                      f"{_fmt(g['measured']['rise_time_s'], 3)} / {_fmt(g['model']['rise_time_s'], 3)}",
-                      f"{_fmt(g['measured']['settling_time_s'], 3)} / {_fmt(g['model']['settling_time_s'], 3)}",
-                      f"{_fmt(g['measured']['overshoot_percent'], 2)} / {_fmt(g['model']['overshoot_percent'], 2)}",
-                      _fmt(g["measured"]["steady_state_error_percent"], 2)]
+                      f"{fmt_number(g['measured']['rise_time_s'], 3)} / {fmt_number(g['model']['rise_time_s'], 3)}",
+                      f"{fmt_number(g['measured']['settling_time_s'], 3)} / {fmt_number(g['model']['settling_time_s'], 3)}",
+                      f"{fmt_number(g['measured']['overshoot_percent'], 2)} / {fmt_number(g['model']['overshoot_percent'], 2)}",
+                      fmt_number(g["measured"]["steady_state_error_percent"], 2)]
                      for st in steps for i, g in enumerate(st["segments"])]
         if step_rows:
             lines += ["## Step responses, measured / model (002 §4.2)", "",
-                      _md_table(["record", "segment", "rise 10-90 % [s]", "settling 2 % [s]", "overshoot [%]",
+                      md_table(["record", "segment", "rise 10-90 % [s]", "settling 2 % [s]", "overshoot [%]",
                                  "steady-state error vs model [%]"], step_rows), "",
                       "Measured figures come from the smoothed q and carry its noise: where the noise is near 2 % "
                       "of the step, the settling time and the overshoot are inflated; the model's are noise-free.", ""]
         if data is not None:
-            lines += ["## Experiments", "", _md_table(["name", "file", "duration [s]", "samples", "bridged",
+            lines += ["## Experiments", "", md_table(["name", "file", "duration [s]", "samples", "bridged",
                                                         "known load"], data.rows()), ""]
         if data is not None and data.occlusions:
             lines += ["## Splits and dropped pieces", ""] + [f"- {w}" for w in data.occlusion_lines()] + [""]
@@ -541,20 +545,20 @@ def write_validation_outputs(
         }
         _write_json(tmp / "validation.json", doc)
         files["validation.json"] = out / "validation.json"
-        rows = [[str(i + 1), _fmt(1e3 * report.rmse[i], 3), _fmt(report.fit_percent[i], 4), _fmt(raw_fit[i], 4),
-                 _fmt(report.vaf_percent[i], 4), _fmt(1e3 * report.max_error[i], 3)] for i in range(report.rmse.size)]
+        rows = [[str(i + 1), fmt_number(1e3 * report.rmse[i], 3), fmt_number(report.fit_percent[i], 4), fmt_number(raw_fit[i], 4),
+                 fmt_number(report.vaf_percent[i], 4), fmt_number(1e3 * report.max_error[i], 3)] for i in range(report.rmse.size)]
         header = ["segment", "RMSE [mrad]", f"{basis} fit [%]", f"{basis} fit vs raw q [%]", "VAF [%]",
                   "max error [mrad]"]
-        per = [[d["name"], *(_fmt(v, 4) for v in d["fit_percent"])] for d in report.per_experiment]
+        per = [[d["name"], *(fmt_number(v, 4) for v in d["fit_percent"])] for d in report.per_experiment]
         lines = [f"# softarm validate ({sysid.__version__})", "",
                  f"params: {params_path if params_path is not None else '(in memory)'}", "",
                  f"These records are {basis} for that fit "
                  + ("(the fit never saw them)." if basis == "held-out" else
                     "(the fit saw them: these figures are optimistic, not a validation)."), "",
                  "Simulated from rest with the recorded commands, compared with the smoothed mocap q "
-                 "(fit = 100 (1 - |y - y_sim| / |y - mean y|)).", "", _md_table(header, rows), "",
+                 "(fit = 100 (1 - |y - y_sim| / |y - mean y|)).", "", md_table(header, rows), "",
                  f"## Per record: {basis} fit [%] per segment", "",
-                 _md_table(["record", *[f"q{i + 1}" for i in range(report.rmse.size)]], per), ""]
+                 md_table(["record", *[f"q{i + 1}" for i in range(report.rmse.size)]], per), ""]
         if data.occlusions:
             lines += ["## Splits and dropped pieces", ""] + [f"- {w}" for w in data.occlusion_lines()] + [""]
         (tmp / "summary.md").write_text("\n".join(lines), encoding="utf-8")

@@ -33,7 +33,7 @@ from typing import Any
 import numpy as np
 
 from sensing.pipeline.load import ExperimentSet
-from sensing.pipeline.outputs import jsonable
+from sensing.pipeline.outputs import fmt_number, jsonable, md_table
 from sensing.pipeline.spatial_fit import RecordTrace, SpatialFit, SpatialScore, coordinate_names
 
 __all__ = ["SpatialOutputs", "write_spatial_fit_outputs", "write_spatial_validation_outputs", "plot_record",
@@ -56,20 +56,6 @@ class SpatialOutputs:
 
 def _write_json(path: Path, obj: Any) -> None:
     path.write_text(json.dumps(jsonable(obj), indent=2, sort_keys=True) + "\n", encoding="utf-8")
-
-
-def _fmt(x: Any, digits: int = 4) -> str:
-    try:
-        v = float(x)
-    except (TypeError, ValueError):
-        return str(x)
-    return "-" if not math.isfinite(v) else f"{v:.{digits}g}"
-
-
-def _md_table(header: Sequence[str], rows: Sequence[Sequence[Any]]) -> str:
-    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
-    lines += ["| " + " | ".join(str(c) for c in r) + " |" for r in rows]
-    return "\n".join(lines)
 
 
 def interval_tables(result: Any) -> dict[str, dict[str, Any]]:
@@ -206,8 +192,8 @@ def _figures(tmp: Path, rel: str, traces: Sequence[RecordTrace], held_label: str
 
 def _score_rows(names: Sequence[str], s: SpatialScore) -> list[list[str]]:
     ceil = s.noise_ceiling_fit_percent
-    return [[n, _fmt(s.fit_percent[i], 4), _fmt(1e3 * s.rmse_m[i], 3), _fmt(s.fit_percent_vs_measured_q[i], 4),
-             _fmt(ceil[i], 4) if ceil is not None else "-"] for i, n in enumerate(names)]
+    return [[n, fmt_number(s.fit_percent[i], 4), fmt_number(1e3 * s.rmse_m[i], 3), fmt_number(s.fit_percent_vs_measured_q[i], 4),
+             fmt_number(ceil[i], 4) if ceil is not None else "-"] for i, n in enumerate(names)]
 
 
 _SCORE_HEADER = ["coordinate", "fit [%] (vs smoothed q)", "RMSE [mm]", "fit [%] vs measured q",
@@ -300,19 +286,19 @@ def write_spatial_fit_outputs(out_dir: str | Path, fit: SpatialFit, data: Experi
         _write_json(rep / "timings.json", {"note": "wall-clock durations of this run [s]; they differ from run to "
                                                    "run, unlike the other files", "fit_s": fit.seconds,
                                            "grid_s": res.grid.get("seconds")})
-        rows = [[nm, _fmt(v, 5), f"[{_fmt(lo, 5)}, {_fmt(hi, 5)}]"]
+        rows = [[nm, fmt_number(v, 5), f"[{fmt_number(lo, 5)}, {fmt_number(hi, 5)}]"]
                 for nm, v, (lo, hi) in zip(res.free, res.estimate, res.interval95)]
         held_text = fit.plan.note
         lines = [f"# softarm fit: spatial arm ({sysid.__version__})", "",
                  f"{fit.params.n_segments} segments, {fit.params.n_actuators} chambers; {len(data)} record(s).", "",
-                 "## Identified parameters (95 % intervals)", "", _md_table(["entry", "value", "interval"], rows), "",
+                 "## Identified parameters (95 % intervals)", "", md_table(["entry", "value", "interval"], rows), "",
                  ("**Model mismatch**: the intervals are not to be trusted: " + "; ".join(fit.mismatch_reasons))
                  if fit.model_mismatch else "No model mismatch found.", "",
                  "## Held-out: simulated versus measured q on data the fit did not see", "", held_text, ""]
         if fit.held_out is not None:
-            lines += [_md_table(["held-out " + h for h in _SCORE_HEADER], _score_rows(names, fit.held_out)), ""]
+            lines += [md_table(["held-out " + h for h in _SCORE_HEADER], _score_rows(names, fit.held_out)), ""]
         lines += ["## In-sample: simulated versus measured q on the data the fit saw", "",
-                  _md_table(["in-sample " + h for h in _SCORE_HEADER], _score_rows(names, fit.in_sample)), ""]
+                  md_table(["in-sample " + h for h in _SCORE_HEADER], _score_rows(names, fit.in_sample)), ""]
         lines += ["Figures: " + ", ".join(f"`{f}`" for f, _, _ in drawn), ""] if drawn else []
         (rep / "summary.md").write_text("\n".join(lines), encoding="utf-8")
         report = Report("softarm fit: spatial arm", f"{fit.params.n_segments} segments, {fit.params.n_actuators} "
@@ -358,7 +344,7 @@ def write_spatial_validation_outputs(folder: str | Path, score: SpatialScore, tr
             "occlusions": [dict(o) for o in data.occlusions], **dict(extra or {})})
         lines = [f"# softarm validate: spatial arm ({sysid.__version__})", "", f"`{params_path}` on {len(data)} "
                  f"record(s); every fit % here is **{basis}**.", "",
-                 _md_table([f"{basis} " + h for h in _SCORE_HEADER], _score_rows(names, score)), ""]
+                 md_table([f"{basis} " + h for h in _SCORE_HEADER], _score_rows(names, score)), ""]
         (tmp / "summary.md").write_text("\n".join(lines), encoding="utf-8")
         report = Report("softarm validate: spatial arm", f"{params_path} on {len(data)} record(s); fit % {basis}.",
                         provenance={"softarm": sysid.__version__, **{f"input {f}": h for f, h in zip(files_in, sums)}})
